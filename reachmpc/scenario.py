@@ -1,0 +1,267 @@
+"""Scenario files: one TOML that both controllers read, so comparisons are like for like.
+
+A scenario fixes the vehicle, the reference trajectory, the formation graph, the cost weights of
+(2.2)/(2.3), horizon and sampling period, noise, channel, obstacles and duration. The embedded
+default (``reachmpc/data/side_by_side.toml``) is the seed's Table 2.1 pair on the sine wave.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from .config import ConfigError, build, check, read_toml
+from .model import VehicleParams, get_params
+from .reference import Formation, LineReference, SineReference, slot_states
+
+
+@dataclass(frozen=True)
+class VehicleSection:
+    name: str = "LAUV"
+    overrides: dict = field(default_factory=dict)  # e.g. {m = 20.0}
+
+    def params(self) -> VehicleParams:
+        base = get_params(self.name)
+        unknown = sorted(set(self.overrides) - set(base.as_dict()) - {"name", "source"})
+        check(not unknown, f"vehicle.overrides.{unknown[0]}" if unknown else "", "unknown vehicle parameter")
+        try:
+            return base.replace(**self.overrides)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"vehicle.overrides: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ReferenceSection:
+    kind: str = "sine"
+    speed: float = 1.0
+    amplitude: float = 20.0
+    wavelength: float = 200.0
+    heading: float = 0.0
+    origin: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        check(self.kind in ("sine", "line"), "kind", f"must be 'sine' or 'line', got {self.kind!r}")
+        check(self.speed > 0, "speed", "must be > 0 m/s")
+        check(self.wavelength > 0, "wavelength", "must be > 0 m")
+
+    def build(self):
+        if self.kind == "sine":
+            return SineReference(self.speed, self.amplitude, self.wavelength, self.heading, self.origin)
+        return LineReference(self.speed, self.heading, self.origin)
+
+
+@dataclass(frozen=True)
+class FormationSection:
+    offsets: tuple[tuple[float, float], ...] = ((0.0, -5.0), (0.0, 5.0))
+    edges: tuple[tuple[int, int], ...] = ((0, 1),)
+    weight: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self):
+        check(len(self.offsets) >= 1, "offsets", "empty formation: give at least one [along, cross] offset")
+        n = len(self.offsets)
+        for k, (i, j) in enumerate(self.edges):
+            check(0 <= i < n and 0 <= j < n and i != j, f"edges[{k}]", f"must link two different vehicles in 0..{n - 1}")
+        check(all(w >= 0 for w in self.weight), "weight", "formation weights L^ij must be >= 0")
+
+    def build(self) -> Formation:
+        return Formation(self.offsets, self.edges, self.weight)
+
+
+@dataclass(frozen=True)
+class CostSection:
+    """Weights of (2.2)/(2.3): ``Q`` on (x, y, psi) error, ``R`` on (tau_u, tau_r) - tau_ref."""
+
+    Q: tuple[float, float, float] = (1.0, 1.0, 2.0)
+    R: tuple[float, float] = (0.02, 0.2)
+
+    def __post_init__(self):
+        check(all(q >= 0 for q in self.Q), "Q", "weights must be >= 0")
+        check(all(r > 0 for r in self.R), "R", "weights must be > 0 (the QP needs R > 0)")
+
+
+@dataclass(frozen=True)
+class MPCSection:
+    horizon: int = 20  # N_p
+    control_horizon: int = 1
+    T: float = 0.5  # sampling period, s
+
+    def __post_init__(self):
+        check(self.horizon >= 1, "horizon", "prediction horizon N_p must be >= 1")
+        check(1 <= self.control_horizon <= self.horizon, "control_horizon", "must be in 1..horizon")
+        check(self.T > 0, "T", "sampling period must be > 0 s")
+
+
+@dataclass(frozen=True)
+class NoiseSection:
+    """Process noise of Table 2.1: Gaussian ``N(mean, variance)`` on the body accelerations.
+
+    Drawn independently for surge, sway (m/s^2) and yaw (rad/s^2) for each vehicle, held constant
+    over each sampling period ``T`` and added to (udot, vdot, rdot) of (2.1).
+    """
+
+    mean: float = 0.0
+    variance: float = 0.0
+
+    def __post_init__(self):
+        check(self.variance >= 0, "variance", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class LossSection:
+    kind: str = "none"  # none | bernoulli | gilbert_elliott | dune
+    p: float = 0.0  # bernoulli loss probability
+    p_good_to_bad: float = 0.05
+    p_bad_to_good: float = 0.5
+
+    def __post_init__(self):
+        check(self.kind in ("none", "bernoulli", "gilbert_elliott", "dune"), "kind",
+              "must be one of none, bernoulli, gilbert_elliott, dune")
+        for name in ("p", "p_good_to_bad", "p_bad_to_good"):
+            check(0.0 <= getattr(self, name) <= 1.0, name, "must be a probability in [0, 1]")
+
+
+@dataclass(frozen=True)
+class ChannelSection:
+    """``mode``: ``none`` (no communication), ``ideal`` (instant), ``delay`` (fixed ``delay`` s),
+    ``acoustic`` (distance / 1500 m/s + bits / bit_rate, with ``loss``)."""
+
+    mode: str = "ideal"
+    delay: float = 0.1
+    bit_rate: float = 0.0  # 0 = infinite
+    loss: LossSection = field(default_factory=LossSection)
+    dropouts: tuple[tuple[float, float, int, int], ...] = ()  # (start, end, sender, receiver)
+    predict: bool = True  # run neighbour models through the delay (seed: "prediction")
+
+    def __post_init__(self):
+        check(self.mode in ("none", "ideal", "delay", "acoustic"), "mode",
+              "must be one of none, ideal, delay, acoustic")
+        check(self.delay >= 0, "delay", "must be >= 0 s")
+        check(self.bit_rate >= 0, "bit_rate", "must be >= 0 bit/s (0 = infinite)")
+
+
+@dataclass(frozen=True)
+class ObstacleSection:
+    polygon: tuple[tuple[float, float], ...]
+    appear_time: float = 0.0
+    safety_radius: float = 2.0
+
+    def __post_init__(self):
+        check(len(self.polygon) >= 3, "polygon", "needs at least 3 [x, y] vertices")
+        poly = shapely.Polygon(self.polygon)
+        check(poly.is_valid and poly.area > 0, "polygon", "vertices must form a simple polygon with area > 0")
+        check(self.safety_radius >= 0, "safety_radius", "must be >= 0 m")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    polygon: shapely.Polygon
+    appear_time: float
+    safety_radius: float
+
+    @cached_property
+    def grown(self) -> shapely.Polygon:
+        """The polygon grown by the safety radius: the set a vehicle must stay out of."""
+        return self.polygon.buffer(self.safety_radius, quad_segs=4) if self.safety_radius > 0 else self.polygon
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A closed-loop mission (the one file both controllers read)."""
+
+    name: str = "side_by_side"
+    duration: float = 200.0
+    dt: float = 0.05  # simulation (fast, low-level) step, s
+    seed: int = 0
+    vehicle: VehicleSection = field(default_factory=VehicleSection)
+    reference: ReferenceSection = field(default_factory=ReferenceSection)
+    formation: FormationSection = field(default_factory=FormationSection)
+    cost: CostSection = field(default_factory=CostSection)
+    mpc: MPCSection = field(default_factory=MPCSection)
+    noise: NoiseSection = field(default_factory=NoiseSection)
+    channel: ChannelSection = field(default_factory=ChannelSection)
+    current: tuple[float, float] = (0.0, 0.0)
+    obstacles: tuple[ObstacleSection, ...] = ()
+    initial_error: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (dx, dy, dpsi) added to vehicle 0
+
+    def __post_init__(self):
+        check(self.duration > 0, "duration", "must be > 0 s")
+        check(self.dt > 0, "dt", "simulation step must be > 0 s")
+        ratio = self.mpc.T / self.dt
+        check(abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1, "mpc.T",
+              f"sampling period must be a whole multiple of dt = {self.dt}")
+        check(self.seed >= 0, "seed", "must be >= 0")
+
+    # -- derived objects ----------------------------------------------------------------------
+    @cached_property
+    def params(self) -> VehicleParams:
+        return self.vehicle.params()
+
+    @cached_property
+    def ref(self):
+        return self.reference.build()
+
+    @cached_property
+    def form(self) -> Formation:
+        return self.formation.build()
+
+    @property
+    def n(self) -> int:
+        return self.form.n
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.mpc.T / self.dt))
+
+    @cached_property
+    def obstacle_list(self) -> tuple[Obstacle, ...]:
+        return tuple(Obstacle(shapely.Polygon(o.polygon), o.appear_time, o.safety_radius) for o in self.obstacles)
+
+    def visible_obstacles(self, t: float) -> tuple[Obstacle, ...]:
+        return tuple(o for o in self.obstacle_list if o.appear_time <= t)
+
+    def reference_states(self, t):
+        """Reference states ``(..., n, 6)`` and feed-forward inputs ``(..., n, 2)`` at ``t``."""
+        xs, taus = zip(*(slot_states(self.ref, o, t, self.params) for o in self.form.offsets))
+        return np.stack(xs, -2), np.stack(taus, -2)
+
+    def initial_states(self) -> np.ndarray:
+        x0, _ = self.reference_states(0.0)
+        x0 = x0.copy()
+        x0[0, :3] += np.asarray(self.initial_error)
+        return x0
+
+    def with_(self, **changes) -> "Scenario":
+        """A copy with top-level fields replaced (sections as dataclasses)."""
+        return replace(self, **changes)
+
+
+def load_scenario(source=None) -> Scenario:
+    """Load a scenario from a TOML path, a dict, or (``None``) the embedded default."""
+    if source is None:
+        data = default_scenario_dict()
+    elif isinstance(source, dict):
+        data = source
+    else:
+        data = read_toml(source)
+    return build(Scenario, data)
+
+
+def default_scenario_dict() -> dict:
+    import tomllib
+
+    text = resources.files("reachmpc").joinpath("data/side_by_side.toml").read_text()
+    return tomllib.loads(text)
+
+
+def scenario_path(name: str) -> Path:
+    """Path of an embedded scenario file (``side_by_side``, ``triangle_obstacle``, ...)."""
+    p = Path(str(resources.files("reachmpc").joinpath(f"data/{name}.toml")))
+    if not p.is_file():
+        raise ConfigError(f"no embedded scenario named '{name}': pass a TOML path instead")
+    return p

@@ -1,0 +1,183 @@
+"""Closed-loop simulation of ``n`` vehicles: full nonlinear model (2.1), RK4, acoustic channel.
+
+Timeline of one sampling period ``[kT, (k+1)T)`` (seed section 2.3, steps 2-7):
+
+1. every vehicle's controller gets its own state and the messages that have *arrived* by ``kT``;
+   its :meth:`~reachmpc.controller.Controller.step` returns a command and an optional message,
+   which the channel sends to each formation neighbour (distance from the true positions);
+2. one process-noise draw ``w ~ N(mean, variance)`` per vehicle and axis is added to
+   ``(udot, vdot, rdot)`` for the whole period (units m/s^2, m/s^2, rad/s^2);
+3. ``T / dt`` RK4 steps of (2.1), each with the controller's fast :meth:`inner` command.
+
+Randomness comes from one seed split (``numpy.random.SeedSequence.spawn``) into independent
+streams for the noise and the channel, so the noise realisation is identical for every controller
+and a run is reproducible bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+
+from .channel import AcousticChannel, Bernoulli, ChannelConfig, DuneRange, GilbertElliott, NoLoss
+from .controller import Controller, Setup
+from .model import NX, rk4_step
+
+
+class ControllerError(RuntimeError):
+    """A controller returned a command that is not finite or leaves the actuator box."""
+
+
+@dataclass
+class SimResult:
+    """Logged closed loop. Times ``t`` (K+1,), states ``x`` (K+1, n, 6), inputs ``tau`` (K, n, 2)."""
+
+    scenario: object
+    controller: str
+    t: np.ndarray
+    x: np.ndarray
+    tau: np.ndarray
+    x_ref: np.ndarray
+    tau_ref: np.ndarray
+    step_times: np.ndarray  # (M, n) wall seconds of each upper-layer step
+    infos: list = field(default_factory=list)  # per MPC step, list of n info dicts
+    channel_stats: dict = field(default_factory=dict)
+    lost_times: dict = field(default_factory=dict)  # (sender, receiver) -> send times lost
+    message_bytes: list = field(default_factory=list)
+    min_obstacle_distance: float = float("inf")
+    collisions: int = 0
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[1]
+
+
+def channel_config(sc) -> ChannelConfig:
+    """The :class:`ChannelConfig` of a scenario's ``[channel]`` section."""
+    ch = sc.channel
+    loss = {
+        "none": lambda: NoLoss(),
+        "bernoulli": lambda: Bernoulli(ch.loss.p),
+        "gilbert_elliott": lambda: GilbertElliott(ch.loss.p_good_to_bad, ch.loss.p_bad_to_good),
+        "dune": lambda: DuneRange(),
+    }[ch.loss.kind]()
+    schedule: dict = {}
+    for t0, t1, s, r in ch.dropouts:
+        schedule.setdefault((s, r), []).append((t0, t1))
+    return ChannelConfig(
+        bit_rate=ch.bit_rate or None if ch.mode == "acoustic" else None,
+        fixed_delay={"ideal": 0.0, "delay": ch.delay}.get(ch.mode),
+        loss=loss,
+        enabled=ch.mode != "none",
+        dropout_schedule=schedule,
+    )
+
+
+def simulate(scenario, controllers, seed: int | None = None, progress: bool = False) -> SimResult:
+    """Run ``scenario`` closed loop with one :class:`Controller` per vehicle.
+
+    ``controllers`` is a list of ``n`` controllers or a callable ``i -> Controller``. ``seed``
+    overrides the scenario's seed. Raises :class:`ControllerError` on a non-finite or
+    out-of-bounds command (naming the vehicle and time) instead of integrating garbage.
+    """
+    sc = scenario
+    n, p = sc.n, sc.params
+    ctrls: list[Controller] = [controllers(i) for i in range(n)] if callable(controllers) else list(controllers)
+    if len(ctrls) != n:
+        raise ValueError(f"need one controller per vehicle: got {len(ctrls)} for a formation of {n}")
+    for i, c in enumerate(ctrls):
+        c.reset(Setup(sc, i))
+    ss = np.random.SeedSequence(sc.seed if seed is None else seed)
+    rng_noise, rng_chan = (np.random.default_rng(s) for s in ss.spawn(2))
+    channel = AcousticChannel(channel_config(sc), rng_chan)
+    neighbours = [sc.form.neighbours(i) for i in range(n)]
+
+    T, dt, S = sc.mpc.T, sc.dt, sc.substeps
+    M = int(round(sc.duration / T))
+    K = M * S
+    t_grid = np.arange(K + 1) * dt
+    x_ref, tau_ref = sc.reference_states(t_grid)
+    xs = np.empty((K + 1, n, NX))
+    taus = np.empty((K, n, 2))
+    step_times = np.empty((M, n))
+    infos, msg_bytes = [], []
+    x = sc.initial_states()
+    xs[0] = x
+    lb, ub = p.tau_lb, p.tau_ub
+    tol = 1e-9 * np.maximum(1.0, np.abs(ub))
+    sd = np.sqrt(sc.noise.variance)
+    obstacles = sc.obstacle_list
+    min_dist, collisions = float("inf"), 0
+    iterator = range(M)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc=f"simulate {sc.name}", leave=False)
+
+    def check(tau, i, t):
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != (2,) or not np.all(np.isfinite(tau)):
+            raise ControllerError(f"vehicle {i} at t={t:.2f} s: command {tau!r} is not two finite numbers")
+        if np.any(tau < lb - tol) or np.any(tau > ub + tol):
+            raise ControllerError(
+                f"vehicle {i} at t={t:.2f} s: command {tau} outside the actuator box [{lb}, {ub}]"
+            )
+        return tau
+
+    for m in iterator:
+        t = m * T
+        cmd = np.empty((n, 2))
+        step_info = []
+        for i, c in enumerate(ctrls):
+            inbox = channel.receive(i, t)
+            t0 = time.perf_counter()
+            d = c.step(t, x[i].copy(), inbox)
+            step_times[m, i] = time.perf_counter() - t0
+            cmd[i] = check(d.tau, i, t)
+            step_info.append(d.info)
+            if d.message is not None:
+                msg_bytes.append(d.size_bytes)
+                for j in neighbours[i]:
+                    dist = float(np.hypot(*(x[i, :2] - x[j, :2])))
+                    channel.send(i, j, t, d.message, d.size_bytes, dist)
+        infos.append(step_info)
+        accel = np.zeros((n, NX))
+        if sd > 0 or sc.noise.mean != 0:
+            accel[:, 3:] = rng_noise.normal(sc.noise.mean, sd, size=(n, 3))
+        for s in range(S):
+            k = m * S + s
+            tk = k * dt
+            tau = np.stack([check(c.inner(tk, x[i].copy(), cmd[i]), i, tk) for i, c in enumerate(ctrls)])
+            x = rk4_step(x, tau, dt, p, sc.current, accel)
+            if not np.all(np.isfinite(x)):
+                raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
+            taus[k] = tau
+            xs[k + 1] = x
+            for ob in obstacles:
+                if ob.appear_time <= tk + dt:
+                    pts = shapely.points(x[:, 0], x[:, 1])
+                    dists = shapely.distance(ob.polygon, pts)
+                    min_dist = min(min_dist, float(dists.min()))
+                    collisions += int(np.sum(dists <= 0.0))
+    lost = {}
+    for (s_, r_), link in channel._links.items():
+        lost[(s_, r_)] = np.asarray(channel.dropped_times(s_, r_))
+    return SimResult(
+        scenario=sc,
+        controller=getattr(ctrls[0], "name", type(ctrls[0]).__name__),
+        t=t_grid,
+        x=xs,
+        tau=taus,
+        x_ref=x_ref,
+        tau_ref=tau_ref,
+        step_times=step_times,
+        infos=infos,
+        channel_stats=channel.stats(),
+        lost_times=lost,
+        message_bytes=msg_bytes,
+        min_obstacle_distance=min_dist,
+        collisions=collisions,
+    )

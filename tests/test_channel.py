@@ -1,0 +1,349 @@
+"""Tests of the acoustic channel and the neighbour model (reachmpc.channel)."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from reachmpc.channel import (
+    EVOLOGICS_IM_MAX_BYTES,
+    AcousticChannel,
+    Bernoulli,
+    ChannelConfig,
+    DuneRange,
+    GilbertElliott,
+    LinkState,
+    NeighbourModel,
+    NoLoss,
+    decode_state,
+    encode_state,
+)
+from reachmpc.model import LAUV, rk4_step
+
+N_MSG = 10_000
+PAYLOAD = np.zeros(7)
+
+
+def _loss_rate(loss, distance=100.0, size=32, seed=2024, n=N_MSG):
+    ch = AcousticChannel(ChannelConfig(loss=loss, fixed_delay=0.0), np.random.default_rng(seed))
+    lost = np.array([ch.send(0, 1, float(i), PAYLOAD, size, distance) is None for i in range(n)])
+    return lost, ch
+
+
+# ------------------------------------------------------------------------------ delay
+
+
+def test_arrival_time_is_propagation_plus_transmission():
+    cfg = ChannelConfig(bit_rate=100.0)
+    ch = AcousticChannel(cfg, np.random.default_rng(0))
+    msg = ch.send(0, 1, 2.0, PAYLOAD, 32, 150.0)
+    # 150 m / 1500 m/s = 0.1 s, 32 bytes * 8 / 100 bit/s = 2.56 s
+    assert msg.arrival_time == pytest.approx(2.0 + 0.1 + 2.56, abs=1e-12)
+    assert msg.delay == pytest.approx(2.66, abs=1e-12)
+    # infinite bit rate: propagation only (the seed's 0.1 s at 150 m)
+    msg = AcousticChannel(ChannelConfig(), np.random.default_rng(0)).send(0, 1, 0.0, PAYLOAD, 110, 150.0)
+    assert msg.arrival_time == pytest.approx(0.1, abs=1e-15)
+    # IMC EstimatedState, 110 bytes at 100 bit/s: 8.8 s (reference file)
+    assert cfg.nominal_delay(0.0, 110) == pytest.approx(8.8)
+    # fixed delay overrides the propagation model
+    msg = AcousticChannel(ChannelConfig(fixed_delay=0.1, bit_rate=100.0), np.random.default_rng(0)).send(
+        0, 1, 1.0, PAYLOAD, 64, 2000.0
+    )
+    assert msg.arrival_time == pytest.approx(1.1, abs=1e-15)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    d=st.floats(0.0, 3000.0),
+    size=st.integers(1, 256),
+    rate=st.sampled_from([None, 80.0, 100.0, 5300.0]),
+    t=st.floats(0.0, 1e4),
+)
+def test_arrival_time_formula(d, size, rate, t):
+    ch = AcousticChannel(ChannelConfig(bit_rate=rate), np.random.default_rng(0))
+    msg = ch.send(3, 4, t, PAYLOAD, size, d)
+    expected = t + d / 1500.0 + (0.0 if rate is None else 8.0 * size / rate)
+    assert msg.arrival_time == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    assert ch.receive(4, msg.arrival_time - 1e-6 * (1 + expected)) == [] or msg.delay == 0
+    assert ch.receive(4, msg.arrival_time) == [msg]
+
+
+def test_nothing_received_before_arrival_with_jitter_and_duplicates():
+    cfg = ChannelConfig(bit_rate=100.0, jitter_std=0.5, duplicate_prob=0.3, loss=Bernoulli(0.2))
+    ch = AcousticChannel(cfg, np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    for i in range(300):
+        ch.send(int(rng.integers(3)), int(rng.integers(3)), 0.1 * i, PAYLOAD, 32, rng.uniform(0, 500))
+    got = []
+    for t in np.arange(0.0, 100.0, 0.05):
+        for r in range(3):
+            msgs = ch.receive(r, t)
+            assert all(m.arrival_time <= t and m.receiver == r for m in msgs)
+            assert [m.arrival_time for m in msgs] == sorted(m.arrival_time for m in msgs)
+            assert all(m.arrival_time >= m.send_time + 32 * 8 / 100.0 for m in msgs)
+            got += msgs
+    assert ch.pending() == 0
+    tot = ch.stats()["total"]
+    assert tot["sent"] - tot["lost"] + tot["duplicated"] == tot["delivered"] == len(got)
+
+
+def test_disabled_channel_carries_nothing():
+    ch = AcousticChannel(ChannelConfig(enabled=False), np.random.default_rng(0))
+    assert ch.send(0, 1, 0.0, PAYLOAD, 32, 10.0) is None
+    assert ch.receive(1, 1e9) == [] and ch.stats()["total"]["sent"] == 0
+
+
+# ------------------------------------------------------------------------------ losses
+
+
+def _within_3_sigma(measured, p, n, inflation=1.0):
+    sigma = math.sqrt(p * (1 - p) / n * inflation)
+    assert abs(measured - p) <= 3 * sigma, (measured, p, sigma)
+
+
+def test_no_loss():
+    lost, _ = _loss_rate(NoLoss(), n=1000)
+    assert not lost.any()
+
+
+@pytest.mark.parametrize("p", [0.05, 0.3, 0.7])
+def test_bernoulli_loss_rate(p):
+    lost, ch = _loss_rate(Bernoulli(p))
+    _within_3_sigma(lost.mean(), p, N_MSG)
+    assert ch.stats()["links"][(0, 1)]["loss_rate"] == lost.mean()
+    assert len(ch.dropped_times(0, 1)) == lost.sum()
+
+
+@pytest.mark.parametrize("p_gb,p_bg", [(0.05, 0.3), (0.1, 0.5)])
+def test_gilbert_elliott_stationary_loss_rate_and_bursts(p_gb, p_bg):
+    ge = GilbertElliott(p_gb, p_bg)
+    lost, _ = _loss_rate(ge)
+    p = ge.loss_rate()
+    assert p == pytest.approx(p_gb / (p_gb + p_bg))
+    # losses follow the state chain, lag-1 correlation rho = 1 - p_gb - p_bg: the variance of the
+    # sample mean is inflated by (1 + rho) / (1 - rho)
+    rho = 1.0 - p_gb - p_bg
+    _within_3_sigma(lost.mean(), p, N_MSG, inflation=(1 + rho) / (1 - rho))
+    # burst lengths (runs of consecutive losses) are geometric with mean 1 / p_bg
+    edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
+    bursts = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    se = math.sqrt(1 - p_bg) / p_bg / math.sqrt(len(bursts))
+    assert abs(bursts.mean() - 1 / p_bg) <= 3 * se, (bursts.mean(), 1 / p_bg, se)
+    # much burstier than Bernoulli at the same rate (mean run 1 / (1 - p))
+    assert bursts.mean() > 1.5 / (1 - p)
+
+
+def test_gilbert_elliott_state_is_per_link():
+    ge = GilbertElliott(0.0, 0.0 + 1e-12)  # stays in its initial state forever (almost surely)
+    link_a, link_b = LinkState(bad=True), LinkState(bad=False)
+    rng = np.random.default_rng(0)
+    assert not any(ge.delivered(rng, 0, 32, link_a) for _ in range(50))
+    assert all(ge.delivered(rng, 0, 32, link_b) for _ in range(50))
+    with pytest.raises(ValueError):
+        ge.delivered(rng, 0, 32)
+
+
+@pytest.mark.parametrize("d,size", [(150.0, 32), (500.0, 32), (1000.0, 64), (800.0, 400)])
+def test_dune_delivery_probability(d, size):
+    model = DuneRange()
+    p_del = math.exp(-(d**2) / (2 * 750**2)) * math.exp(-(size**2) / (2 * 800**2))
+    assert model.p_delivery(d, size) == pytest.approx(p_del, rel=1e-14)
+    lost, _ = _loss_rate(model, distance=d, size=size)
+    _within_3_sigma(lost.mean(), 1 - p_del, N_MSG)
+
+
+def test_dune_reference_values_and_range_cutoff():
+    m = DuneRange()
+    assert m.p_delivery(150, 0) == pytest.approx(0.98, abs=0.005)
+    assert m.p_delivery(500, 0) == pytest.approx(0.80, abs=0.005)
+    assert m.p_delivery(1000, 0) == pytest.approx(0.41, abs=0.005)
+    assert m.p_delivery(3000.1, 1) == 0.0
+    lost, _ = _loss_rate(m, distance=3500.0, n=100)
+    assert lost.all()
+
+
+def test_dropout_schedule_drops_and_records_times():
+    cfg = ChannelConfig(fixed_delay=0.1, dropout_schedule={(1, 0): [(10.0, 20.0), (30.0, 31.0)]})
+    ch = AcousticChannel(cfg, np.random.default_rng(0))
+    times = np.arange(0.0, 40.0, 0.5)
+    for t in times:
+        ch.send(1, 0, t, PAYLOAD, 32, 150.0)
+        ch.send(0, 1, t, PAYLOAD, 32, 150.0)  # other direction unaffected
+    dropped = ((times >= 10) & (times < 20)) | ((times >= 30) & (times < 31))
+    np.testing.assert_array_equal(ch.dropped_times(1, 0), times[dropped])
+    assert len(ch.dropped_times(0, 1)) == 0
+    got = ch.receive(0, 100.0)
+    np.testing.assert_array_equal([m.send_time for m in got], times[~dropped])
+
+
+def test_invalid_configs_rejected():
+    with pytest.raises(ValueError):
+        Bernoulli(1.5)
+    with pytest.raises(ValueError):
+        ChannelConfig(bit_rate=0.0)
+    with pytest.raises(ValueError):
+        ChannelConfig(dropout_schedule={(0, 1): [(5.0, 1.0)]})
+    ch = AcousticChannel(ChannelConfig(), np.random.default_rng(0))
+    with pytest.raises(ValueError):
+        ch.send(0, 1, 0.0, PAYLOAD, 0, 10.0)
+    with pytest.raises(ValueError):
+        ch.send(0, 1, 0.0, PAYLOAD, 32, -1.0)
+
+
+# ------------------------------------------------------------------------------ reordering
+
+
+def test_reordering_and_duplicates_when_enabled():
+    cfg = ChannelConfig(jitter_std=2.0, duplicate_prob=0.2)
+    ch = AcousticChannel(cfg, np.random.default_rng(3))
+    for i in range(500):
+        ch.send(0, 1, 0.5 * i, PAYLOAD, 32, 150.0)
+    got = ch.receive(1, 1e6)
+    send_times = [m.send_time for m in got]
+    assert send_times != sorted(send_times)  # overtaking happened
+    assert sum(m.duplicate for m in got) == ch.stats()["total"]["duplicated"] > 50
+    assert len(got) == 500 + ch.stats()["total"]["duplicated"]
+    assert all(m.arrival_time >= m.send_time + 0.1 for m in got)  # jitter only adds delay
+
+
+def test_in_order_without_jitter():
+    ch = AcousticChannel(ChannelConfig(), np.random.default_rng(0))
+    for i in range(100):
+        ch.send(0, 1, 0.5 * i, PAYLOAD, 32, 150.0)
+    got = ch.receive(1, 1e6)
+    assert [m.seq for m in got] == list(range(100)) and not any(m.duplicate for m in got)
+
+
+def test_seeded_reproducibility():
+    cfg = ChannelConfig(jitter_std=0.3, duplicate_prob=0.1, loss=GilbertElliott(0.1, 0.4))
+
+    def run(seed):
+        ch = AcousticChannel(cfg, np.random.default_rng(seed))
+        for i in range(400):
+            ch.send(i % 2, 1 - i % 2, 0.25 * i, PAYLOAD, 32, 300.0)
+        return [(m.sender, m.send_time, m.arrival_time, m.duplicate) for r in (0, 1) for m in ch.receive(r, 1e6)]
+
+    assert run(7) == run(7)
+    assert run(7) != run(8)
+
+
+# ------------------------------------------------------------------------------ payload
+
+
+def test_encode_decode_roundtrip_and_sizes():
+    x = np.array([12.3456789, -7.1, 0.3, 1.01, -0.02, 0.004])
+    payload, size = encode_state(123.456789012345, x)
+    assert size == 32 <= EVOLOGICS_IM_MAX_BYTES
+    t, xd, plan = decode_state(payload)
+    assert t == 123.456789012345 and plan is None
+    np.testing.assert_allclose(xd, x, rtol=1e-6)
+    plan_in = np.array([[5.0, 0.1]] * 8)
+    payload, size = encode_state(1.0, x, plan_in)
+    assert size == 64 == EVOLOGICS_IM_MAX_BYTES
+    _, _, plan = decode_state(payload)
+    np.testing.assert_allclose(plan, plan_in, rtol=1e-3)
+
+
+# ------------------------------------------------------------------------------ neighbour model
+
+
+def _simulate(x, taus, h, n_per, tail=0.0):
+    """The 'true' vehicle: n_per RK4 steps of h per control, then an optional partial step."""
+    for tau in taus:
+        for _ in range(n_per):
+            x = rk4_step(x, tau, h, LAUV)
+    if tail > 0:
+        x = rk4_step(x, taus[-1], tail, LAUV)
+    return x
+
+
+X_TRUE = np.array([10.0, -5.0, 0.4, 1.0, 0.05, 0.1])
+
+
+def test_prediction_through_delay_matches_true_vehicle_trim():
+    dt = 0.05
+    nm = NeighbourModel(LAUV, dt)
+    t_s = 7.3
+    assert nm.reset(t_s, X_TRUE)
+    trim = np.array([LAUV.trim_thrust(X_TRUE[3]), 0.0])
+    # seed's delay 0.1 s (150 m), and 2.66 s (32 bytes at 100 bit/s); aligned to the grid
+    for delay, n in [(0.1, 2), (2.65, 53)]:
+        np.testing.assert_array_equal(nm.predict(t_s + n * dt), _simulate(X_TRUE, [trim], dt, n))
+    # off-grid query: whole steps plus one partial step
+    pred = nm.predict(t_s + 2.66)
+    np.testing.assert_allclose(pred, _simulate(X_TRUE, [trim], dt, 53, tail=0.01), rtol=1e-12, atol=1e-12)
+
+
+def test_prediction_with_plan_matches_true_vehicle_exactly():
+    T, dt = 0.5, 0.1
+    plan = np.array([[6.0, 0.5], [7.0, -0.3], [5.5, 1.0], [6.5, 0.0]])
+    nm = NeighbourModel(LAUV, dt)
+    nm.reset(3.0, X_TRUE, plan=plan, plan_dt=T)
+    np.testing.assert_array_equal(nm.predict(3.0), X_TRUE)
+    np.testing.assert_array_equal(nm.predict(3.0 + 1.5), _simulate(X_TRUE, plan[:3], dt, 5))
+    # beyond the plan: hold the last entry
+    held = np.vstack([plan, plan[-1:], plan[-1:]])
+    np.testing.assert_array_equal(nm.predict(3.0 + 3.0), _simulate(X_TRUE, held, dt, 5))
+    np.testing.assert_array_equal(nm.control_at(100.0), plan[-1])
+    # the cache does not change results: a fresh model, queried once, agrees bit for bit
+    fresh = NeighbourModel(LAUV, dt)
+    fresh.reset(3.0, X_TRUE, plan=plan, plan_dt=T)
+    np.testing.assert_array_equal(fresh.predict(6.0), nm.predict(6.0))
+    # going back to an earlier time restarts from the stamp and is still exact
+    np.testing.assert_array_equal(nm.predict(4.0), _simulate(X_TRUE, plan[:2], dt, 5))
+
+
+def test_plan_period_not_a_multiple_of_dt_sim():
+    T, dt = 0.5, 0.15  # 4 substeps of 0.125 per period
+    plan = np.array([[6.0, 0.5], [7.0, -0.3]])
+    nm = NeighbourModel(LAUV, dt)
+    nm.reset(0.0, X_TRUE, plan=plan, plan_dt=T)
+    np.testing.assert_array_equal(nm.predict(1.0), _simulate(X_TRUE, plan, 0.125, 4))
+
+
+def test_neighbour_model_through_the_channel():
+    """End to end: state sent at t_s over 150 m arrives 0.1 s later; prediction covers the delay."""
+    dt = 0.05
+    ch = AcousticChannel(ChannelConfig(), np.random.default_rng(0))
+    payload, size = encode_state(2.0, X_TRUE)
+    ch.send(1, 0, 2.0, payload, size, 150.0)
+    assert ch.receive(0, 2.09) == []
+    (msg,) = ch.receive(0, 2.1)
+    nm = NeighbourModel(LAUV, dt)
+    assert nm.reset_from_message(msg)
+    assert nm.age(msg.arrival_time) == pytest.approx(0.1)
+    x_dec = decode_state(msg.payload)[1]
+    trim = np.array([LAUV.trim_thrust(x_dec[3]), 0.0])
+    np.testing.assert_array_equal(nm.predict(msg.arrival_time), _simulate(x_dec, [trim], dt, 2))
+    np.testing.assert_allclose(nm.predict(2.1), _simulate(X_TRUE, [trim], dt, 2), atol=1e-5)
+
+
+def test_stale_messages_ignored_and_duplicates_harmless():
+    nm = NeighbourModel(LAUV, 0.1)
+    assert nm.reset(5.0, X_TRUE)
+    older = X_TRUE + 1.0
+    assert not nm.reset(4.0, older)  # overtaken message
+    np.testing.assert_array_equal(nm.predict(5.0), X_TRUE)
+    assert nm.reset(5.0, X_TRUE)  # duplicate, same content
+    assert nm.stamp == 5.0 and nm.n_resets == 2
+
+
+def test_stale_model_keeps_predicting_without_nan():
+    nm = NeighbourModel(LAUV, 0.1)
+    assert nm.age(0.0) == math.inf
+    with pytest.raises(RuntimeError):
+        nm.predict(0.0)
+    nm.reset(0.0, X_TRUE, plan=[[8.0, 1.0]], plan_dt=0.5)  # keeps turning after its plan ends
+    xs = [nm.predict(t) for t in np.arange(0.0, 200.0, 10.0)]
+    assert np.all(np.isfinite(xs))
+    assert nm.age(200.0) == 200.0
+    nm2 = NeighbourModel(LAUV, 0.1)
+    nm2.reset(0.0, X_TRUE)  # trim: settles on a straight line
+    x = nm2.predict(300.0)
+    # open loop the sway-yaw mode is unstable (Munk moment, reference file): the yaw rate need
+    # not settle, but the state stays bounded and finite
+    assert np.all(np.isfinite(x)) and 0.5 < x[3] < 1.5 and abs(x[5]) < LAUV.r_max
+    with pytest.raises(ValueError):
+        nm2.predict(-1.0)
