@@ -490,7 +490,8 @@ class AcousticChannel:
 
     def _push(self, msg: Message):
         self._counter += 1
-        heapq.heappush(self._queues.setdefault(msg.receiver, []), (msg.arrival_time, self._counter, msg))
+        queue = self._queues.setdefault(msg.receiver, [])
+        heapq.heappush(queue, (msg.arrival_time, self._counter, msg))
 
 
 # --------------------------------------------------------------------------------------------
@@ -612,7 +613,7 @@ class NeighbourModel:
             raise ValueError(f"cannot predict backwards: t={t} < stamp={self.stamp}")
         k_t = self._segment_of(t)
         t0, h, n, tau = self._segments[k_t]
-        j_t = min(int(math.floor((t - t0) / h + _TIME_TOL / h)), n) if h > 0 else 0
+        j_t = min(int(math.floor((t - t0 + _TIME_TOL) / h)), n)
         k, j, x = self._cache
         if (k, j) > (k_t, j_t):  # query behind the cache: restart from the stamp
             k, j, x = 0, 0, self.state.copy()

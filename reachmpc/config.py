@@ -105,11 +105,8 @@ def build(cls, data: dict, where: str = ""):
             raise ConfigError(f"{prefix}{name}: required key is missing")
     try:
         return cls(**kwargs)
-    except ConfigError:
-        raise
-    except ValueError as exc:
-        msg = str(exc)
-        raise ConfigError(msg if msg.startswith(prefix) and prefix else f"{prefix}{msg}") from None
+    except ValueError as exc:  # includes ConfigError raised by check() in __post_init__
+        raise ConfigError(f"{prefix}{exc}") from None
 
 
 def check(cond: bool, field: str, message: str):

@@ -26,10 +26,17 @@ class VehicleSection:
     name: str = "LAUV"
     overrides: dict = field(default_factory=dict)  # e.g. {m = 20.0}
 
+    def __post_init__(self):
+        from .model import PARAMETER_SETS
+
+        check(self.name in PARAMETER_SETS, "name",
+              f"unknown vehicle '{self.name}': choose one of {sorted(PARAMETER_SETS)}")
+
     def params(self) -> VehicleParams:
         base = get_params(self.name)
         unknown = sorted(set(self.overrides) - set(base.as_dict()) - {"name", "source"})
-        check(not unknown, f"vehicle.overrides.{unknown[0]}" if unknown else "", "unknown vehicle parameter")
+        check(not unknown, f"vehicle.overrides.{unknown[0] if unknown else ''}",
+              f"unknown vehicle parameter; known ones are {sorted(base.as_dict())}")
         try:
             return base.replace(**self.overrides)
         except (ValueError, TypeError) as exc:
@@ -196,6 +203,7 @@ class Scenario:
         check(abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1, "mpc.T",
               f"sampling period must be a whole multiple of dt = {self.dt}")
         check(self.seed >= 0, "seed", "must be >= 0")
+        self.vehicle.params()  # validate overrides now, not at first use
 
     # -- derived objects ----------------------------------------------------------------------
     @cached_property

@@ -43,14 +43,14 @@ def test_arrival_time_is_propagation_plus_transmission():
     assert msg.arrival_time == pytest.approx(2.0 + 0.1 + 2.56, abs=1e-12)
     assert msg.delay == pytest.approx(2.66, abs=1e-12)
     # infinite bit rate: propagation only (the seed's 0.1 s at 150 m)
-    msg = AcousticChannel(ChannelConfig(), np.random.default_rng(0)).send(0, 1, 0.0, PAYLOAD, 110, 150.0)
+    ch = AcousticChannel(ChannelConfig(), np.random.default_rng(0))
+    msg = ch.send(0, 1, 0.0, PAYLOAD, 110, 150.0)
     assert msg.arrival_time == pytest.approx(0.1, abs=1e-15)
     # IMC EstimatedState, 110 bytes at 100 bit/s: 8.8 s (reference file)
     assert cfg.nominal_delay(0.0, 110) == pytest.approx(8.8)
     # fixed delay overrides the propagation model
-    msg = AcousticChannel(ChannelConfig(fixed_delay=0.1, bit_rate=100.0), np.random.default_rng(0)).send(
-        0, 1, 1.0, PAYLOAD, 64, 2000.0
-    )
+    ch = AcousticChannel(ChannelConfig(fixed_delay=0.1, bit_rate=100.0), np.random.default_rng(0))
+    msg = ch.send(0, 1, 1.0, PAYLOAD, 64, 2000.0)
     assert msg.arrival_time == pytest.approx(1.1, abs=1e-15)
 
 
@@ -66,7 +66,7 @@ def test_arrival_time_formula(d, size, rate, t):
     msg = ch.send(3, 4, t, PAYLOAD, size, d)
     expected = t + d / 1500.0 + (0.0 if rate is None else 8.0 * size / rate)
     assert msg.arrival_time == pytest.approx(expected, rel=1e-12, abs=1e-12)
-    assert ch.receive(4, msg.arrival_time - 1e-6 * (1 + expected)) == [] or msg.delay == 0
+    assert ch.receive(4, msg.arrival_time - 1e-9 * (1 + expected)) == []
     assert ch.receive(4, msg.arrival_time) == [msg]
 
 
@@ -75,7 +75,8 @@ def test_nothing_received_before_arrival_with_jitter_and_duplicates():
     ch = AcousticChannel(cfg, np.random.default_rng(1))
     rng = np.random.default_rng(2)
     for i in range(300):
-        ch.send(int(rng.integers(3)), int(rng.integers(3)), 0.1 * i, PAYLOAD, 32, rng.uniform(0, 500))
+        s, r = (int(k) for k in rng.integers(3, size=2))
+        ch.send(s, r, 0.1 * i, PAYLOAD, 32, rng.uniform(0, 500))
     got = []
     for t in np.arange(0.0, 100.0, 0.05):
         for r in range(3):
@@ -223,7 +224,8 @@ def test_seeded_reproducibility():
         ch = AcousticChannel(cfg, np.random.default_rng(seed))
         for i in range(400):
             ch.send(i % 2, 1 - i % 2, 0.25 * i, PAYLOAD, 32, 300.0)
-        return [(m.sender, m.send_time, m.arrival_time, m.duplicate) for r in (0, 1) for m in ch.receive(r, 1e6)]
+        got = [m for r in (0, 1) for m in ch.receive(r, 1e6)]
+        return [(m.sender, m.send_time, m.arrival_time, m.duplicate) for m in got]
 
     assert run(7) == run(7)
     assert run(7) != run(8)
@@ -269,11 +271,12 @@ def test_prediction_through_delay_matches_true_vehicle_trim():
     assert nm.reset(t_s, X_TRUE)
     trim = np.array([LAUV.trim_thrust(X_TRUE[3]), 0.0])
     # seed's delay 0.1 s (150 m), and 2.66 s (32 bytes at 100 bit/s); aligned to the grid
-    for delay, n in [(0.1, 2), (2.65, 53)]:
+    for n in (2, 53):  # 0.1 s and 2.65 s
         np.testing.assert_array_equal(nm.predict(t_s + n * dt), _simulate(X_TRUE, [trim], dt, n))
     # off-grid query: whole steps plus one partial step
     pred = nm.predict(t_s + 2.66)
-    np.testing.assert_allclose(pred, _simulate(X_TRUE, [trim], dt, 53, tail=0.01), rtol=1e-12, atol=1e-12)
+    expected = _simulate(X_TRUE, [trim], dt, 53, tail=0.01)
+    np.testing.assert_allclose(pred, expected, rtol=1e-12, atol=1e-12)
 
 
 def test_prediction_with_plan_matches_true_vehicle_exactly():

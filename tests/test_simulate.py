@@ -1,0 +1,99 @@
+"""Closed-loop simulator: reproducibility, noise injection, command checks, metrics formulas."""
+
+import numpy as np
+import pytest
+
+from reachmpc.controller import Controller, Decision, SlotTracker
+from reachmpc.metrics import metrics
+from reachmpc.model import rk4_step
+from reachmpc.scenario import load_scenario
+from reachmpc.simulate import ControllerError, simulate
+
+
+def short(**over):
+    d = {"duration": 20.0, "noise": {"mean": 0.0, "variance": 0.1}}
+    d.update(over)
+    return load_scenario(d)
+
+
+def test_same_seed_identical_different_seed_differs():
+    sc = short()
+    a = simulate(sc, lambda i: SlotTracker())
+    b = simulate(sc, lambda i: SlotTracker())
+    c = simulate(sc, lambda i: SlotTracker(), seed=1)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.tau, b.tau)
+    assert not np.array_equal(a.x, c.x)
+
+
+class Hold(Controller):
+    """Holds a fixed command: lets the test integrate the same motion by hand."""
+
+    name = "hold"
+
+    def __init__(self, tau):
+        self.tau = np.asarray(tau, float)
+
+    def step(self, t, state, inbox):
+        return Decision(self.tau)
+
+
+def test_noise_enters_body_accelerations_held_over_T():
+    sc = short(noise={"mean": 0.1, "variance": 0.02}, duration=2.0)
+    tau = np.array([4.0, 0.0])
+    res = simulate(sc, lambda i: Hold(tau))
+    # Re-draw the same stream and integrate by hand.
+    ss = np.random.SeedSequence(sc.seed)
+    rng = np.random.default_rng(ss.spawn(2)[0])
+    x = sc.initial_states()
+    for m in range(int(sc.duration / sc.mpc.T)):
+        acc = np.zeros((sc.n, 6))
+        acc[:, 3:] = rng.normal(0.1, np.sqrt(0.02), size=(sc.n, 3))
+        for _ in range(sc.substeps):
+            x = rk4_step(x, np.tile(tau, (sc.n, 1)), sc.dt, sc.params, sc.current, acc)
+    assert np.array_equal(res.x[-1], x)
+
+
+class Wild(Controller):
+    def __init__(self, tau):
+        self.tau = tau
+
+    def step(self, t, state, inbox):
+        return Decision(np.asarray(self.tau, float))
+
+
+@pytest.mark.parametrize("tau, match", [([1e3, 0.0], "outside the actuator box"),
+                                        ([np.nan, 0.0], "not two finite numbers"),
+                                        ([1.0], "not two finite numbers")])
+def test_bad_commands_are_refused(tau, match):
+    with pytest.raises(ControllerError, match=match):
+        simulate(short(duration=1.0), lambda i: Wild(tau))
+
+
+def test_metrics_of_a_known_offset():
+    sc = short(noise={"mean": 0.0, "variance": 0.0}, duration=10.0)
+    res = simulate(sc, lambda i: SlotTracker())
+    # Replace the trajectory by the reference shifted 2 m north for both vehicles.
+    res.x = res.x_ref.copy()
+    res.x[..., 0] += 2.0
+    res.tau = res.tau_ref[:-1].copy()
+    m = metrics(res)
+    assert m["TM"] == pytest.approx(2.0 * np.sqrt(10.0), rel=1e-9)
+    assert m["FM"] == pytest.approx(0.0, abs=1e-9)
+    assert m["CM"] == pytest.approx(0.0, abs=1e-12)
+    n_samples = int(sc.duration / sc.mpc.T)
+    assert m["C"] == pytest.approx(sc.n * n_samples * 4.0 * sc.cost.Q[0], rel=1e-9)
+
+
+def test_obstacle_distance_and_collisions_are_logged():
+    sc = load_scenario({"duration": 30.0, "reference": {"kind": "line"},
+                        "obstacles": [{"polygon": [[10, -8], [14, -8], [14, -2], [10, -2]],
+                                       "appear_time": 0.0}]})
+    res = simulate(sc, lambda i: SlotTracker())
+    assert res.collisions > 0 and res.min_obstacle_distance == 0.0
+
+
+def test_tracker_converges_without_noise():
+    sc = load_scenario({"duration": 120.0})
+    res = simulate(sc, lambda i: SlotTracker())
+    err = np.linalg.norm(res.x[-1, :, :2] - res.x_ref[-1, :, :2], axis=-1)
+    assert np.all(err < 1.0)
