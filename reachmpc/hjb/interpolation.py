@@ -19,8 +19,8 @@ class Outside(enum.Enum):
     """Policy for points beyond a non-periodic axis.
 
     ``CLAMP``: project the point onto the grid box (the value is the boundary value).
-    ``EXTRAPOLATE``: extend the edge cell's multilinear interpolant linearly (finite coordinates
-    only; non-finite coordinates are clamped).
+    ``EXTRAPOLATE``: extend the edge cell's multilinear interpolant linearly, up to one domain
+    length beyond each end (clamped farther out; non-finite coordinates are clamped).
     Periodic axes always wrap and never count as outside.
     """
 
@@ -64,21 +64,26 @@ def interpolate(grid: Grid, values, points, *, outside: str | Outside = "clamp")
         x = points[..., ax]
         finite = xp.isfinite(x)
         outside_mask = outside_mask | ~finite
-        s = (xp.where(finite, x, lo) - lo) / dx
+        x = xp.where(finite, x, lo)
         if grid.periodic[ax]:
-            s = xp.mod(s, n)
+            s = xp.mod(xp.mod(x - lo, grid.hi[ax] - lo) / dx, n)
             i0 = xp.clip(xp.floor(s), 0, n - 1)
             w = s - i0
             i0 = i0.astype(xp.int32)
             i1 = xp.where(i0 + 1 >= n, 0, i0 + 1)
         else:
+            s = (x - lo) / dx
             # +inf / -inf map to the corresponding end, NaN to the low end.
-            s = xp.where(x == np.inf, n - 1, xp.where(x == -np.inf, 0, s))
+            x_raw = points[..., ax]
+            s = xp.where(x_raw == np.inf, n - 1, xp.where(x_raw == -np.inf, 0, s))
+            s = xp.where(xp.isfinite(s), s, xp.where(x_raw > 0, 2 * (n - 1), -(n - 1)))  # (x-lo)/dx overflow
             beyond = (s < 0) | (s > n - 1)
             outside_mask = outside_mask | beyond
             sc = xp.clip(s, 0, n - 1)
             i0 = xp.clip(xp.floor(sc), 0, n - 2)
-            w = (s if policy is Outside.EXTRAPOLATE else sc) - i0
+            # Extrapolation reaches at most one domain length beyond each end (then it is clamped
+            # there), so huge coordinates cannot produce inf - inf.
+            w = (xp.clip(s, -(n - 1), 2 * (n - 1)) if policy is Outside.EXTRAPOLATE else sc) - i0
             i0 = i0.astype(xp.int32)
             i1 = i0 + 1
         lower.append((i0, i1))

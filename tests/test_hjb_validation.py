@@ -1,0 +1,163 @@
+"""Validation of reachmpc.hjb against exact solutions (shared/reference/hjb_validation.md)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from reachmpc import hjb
+
+
+class EuclideanBall(hjb.Dynamics):
+    """xdot = u, ||u||_2 <= 1 (not a box: exercises the generic Dynamics interface)."""
+
+    state_dim = 2
+
+    def coefficients(self, x, xp=jnp, drift=True):
+        return None
+
+    def hamiltonian(self, coef, p):
+        return -jnp.sqrt(p[0] ** 2 + p[1] ** 2)
+
+    def dissipation(self, coef):
+        return (1.0, 1.0)
+
+    def optimal_control(self, coef, p, xp=jnp):
+        n = xp.sqrt(p[0] ** 2 + p[1] ** 2) + 1e-300
+        return xp.stack([-p[0] / n, -p[1] / n], axis=-1)
+
+
+def holonomic_errors(scheme, rk, sizes=(41, 81, 161), forward=False):
+    errs = []
+    for n in sizes:
+        grid = hjb.Grid.from_bounds([-1, -1], [1, 1], [n, n])
+        r = np.linalg.norm(grid.states(), axis=-1)
+        s = hjb.SolverSettings(scheme=scheme, rk_order=rk, cfl=0.5, dtype="float64")
+        times = [0.0, 0.3] if forward else [0.0, -0.3]
+        v = np.asarray(hjb.solve(grid, EuclideanBall(), r - 0.2, times, settings=s).final)
+        exact = np.maximum(r - 0.3, 0) - 0.2
+        band = (r >= 0.5) & (r <= 0.8)
+        errs.append(np.mean(np.abs(v - exact)[band]))
+    return np.array(errs)
+
+
+@pytest.mark.parametrize(
+    "scheme,rk,min_order", [("upwind1", 1, 0.9), ("eno2", 2, 1.8), ("eno3", 3, 2.5), ("weno5", 3, 2.7)]
+)
+def test_holonomic_convergence_order(scheme, rk, min_order):
+    errs = holonomic_errors(scheme, rk)
+    orders = np.log2(errs[:-1] / errs[1:])
+    assert np.all(orders >= min_order), (errs, orders)
+
+
+def test_forward_reach_set_holonomic():
+    # Forward from the disc ||x|| <= r: phi(t) = max(||x|| - t, 0) - r as well.
+    errs = holonomic_errors("eno2", 2, sizes=(41, 81), forward=True)
+    assert errs[1] < errs[0] / 3 and errs[1] < 1e-3
+
+
+def min_time(x1, x2):
+    s = -x2 * np.abs(x2) / 2
+    a = x2 + np.sqrt(np.maximum(4 * x1 + 2 * x2**2, 0))
+    b = -x2 + np.sqrt(np.maximum(-4 * x1 + 2 * x2**2, 0))
+    return np.where(x1 > s, a, np.where(x1 < s, b, np.abs(x2)))
+
+
+def test_double_integrator_min_time_error_decreases():
+    dyn = hjb.ControlAffineDynamics(
+        lambda x: jnp.stack([x[..., 1], jnp.zeros_like(x[..., 0])], -1), [[0.0], [1.0]], [-1], [1]
+    )
+    errs = []
+    for n in (41, 81, 161):
+        grid = hjb.Grid.from_bounds([-2, -2], [2, 2], [n, n])
+        X = grid.states()
+        T = min_time(X[..., 0], X[..., 1])
+        v = np.asarray(hjb.solve(grid, dyn, T - 0.2, [0.0, -0.5], settings=hjb.SolverSettings(dtype="float64")).final)
+        box = (np.abs(X[..., 0]) <= 1) & (np.abs(X[..., 1]) <= 1)
+        errs.append(np.mean(np.abs(v - (np.maximum(T - 0.5, 0) - 0.2))[box]))
+    assert errs[0] > errs[1] > errs[2]
+    assert np.log2(errs[0] / errs[2]) / 2 > 0.4  # Hoelder-1/2 kink: L1 order about 0.5-0.6
+    assert errs[2] < 0.03
+
+
+def test_lqr_value_matches_riccati():
+    A = np.array([[0.0, 1.0], [-0.5, -0.2]])
+    B = np.array([[0.0], [1.0]])
+    Q = np.diag([1.0, 0.5])
+    R = 0.8
+    P = scipy.linalg.solve_continuous_are(A, B, Q, np.array([[R]]))
+    dyn = hjb.ControlAffineDynamics(
+        lambda x: x @ jnp.asarray(A.T), B, [-8.0], [8.0], R=[R],
+        running_cost=lambda x: x[..., 0] ** 2 + 0.5 * x[..., 1] ** 2,
+    )
+    grid = hjb.Grid.from_bounds([-1, -1], [1, 1], [41, 41])
+    X = grid.states()
+    exact = np.einsum("...i,ij,...j->...", X, P, X)
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -40.0], settings=hjb.SolverSettings(dtype="float64"),
+                    converge_tol=1e-6)
+    assert sol.converged and sol.stop_time > -40.0
+    v = np.asarray(sol.final)
+    box = (np.abs(X[..., 0]) <= 0.5) & (np.abs(X[..., 1]) <= 0.5)
+    assert np.max(np.abs(v - exact)[box]) / np.max(exact[box]) < 0.02
+    # The extracted feedback is the LQR gain u = -R^-1 B'P x (bound never binds on the box).
+    pts = np.array([[0.3, -0.2], [-0.4, 0.1], [0.1, 0.45]])
+    u, outside = hjb.optimal_control(grid, dyn, v, pts)
+    assert isinstance(u, np.ndarray) and not outside.any()
+    np.testing.assert_allclose(u[:, 0], -(B.T @ P @ pts.T)[0] / R, atol=0.03)
+
+
+def test_finite_horizon_lqr_riccati_ode():
+    # -Pdot = A'P + PA - P B R^-1 B'P + Q, P(T) = 0, integrated by scipy; compare at 1 s to go.
+    from scipy.integrate import solve_ivp
+
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    R = 1.0
+
+    def rhs(_, p):
+        P = p.reshape(2, 2)
+        return (A.T @ P + P @ A - P @ B @ B.T @ P / R + np.eye(2)).ravel()
+
+    P1 = solve_ivp(rhs, (0, 1.0), np.zeros(4), rtol=1e-10, atol=1e-12).y[:, -1].reshape(2, 2)
+    dyn = hjb.ControlAffineDynamics(lambda x: x @ jnp.asarray(A.T), B, [-8.0], [8.0], R=[R],
+                                    running_cost=lambda x: jnp.sum(x * x, -1))
+    grid = hjb.Grid.from_bounds([-1, -1], [1, 1], [41, 41])
+    X = grid.states()
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -0.5, -1.0], settings=hjb.SolverSettings(dtype="float64"))
+    assert sol.values.shape == (3, 41, 41)
+    exact = np.einsum("...i,ij,...j->...", X, P1, X)
+    box = (np.abs(X[..., 0]) <= 0.5) & (np.abs(X[..., 1]) <= 0.5)
+    assert np.max(np.abs(np.asarray(sol.values[-1]) - exact)[box]) / np.max(exact[box]) < 0.02
+
+
+@pytest.mark.parametrize("forward", [False, True])
+def test_constant_velocity_convection(forward):
+    a = np.array([0.7, -0.4])
+    dyn = hjb.ControlAffineDynamics(lambda x: jnp.broadcast_to(jnp.asarray(a, x.dtype), x.shape),
+                                    np.zeros((2, 1)), [0.0], [0.0])
+    grid = hjb.Grid.from_bounds([0, 0], [2 * np.pi, 2 * np.pi], [64, 64], periodic=[0, 1])
+    X = grid.states()
+    v0 = np.sin(X[..., 0]) * np.cos(2 * X[..., 1])
+    tau = 0.9
+    times = [0.0, tau] if forward else [0.0, -tau]
+    v = np.asarray(hjb.solve(grid, dyn, v0, times, settings=hjb.SolverSettings(dtype="float64")).final)
+    shifted = X - a * tau if forward else X + a * tau
+    exact = np.sin(shifted[..., 0]) * np.cos(2 * shifted[..., 1])
+    assert np.max(np.abs(v - exact)) < 2e-4
+    # The translate + interpolate path of the online stage reproduces the same values.
+    interp, outside = hjb.interpolate(grid, v0, shifted.reshape(-1, 2))
+    assert not outside.any()
+    assert np.max(np.abs(interp.reshape(grid.shape) - v)) < 2e-2
+
+
+def test_convection_nonperiodic_linear_boundary():
+    # Affine data is transported exactly with linear-extrapolation ghost cells (inflow boundary).
+    a = np.array([1.0, 0.5])
+    dyn = hjb.ControlAffineDynamics(lambda x: jnp.broadcast_to(jnp.asarray(a, x.dtype), x.shape),
+                                    np.zeros((2, 1)), [0.0], [0.0])
+    grid = hjb.Grid.from_bounds([-1, -1], [1, 1], [21, 17])
+    X = grid.states()
+    v0 = 2 * X[..., 0] - 3 * X[..., 1] + 0.5
+    v = np.asarray(hjb.solve(grid, dyn, v0, [0.0, -0.6], settings=hjb.SolverSettings(dtype="float64")).final)
+    exact = 2 * (X[..., 0] + 0.6 * a[0]) - 3 * (X[..., 1] + 0.6 * a[1]) + 0.5
+    np.testing.assert_allclose(v, exact, atol=1e-9)
