@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    from .precompute import add_parser as add_precompute_parser
+
+    add_precompute_parser(sub)
     return ap
 
 

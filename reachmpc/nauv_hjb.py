@@ -1,0 +1,190 @@
+"""The NAUV value-function problem in the slot frame (seed eqs. 2.2, 2.8; docs/design.md sec. 7-8).
+
+Error state relative to the vehicle's formation slot (pose ``p_s, psi_s``, speed ``U_s``, turn
+rate ``omega_s``)::
+
+    e_p = R(psi_s)^T (p - p_s),  e_psi = psi - psi_s
+    de_p/dt   = R(e_psi) [u, v] - [U_s, 0] - omega_s S e_p,   S e = (-e_2, e_1)
+    de_psi/dt = r - omega_s
+
+``omega_s`` is a bounded disturbance, ``|omega_s| <= omega_max`` (the maximising player), so the
+value is valid for every slot motion of the scenario. Two problems:
+
+* ``kinematic3``: state ``(e_along, e_cross, e_psi)``, controls the kinematic commands
+  ``w = (u - U_s, r)`` with ``v = 0``; control-affine with a state-dependent ``G``::
+
+      f0 = [U_s (cos e_psi - 1), U_s sin e_psi, 0],  G = [[cos e_psi, 0], [sin e_psi, 0], [0, 1]]
+
+  running cost ``q(e) + R_kin,u w_u^2 + R_kin,r w_r^2`` with ``R_kin = diag(R_u k_u^2, R_r k_r^2)``,
+  ``k_u = -(X_u + 2 X_uu U_s)``, ``k_r = -N_r`` (the steady damping slopes, sec. 7).
+* ``full6``: state ``(e_along, e_cross, e_psi, u, v, r)``, control ``w = tau - tau_trim(U_s)``,
+  dynamics :func:`reachmpc.model.control_affine` (the one definition, eq. 2.1) evaluated at pose
+  ``(0, 0, e_psi)``, with ``[U_s, 0]`` subtracted from the position rows; running cost
+  ``q(e) + w' R w`` with the scenario's ``R``.
+
+Heading cost: ``Q_psi * 2 (1 - cos e_psi)`` (equal to ``Q_psi e_psi^2`` to fourth order and
+periodic, so the periodic heading axis carries a smooth cost).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import VehicleParams, control_affine
+
+PROBLEMS = ("kinematic3", "full6")
+AXIS_NAMES = {
+    "kinematic3": ("e_along", "e_cross", "e_psi"),
+    "full6": ("e_along", "e_cross", "e_psi", "u", "v", "r"),
+}
+AXIS_UNITS = {
+    "kinematic3": ("m", "m", "rad"),
+    "full6": ("m", "m", "rad", "m/s", "m/s", "rad/s"),
+}
+CONTROL_NAMES = {"kinematic3": ("u - U_s", "r"), "full6": ("tau_u - tau_trim", "tau_r")}
+CONTROL_UNITS = {"kinematic3": ("m/s", "rad/s"), "full6": ("N", "N m")}
+
+
+def steady_speed(p: VehicleParams, thrust: float) -> float:
+    """Steady surge speed at constant ``thrust`` (``X_u u + X_uu u^2 + thrust = 0``, ``u >= 0``)."""
+    a, b = -p.X_uu, -p.X_u
+    if a == 0:
+        return thrust / b if b > 0 else math.inf
+    return (-b + math.sqrt(b * b + 4 * a * thrust)) / (2 * a)
+
+
+def steady_yaw_rate(p: VehicleParams) -> float:
+    """Steady yaw rate the fins hold: ``N_r r + N_rr r |r| + tau_r_max = 0`` (design sec. 7)."""
+    a, b = -p.N_rr, -p.N_r
+    r = p.tau_r_max / b if a == 0 else (-b + math.sqrt(b * b + 4 * a * p.tau_r_max)) / (2 * a)
+    return min(r, p.r_max)
+
+
+def kinematic_weights(p: VehicleParams, R, U_s: float) -> tuple[float, float]:
+    """``R_kin = (R_u k_u^2, R_r k_r^2)``: effort weights mapped to ``(u - U_s, r)`` (sec. 7)."""
+    k_u = -(p.X_u + 2.0 * p.X_uu * U_s)
+    k_r = -p.N_r if p.N_r != 0 else 2.0 * -p.N_rr * 0.1  # REMUS has no linear yaw damping
+    return float(R[0] * k_u**2), float(R[1] * k_r**2)
+
+
+@dataclass(frozen=True)
+class NAUVProblem:
+    """Everything (2.8) needs in the slot frame: dynamics pieces, bounds and the running cost."""
+
+    kind: str
+    params: VehicleParams
+    U_s: float
+    Q: tuple[float, float, float]
+    R: tuple[float, float]  # weights on the controls w (R_kin for kinematic3, scenario R for full6)
+    u_lb: tuple[float, ...]
+    u_ub: tuple[float, ...]
+    omega_max: float
+    tau_trim: tuple[float, float]
+
+    @property
+    def ndim(self) -> int:
+        return len(AXIS_NAMES[self.kind])
+
+    # -- pieces, array-namespace generic (NumPy for rollouts, jax.numpy in the solver) ---------
+    def f0(self, x, xp=np):
+        U = self.U_s
+        if self.kind == "kinematic3":
+            c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
+            z = xp.zeros_like(c)
+            return xp.stack([U * (c - 1.0), U * s, z], axis=-1)
+        f0m, _ = control_affine(self.params, xp=xp)
+        _, Gm = control_affine(self.params)  # constant 6 x 2, NumPy
+        trim = xp.asarray(Gm @ np.asarray(self.tau_trim), dtype=x.dtype)
+        f = f0m(x) + trim  # model kinematics at pose (0, 0, e_psi); w = tau - tau_trim
+        shift = np.zeros(6)
+        shift[0] = U
+        return f - xp.asarray(shift, dtype=x.dtype)
+
+    def G(self, x, xp=np):
+        if self.kind == "kinematic3":
+            c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
+            z, o = xp.zeros_like(c), xp.ones_like(c)
+            return xp.stack([xp.stack([c, z], -1), xp.stack([s, z], -1), xp.stack([z, o], -1)], -2)
+        _, Gm = control_affine(self.params)
+        return np.asarray(Gm)
+
+    def G_d(self, x, xp=np):
+        """Disturbance column for ``omega_s``: ``(e_cross, -e_along, -1, 0...)``."""
+        cols = [x[..., 1], -x[..., 0], -xp.ones_like(x[..., 0])]
+        cols += [xp.zeros_like(x[..., 0])] * (self.ndim - 3)
+        return xp.stack(cols, axis=-1)[..., None]
+
+    def state_cost(self, x, xp=np):
+        qa, qc, qp = self.Q
+        return qa * x[..., 0] ** 2 + qc * x[..., 1] ** 2 + 2.0 * qp * (1.0 - xp.cos(x[..., 2]))
+
+    def running_cost(self, x, w, xp=np):
+        """``l(e, w)`` of (2.2) in the slot frame."""
+        return self.state_cost(x, xp) + self.R[0] * w[..., 0] ** 2 + self.R[1] * w[..., 1] ** 2
+
+    def rhs(self, x, w, omega=0.0, xp=np):
+        """``de/dt`` for controls ``w`` and slot turn rate ``omega`` (NumPy rollouts)."""
+        G = self.G(x, xp)
+        Gw = w @ G.T if G.ndim == 2 else (G @ w[..., None])[..., 0]
+        return self.f0(x, xp) + Gw + omega * self.G_d(x, xp)[..., 0]
+
+    def hjb_dynamics(self):
+        """The :class:`reachmpc.hjb.ControlAffineDynamics` of (2.8) for this problem."""
+        from . import hjb
+
+        G = self.G(np.zeros(self.ndim)) if self.kind == "full6" else (lambda x: self.G(x, _ns(x)))
+        kw = {}
+        if self.omega_max > 0:
+            kw = dict(d_G=lambda x: self.G_d(x, _ns(x)), d_lb=[-self.omega_max], d_ub=[self.omega_max])
+        return hjb.ControlAffineDynamics(
+            f0=lambda x: self.f0(x, _ns(x)),
+            G=G,
+            u_lb=list(self.u_lb),
+            u_ub=list(self.u_ub),
+            R=list(self.R),
+            running_cost=lambda x: self.state_cost(x, _ns(x)),
+            control_mode="min",
+            **kw,
+        )
+
+
+def _ns(x):
+    """``numpy`` for NumPy input (control extraction), ``jax.numpy`` inside the solver."""
+    if isinstance(x, np.ndarray):
+        return np
+    import jax.numpy as jnp
+
+    return jnp
+
+
+def make_problem(kind: str, scenario, omega_max: float, U_s: float | None = None) -> NAUVProblem:
+    """Build the slot-frame problem from a scenario (vehicle, ``cost.Q``, ``cost.R``, speed)."""
+    if kind not in PROBLEMS:
+        raise ValueError(f"problem: must be one of {PROBLEMS}, got {kind!r}")
+    p = scenario.params
+    U = float(scenario.reference.speed if U_s is None else U_s)
+    trim = (p.trim_thrust(U), 0.0)
+    if not (p.tau_u_min <= trim[0] <= p.tau_u_max):
+        raise ValueError(f"reference speed {U} m/s needs thrust {trim[0]:.2f} N, outside the actuator box")
+    if kind == "kinematic3":
+        u_max = steady_speed(p, p.tau_u_max)
+        u_min = steady_speed(p, max(p.tau_u_min, 0.0))
+        r_ss = steady_yaw_rate(p)
+        R = kinematic_weights(p, scenario.cost.R, U)
+        lb, ub = (u_min - U, -r_ss), (u_max - U, r_ss)
+    else:
+        R = tuple(float(r) for r in scenario.cost.R)
+        lb = (p.tau_u_min - trim[0], -p.tau_r_max)
+        ub = (p.tau_u_max - trim[0], p.tau_r_max)
+    return NAUVProblem(kind, p, U, tuple(float(q) for q in scenario.cost.Q), R, lb, ub,
+                       float(omega_max), trim)
+
+
+def scenario_turn_rate(scenario, samples: int = 2001) -> float:
+    """Largest slot turn rate ``|omega_s|`` over the scenario (all slots), rad/s."""
+    t = np.linspace(0.0, scenario.duration, samples)
+    xs, _ = scenario.reference_states(t)
+    return float(np.max(np.abs(xs[..., 5])))

@@ -1,0 +1,305 @@
+"""Precomputed tables on disk: one folder, a ``manifest.json`` and labelled HDF5 arrays.
+
+Layout (``tables/README.md`` documents it for readers without reachmpc)::
+
+    NAME/manifest.json   schema, version, config, model parameters, axes, scheme, residual,
+                         sha256 and size of every file, sha256/shape/dtype/dims of every array
+    NAME/value.h5        V and its control tables on the slot-frame grid (seed eq. 2.8)
+    NAME/reach.h5        one-step reach sets on the velocity grid (seed eq. 2.7)
+    NAME/levelset.h5     level-set reach sets of a few cells, compared with the polytopes
+
+Every array is a plain HDF5 dataset (C-contiguous float64 / int32) whose dimensions carry HDF5
+dimension scales (the 1-D axis coordinates) and whose ``units``/``description`` attributes name
+what it holds, so ``h5py`` or ``xarray`` read it without reachmpc.
+
+:func:`save_table` builds the folder under a temporary name next to the target and renames it into
+place, so a reader never sees half a table. :func:`load_table` verifies the schema version and
+every checksum and raises :class:`TableError` (one line, naming the file and the fix) on a
+corrupted, truncated or incompatible table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA = "reachmpc-table"
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class TableError(ValueError):
+    """A table folder is missing, corrupted, truncated or of an incompatible schema."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One labelled grid axis: ``coords`` are the node coordinates (periodic: ``hi`` excluded)."""
+
+    name: str
+    units: str
+    coords: np.ndarray
+    periodic: bool = False
+    period: float = 0.0  # the period for a periodic axis (2 pi for a heading)
+
+
+@dataclass(frozen=True)
+class Labeled:
+    """An array with its dimension names (axis names or free labels), units and description."""
+
+    data: np.ndarray
+    dims: tuple
+    units: str = ""
+    description: str = ""
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def sha256_array(a) -> str:
+    """Digest of an array's dtype, shape and C-order bytes."""
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _fix(folder, manifest=None) -> str:
+    cmd = (manifest or {}).get("command")
+    return f"re-run {cmd}" if cmd else f"re-run reachmpc precompute CONFIG.toml --out {folder}"
+
+
+# ------------------------------------------------------------------------------------ write
+def _write_h5(path: Path, arrays: dict, axes: dict):
+    import h5py
+
+    with h5py.File(path, "w", track_order=True) as f:
+        used = sorted({d for lab in arrays.values() for d in lab.dims if d in axes})
+        for name in used:
+            ax = axes[name]
+            ds = f.create_dataset(name, data=np.asarray(ax.coords, dtype=np.float64), track_times=False)
+            ds.attrs["units"] = ax.units
+            ds.attrs["periodic"] = bool(ax.periodic)
+            ds.attrs["period"] = float(ax.period)
+            ds.make_scale(name)
+        for name, lab in arrays.items():
+            data = np.ascontiguousarray(lab.data)
+            if data.ndim != len(lab.dims):
+                raise ValueError(f"array '{name}': {data.ndim} dimensions but {len(lab.dims)} dims labels")
+            ds = f.create_dataset(name, data=data, track_times=False)
+            ds.attrs["units"] = lab.units
+            ds.attrs["description"] = lab.description
+            ds.attrs["dims"] = ",".join(lab.dims)
+            for i, d in enumerate(lab.dims):
+                ds.dims[i].label = d
+                if d in axes:
+                    if len(axes[d].coords) != data.shape[i]:
+                        raise ValueError(f"array '{name}': dim {d} has {data.shape[i]} entries, axis has "
+                                         f"{len(axes[d].coords)}")
+                    ds.dims[i].attach_scale(f[d])
+
+
+def save_table(folder, manifest: dict, arrays: dict, axes: dict) -> Path:
+    """Write a table folder atomically.
+
+    ``arrays`` maps ``"file/name"`` (e.g. ``"value/V"``) to :class:`Labeled`; ``axes`` maps axis
+    names to :class:`Axis` (written as dimension scales). ``manifest`` is the caller's metadata;
+    this function adds the schema, the axes and the checksums. Returns the folder.
+    """
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
+    try:
+        groups: dict = {}
+        for key, lab in arrays.items():
+            fname, _, name = key.partition("/")
+            if not name:
+                raise ValueError(f"array key '{key}': use 'file/name', e.g. 'value/V'")
+            groups.setdefault(fname, {})[name] = lab
+        files, arr_meta = {}, {}
+        for fname, group in groups.items():
+            path = tmp / f"{fname}.h5"
+            _write_h5(path, group, axes)
+            files[path.name] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+            for name, lab in group.items():
+                a = np.ascontiguousarray(lab.data)
+                arr_meta[f"{fname}/{name}"] = {"file": path.name, "dataset": name, "dims": list(lab.dims),
+                                               "shape": list(a.shape), "dtype": a.dtype.str, "units": lab.units,
+                                               "sha256": sha256_array(a)}
+        full = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, **manifest,
+                "axes": {n: {"units": a.units, "n": len(a.coords), "lo": float(a.coords[0]),
+                             "hi": float(a.coords[-1]), "periodic": bool(a.periodic), "period": float(a.period)}
+                         for n, a in axes.items()},
+                "arrays": arr_meta, "files": files}
+        with open(tmp / MANIFEST, "w") as fh:
+            json.dump(full, fh, indent=2, default=_json_default)
+        os.chmod(tmp, 0o755)
+        _replace_dir(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _replace_dir(src: Path, dst: Path):
+    """Rename ``src`` onto ``dst``; an existing ``dst`` is moved aside first and then deleted."""
+    if dst.exists():
+        old = Path(tempfile.mkdtemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".old"))
+        os.rmdir(old)
+        os.rename(dst, old)
+        os.rename(src, dst)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(src, dst)
+
+
+# ------------------------------------------------------------------------------------- read
+@dataclass(frozen=True)
+class Table:
+    """A loaded, verified table.
+
+    ``V`` on ``axes`` (the slot-frame grid); ``grad`` (``grid + (ndim,)``) and ``u_opt``
+    (``grid + (m,)``) for cheap control extraction; ``reach`` the one-step reach sets
+    (:class:`reachmpc.reachset.ReachSets`); ``arrays`` every array by ``"file/name"``.
+    """
+
+    folder: Path
+    manifest: dict
+    V: np.ndarray
+    axes: tuple
+    grad: np.ndarray | None
+    u_opt: np.ndarray | None
+    reach: object | None
+    arrays: dict = field(repr=False)
+
+    @property
+    def config(self) -> dict:
+        return self.manifest.get("config", {})
+
+    @property
+    def axis_names(self) -> tuple:
+        return tuple(a.name for a in self.axes)
+
+    def grid(self):
+        """The :class:`reachmpc.hjb.Grid` of ``V``."""
+        from .hjb import Grid
+
+        lo = [a.coords[0] for a in self.axes]
+        hi = [a.coords[0] + a.period if a.periodic else a.coords[-1] for a in self.axes]
+        return Grid.from_bounds(lo, hi, [len(a.coords) for a in self.axes],
+                                periodic=[i for i, a in enumerate(self.axes) if a.periodic])
+
+    def value(self, points, outside="clamp"):
+        """Multilinear interpolation of ``V`` at ``points`` (``batch + (ndim,)``), NumPy.
+
+        Returns ``(values, outside_mask)``; periodic axes wrap.
+        """
+        from .hjb import interpolate
+
+        return interpolate(self.grid(), self.V, np.asarray(points, dtype=np.float64), outside=outside)
+
+
+def _read_manifest(folder: Path) -> dict:
+    path = folder / MANIFEST
+    if not folder.is_dir():
+        raise TableError(f"{folder}: no such table folder; {_fix(folder)}")
+    if not path.is_file():
+        raise TableError(f"{path}: missing (not a finished table); {_fix(folder)}")
+    try:
+        m = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TableError(f"{path}: not valid JSON ({exc.__class__.__name__}: corrupted or truncated); "
+                         f"{_fix(folder)}") from None
+    if not isinstance(m, dict) or m.get("schema") != SCHEMA:
+        raise TableError(f"{path}: not a reachmpc table (schema {m.get('schema') if isinstance(m, dict) else None!r}); "
+                         f"{_fix(folder)}")
+    if m.get("schema_version") != SCHEMA_VERSION:
+        raise TableError(f"{path}: schema version {m.get('schema_version')!r}, this reachmpc reads "
+                         f"{SCHEMA_VERSION}; {_fix(folder, m)}")
+    for key in ("files", "arrays", "axes"):
+        if not isinstance(m.get(key), dict):
+            raise TableError(f"{path}: manifest lacks '{key}' (corrupted); {_fix(folder, m)}")
+    return m
+
+
+def verify_table(folder) -> dict:
+    """Check the manifest and every file's size and sha256; return the manifest."""
+    folder = Path(folder)
+    m = _read_manifest(folder)
+    for fname, info in m["files"].items():
+        path = folder / fname
+        if not path.is_file():
+            raise TableError(f"{path}: missing; {_fix(folder, m)}")
+        size = path.stat().st_size
+        if size != info.get("bytes"):
+            raise TableError(f"{path}: {size} bytes, manifest says {info.get('bytes')} (truncated or "
+                             f"modified); {_fix(folder, m)}")
+        if sha256_file(path) != info.get("sha256"):
+            raise TableError(f"{path}: sha256 mismatch (corrupted or modified); {_fix(folder, m)}")
+    return m
+
+
+def load_table(folder) -> Table:
+    """Load and verify a table folder (checksums, schema); raises :class:`TableError`."""
+    import h5py
+
+    folder = Path(folder)
+    m = verify_table(folder)
+    arrays = {}
+    handles = {}
+    try:
+        for key, info in m["arrays"].items():
+            fname = info["file"]
+            if fname not in handles:
+                handles[fname] = h5py.File(folder / fname, "r")
+            a = np.ascontiguousarray(handles[fname][info["dataset"]][()])
+            if list(a.shape) != info["shape"] or sha256_array(a) != info["sha256"]:
+                raise TableError(f"{folder / fname}: array '{info['dataset']}' does not match the manifest; "
+                                 f"{_fix(folder, m)}")
+            arrays[key] = a
+        coords = {}
+        for fname, h in handles.items():
+            for name in m["axes"]:
+                if name in h and name not in coords:
+                    coords[name] = np.asarray(h[name][()], dtype=np.float64)
+    except (OSError, KeyError) as exc:
+        raise TableError(f"{folder}: unreadable array ({exc}); {_fix(folder, m)}") from None
+    finally:
+        for h in handles.values():
+            h.close()
+    if "value/V" not in arrays:
+        raise TableError(f"{folder}: manifest has no value/V array; {_fix(folder, m)}")
+    vdims = m["arrays"]["value/V"]["dims"]
+    axes = tuple(Axis(n, m["axes"][n]["units"], coords[n], m["axes"][n]["periodic"], m["axes"][n]["period"])
+                 for n in vdims)
+    reach = None
+    if "reach/endpoints" in arrays:
+        from .reachset import ReachSets
+
+        g = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("reach/")}
+        reach = ReachSets(axes=(coords["u0"], coords["v0"], coords["r0"]),
+                          **{k: g[k] for k in ReachSets.__dataclass_fields__ if k != "axes"})
+    return Table(folder, m, arrays["value/V"], axes, arrays.get("value/grad_V"), arrays.get("value/u_opt"),
+                 reach, arrays)
