@@ -15,7 +15,8 @@ from pathlib import Path
 
 from .config import ConfigError
 
-CONTROLLERS = ("lqmpc", "los")
+CONTROLLERS = ("lqmpc", "reachset", "los")
+DEFAULT_TABLE = "tables/default"
 
 
 def make_controllers(name: str, scenario, **options):
@@ -24,6 +25,11 @@ def make_controllers(name: str, scenario, **options):
         from .controller import SlotTracker
 
         return [SlotTracker(**options) for _ in range(scenario.n)]
+    if name == "reachset":
+        from .reachset_mpc import OnlineTable, ReachSetController
+
+        table = OnlineTable.from_tables(options.pop("table", DEFAULT_TABLE))
+        return [ReachSetController(table, **options) for _ in range(scenario.n)]
     if name == "lqmpc":
         from .lqmpc import LQMPC
 

@@ -99,6 +99,8 @@ class ReachSection:
     r0: Range = (-0.5, 0.5, 9)
     segments: int = 2
     levels: int = 5
+    fine_tau_u: tuple[float, ...] = ()  # N: constant candidates at trim + these thrust offsets ...
+    fine_tau_r: tuple[float, ...] = ()  # N m: ... times these yaw-moment offsets
     substeps: int = 0  # RK4 steps per segment; 0: segment length / scenario dt
     levelset_cells: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (1.0, 0.0, 0.3))
     levelset_shape: tuple[int, int, int] = (41, 41, 41)
@@ -365,8 +367,10 @@ def reach_tables(setup: Setup, progress=True):
     n = int(np.prod([len(a) for a in axes]))
     with tqdm(total=n, disable=not progress, desc="reach hulls", unit="cell", file=sys.stderr) as bar:
         rs = compute_reach_sets(sc.params, axes, setup.problem.tau_trim, sc.cost.R, Delta, sub,
-                                r.segments, r.levels, progress=bar.update)
+                                r.segments, r.levels, progress=bar.update,
+                                fine_u=r.fine_tau_u, fine_r=r.fine_tau_r)
     return rs, {"Delta": Delta, "segments": r.segments, "levels": r.levels, "substeps_per_segment": sub,
+                "fine_tau_u": list(r.fine_tau_u), "fine_tau_r": list(r.fine_tau_r),
                 "candidates": int(rs.controls.shape[0]), "cells": n}
 
 

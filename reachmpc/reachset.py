@@ -33,11 +33,17 @@ from scipy.spatial import ConvexHull, QhullError
 from .model import VehicleParams, rk4_step
 
 
-def candidate_controls(p: VehicleParams, segments: int = 2, levels: int = 5) -> np.ndarray:
-    """All ``(levels^2)^segments`` piecewise-constant sequences, shape ``(K, segments, 2)``.
+def candidate_controls(p: VehicleParams, segments: int = 2, levels: int = 5, fine_u=(), fine_r=(),
+                       tau_trim=(0.0, 0.0)) -> np.ndarray:
+    """Candidate sequences, shape ``(K, segments, 2)``.
 
-    Each segment's input is a node of the ``levels x levels`` grid of the actuator box
-    ``[tau_u_min, tau_u_max] x [-tau_r_max, tau_r_max]`` (corners included).
+    First all ``(levels^2)^segments`` piecewise-constant sequences whose segment inputs are nodes
+    of the ``levels x levels`` grid of the actuator box ``[tau_u_min, tau_u_max] x
+    [-tau_r_max, tau_r_max]`` (corners included: they span the reach polytope). Then, if
+    ``fine_u`` / ``fine_r`` are given, the constant inputs ``tau_trim + (du, dr)`` for the offset
+    grid ``fine_u x fine_r`` (clipped to the box, duplicates dropped): the small corrections near
+    trim that a coarse box grid lacks and that fine regulation needs (without them the closed loop
+    limit-cycles between neighbouring levels).
     """
     if segments < 1 or levels < 2:
         raise ValueError("reach: need segments >= 1 and levels >= 2 (levels includes the box corners)")
@@ -45,7 +51,14 @@ def candidate_controls(p: VehicleParams, segments: int = 2, levels: int = 5) -> 
     tr = np.linspace(-p.tau_r_max, p.tau_r_max, levels)
     box = np.stack(np.meshgrid(tu, tr, indexing="ij"), -1).reshape(-1, 2)
     combos = itertools.product(range(len(box)), repeat=segments)
-    return np.ascontiguousarray(np.array([[box[i] for i in c] for c in combos], dtype=np.float64))
+    seqs = np.array([[box[i] for i in c] for c in combos], dtype=np.float64)
+    if len(fine_u) and len(fine_r):
+        fine = np.stack(np.meshgrid(np.asarray(fine_u, float), np.asarray(fine_r, float), indexing="ij"), -1)
+        fine = np.clip(fine.reshape(-1, 2) + np.asarray(tau_trim, float), p.tau_lb, p.tau_ub)
+        fine = np.unique(fine, axis=0)
+        fine = fine[~np.any(np.all(np.isclose(fine[:, None, :], box[None, :, :]), -1), -1)]
+        seqs = np.concatenate([seqs, np.repeat(fine[:, None, :], segments, axis=1)])
+    return np.ascontiguousarray(seqs)
 
 
 def simulate_sequences(p: VehicleParams, x0, controls, Delta: float, substeps: int, track_range=False):
@@ -142,10 +155,10 @@ class ReachSets:
 
 
 def compute_reach_sets(p: VehicleParams, axes, tau_trim, R, Delta: float, substeps: int,
-                       segments: int = 2, levels: int = 5, progress=None) -> ReachSets:
+                       segments: int = 2, levels: int = 5, progress=None, fine_u=(), fine_r=()) -> ReachSets:
     """Endpoints, effort and hulls for every velocity cell of ``axes = (u0, v0, r0)`` (eq. 2.7)."""
     axes = tuple(np.asarray(a, dtype=np.float64) for a in axes)
-    controls = candidate_controls(p, segments, levels)
+    controls = candidate_controls(p, segments, levels, fine_u, fine_r, tau_trim)
     shape = tuple(len(a) for a in axes)
     vel = np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (nu, nv, nr, 3)
     x0 = np.zeros(shape + (6,))

@@ -238,6 +238,17 @@ class Scenario:
         xs, taus = zip(*(slot_states(self.ref, o, t, self.params) for o in self.form.offsets))
         return np.stack(xs, -2), np.stack(taus, -2)
 
+    @cached_property
+    def sampled_reference(self):
+        """Reference on the sampling grid ``t_k = k T`` (covering the mission plus two horizons):
+        ``(times (K,), x_ref (K, n, 6), tau_ref (K, n, 2))``; computed once, shared by controllers."""
+        K = int(round(self.duration / self.mpc.T)) + 2 * self.mpc.horizon + 2
+        times = np.arange(K) * self.mpc.T
+        x_ref, tau_ref = self.reference_states(times)
+        for a in (times, x_ref, tau_ref):
+            a.setflags(write=False)
+        return times, x_ref, tau_ref
+
     def initial_states(self) -> np.ndarray:
         x0, _ = self.reference_states(0.0)
         x0 = x0.copy()

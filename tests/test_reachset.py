@@ -78,3 +78,18 @@ def test_padding_is_harmless(reach):
         nf = reach.hull_nfacets[cell]
         assert np.all(reach.hull_A[cell][nf:] == 0) and np.all(reach.hull_b[cell][nf:] == 0)
         assert nf <= F and np.all(reach.hull_vertices[cell][reach.hull_nvertices[cell]:] == -1)
+
+
+def test_fine_candidates_near_trim_are_constant_and_inside_the_box():
+    from reachmpc.model import LAUV
+    from reachmpc.reachset import candidate_controls
+
+    trim = (LAUV.trim_thrust(1.0), 0.0)
+    base = candidate_controls(LAUV, 2, 5)
+    both = candidate_controls(LAUV, 2, 5, fine_u=(-0.3, 0.0, 0.3), fine_r=(-0.1, 0.0, 0.1), tau_trim=trim)
+    fine = both[len(base):]
+    assert np.array_equal(both[: len(base)], base)
+    assert len(fine) == 9  # none of trim + offsets coincides with a 5 x 5 box node
+    assert np.all(fine[:, 0] == fine[:, 1])  # constant over the step
+    assert np.all(fine >= LAUV.tau_lb) and np.all(fine <= LAUV.tau_ub)
+    assert np.any(np.all(np.isclose(fine[:, 0], trim), -1))

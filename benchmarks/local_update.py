@@ -1,0 +1,132 @@
+"""Obstacle local value update vs a full re-solve (docs/local_update.md).
+
+The triangle scenario (reachmpc/data/triangle_obstacle.toml): straight line at 1 m/s, obstacle
+square 70..78 x -4..4 m appearing at t = 40 s, safety radius 2 m; slot of vehicle 0. The
+kinematic 3-state table is solved here with the precompute pipeline's problem, grid and settings
+(reachmpc.precompute.make_setup; eno2 + RK2, discount 1 / (N_p T)), then the update at t0 = 40 s
+is timed against the same chunked computation on the whole table grid (both compiled beforehand).
+
+    python benchmarks/local_update.py --quick            # 41 x 41 x 24 table, 1 m cells
+    python benchmarks/local_update.py                    # 81 x 81 x 48 (precompute/default.toml grid)
+    python benchmarks/local_update.py --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from reachmpc import hjb  # noqa: E402
+from reachmpc.local_update import LocalUpdater, scenario_slot_pose  # noqa: E402
+from reachmpc.precompute import load_config, make_setup  # noqa: E402
+
+
+def build_table(n_pos, n_psi, extent):
+    cfg = load_config(None, {
+        "scenario": str(ROOT / "reachmpc" / "data" / "triangle_obstacle.toml"),
+        "grid.e_along": [-extent, extent, n_pos], "grid.e_cross": [-extent, extent, n_pos], "grid.e_psi": n_psi,
+        "solver.scheme": "eno2", "solver.rk_order": 2,
+    })
+    setup = make_setup(cfg)
+    t = time.perf_counter()
+    sol = hjb.solve(setup.grid, setup.dynamics, np.zeros(setup.grid.shape), [0.0, -cfg.solver.max_time],
+                    settings=setup.settings, discount=setup.discount, converge_tol=0.05)
+    return setup, np.asarray(sol.final), {"table_solve_s": time.perf_counter() - t, "table_steps": sol.steps,
+                                          "table_converged": sol.converged, "table_solver_time_s": -sol.stop_time}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="41 x 41 x 24 table (1 m cells) instead of 81 x 81 x 48")
+    ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ap.add_argument("--repeats", type=int, default=None, help="timed repeats (default 2 quick, 3 full)")
+    ap.add_argument("--sub-fraction", type=float, default=0.6, help="window size per position axis")
+    ap.add_argument("--chunk", type=float, default=2.0, help="seconds per solver call")
+    a = ap.parse_args(argv)
+    n_pos, n_psi = (41, 24) if a.quick else (81, 48)
+    reps = a.repeats or (2 if a.quick else 3)
+
+    setup, V, tinfo = build_table(n_pos, n_psi, 20.0)
+    sc = setup.scenario
+    ob = sc.obstacle_list[0]
+    t0 = ob.appear_time
+    pose = scenario_slot_pose(sc, 0)
+    e0 = np.zeros(3)
+    up = LocalUpdater(setup.problem, setup.grid, V, discount=setup.discount, sub_fraction=a.sub_fraction,
+                      chunk=a.chunk, settings=setup.settings, dynamics=setup.dynamics, on_overflow="report")
+    warm = up.warmup(full=True)
+    n_comp = hjb.compiled_count()
+    loc, full = [], []
+    for _ in range(reps):
+        lv = up.update(ob.grown, pose, t0, e0)
+        loc.append(lv.stats["wall_s"])
+        fv = up.full_resolve(ob.grown, pose, t0, e0)
+        full.append(fv.stats["wall_s"])
+    recompiled = hjb.compiled_count() - n_comp
+
+    A, B = lv.values.astype(float), up.window_of(fv).astype(float)
+    Vw = V[up.window].astype(float)
+    rng = float(Vw.max() - Vw.min())
+    C = up._constraints(up.sub_grid, ob.grown, pose, t0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    dx = up.dx_pos
+    band = np.concatenate([C > -dx, np.zeros((1,) + C.shape[1:], bool)])
+    inner = np.zeros(A.shape[1:], bool)
+    inner[lv.interior] = True
+    d = np.abs(A - B)
+    d_all = d[:, inner]
+    d_out = np.concatenate([d[k][inner & ~band[k]] for k in range(len(lv.times))])
+    d_t0 = d[0][inner & ~band[0]]
+    v_e0 = (float(lv.value(t0, e0[None])[0]), float(fv.value(t0, e0[None])[0]))
+    res = {
+        "grid": list(setup.grid.shape), "window": list(up.sub_shape), "region_nodes": up.sub_grid.size,
+        "region_fraction": up.region_fraction, "chunk_s": a.chunk, "horizon_s": lv.stats["horizon_s"],
+        "chunks": lv.stats["chunks"], "steps": lv.stats["steps"], "samples_per_chunk": lv.stats["samples_per_chunk"],
+        "constraint_scale": up.constraint_scale, "fits": lv.report["fits"], "reasons": lv.report["reasons"],
+        "warmup_compile_s": warm, "recompiled_during_updates": recompiled, "repeats": reps,
+        "local_s": {"min": min(loc), "median": statistics.median(loc), "all": loc},
+        "full_s": {"min": min(full), "median": statistics.median(full), "all": full},
+        "ratio_full_over_local": statistics.median(full) / statistics.median(loc),
+        "local_split_s": {"constraint": lv.stats["constraint_s"], "solve": lv.stats["solve_s"]},
+        "full_split_s": {"constraint": fv.stats["constraint_s"], "solve": fv.stats["solve_s"]},
+        "V_range_window": rng,
+        "diff_interior_all": {"max": float(d_all.max()), "mean": float(d_all.mean())},
+        "diff_interior_outside_obstacle": {"max": float(d_out.max()), "mean": float(d_out.mean())},
+        "diff_t0_outside_obstacle": {"max": float(d_t0.max()), "mean": float(d_t0.mean())},
+        "V_at_e0_t0": {"local": v_e0[0], "full": v_e0[1], "table": float(hjb.interpolate(setup.grid, V, e0[None])[0][0])},
+        **tinfo,
+    }
+    r = lambda x: f"{x:.3g}"
+    print(f"local value update, triangle scenario, vehicle 0, t0 = {t0:g} s ({'quick' if a.quick else 'full'})")
+    print(f"table {'x'.join(map(str, res['grid']))} ({tinfo['table_solve_s']:.1f} s to solve), window "
+          f"{'x'.join(map(str, res['window']))} = {res['region_fraction']:.1%} of the nodes, horizon "
+          f"{res['horizon_s']:g} s = {res['chunks']} chunks x {a.chunk:g} s, {res['steps']} steps; "
+          f"fits: {res['fits']}; recompiles during updates: {recompiled}")
+    print(f"| {'':18} | {'wall s (median)':>15} | {'min':>7} | {'constraint s':>12} | {'solve s':>8} |")
+    print(f"|{'-' * 20}|{'-' * 17}|{'-' * 9}|{'-' * 14}|{'-' * 10}|")
+    for name, s, st in (("local update", res["local_s"], lv.stats), ("full re-solve", res["full_s"], fv.stats)):
+        print(f"| {name:18} | {s['median']:15.3f} | {s['min']:7.3f} | {st['constraint_s']:12.3f} | {st['solve_s']:8.3f} |")
+    print(f"ratio full / local: {res['ratio_full_over_local']:.2f}")
+    print(f"|V_local - V_full| in the window interior, V range {r(rng)}:")
+    for key, lab in (("diff_interior_all", "all nodes, all times"),
+                     ("diff_interior_outside_obstacle", f"outside obstacle + {dx:g} m, all times"),
+                     ("diff_t0_outside_obstacle", "outside obstacle, at t0")):
+        x = res[key]
+        print(f"  {lab:36} max {r(x['max'])} ({x['max'] / rng:.1%})  mean {r(x['mean'])} ({x['mean'] / rng:.2%})")
+    print(f"  V(t0, e0=0): local {v_e0[0]:.2f}, full {v_e0[1]:.2f}, table (no obstacle) {res['V_at_e0_t0']['table']:.2f}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=2, default=float))
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

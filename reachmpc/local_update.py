@@ -1,0 +1,579 @@
+"""Local value update when an obstacle emerges (seed sec. 2.4, last paragraph; docs/local_update.md).
+
+The offline value ``V(e)`` (:mod:`reachmpc.nauv_hjb`, :mod:`reachmpc.precompute`) lives in the
+frame of the vehicle's formation slot. A world-fixed obstacle therefore *moves* in that frame: at
+time ``tau`` the slot-frame point ``e`` sits at ``p_s(tau) + R(psi_s(tau)) e_p`` in the world.
+The seed notes that "for the case of obstacle emergence, V has to be updated only in the region
+encompassing all the possible paths joining the current pose and the best one for which the
+obstacle is overcome". :class:`LocalUpdater` does exactly that:
+
+* the region is a fixed index window of the table grid centred at ``e = 0`` (the rejoin point:
+  every optimal path ends there), same spacing, all headings. Fixed shape and bounds, so the HJB
+  program is compiled **once** (:meth:`LocalUpdater.warmup`, at controller construction);
+* the time window is ``[t0, t0 + H]`` with ``H`` the time until the obstacle has left the region
+  behind the slot (from the obstacle's extent along the path), capped; at ``t0 + H`` the old ``V``
+  is the terminal value (the obstacle no longer matters there);
+* the discounted HJB (2.8) ``V_t + H(e, grad V) - lam V = 0`` is marched backward from
+  ``t0 + H`` to ``t0`` in chunks of ``chunk`` seconds; in each chunk the obstacle enters as the
+  state constraint ``V <- max(V, s c)`` with ``c(e)`` = the largest penetration depth of the
+  mapped world point into the grown obstacle over the chunk (conservative: the swept footprint),
+  and a boundary layer of the window is held at the old ``V`` (Dirichlet data). Each chunk is one
+  :func:`reachmpc.hjb.solve` call whose arrays (values, constraint, mask, scale) are traced:
+  nothing recompiles between chunks or between obstacles.
+
+:class:`LocalValue` holds ``V`` at the chunk boundary times and interpolates it (multilinear in
+space with :func:`reachmpc.online.interp_table`, linear in time); outside its time window or its
+region the caller uses the table ``V`` (:meth:`LocalValue.evaluate` does the blend).
+:meth:`LocalUpdater.full_resolve` runs the same chunked computation on the whole table grid (the
+reference the local update is measured against; also the fallback when the obstacle's swept
+region does not fit the window).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import shapely
+import shapely.affinity
+
+from . import hjb
+from .online import interp_table
+
+__all__ = ["LocalUpdater", "LocalValue", "RegionError", "scenario_slot_pose", "signed_distance"]
+
+_OVERFLOW = ("full", "report", "raise")
+
+
+class RegionError(ValueError):
+    """The current error or the obstacle's swept region does not fit the update window
+    (raised with ``on_overflow="raise"``)."""
+
+
+# ----------------------------------------------------------------------------- geometry
+def _check_obstacle(obstacle) -> shapely.Geometry:
+    if not isinstance(obstacle, (shapely.Polygon, shapely.MultiPolygon)):
+        raise ValueError(f"obstacle: expected a shapely Polygon or MultiPolygon (grown by the safety radius), "
+                         f"got {type(obstacle).__name__}")
+    if obstacle.is_empty or not obstacle.area > 0:
+        raise ValueError("obstacle: empty polygon (no area); pass the obstacle grown by its safety radius, "
+                         "e.g. Obstacle.grown")
+    if not obstacle.is_valid:
+        raise ValueError(f"obstacle: invalid polygon ({shapely.is_valid_reason(obstacle)}); "
+                         "fix it with shapely.make_valid")
+    xy = np.asarray(shapely.get_coordinates(obstacle))
+    if not np.all(np.isfinite(xy)):
+        raise ValueError("obstacle: has non-finite vertices")
+    return obstacle
+
+
+def _segments(poly) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points ``(E, 2)`` of every edge of every ring of ``poly``."""
+    A, B = [], []
+    for ring in shapely.get_rings(poly):
+        c = np.asarray(ring.coords, dtype=np.float64)[:, :2]
+        A.append(c[:-1])
+        B.append(c[1:])
+    return np.concatenate(A), np.concatenate(B)
+
+
+def signed_distance(poly, xy, far: float = 1.0, block: int = 1 << 15) -> np.ndarray:
+    """Signed distance of the points ``xy`` (``(..., 2)``) to ``poly``: ``< 0`` inside.
+
+    Exact within ``far`` metres of the polygon's bounding box; farther out it returns the distance
+    to the bounding box, a lower bound (< true distance) that is still positive (the constraint
+    only needs the sign and the depth inside).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    pts = xy.reshape(-1, 2)
+    x0, y0, x1, y1 = poly.bounds
+    bx = np.maximum(np.maximum(x0 - pts[:, 0], pts[:, 0] - x1), 0.0)
+    by = np.maximum(np.maximum(y0 - pts[:, 1], pts[:, 1] - y1), 0.0)
+    out = np.hypot(bx, by)
+    near = np.flatnonzero(out <= far)
+    if near.size:
+        A, B = _segments(poly)
+        AB = B - A
+        L2 = np.maximum(np.sum(AB * AB, -1), 1e-300)
+        for s in range(0, near.size, block):
+            idx = near[s:s + block]
+            P = pts[idx]
+            AP = P[:, None, :] - A[None]
+            u = np.clip(np.sum(AP * AB[None], -1) / L2[None], 0.0, 1.0)
+            D = AP - u[..., None] * AB[None]
+            d = np.sqrt(np.min(np.sum(D * D, -1), axis=1))
+            inside = shapely.contains_xy(poly, P[:, 0], P[:, 1])
+            out[idx] = np.where(inside, -d, d)
+    return out.reshape(xy.shape[:-1])
+
+
+def scenario_slot_pose(scenario, vehicle: int = 0) -> Callable:
+    """``tau -> (p_s, psi_s)`` of vehicle ``vehicle``'s formation slot (vectorised over ``tau``)."""
+    if not 0 <= vehicle < scenario.n:
+        raise ValueError(f"vehicle: must be in 0..{scenario.n - 1}, got {vehicle}")
+
+    def pose(t):
+        xs, _ = scenario.reference_states(np.asarray(t, dtype=float))
+        x = xs[..., vehicle, :]
+        return x[..., :2], x[..., 2]
+
+    return pose
+
+
+def _sample_poses(slot_pose, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slot positions ``(S, 2)`` and headings ``(S,)`` at ``taus``; tries one vectorised call."""
+    S = taus.size
+    try:
+        p, psi = slot_pose(taus)
+        p, psi = np.asarray(p, np.float64), np.asarray(psi, np.float64)
+        if p.shape != (S, 2) or psi.shape != (S,):
+            raise TypeError
+    except Exception:  # a scalar-only callable
+        out = [slot_pose(float(t)) for t in taus]
+        p = np.array([np.asarray(o[0], np.float64).reshape(2) for o in out])
+        psi = np.array([float(np.asarray(o[1]).reshape(())) for o in out])
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(psi))):
+        raise ValueError("slot_pose: returned non-finite positions or headings")
+    return p, psi
+
+
+def _to_slot(xy: np.ndarray, p: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """World points ``xy`` (V, 2) in the slot frames ``(p, psi)`` (S,): ``(S, V, 2)``."""
+    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    dx = xy[None, :, 0] - p[:, None, 0]
+    dy = xy[None, :, 1] - p[:, None, 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
+
+
+def _to_world(ep: np.ndarray, p: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """Slot-frame points ``ep`` (N, 2) at poses (S,): world ``(S, N, 2)``."""
+    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    x = p[:, None, 0] + c * ep[None, :, 0] - s * ep[None, :, 1]
+    y = p[:, None, 1] + s * ep[None, :, 0] + c * ep[None, :, 1]
+    return np.stack([x, y], -1)
+
+
+# ----------------------------------------------------------------------------- result
+@dataclass
+class LocalValue:
+    """``V(t, e)`` on a (sub-)grid for ``t`` in ``[times[0], times[-1]]``.
+
+    ``times`` (K,) increasing chunk-boundary times (``times[0] = t0``, ``times[-1] = t0 + H`` where
+    ``values[-1]`` is the old table ``V``); ``values`` (K, *grid.shape); ``grid`` the
+    :class:`reachmpc.hjb.Grid` of the region; ``window`` the index slices of the region in the
+    table grid (``None`` slices = whole axis); ``interior`` the slices of the region not held at the
+    old ``V``; ``stats`` timings and sizes; ``report`` the fit check.
+    """
+
+    times: np.ndarray
+    values: np.ndarray
+    grid: hjb.Grid
+    window: tuple
+    layer: int
+    stats: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        g = self.grid
+        self._lo = np.asarray(g.lo, np.float64)
+        self._dx = np.asarray(g.spacings, np.float64)
+        self._per = np.asarray(g.periodic, bool)
+        cv = g.coordinate_vectors
+        k = np.where(self._per, 0, self.layer)
+        self._ilo = np.array([c[j] if not p else -np.inf for c, j, p in zip(cv, k, self._per)])
+        self._ihi = np.array([c[len(c) - 1 - j] if not p else np.inf for c, j, p in zip(cv, k, self._per)])
+
+    @property
+    def t0(self) -> float:
+        return float(self.times[0])
+
+    @property
+    def t_end(self) -> float:
+        return float(self.times[-1])
+
+    @property
+    def interior(self) -> tuple:
+        return tuple(slice(None) if p else slice(self.layer, n - self.layer)
+                     for p, n in zip(self._per, self.grid.shape))
+
+    def active(self, t: float) -> bool:
+        """Whether ``t`` lies in the update's time window (else use the table V)."""
+        return bool(self.times[0] <= t <= self.times[-1])
+
+    def inside(self, z) -> np.ndarray:
+        """Which points ``z`` (``(..., d)``) lie in the updated region (the window minus the layer
+        held at the old V; periodic axes always)."""
+        z = np.asarray(z, np.float64)
+        return np.all((z >= self._ilo) & (z <= self._ihi), axis=-1)
+
+    def value(self, t: float, z) -> np.ndarray:
+        """``V(t, z)`` for points ``z`` (``(..., d)``): multilinear in space (clamped to the region),
+        linear in time (clamped to the window)."""
+        z = np.asarray(z, np.float64)
+        pts = np.ascontiguousarray(z.reshape(-1, z.shape[-1]))
+        tt = min(max(float(t), self.t0), self.t_end)
+        k = int(np.clip(np.searchsorted(self.times, tt, side="right") - 1, 0, len(self.times) - 2))
+        span = self.times[k + 1] - self.times[k]
+        w = (tt - self.times[k]) / span if span > 0 else 0.0
+        a, _ = interp_table(self.values[k], self._lo, self._dx, self._per, pts)
+        if w > 0:
+            b, _ = interp_table(self.values[k + 1], self._lo, self._dx, self._per, pts)
+            a = (1.0 - w) * a + w * b
+        return a.reshape(z.shape[:-1])
+
+    def evaluate(self, t: float, z, table_value: Callable) -> np.ndarray:
+        """``V(t, z)`` where the update applies, ``table_value(z)`` elsewhere (outside the region or
+        the time window)."""
+        z = np.asarray(z, np.float64)
+        out = np.asarray(table_value(z), np.float64).copy()
+        if not self.active(t):
+            return out
+        m = self.inside(z)
+        if np.any(m):
+            out[m] = self.value(t, z[m])
+        return out
+
+
+# ----------------------------------------------------------------------------- updater
+def _window(grid: hjb.Grid, sub_shape, sub_fraction) -> tuple:
+    """Centred index window (slices) of ``grid``: all of a periodic axis, ``m`` nodes about the
+    node nearest 0 (shifted to stay inside the grid) on the others."""
+    nd = grid.ndim
+    if sub_shape is not None:
+        sub_shape = list(sub_shape)
+        if len(sub_shape) != nd:
+            raise ValueError(f"sub_shape: give {nd} entries (None = whole axis), got {len(sub_shape)}")
+    out = []
+    for a, (n, per, c) in enumerate(zip(grid.shape, grid.periodic, grid.coordinate_vectors)):
+        if per:
+            if sub_shape is not None and sub_shape[a] not in (None, n):
+                raise ValueError(f"sub_shape: axis {a} is periodic; it is kept whole ({n} nodes), got {sub_shape[a]}")
+            out.append(slice(0, n))
+            continue
+        if sub_shape is not None:
+            m = n if sub_shape[a] is None else int(sub_shape[a])
+        else:
+            m = int(round(sub_fraction * n)) if a < 2 else n  # velocity axes (full6): whole
+            m += (m % 2 == 0) and m < n  # odd: symmetric about the centre node
+        if not 3 <= m <= n:
+            raise ValueError(f"sub_shape: axis {a} needs 3..{n} nodes, got {m}")
+        centre = int(np.argmin(np.abs(c)))
+        i0 = min(max(centre - m // 2, 0), n - m)
+        out.append(slice(i0, i0 + m))
+    return tuple(out)
+
+
+def _subgrid(grid: hjb.Grid, window) -> hjb.Grid:
+    cv = grid.coordinate_vectors
+    lo, hi, shape = [], [], []
+    for c, w, per, a_lo, a_hi in zip(cv, window, grid.periodic, grid.lo, grid.hi):
+        if per:
+            lo.append(a_lo), hi.append(a_hi), shape.append(len(c))
+        else:
+            lo.append(c[w.start]), hi.append(c[w.stop - 1]), shape.append(w.stop - w.start)
+    return hjb.Grid.from_bounds(lo, hi, shape, periodic=[i for i, p in enumerate(grid.periodic) if p],
+                                boundary=list(grid.boundary))
+
+
+def _layer_mask(shape, periodic, layer: int) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    for a, (n, per) in enumerate(zip(shape, periodic)):
+        if per or layer == 0:
+            continue
+        idx = [slice(None)] * len(shape)
+        idx[a] = slice(0, layer)
+        m[tuple(idx)] = True
+        idx[a] = slice(n - layer, n)
+        m[tuple(idx)] = True
+    return m
+
+
+class LocalUpdater:
+    """Obstacle-triggered local re-solve of the slot-frame value ``V`` (docs/local_update.md).
+
+    Parameters
+    ----------
+    problem : :class:`reachmpc.nauv_hjb.NAUVProblem` the table was solved for (its dynamics object
+        is built once here unless ``dynamics`` is given, e.g. ``precompute.Setup.dynamics``).
+    grid, V : the table grid and its value.
+    discount : the table's discount ``lam`` (1/s; :mod:`reachmpc.precompute` default
+        ``1 / (N_p T)``). The same discount keeps the old stationary ``V`` a fixed point, so the
+        update changes ``V`` only through the obstacle.
+    sub_shape / sub_fraction : the window: nodes per axis (``None`` = whole axis; periodic axes are
+        always whole) or a fraction of the position axes' nodes (default 0.6), centred at ``e = 0``.
+    chunk : seconds per solver call (one constraint array per chunk).
+    horizon : ``"auto"`` (until the obstacle is ``pass_margin`` metres behind the slot, default:
+        behind the region's rear edge) or a fixed number of seconds; capped at ``horizon_max``.
+    layer : nodes held at the old ``V`` on each non-periodic side of the window (the stencil width
+        of the scheme: 3 for eno3/weno5).
+    constraint_scale : penalty slope ``s`` (cost per metre of penetration); default
+        ``2 max(V on the window) / min(dx)`` (one cell inside costs twice the largest table value).
+    fit_margin : metres of room the swept obstacle must leave to the updated region's lateral
+        edges (default: ``layer`` cells).
+    on_overflow : what :meth:`update` does when ``e0`` or the obstacle's swept region does not fit
+        the window: ``"full"`` (re-solve on the full table grid, compiled at :meth:`warmup`),
+        ``"report"`` (update the window anyway, ``report["fits"] = False``), ``"raise"``
+        (:class:`RegionError`).
+    """
+
+    def __init__(self, problem, grid: hjb.Grid, V, *, discount: float, sub_shape: Optional[Sequence] = None,
+                 sub_fraction: float = 0.6, chunk: float = 2.0, horizon="auto", horizon_max: float = 120.0,
+                 pass_margin: Optional[float] = None, settings: hjb.SolverSettings = hjb.SolverSettings(),
+                 constraint_scale: Optional[float] = None, layer: int = 3, fit_margin: Optional[float] = None,
+                 on_overflow: str = "full", samples_per_cell: float = 2.0, dynamics=None):
+        if not isinstance(grid, hjb.Grid):
+            raise ValueError("grid: expected a reachmpc.hjb.Grid (the table grid)")
+        V = np.asarray(V)
+        grid.check_table(V, "V")
+        if grid.ndim < 3 or grid.periodic[0] or grid.periodic[1]:
+            raise ValueError("grid: expected the slot-frame grid (e_along, e_cross, e_psi, ...) with "
+                             "non-periodic position axes")
+        for name, v in (("chunk", chunk), ("horizon_max", horizon_max), ("discount", discount)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 or (name == "discount" and v == 0))):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+        if not (horizon == "auto" or (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0)):
+            raise ValueError(f"horizon: 'auto' or a number of seconds > 0, got {horizon!r}")
+        if on_overflow not in _OVERFLOW:
+            raise ValueError(f"on_overflow: one of {_OVERFLOW}, got {on_overflow!r}")
+        if sub_shape is None and not 0 < sub_fraction <= 1:
+            raise ValueError(f"sub_fraction: must be in (0, 1], got {sub_fraction!r}")
+        if not (isinstance(layer, int) and layer >= 0):
+            raise ValueError(f"layer: must be an integer >= 0, got {layer!r}")
+        if not samples_per_cell > 0:
+            raise ValueError("samples_per_cell: must be > 0")
+        self.problem, self.grid, self.V = problem, grid, V
+        self.discount, self.chunk, self.horizon, self.horizon_max = float(discount), float(chunk), horizon, float(horizon_max)
+        self.settings, self.layer, self.on_overflow = settings, layer, on_overflow
+        self.samples_per_cell = float(samples_per_cell)
+        self.dynamics = dynamics if dynamics is not None else problem.hjb_dynamics()
+        self.window = _window(grid, sub_shape, sub_fraction)
+        self.sub_grid = _subgrid(grid, self.window)
+        if any(not p and n < 2 * layer + 3 for n, p in zip(self.sub_grid.shape, self.sub_grid.periodic)):
+            raise ValueError(f"sub_shape: {self.sub_grid.shape} leaves fewer than 3 free nodes per axis "
+                             f"inside the held layer of {layer} nodes")
+        self.V_sub = np.ascontiguousarray(V[self.window])
+        self.mask_sub = _layer_mask(self.sub_grid.shape, self.sub_grid.periodic, layer)
+        self.mask_full = _layer_mask(grid.shape, grid.periodic, layer)
+        dx = self.grid.spacings
+        self.dx_pos = min(dx[0], dx[1])
+        if constraint_scale is None:
+            constraint_scale = 2.0 * max(float(np.max(self.V_sub)), 1e-6) / self.dx_pos
+        if not (math.isfinite(constraint_scale) and constraint_scale > 0):
+            raise ValueError(f"constraint_scale: must be a finite number > 0, got {constraint_scale!r}")
+        self.constraint_scale = float(constraint_scale)
+        self.fit_margin = layer * self.dx_pos if fit_margin is None else float(fit_margin)
+        cv = self.sub_grid.coordinate_vectors
+        self._int_lo = np.array([c[0] if p else c[layer] for c, p in zip(cv, self.sub_grid.periodic)])
+        self._int_hi = np.array([c[-1] if p else c[-1 - layer] for c, p in zip(cv, self.sub_grid.periodic)])
+        self.pass_margin = (-self._int_lo[0]) if pass_margin is None else float(pass_margin)
+        self._warm = {"sub": False, "full": False}
+
+    # -- sizes ---------------------------------------------------------------------------------
+    @property
+    def sub_shape(self) -> tuple:
+        return self.sub_grid.shape
+
+    @property
+    def region_fraction(self) -> float:
+        return self.sub_grid.size / self.grid.size
+
+    # -- compilation ---------------------------------------------------------------------------
+    def warmup(self, full: Optional[bool] = None) -> dict:
+        """Compile the window's chunk program (and the full-grid one if ``full``, default: when
+        ``on_overflow == "full"``) and the interpolation kernel; returns the wall times."""
+        full = (self.on_overflow == "full") if full is None else full
+        out = {}
+        for which in ("sub",) + (("full",) if full else ()):
+            t = time.perf_counter()
+            g, V0, mask = self._target(which)
+            c = -np.ones(g.shape, V0.dtype)
+            hjb.solve(g, self.dynamics, V0, [0.0, -1e-3], settings=self.settings, constraint=c,
+                      constraint_scale=self.constraint_scale, fixed_mask=mask, discount=self.discount)
+            out[which + "_s"] = time.perf_counter() - t
+            self._warm[which] = True
+        lv = LocalValue(np.array([0.0, 1.0]), np.stack([self.V_sub] * 2), self.sub_grid, self.window, self.layer)
+        lv.value(0.5, np.zeros((1, self.grid.ndim)))
+        return out
+
+    def _target(self, which):
+        if which == "sub":
+            return self.sub_grid, self.V_sub, self.mask_sub
+        return self.grid, self.V, self.mask_full
+
+    # -- the update ----------------------------------------------------------------------------
+    def _horizon(self, obstacle, slot_pose, t0) -> tuple[float, bool, np.ndarray, np.ndarray, np.ndarray]:
+        """``H`` (a whole number of chunks), whether it was capped, and the sampled poses."""
+        verts = np.asarray(shapely.get_coordinates(obstacle), np.float64)
+        cap = self.horizon_max if self.horizon == "auto" else min(float(self.horizon), self.horizon_max)
+        ds = max(self.chunk / 8.0, 0.05)
+        taus = t0 + np.arange(0.0, cap + 0.5 * ds, ds)
+        p, psi = _sample_poses(slot_pose, taus)
+        along = _to_slot(verts, p, psi)[..., 0].max(axis=1)  # frontmost obstacle point per time
+        capped = False
+        if self.horizon == "auto":
+            behind = np.flatnonzero(along < -self.pass_margin)
+            if behind.size:
+                H = taus[behind[0]] - t0
+            else:
+                H, capped = cap, True
+        else:
+            H, capped = cap, float(self.horizon) > self.horizon_max
+        n = max(1, int(math.ceil(H / self.chunk - 1e-9)))
+        return n * self.chunk, capped, taus, p, psi
+
+    def _fit(self, obstacle, e0, taus, p, psi, H, t0) -> dict:
+        """Fit check of ``e0`` and the obstacle's swept region against the updated region."""
+        rep = {"reasons": []}
+        lo, hi = self._int_lo, self._int_hi
+        if e0 is not None:
+            per = np.asarray(self.sub_grid.periodic)
+            ok = bool(np.all(per | ((e0 >= lo) & (e0 <= hi))))
+            rep["e0_inside"] = ok
+            if not ok:
+                rep["reasons"].append(f"e0 = {np.round(e0, 3).tolist()} outside the updated region "
+                                      f"[{np.round(lo[~per], 2).tolist()}, {np.round(hi[~per], 2).tolist()}]")
+        keep = taus <= t0 + H + 1e-9
+        polys = []
+        for pk, sk in zip(p[keep], psi[keep]):
+            c, s = math.cos(sk), math.sin(sk)
+            polys.append(shapely.affinity.affine_transform(obstacle, [c, s, -s, c, -(c * pk[0] + s * pk[1]),
+                                                                      s * pk[0] - c * pk[1]]))
+        hulls = [shapely.convex_hull(shapely.union(a, b)) for a, b in zip(polys[:-1], polys[1:])] or polys
+        sweep = shapely.union_all(hulls)
+        box = shapely.box(lo[0], lo[1], hi[0], hi[1])
+        strip = shapely.box(lo[0], -1e9, hi[0], 1e9)
+        part = shapely.intersection(sweep, strip)
+        cv = self.sub_grid.coordinate_vectors
+        whole = shapely.intersection(sweep, shapely.box(cv[0][0], cv[1][0], cv[0][-1], cv[1][-1]))
+        rep["touches"] = bool(not whole.is_empty and whole.area > 0)
+        rep["swept_area_m2"] = float(sweep.area)
+        rep["swept_fraction_in_region"] = float(shapely.intersection(sweep, box).area / sweep.area) if sweep.area else 0.0
+        lateral = True
+        if rep["touches"]:
+            _, c0, _, c1 = part.bounds
+            rep["swept_cross_range"] = [float(c0), float(c1)]
+            lateral = c0 >= lo[1] + self.fit_margin and c1 <= hi[1] - self.fit_margin
+            if not lateral:
+                rep["reasons"].append(
+                    f"swept obstacle spans e_cross [{c0:.2f}, {c1:.2f}] m, the region leaves room for "
+                    f"[{lo[1] + self.fit_margin:.2f}, {hi[1] - self.fit_margin:.2f}] m (fit_margin "
+                    f"{self.fit_margin:.2f} m)")
+        rep["lateral_fits"] = bool(lateral)
+        rep["fits"] = not rep["reasons"]
+        return rep
+
+    def _constraints(self, g: hjb.Grid, obstacle, slot_pose, t0, H, n_chunks, dtype) -> np.ndarray:
+        """``c_k(e)`` (n_chunks, *g.shape): max over chunk k's samples of the penetration depth."""
+        cv = g.coordinate_vectors
+        E = np.stack(np.meshgrid(cv[0], cv[1], indexing="ij"), -1).reshape(-1, 2)
+        # slot-frame speed of a world point: |v_s| + |omega_s| |e|, bounded from the sampled poses
+        tt = t0 + np.linspace(0.0, H, max(3, int(H / 0.25) + 1))
+        pp, ps = _sample_poses(slot_pose, tt)
+        dt = np.diff(tt)
+        v = np.linalg.norm(np.diff(pp, axis=0), axis=1) / dt
+        w = np.abs(np.angle(np.exp(1j * np.diff(ps)))) / dt
+        speed = float(np.max(v + w * np.max(np.linalg.norm(E, axis=1)))) if v.size else 0.0
+        ns = max(2, int(math.ceil(self.chunk * speed * self.samples_per_cell / self.dx_pos)) + 1)
+        taus = t0 + (np.arange(n_chunks)[:, None] + np.linspace(0.0, 1.0, ns)[None]) * self.chunk
+        p, psi = _sample_poses(slot_pose, taus.ravel())
+        W = _to_world(E, p, psi)  # (n_chunks * ns, N, 2)
+        depth = (-signed_distance(obstacle, W)).reshape(n_chunks, ns, -1).max(axis=1)
+        shp2 = g.shape[:2]
+        c = depth.reshape((n_chunks,) + shp2 + (1,) * (g.ndim - 2))
+        self._last_samples = ns
+        return np.ascontiguousarray(np.broadcast_to(c, (n_chunks,) + g.shape), dtype=dtype)
+
+    def _march(self, which, obstacle, slot_pose, t0, H, report, wall0) -> LocalValue:
+        g, V0, mask = self._target(which)
+        if not self._warm[which]:
+            self.warmup(full=(which == "full"))
+        n_chunks = int(round(H / self.chunk))
+        tc = time.perf_counter()
+        C = self._constraints(g, obstacle, slot_pose, t0, H, n_chunks, V0.dtype)
+        t_constraint = time.perf_counter() - tc
+        values = np.empty((n_chunks + 1,) + g.shape, V0.dtype)
+        values[n_chunks] = V0
+        Vk, steps = V0, 0
+        ts = time.perf_counter()
+        for k in range(n_chunks - 1, -1, -1):
+            if mask is not None:  # Dirichlet data: the old V with this chunk's obstacle floor applied
+                Vk = np.where(mask, np.maximum(V0, self.constraint_scale * C[k]), Vk)
+            sol = hjb.solve(g, self.dynamics, Vk, [0.0, -self.chunk], settings=self.settings, constraint=C[k],
+                            constraint_scale=self.constraint_scale, fixed_mask=mask, discount=self.discount)
+            Vk = np.asarray(sol.final)
+            values[k] = Vk
+            steps += sol.steps
+        t_solve = time.perf_counter() - ts
+        if not np.all(np.isfinite(values)):
+            raise RuntimeError("local update produced NaN/inf: reduce settings.cfl or constraint_scale")
+        window = self.window if which == "sub" else tuple(slice(0, n) for n in g.shape)
+        stats = {
+            "grid": which, "wall_s": time.perf_counter() - wall0, "solve_s": t_solve,
+            "constraint_s": t_constraint, "horizon_s": H, "chunks": n_chunks, "steps": steps,
+            "samples_per_chunk": self._last_samples, "region_shape": list(g.shape),
+            "region_nodes": g.size, "region_fraction": g.size / self.grid.size,
+            "constraint_scale": self.constraint_scale,
+        }
+        times = t0 + self.chunk * np.arange(n_chunks + 1)
+        return LocalValue(times, values, g, window, self.layer, stats, report)
+
+    def _prepare(self, obstacle, slot_pose, t0, e0):
+        obstacle = _check_obstacle(obstacle)
+        if not callable(slot_pose):
+            raise ValueError("slot_pose: expected a callable tau -> (p_s (2,), psi_s)")
+        if not (isinstance(t0, (int, float, np.floating, np.integer)) and math.isfinite(t0)):
+            raise ValueError(f"t0: must be a finite time in s, got {t0!r}")
+        if e0 is not None:
+            e0 = np.asarray(e0, np.float64)
+            if e0.shape != (self.grid.ndim,):
+                raise ValueError(f"e0: expected the current error state, shape ({self.grid.ndim},), got {e0.shape}")
+            if not np.all(np.isfinite(e0)):
+                raise ValueError(f"e0: contains NaN or inf ({e0.tolist()})")
+        H, capped, taus, p, psi = self._horizon(obstacle, slot_pose, float(t0))
+        report = self._fit(obstacle, e0, taus, p, psi, H, float(t0))
+        report["horizon_capped"] = capped
+        if capped:
+            report["reasons"].append(f"the obstacle is not {self.pass_margin:.1f} m behind the slot within "
+                                     f"{self.horizon_max:g} s: horizon capped")
+        return obstacle, e0, H, report
+
+    def update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+        """Re-solve ``V`` on the window for ``[t0, t0 + H]`` with ``obstacle`` (world frame, grown
+        by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error.
+
+        ``report["fits"]`` says whether ``e0`` and the swept obstacle fit the window; if not,
+        ``on_overflow`` decides (``stats["grid"]`` is ``"full"`` after a fallback).
+        """
+        wall0 = time.perf_counter()
+        obstacle, e0, H, report = self._prepare(obstacle, slot_pose, t0, e0)
+        fits = report["e0_inside"] if e0 is not None else True
+        fits = fits and report["lateral_fits"]
+        if not fits and self.on_overflow == "raise":
+            raise RegionError("local update: " + "; ".join(report["reasons"]))
+        if not fits and self.on_overflow == "full":
+            report["fallback"] = "full"
+            return self._march("full", obstacle, slot_pose, float(t0), H, report, wall0)
+        if not report["touches"]:  # nothing to update: the old V over the window
+            times = float(t0) + np.array([0.0, H])
+            stats = {"grid": "none", "wall_s": time.perf_counter() - wall0, "solve_s": 0.0, "constraint_s": 0.0,
+                     "horizon_s": H, "chunks": 0, "steps": 0, "region_shape": list(self.sub_shape),
+                     "region_nodes": self.sub_grid.size, "region_fraction": self.region_fraction,
+                     "constraint_scale": self.constraint_scale}
+            return LocalValue(times, np.stack([self.V_sub] * 2), self.sub_grid, self.window, self.layer, stats, report)
+        return self._march("sub", obstacle, slot_pose, float(t0), H, report, wall0)
+
+    def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+        """The same chunked computation (same horizon, chunks, constraint, held layer) on the whole
+        table grid: the reference for the window, and the ``on_overflow="full"`` fallback."""
+        wall0 = time.perf_counter()
+        obstacle, e0, H, report = self._prepare(obstacle, slot_pose, t0, e0)
+        return self._march("full", obstacle, slot_pose, float(t0), H, report, wall0)
+
+    def window_of(self, lv: LocalValue) -> np.ndarray:
+        """``lv.values`` restricted to this updater's window (for comparing a full re-solve)."""
+        if lv.grid == self.sub_grid:
+            return lv.values
+        return lv.values[(slice(None),) + self.window]

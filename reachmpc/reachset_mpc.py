@@ -1,0 +1,308 @@
+"""The reach-set MPC of the seed's section 2.4, online half: one step of (2.7), no iteration.
+
+At ``t = kT`` vehicle ``i``
+
+1. looks up the one-step reach set for its current body velocities ``(u, v, r)`` (multilinear
+   blend of the precomputed cells: endpoints of the *full* model (2.1) over ``Delta = T`` from
+   the body-frame origin, one per candidate control sequence, with their effort cost);
+2. rotates and translates the endpoints by its pose (section 2.4, "rotations and translations of
+   the Reach set to take into account the pose of the vehicle");
+3. expresses each endpoint in the frame of its formation slot at ``t + Delta`` (docs/design.md,
+   section 7) and evaluates the cost of (2.7): stage cost over the step (trapezoid of the tracking
+   term, the stored effort, the formation term with its neighbours' predicted positions) plus the
+   value function ``V`` at the endpoint;
+4. applies the control sequence of the argmin (``inner`` switches segments at the simulation rate)
+   and broadcasts its state and chosen sequence to its neighbours (32 + 4 S bytes).
+
+Candidates whose path ends or passes inside an obstacle grown by its safety radius are rejected.
+If the current error lies outside the value table, the step falls back to the line-of-sight slot
+tracker and says so in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from .channel import NeighbourModel, decode_state, encode_state
+from .controller import Controller, Decision, SlotTracker
+from .online import blend_cells, cell_weights, interp_table
+
+
+@dataclass
+class OnlineTable:
+    """The arrays the online step needs, in the layout of :mod:`reachmpc.tables`.
+
+    ``V`` on a regular grid (``lo``, ``dx``, ``periodic`` per axis) over the slot-frame error state:
+    the first three axes are ``(e_along, e_cross, e_psi)``, a 6-state table adds ``(u, v, r)``.
+    Reach data: velocity axes ``(u0, v0, r0)``, ``endpoints[iu, iv, ir, k] = (x, y, psi, u, v, r)``
+    after ``delta`` seconds from the body-frame origin under ``controls[k]`` (``S`` segments of
+    ``delta / S``), ``effort[iu, iv, ir, k]`` its accumulated control cost.
+    """
+
+    V: np.ndarray
+    lo: np.ndarray
+    dx: np.ndarray
+    periodic: np.ndarray
+    vel_axes: tuple
+    endpoints: np.ndarray
+    effort: np.ndarray
+    controls: np.ndarray
+    delta: float
+    discount: float = 0.0  # 1/s: V is the discounted cost-to-go, weighted exp(-discount delta)
+    u_opt: np.ndarray | None = None  # grid + (2,): optimal kinematic command (u - U_s, r) of V
+    U_s: float = 1.0
+    velocity_weights: tuple = (0.0, 0.0)  # P_u, P_r of the velocity-consistency term
+    outside_weight: float = 100.0
+
+    def __post_init__(self):
+        self.V = np.ascontiguousarray(self.V, dtype=np.float64)
+        self.lo = np.asarray(self.lo, np.float64)
+        self.dx = np.asarray(self.dx, np.float64)
+        self.periodic = np.asarray(self.periodic, bool)
+        if self.u_opt is not None:
+            self.u_opt = [np.ascontiguousarray(self.u_opt[..., k], dtype=np.float64) for k in range(self.u_opt.shape[-1])]
+        self.hi = self.lo + self.dx * (np.asarray(self.V.shape) - np.where(self.periodic, 0, 1))
+
+    @property
+    def ndim(self) -> int:
+        return self.V.ndim
+
+    def value(self, z):
+        """``V`` at points ``z`` (P, d) with a quadratic penalty beyond the box; and the excess."""
+        v, ex = interp_table(self.V, self.lo, self.dx, self.periodic, z)
+        return v + self.outside_weight * ex, ex
+
+    def inside(self, z) -> bool:
+        ok = True
+        for a in range(self.ndim):
+            if not self.periodic[a]:
+                ok &= self.lo[a] <= z[a] <= self.hi[a]
+        return bool(ok)
+
+    @classmethod
+    def from_tables(cls, path) -> "OnlineTable":
+        from .tables import TableError, load_table
+
+        t = load_table(path)
+        if t.reach is None:
+            raise TableError(f"{path}: table has no reach sets; re-run reachmpc precompute with a [reach] section")
+        axes = t.axes
+        r = t.reach
+        return cls(
+            V=t.V,
+            lo=[a.coords[0] for a in axes],
+            dx=[a.coords[1] - a.coords[0] for a in axes],
+            periodic=[a.periodic for a in axes],
+            vel_axes=tuple(np.asarray(a, float) for a in r.axes),
+            endpoints=r.endpoints,
+            effort=r.effort,
+            controls=r.controls,
+            delta=float(t.manifest["reach"]["Delta"]),
+            discount=float(t.manifest["problem"].get("discount", 0.0)),
+            u_opt=t.u_opt if t.manifest["problem"]["kind"] == "kinematic3" else None,
+            U_s=float(t.manifest["scenario"]["U_s"]),
+        )
+
+
+def _velocity_weights(p, R, U_s):
+    """``P_u, P_r``: cost-to-go of a surge / yaw-rate error in the velocity loop (scalar LQR).
+
+    The kinematic table assumes the commanded ``(u, r)`` is held; an endpoint whose velocity differs
+    from the table's optimal command costs about ``P (nu - nu*)^2`` more, with ``P`` the Riccati
+    solution of ``d(dnu)/dt = -a dnu + tau / m`` (``a`` the damping slope about cruise), state weight
+    the kinematic control weight ``R_kin`` and input weight the scenario's ``R`` (docs/design.md 7).
+    """
+    from .nauv_hjb import kinematic_weights
+
+    Rk = kinematic_weights(p, R, U_s)
+    out = []
+    for a, m, q, r in (
+        (-(p.X_u + 2 * p.X_uu * U_s) / p.m11, p.m11, Rk[0], R[0]),
+        (-p.N_r / p.m33, p.m33, Rk[1], R[1]),
+    ):
+        b = 1.0 / m
+        out.append(r * (-a + math.sqrt(a * a + b * b * q / r)) / (b * b))
+    return tuple(out)
+
+
+def _wrap(a):
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class ReachSetController(Controller):
+    """Reach-set MPC (2.7) for one vehicle; build it with :meth:`from_tables`."""
+
+    name = "reachset"
+
+    def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None):
+        self.table = table
+        self._predict = predict_neighbours
+
+    @classmethod
+    def from_tables(cls, path, **kw) -> "ReachSetController":
+        return cls(OnlineTable.from_tables(path), **kw)
+
+    def reset(self, setup):
+        super().reset(setup)
+        sc, tb = setup.scenario, self.table
+        self.params = p = sc.params
+        self.T = sc.mpc.T
+        if abs(tb.delta - self.T) > 1e-9:
+            raise ValueError(
+                f"reach table step Delta = {tb.delta} s differs from the scenario's mpc.T = "
+                f"{self.T} s: precompute a table for this sampling period"
+            )
+        self.Q = np.asarray(sc.cost.Q, float)
+        self.L = np.asarray(sc.form.weight, float)
+        self.beta = math.exp(-tb.discount * self.T)
+        self.velocity_weights = _velocity_weights(p, sc.cost.R, tb.U_s) if tb.u_opt is not None else (0.0, 0.0)
+        self.nbrs = setup.neighbours
+        self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
+        self.predict = sc.channel.predict if self._predict is None else self._predict
+        self.comm = sc.channel.mode != "none"
+        self.fallback = SlotTracker()
+        self.fallback.reset(setup)
+        self.S = tb.controls.shape[1]
+        trim = np.array([p.trim_thrust(tb.U_s), 0.0])
+        self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
+        self.plan = tb.controls[self.k_trim]
+        self.t_plan = 0.0
+        # the mission's reference on the sampling grid, and d^ij there (known before the mission)
+        self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
+        self.R = np.asarray(sc.cost.R, float)
+        self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
+        self.n_fallback = 0
+
+    # ------------------------------------------------------------------ model flow via the table
+    def _flow(self, x, k):
+        """State after one step ``Delta`` of candidate ``k`` from full state ``x`` (table lookup)."""
+        tb = self.table
+        corners, w, _ = cell_weights(tb.vel_axes, x[3:6])
+        e = w[0] * tb.endpoints[corners[0] + (k,)]
+        for c, wc in zip(corners[1:], w[1:]):
+            e = e + wc * tb.endpoints[c + (k,)]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        return np.array([x[0] + c * e[0] - s * e[1], x[1] + s * e[0] + c * e[1], x[2] + e[2], e[3], e[4], e[5]])
+
+    def _neighbour_position(self, j, k_ref, t_target):
+        """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
+
+        With data: the neighbour's last state, run forward by its shared plan for one step and by
+        trim afterwards, through the same reach-table flow map the controller uses (exact for the
+        table's candidates). Without prediction: the stale position. Without any data: its slot.
+        """
+        m = self.models[j]
+        if not (self.comm and m.stamp is not None):
+            return self.x_ref[k_ref, j, :2]
+        if not self.predict:
+            return m.state[:2]
+        n = int(round((t_target - m.stamp) / self.T))
+        x = m.state
+        for step in range(n):
+            k = self.k_trim
+            if step == 0 and m.plan is not None and len(m.plan) >= self.S:
+                k = int(np.argmin(((self.table.controls - m.plan[: self.S]) ** 2).sum((1, 2))))
+            x = self._flow(x, k)
+        return x[:2]
+
+    def _read_inbox(self, inbox):
+        for msg in inbox:
+            if msg.sender in self.models:
+                ts, xs, plan = decode_state(msg.payload)
+                self.models[msg.sender].reset(ts, xs, plan, self.T / self.S if plan is not None else None)
+
+    # ------------------------------------------------------------------ one step of (2.7)
+    def step(self, t, state, inbox):
+        i, tb = self.setup.index, self.table
+        self._read_inbox(inbox)
+        k_ref = int(round(t / self.T))
+        if abs(k_ref * self.T - t) > 1e-9 or k_ref + 1 >= len(self.ref_times):
+            raise ValueError(f"reach-set step at t = {t} s is not on the sampling grid of the mission")
+        s0, s1 = self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i]
+        e0 = self._error(state[None, :], s0)[0]
+        info = {"fallback": None, "outside": False}
+        if not tb.inside(e0[: tb.ndim]):
+            self.n_fallback += 1
+            d = self.fallback.step(t, state, [])
+            self.plan = np.repeat(d.tau[None, :], self.S, 0)
+            info.update(fallback="los", outside=True)
+            return self._decision(t, state, d.tau, info)
+        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
+        ends = blend_cells(tb.endpoints, corners, w)  # (K, 6) body frame
+        # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
+        # about the nominal trim; the reference speed varies along the sine)
+        dev = tb.controls - self.tau_ref[k_ref, i]
+        effort = (dev**2 @ self.R).sum(-1) * (self.T / self.S)
+        c, s = math.cos(state[2]), math.sin(state[2])
+        world = np.empty_like(ends)
+        world[:, 0] = state[0] + c * ends[:, 0] - s * ends[:, 1]
+        world[:, 1] = state[1] + s * ends[:, 0] + c * ends[:, 1]
+        world[:, 2] = state[2] + ends[:, 2]
+        world[:, 3:] = ends[:, 3:]
+        e1 = self._error(world, s1)
+        z = np.ascontiguousarray(e1[:, : tb.ndim])
+        Vk, excess = tb.value(z)
+        q0 = float(np.sum(self.Q * e0[:3] ** 2))
+        J = self.beta * Vk + effort + 0.5 * self.T * (q0 + (e1[:, :3] ** 2) @ self.Q)
+        if tb.u_opt is not None:  # velocity consistency with the kinematic table's policy
+            Pu, Pr = self.velocity_weights
+            wu, _ = interp_table(tb.u_opt[0], tb.lo, tb.dx, tb.periodic, z)
+            wr, _ = interp_table(tb.u_opt[1], tb.lo, tb.dx, tb.periodic, z)
+            # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
+            # moves at s1's speed and turn rate, so they are fed forward
+            J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
+        for j in self.nbrs:
+            pj = self._neighbour_position(j, k_ref + 1, t + self.T)
+            f = (world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L
+            J += self.T * f
+        obstacles = self.setup.scenario.visible_obstacles(t)
+        if obstacles:
+            J, nrej = self._reject(J, state, world, ends, obstacles)
+            info["rejected"] = nrej
+        k = int(np.argmin(J))
+        self.plan = tb.controls[k]
+        info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
+                    endpoint_outside=bool(excess[k] > 0))
+        return self._decision(t, state, self.plan[0], info)
+
+    def _reject(self, J, state, world, ends, obstacles):
+        J = J.copy()
+        nrej = 0
+        reach = float(np.max(np.hypot(ends[:, 0], ends[:, 1]))) + 1.0
+        p = shapely.Point(state[0], state[1])
+        mx = 0.5 * (state[0] + world[:, 0])
+        my = 0.5 * (state[1] + world[:, 1])
+        for ob in obstacles:
+            g = ob.grown
+            if g.distance(p) > reach:
+                continue
+            bad = shapely.contains_xy(g, world[:, 0], world[:, 1]) | shapely.contains_xy(g, mx, my)
+            nrej += int(bad.sum())
+            J[bad] = np.inf
+        if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out
+            d = shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
+            J = -d
+        return J, nrej
+
+    def _error(self, X, slot):
+        """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""
+        c, s = math.cos(slot[2]), math.sin(slot[2])
+        dx, dy = X[:, 0] - slot[0], X[:, 1] - slot[1]
+        return np.column_stack([c * dx + s * dy, -s * dx + c * dy, _wrap(X[:, 2] - slot[2]), X[:, 3:6]])
+
+    def _decision(self, t, state, tau, info):
+        self.t_plan = t
+        p = self.params
+        tau = np.clip(tau, p.tau_lb, p.tau_ub)
+        if not self.comm:
+            return Decision(tau=tau, info=info)
+        payload, size = encode_state(t, state, self.plan)
+        return Decision(tau=tau, message=payload, size_bytes=size, info=info)
+
+    def inner(self, t, state, tau):
+        seg = min(self.S - 1, int((t - self.t_plan) / (self.T / self.S) + 1e-9))
+        return np.clip(self.plan[seg], self.params.tau_lb, self.params.tau_ub)

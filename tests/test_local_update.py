@@ -1,0 +1,176 @@
+"""Obstacle local value update (reachmpc.local_update; docs/local_update.md).
+
+A small kinematic 3-state table (31 x 31 x 16, 1 m cells, the triangle scenario's LAUV, Q, R,
+discount 0.1 1/s) is solved once per module; the slot moves along +x at 1 m/s; the obstacle is a
+4 x 4 m box grown by 1 m that reaches the slot after 5 s.
+"""
+
+import numpy as np
+import pytest
+import shapely
+
+from reachmpc import hjb
+from reachmpc.local_update import LocalUpdater, RegionError, scenario_slot_pose, signed_distance
+from reachmpc.nauv_hjb import make_problem
+from reachmpc.scenario import load_scenario, scenario_path
+
+SETTINGS = hjb.SolverSettings(scheme="eno2", rk_order=2)
+DISCOUNT = 0.1
+
+
+def line_pose(tau):
+    tau = np.asarray(tau, float)
+    return np.stack([tau, np.zeros_like(tau)], -1), np.zeros_like(tau)
+
+
+def box(x0, y0, x1, y1, grow=1.0):
+    return shapely.box(x0, y0, x1, y1).buffer(grow, quad_segs=4)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    sc = load_scenario(scenario_path("triangle_obstacle"))
+    problem = make_problem("kinematic3", sc, 0.0)
+    grid = hjb.Grid.from_bounds([-15, -15, -np.pi], [15, 15, np.pi], [31, 31, 16], periodic=[2])
+    dyn = problem.hjb_dynamics()
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -200.0], settings=SETTINGS, discount=DISCOUNT,
+                    converge_tol=0.05)
+    V = np.asarray(sol.final)
+    up = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
+                      dynamics=dyn, on_overflow="report")
+    up.warmup(full=True)
+    return sc, problem, grid, V, up
+
+
+@pytest.fixture(scope="module")
+def pair(setup):
+    *_, up = setup
+    obs = box(6, -2, 10, 2)
+    return obs, up.update(obs, line_pose, 0.0, np.zeros(3)), up.full_resolve(obs, line_pose, 0.0, np.zeros(3))
+
+
+def test_window_and_horizon(setup, pair):
+    _, _, grid, V, up = setup
+    obs, lv, _ = pair
+    assert up.sub_shape == (19, 19, 16) and lv.grid == up.sub_grid
+    assert lv.grid.lo[0] == pytest.approx(-9.0) and lv.grid.hi[1] == pytest.approx(9.0)
+    # front of the grown obstacle (x = 11) must be 6 m (the region's rear interior edge) behind the slot
+    assert lv.stats["horizon_s"] == pytest.approx(18.0)
+    assert lv.stats["chunks"] == 9 and len(lv.times) == 10
+    assert lv.report["fits"] and lv.report["e0_inside"] and lv.report["touches"]
+    assert lv.stats["region_fraction"] == pytest.approx(19 * 19 / 31 / 31)
+
+
+def test_local_matches_full_resolve(setup, pair):
+    """Inside the region, away from the held layer and outside the obstacle footprint (+1 cell),
+    the local update agrees with a re-solve on the whole table grid."""
+    _, _, grid, V, up = setup
+    obs, lv, fv = pair
+    A, B = lv.values, up.window_of(fv)
+    Vw = V[up.window]
+    rng = float(Vw.max() - Vw.min())
+    C = up._constraints(up.sub_grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
+    inner = np.zeros(A.shape[1:], bool)
+    inner[lv.interior] = True
+    d = np.abs(A.astype(float) - B)
+    # at the update time t0 (what the controller uses first): within 8 % of the V range
+    assert d[0][inner & ~band[0]].max() < 0.08 * rng
+    # at the current error e0 = 0 (all headings): within 2 %
+    assert d[0][9, 9, :].max() < 0.02 * rng
+    # mean over the whole window of time and the interior: within 2 %
+    mean = np.mean([d[k][inner & ~band[k]].mean() for k in range(len(lv.times))])
+    assert mean < 0.02 * rng
+    # the terminal slice is the old table on both
+    np.testing.assert_array_equal(A[-1], Vw)
+
+
+def test_second_obstacle_compiles_nothing(setup):
+    *_, up = setup
+    n = hjb.compiled_count()
+    lv = up.update(box(4, 1, 7, 4), line_pose, 3.0, np.array([0.5, -0.5, 0.1]))
+    fv = up.full_resolve(shapely.Polygon([(8, -3), (12, 0), (8, 3)]).buffer(0.5), line_pose, 1.0)
+    assert hjb.compiled_count() == n
+    assert lv.stats["chunks"] >= 1 and fv.stats["grid"] == "full"
+
+
+def test_value_raised_in_footprint_unchanged_elsewhere(setup, pair):
+    _, _, grid, V, up = setup
+    obs, lv, _ = pair
+    Vw = V[up.window].astype(float)
+    A = lv.values.astype(float)
+    rng = float(Vw.max() - Vw.min())
+    # an obstacle only adds cost (up to the stationarity residual of the table)
+    assert (A - Vw).min() > -0.01 * rng
+    # inside the slot-frame footprint at t0 (obstacle at e_along 5..9 of the window, |e_cross| <= 3)
+    cv = up.sub_grid.coordinate_vectors
+    ia = np.flatnonzero((cv[0] > 6) & (cv[0] < 8))
+    ic = np.flatnonzero(np.abs(cv[1]) < 1.5)
+    blk = np.ix_(ia, ic, np.arange(16))
+    assert np.all(A[0][blk] >= up.constraint_scale * 0.99 - 1e-3)
+    assert np.all(A[0][blk] > Vw[blk] + 0.5 * rng)
+    # after the horizon: the table itself; just before it (obstacle behind the slot): ahead of the
+    # slot nothing changes
+    np.testing.assert_array_equal(A[-1], Vw)
+    ahead = cv[0] >= 3.0  # >= 8 m ahead of the obstacle
+    assert np.abs(A[-2][ahead] - Vw[ahead]).max() < 0.01 * rng
+    # interpolation: the table at the nodes, linear in time, and the blend with the table
+    z = np.array([[0.0, 0.0, 0.0], [2.0, -3.0, 0.5]])
+    k = 3
+    table = lambda p: hjb.interpolate(grid, V, p)[0]
+    assert np.allclose(lv.value(lv.times[k], z[:1]), A[k][9, 9, 8], rtol=1e-6)
+    mid = lv.value(0.5 * (lv.times[k] + lv.times[k + 1]), z)
+    assert np.allclose(mid, 0.5 * (lv.value(lv.times[k], z) + lv.value(lv.times[k + 1], z)), rtol=1e-6)
+    far = np.array([[12.0, 0.0, 0.0]])
+    assert not lv.inside(far)[0] and lv.inside(z).all()
+    assert lv.evaluate(lv.t_end + 1.0, z, table) == pytest.approx(table(z))
+    assert lv.evaluate(1.0, far, table) == pytest.approx(table(far))
+    # an obstacle far to the side never enters the region: no solve, the old V
+    side = up.update(box(5, 40, 9, 44), line_pose, 0.0, np.zeros(3))
+    assert not side.report["touches"] and side.stats["steps"] == 0
+    np.testing.assert_array_equal(side.values[0], Vw)
+
+
+def test_overflow_policies(setup):
+    sc, problem, grid, V, up = setup
+    wide = box(6, -7, 10, 7)  # spans e_cross +-8 m: the paths around it leave the region
+    lv = up.update(wide, line_pose, 0.0, np.zeros(3))
+    assert not lv.report["fits"] and not lv.report["lateral_fits"] and lv.stats["grid"] == "sub"
+    strict = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
+                          dynamics=up.dynamics, on_overflow="raise")
+    with pytest.raises(RegionError, match="e_cross"):
+        strict.update(wide, line_pose, 0.0, np.zeros(3))
+    with pytest.raises(RegionError, match="e0"):
+        strict.update(box(6, -2, 10, 2), line_pose, 0.0, np.array([8.0, 0.0, 0.0]))
+
+
+def test_bad_input(setup):
+    *_, up = setup
+    obs = box(6, -2, 10, 2)
+    with pytest.raises(ValueError, match="obstacle: empty"):
+        up.update(shapely.Polygon(), line_pose, 0.0, np.zeros(3))
+    with pytest.raises(ValueError, match="obstacle: expected"):
+        up.update([(0, 0), (1, 0), (1, 1)], line_pose, 0.0, np.zeros(3))
+    with pytest.raises(ValueError, match="e0: contains NaN"):
+        up.update(obs, line_pose, 0.0, np.array([0.0, np.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"e0: expected"):
+        up.update(obs, line_pose, 0.0, np.zeros(2))
+    with pytest.raises(ValueError, match="t0"):
+        up.update(obs, line_pose, float("inf"), np.zeros(3))
+    with pytest.raises(ValueError, match="slot_pose: returned non-finite"):
+        up.update(obs, lambda t: (np.array([np.nan, 0.0]), 0.0), 0.0, np.zeros(3))
+    with pytest.raises(ValueError, match="sub_shape"):
+        LocalUpdater(up.problem, up.grid, up.V, discount=DISCOUNT, sub_shape=(7, 7, None), dynamics=up.dynamics)
+    with pytest.raises(ValueError, match="discount"):
+        LocalUpdater(up.problem, up.grid, up.V, discount=float("nan"), dynamics=up.dynamics)
+
+
+def test_signed_distance_and_scenario_pose():
+    poly = shapely.box(0, 0, 2, 2)
+    pts = np.array([[1.0, 1.0], [3.0, 1.0], [1.0, 0.5], [10.0, 10.0]])
+    sd = signed_distance(poly, pts)
+    assert sd[:3] == pytest.approx([-1.0, 1.0, -0.5])
+    assert 0 < sd[3] <= np.hypot(8, 8) + 1e-12
+    sc = load_scenario(scenario_path("triangle_obstacle"))
+    p, psi = scenario_slot_pose(sc, 0)(np.array([0.0, 40.0]))
+    assert p[1] == pytest.approx([45.77, 0.0]) and psi == pytest.approx([0.0, 0.0])
