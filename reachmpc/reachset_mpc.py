@@ -55,7 +55,7 @@ class OnlineTable:
     discount: float = 0.0  # 1/s: V is the discounted cost-to-go, weighted exp(-discount delta)
     u_opt: np.ndarray | None = None  # grid + (2,): optimal kinematic command (u - U_s, r) of V
     U_s: float = 1.0
-    velocity_weights: tuple = (0.0, 0.0)  # P_u, P_r of the velocity-consistency term
+    source: object = None  # the reachmpc.tables.Table it came from (for local value updates)
     outside_weight: float = 100.0
 
     def __post_init__(self):
@@ -105,7 +105,24 @@ class OnlineTable:
             discount=float(t.manifest["problem"].get("discount", 0.0)),
             u_opt=t.u_opt if t.manifest["problem"]["kind"] == "kinematic3" else None,
             U_s=float(t.manifest["scenario"]["U_s"]),
+            source=t,
         )
+
+    def local_updater(self):
+        """The :class:`reachmpc.local_update.LocalUpdater` of this table (built and compiled once,
+        shared by every vehicle using the table)."""
+        if getattr(self, "_updater", None) is None:
+            if self.source is None:
+                raise ValueError("local value updates need a table loaded with OnlineTable.from_tables")
+            from .config import build
+            from .local_update import LocalUpdater
+            from .precompute import PrecomputeConfig, make_setup
+
+            setup = make_setup(build(PrecomputeConfig, dict(self.source.manifest["config"])))
+            self._updater = LocalUpdater(setup.problem, setup.grid, self.source.V, discount=setup.discount,
+                                         settings=setup.settings, dynamics=setup.dynamics, on_overflow="full")
+            self._updater.warmup(full=True)
+        return self._updater
 
 
 def _velocity_weights(p, R, U_s):
@@ -138,9 +155,10 @@ class ReachSetController(Controller):
 
     name = "reachset"
 
-    def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None):
+    def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True):
         self.table = table
         self._predict = predict_neighbours
+        self.local_updates = local_updates
 
     @classmethod
     def from_tables(cls, path, **kw) -> "ReachSetController":
@@ -176,6 +194,10 @@ class ReachSetController(Controller):
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self.n_fallback = 0
+        self.local_values = []  # LocalValue of each obstacle seen so far
+        self._seen_obstacles = set()
+        if self.local_updates and sc.obstacle_list:
+            self.table.local_updater()  # compile before the mission, not at the obstacle
 
     # ------------------------------------------------------------------ model flow via the table
     def _flow(self, x, k):
@@ -246,6 +268,12 @@ class ReachSetController(Controller):
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, : tb.ndim])
         Vk, excess = tb.value(z)
+        obstacles = self.setup.scenario.visible_obstacles(t)
+        if self.local_updates:
+            self._update_for_obstacles(t, obstacles, e0, info)
+            for lv in self.local_values:
+                if lv.active(t + self.T):
+                    Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
         q0 = float(np.sum(self.Q * e0[:3] ** 2))
         J = self.beta * Vk + effort + 0.5 * self.T * (q0 + (e1[:, :3] ** 2) @ self.Q)
         if tb.u_opt is not None:  # velocity consistency with the kinematic table's policy
@@ -259,7 +287,6 @@ class ReachSetController(Controller):
             pj = self._neighbour_position(j, k_ref + 1, t + self.T)
             f = (world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L
             J += self.T * f
-        obstacles = self.setup.scenario.visible_obstacles(t)
         if obstacles:
             J, nrej = self._reject(J, state, world, ends, obstacles)
             info["rejected"] = nrej
@@ -268,6 +295,21 @@ class ReachSetController(Controller):
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
         return self._decision(t, state, self.plan[0], info)
+
+    def _update_for_obstacles(self, t, obstacles, e0, info):
+        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.local_update``)."""
+        from .local_update import scenario_slot_pose
+
+        for ob in obstacles:
+            key = id(ob)
+            if key in self._seen_obstacles:
+                continue
+            self._seen_obstacles.add(key)
+            lv = self.table.local_updater().update(
+                ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3])
+            self.local_values.append(lv)
+            info["local_update"] = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
+                                                                  "chunks", "steps", "horizon_s")}
 
     def _reject(self, J, state, world, ends, obstacles):
         J = J.copy()
