@@ -253,40 +253,11 @@ class ReachSetController(Controller):
             self.plan = np.repeat(d.tau[None, :], self.S, 0)
             info.update(fallback="los", outside=True)
             return self._decision(t, state, d.tau, info)
-        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
-        ends = blend_cells(tb.endpoints, corners, w)  # (K, 6) body frame
-        # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
-        # about the nominal trim; the reference speed varies along the sine)
-        dev = tb.controls - self.tau_ref[k_ref, i]
-        effort = (dev**2 @ self.R).sum(-1) * (self.T / self.S)
-        c, s = math.cos(state[2]), math.sin(state[2])
-        world = np.empty_like(ends)
-        world[:, 0] = state[0] + c * ends[:, 0] - s * ends[:, 1]
-        world[:, 1] = state[1] + s * ends[:, 0] + c * ends[:, 1]
-        world[:, 2] = state[2] + ends[:, 2]
-        world[:, 3:] = ends[:, 3:]
-        e1 = self._error(world, s1)
-        z = np.ascontiguousarray(e1[:, : tb.ndim])
-        Vk, excess = tb.value(z)
+        world, ends, clamped = self.endpoints(state)
         obstacles = self.setup.scenario.visible_obstacles(t)
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-            for lv in self.local_values:
-                if lv.active(t + self.T):
-                    Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
-        q0 = float(np.sum(self.Q * e0[:3] ** 2))
-        J = self.beta * Vk + effort + 0.5 * self.T * (q0 + (e1[:, :3] ** 2) @ self.Q)
-        if tb.u_opt is not None:  # velocity consistency with the kinematic table's policy
-            Pu, Pr = self.velocity_weights
-            wu, _ = interp_table(tb.u_opt[0], tb.lo, tb.dx, tb.periodic, z)
-            wr, _ = interp_table(tb.u_opt[1], tb.lo, tb.dx, tb.periodic, z)
-            # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
-            # moves at s1's speed and turn rate, so they are fed forward
-            J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
-        for j in self.nbrs:
-            pj = self._neighbour_position(j, k_ref + 1, t + self.T)
-            f = (world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L
-            J += self.T * f
+        J, excess = self.candidate_costs(t, state, world)
         if obstacles:
             J, nrej = self._reject(J, state, world, ends, obstacles)
             info["rejected"] = nrej
@@ -295,6 +266,62 @@ class ReachSetController(Controller):
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
         return self._decision(t, state, self.plan[0], info)
+
+    def endpoints(self, state):
+        """The reach set of ``state``: candidate endpoints in the world ``(K, 6)`` after ``Delta``.
+
+        The velocity cells' body-frame endpoints are blended multilinearly at the current
+        ``(u, v, r)``, then rotated by ``psi`` and translated by ``(x, y)`` (section 2.4).
+        Returns ``(world, body, velocity_clamped)``.
+        """
+        tb = self.table
+        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
+        ends = blend_cells(tb.endpoints, corners, w)
+        c, s = math.cos(state[2]), math.sin(state[2])
+        world = np.empty_like(ends)
+        world[:, 0] = state[0] + c * ends[:, 0] - s * ends[:, 1]
+        world[:, 1] = state[1] + s * ends[:, 0] + c * ends[:, 1]
+        world[:, 2] = state[2] + ends[:, 2]
+        world[:, 3:] = ends[:, 3:]
+        return world, ends, clamped
+
+    def candidate_costs(self, t, state, world):
+        """Cost (2.7) of every candidate with world endpoints ``world`` (K, 6) at ``t + Delta``.
+
+        ``J_k = int_t^{t+Delta} l + exp(-lambda Delta) [V(e_k) + P_u du_k^2 + P_r dr_k^2]``: the
+        tracking part of ``l`` by the trapezoid rule on the start and end errors, the effort of
+        the candidate's inputs about the slot's feed-forward, the formation term (2.3) with the
+        neighbours' predicted positions, and the discounted value at the endpoint (with the
+        local obstacle update where active) plus the velocity-consistency term of the kinematic
+        table (design sec. 7). Returns ``(J, squared_excess_outside_table)``.
+        """
+        i, tb = self.setup.index, self.table
+        k_ref = int(round(t / self.T))
+        s0, s1 = self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i]
+        e0 = self._error(state[None, :], s0)[0]
+        e1 = self._error(world, s1)
+        z = np.ascontiguousarray(e1[:, : tb.ndim])
+        Vk, excess = tb.value(z)
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
+        # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
+        # about the nominal trim; the reference speed varies along the sine)
+        dev = tb.controls - self.tau_ref[k_ref, i]
+        effort = (dev**2 @ self.R).sum(-1) * (self.T / self.S)
+        q0 = float(np.sum(self.Q * e0[:3] ** 2))
+        J = self.beta * Vk + effort + 0.5 * self.T * (q0 + (e1[:, :3] ** 2) @ self.Q)
+        if tb.u_opt is not None:
+            Pu, Pr = self.velocity_weights
+            wu, _ = interp_table(tb.u_opt[0], tb.lo, tb.dx, tb.periodic, z)
+            wr, _ = interp_table(tb.u_opt[1], tb.lo, tb.dx, tb.periodic, z)
+            # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
+            # moves at s1's speed and turn rate, so they are fed forward
+            J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
+        for j in self.nbrs:
+            pj = self._neighbour_position(j, k_ref + 1, t + self.T)
+            J += self.T * ((world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L)
+        return J, excess
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
         """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.local_update``)."""

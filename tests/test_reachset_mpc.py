@@ -1,0 +1,111 @@
+"""The online reach-set MPC step (2.7): pose transform, fallback, closed loop."""
+
+import math
+
+import numpy as np
+import pytest
+
+from reachmpc.controller import Setup
+from reachmpc.model import rk4_step
+from reachmpc.precompute import load_config, run_precompute
+from reachmpc.reachset_mpc import OnlineTable, ReachSetController
+from reachmpc.scenario import load_scenario
+from reachmpc.simulate import simulate
+
+SMALL = {
+    "grid.e_along": [-10.0, 10.0, 21], "grid.e_cross": [-10.0, 10.0, 21], "grid.e_psi": 16,
+    "solver.chunk_time": 2.0, "solver.max_time": 40.0,
+    "reach.u0": [0.4, 1.6, 4], "reach.v0": [-0.2, 0.2, 3], "reach.r0": [-0.4, 0.4, 5],
+    "reach.levelset_cells": [], "reach.fine_tau_u": [-1.2, -0.6, 0.0, 0.6, 1.2],
+    "reach.fine_tau_r": [-0.6, -0.2, 0.0, 0.2, 0.6],
+}
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tables") / "small"
+    run_precompute(load_config("precompute/default.toml", SMALL), out, progress=False, log=lambda *a: None)
+    return OnlineTable.from_tables(out)
+
+
+def line_scenario(heading=0.0, origin=(0.0, 0.0), **kw):
+    d = {"duration": 30.0, "reference": {"kind": "line", "heading": heading, "origin": list(origin)},
+         "formation": {"offsets": [[0.0, 0.0]], "edges": []}, "channel": {"mode": "none"}}
+    d.update(kw)
+    return load_scenario(d)
+
+
+def controller(table, sc):
+    c = ReachSetController(table)
+    c.reset(Setup(sc, 0))
+    return c
+
+
+def slot_to_world(sc, t, e):
+    """World state whose slot-frame error at time t is e = (e_along, e_cross, e_psi, u, v, r)."""
+    xr, _ = sc.reference_states(t)
+    s = xr[0]
+    c, si = math.cos(s[2]), math.sin(s[2])
+    return np.array([s[0] + c * e[0] - si * e[1], s[1] + si * e[0] + c * e[1], s[2] + e[2], *e[3:]])
+
+
+@pytest.mark.parametrize("heading, origin", [(0.7, (30.0, -12.0)), (-2.5, (-100.0, 40.0))])
+def test_rotated_translated_pose_gives_the_same_control(table, heading, origin):
+    e = np.array([1.5, -2.0, 0.3, 1.1, 0.05, -0.1])
+    t = 5.0
+    ref = line_scenario()
+    rot = line_scenario(heading, origin)
+    d0 = controller(table, ref).step(t, slot_to_world(ref, t, e), [])
+    d1 = controller(table, rot).step(t, slot_to_world(rot, t, e), [])
+    assert d0.info["vertex"] == d1.info["vertex"]
+    assert d0.info["predicted_cost"] == pytest.approx(d1.info["predicted_cost"], rel=1e-9)
+
+
+def test_table_candidates_agree_with_solving_in_that_pose(table):
+    # "Solving in that pose": simulate every candidate with the full model (2.1) from the actual
+    # world state and rank the same cost (2.7). The table's rotated/translated, velocity-blended
+    # endpoints must give the same choice, or one whose direct cost is within interpolation
+    # tolerance of the direct optimum.
+    sc = line_scenario(0.9, (5.0, 7.0))
+    t = 4.0
+    for e in ([2.0, 1.0, -0.4, 0.9, 0.0, 0.05], [-1.0, -3.0, 0.8, 1.3, -0.1, -0.2],
+              [0.5, 0.2, 0.1, 1.0, 0.0, 0.0]):
+        x = slot_to_world(sc, t, np.array(e))
+        c = controller(table, sc)
+        world, _, _ = c.endpoints(x)
+        ctr = c.table.controls
+        xs = np.repeat(x[None, :], len(ctr), 0)
+        S = ctr.shape[1]
+        for s in range(S):
+            for _ in range(5):
+                xs = rk4_step(xs, ctr[:, s], c.T / S / 5, sc.params)
+        assert np.max(np.hypot(*(world[:, :2] - xs[:, :2]).T)) < 0.02  # m after one 0.5 s step
+        J_tab, _ = c.candidate_costs(t, x, world)
+        J_dir, _ = c.candidate_costs(t, x, xs)
+        k_tab, k_dir = int(np.argmin(J_tab)), int(np.argmin(J_dir))
+        assert J_dir[k_tab] - J_dir[k_dir] <= 0.03 * (np.median(J_dir) - J_dir[k_dir]) + 1e-9
+
+
+def test_outside_the_table_falls_back_and_says_so(table):
+    sc = line_scenario()
+    c = controller(table, sc)
+    x = slot_to_world(sc, 2.0, np.array([35.0, 0.0, 0.0, 1.0, 0.0, 0.0]))  # 35 m ahead: table is +-10 m
+    d = c.step(2.0, x, [])
+    assert d.info["fallback"] == "los" and d.info["outside"]
+    p = sc.params
+    assert np.all(d.tau >= p.tau_lb) and np.all(d.tau <= p.tau_ub) and np.all(np.isfinite(d.tau))
+    assert c.n_fallback == 1
+
+
+def test_closed_loop_converges_to_the_slot(table):
+    sc = line_scenario(initial_error=[0.0, 3.0, 0.0], duration=40.0)
+    res = simulate(sc, lambda i: ReachSetController(table))
+    err = np.linalg.norm(res.x[-1, 0, :2] - res.x_ref[-1, 0, :2])
+    assert err < 0.5
+    assert all(info[0]["fallback"] is None for info in res.infos)
+
+
+def test_table_step_must_match_sampling_period(table):
+    sc = line_scenario(mpc={"T": 1.0})
+    with pytest.raises(ValueError, match="Delta = 0.5 s differs"):
+        controller(table, sc)
