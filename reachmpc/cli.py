@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from .config import ConfigError
+from .tables import TableError
 
 CONTROLLERS = ("lqmpc", "reachset", "los")
 DEFAULT_TABLE = "tables/default"
@@ -73,7 +74,8 @@ def cmd_simulate(args) -> int:
     from .simulate import simulate
 
     sc = _resolve_scenario(args.scenario)
-    res = simulate(sc, make_controllers(args.controller, sc), seed=args.seed, progress=not args.quiet)
+    opts = {"table": args.table} if args.controller == "reachset" else {}
+    res = simulate(sc, make_controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
     m = metrics(res)
     out = Path(args.out)
     data = {"scenario": sc.name, "controller": args.controller, "metrics": m,
@@ -87,27 +89,47 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    """The main job on embedded defaults: the seed's side-by-side pair, every controller."""
+    """The main job on embedded defaults: precompute (or reuse) the default table, run every
+    controller on the seed's side-by-side scenario, print the comparison, write the figures."""
     from .metrics import metrics, step_time_stats
     from .plotting import save_figure
+    from .precompute import ensure_table, load_config
     from .simulate import simulate
 
-    sc = _resolve_scenario(args.scenario)
     out = Path(args.out)
+    if "reachset" in args.controllers:
+        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet)
+        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
+    sc = _resolve_scenario(args.scenario)
     rows, results, data = {}, [], {}
     for name in args.controllers:
-        res = simulate(sc, make_controllers(name, sc), progress=not args.quiet)
+        opts = {"table": args.table} if name == "reachset" else {}
+        res = simulate(sc, make_controllers(name, sc, **opts), progress=not args.quiet)
         m = metrics(res)
-        rows[f"{sc.name} / {name}"] = m
+        st = step_time_stats(res)
+        rows[name] = {**m, **st}
         results.append(res)
-        data[name] = {"metrics": m, "step_time": step_time_stats(res)}
+        data[name] = {"metrics": m, "step_time": st}
     write_json_atomic(out / "metrics.json", {"scenario": sc.name, "controllers": data})
-    fig = save_figure(results, out / "side_by_side.png", titles=[f"{sc.name}: {c}" for c in args.controllers])
-    table = format_table(rows)
-    (out / "metrics.txt").write_text(table + "\n")
+    fig = save_figure(results, out / f"{sc.name}.png", titles=[f"{sc.name}: {c}" for c in args.controllers])
+    table = format_comparison(rows)
+    tmp = out / ".metrics.txt.tmp"
+    tmp.write_text(table + "\n")
+    tmp.replace(out / "metrics.txt")
     print(table)
     print(f"wrote {out / 'metrics.json'}, {out / 'metrics.txt'} and {fig}")
     return 0
+
+
+def format_comparison(rows: dict) -> str:
+    """``{controller: {TM, FM, CM, C, median_ms, p99_ms}}`` as a table; step-time ratio to lqmpc."""
+    base = rows.get("lqmpc", {}).get("median_ms")
+    lines = [f"{'controller':<12}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'step med ms':>13}{'p99 ms':>9}{'vs lqmpc':>10}"]
+    for name, r in rows.items():
+        ratio = f"{r['median_ms'] / base:>10.3f}" if base else f"{'-':>10}"
+        lines.append(f"{name:<12}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
+                     f"{r['median_ms']:>13.3f}{r['p99_ms']:>9.3f}{ratio}")
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,16 +139,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="command", required=True)
 
-    r = sub.add_parser("run", help="main job: simulate the default scenario with every controller")
+    r = sub.add_parser("run", help="main job: default table, LQ MPC vs reach-set MPC on the side-by-side pair")
     r.add_argument("scenario", nargs="?", default=None, help="scenario TOML or embedded name (default: side_by_side)")
     r.add_argument("--out", default="results", help="output folder (default: results)")
-    r.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    r.add_argument("--controllers", nargs="+", default=["lqmpc", "reachset"], choices=CONTROLLERS,
+                   help="controllers to compare (default: lqmpc reachset)")
+    r.add_argument("--table", default=DEFAULT_TABLE,
+                   help=f"table folder, reused if valid for the default config, else precomputed (default: {DEFAULT_TABLE})")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("simulate", help="simulate one scenario with one controller")
     s.add_argument("scenario", help="scenario TOML path or embedded name (side_by_side, triangle_obstacle, dropouts)")
     s.add_argument("--controller", default="lqmpc", help=f"one of {list(CONTROLLERS)} (default: lqmpc)")
+    s.add_argument("--table", default=DEFAULT_TABLE, help=f"table folder for reachset (default: {DEFAULT_TABLE})")
     s.add_argument("--out", required=True, help="output folder for metrics.json and trajectories.png")
     s.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -143,7 +169,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, TableError) as exc:
         print(f"reachmpc: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -81,7 +81,7 @@ class SlotTracker(Controller):
 
     def step(self, t, state, inbox):
         sc, i, p = self.setup.scenario, self.setup.index, self.setup.params
-        xr, taur = sc.reference_states(t)
+        xr, taur = sc.reference_at(t)
         xr, taur = xr[i], taur[i]
         c, s = math.cos(xr[2]), math.sin(xr[2])
         dx, dy = xr[0] - state[0], xr[1] - state[1]

@@ -125,3 +125,90 @@ def blend_cells(arr, corners, weights):
     for c, w in zip(corners[1:], weights[1:]):
         out = out + w * arr[c]
     return out
+
+
+@numba.njit(cache=True)
+def _wrap_pi(a):
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@numba.njit(cache=True)
+def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+                Vflat, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                nbr_pos, nbr_d, L, J, excess, world):
+    """One pass of the reach-set step's cost (2.7) over all candidates (numba).
+
+    The same arithmetic as :meth:`reachmpc.reachset_mpc.ReachSetController.candidate_costs`
+    without local obstacle values (tests check the two agree to 1e-9): blend the velocity cells'
+    body-frame endpoints (``ends_flat[cell, k, :]`` with weights ``cw``), rotate and translate
+    them by the pose, express them in the slot frame at ``t + Delta``, and add the discounted
+    value (with the velocity-consistency term when ``Pu + Pr > 0``), the effort about ``tau_ref``,
+    the trapezoidal tracking term and the formation terms. Writes ``J``, ``excess`` (squared
+    distance outside the table box) and the world endpoints ``world`` (K, 6).
+    """
+    K = ends_flat.shape[1]
+    S = controls.shape[1]
+    d = shape.shape[0]
+    c, s = np.cos(state[2]), np.sin(state[2])
+    c1, s1_ = np.cos(s1[2]), np.sin(s1[2])
+    c0, s0_ = np.cos(s0[2]), np.sin(s0[2])
+    dx0, dy0 = state[0] - s0[0], state[1] - s0[1]
+    ea0 = c0 * dx0 + s0_ * dy0
+    ec0 = -s0_ * dx0 + c0 * dy0
+    ep0 = _wrap_pi(state[2] - s0[2])
+    q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
+    z = np.empty((K, d))
+    E = np.zeros((K, 6))
+    for ci in range(cells.shape[0]):  # cell-major: contiguous reads of each cell's endpoints
+        src = ends_flat[cells[ci]]
+        wgt = cw[ci]
+        for k in range(K):
+            for m in range(6):
+                E[k, m] += wgt * src[k, m]
+    for k in range(K):
+        e = E[k]
+        wx = state[0] + c * e[0] - s * e[1]
+        wy = state[1] + s * e[0] + c * e[1]
+        wp = state[2] + e[2]
+        world[k, 0] = wx
+        world[k, 1] = wy
+        world[k, 2] = wp
+        world[k, 3] = e[3]
+        world[k, 4] = e[4]
+        world[k, 5] = e[5]
+        ddx, ddy = wx - s1[0], wy - s1[1]
+        z[k, 0] = c1 * ddx + s1_ * ddy
+        z[k, 1] = -s1_ * ddx + c1 * ddy
+        z[k, 2] = _wrap_pi(wp - s1[2])
+        for a in range(3, d):
+            z[k, a] = e[a]
+    val = np.empty(K)
+    _interp(Vflat, shape, lo, dx, periodic, z, val, excess)
+    vel = Pu + Pr > 0.0
+    wu = np.zeros(K)
+    wr = np.zeros(K)
+    if vel:
+        scratch = np.empty(K)
+        _interp(uopt_u, shape, lo, dx, periodic, z, wu, scratch)
+        _interp(uopt_r, shape, lo, dx, periodic, z, wr, scratch)
+    for k in range(K):
+        ea, ec, ep = z[k, 0], z[k, 1], z[k, 2]
+        wx, wy = world[k, 0], world[k, 1]
+        v = val[k] + outside_weight * excess[k]
+        if vel:
+            du = world[k, 3] - s1[3] - wu[k]
+            dr = world[k, 5] - s1[5] - wr[k]
+            v += Pu * du * du + Pr * dr * dr
+        eff = 0.0
+        for sg in range(S):
+            a0 = controls[k, sg, 0] - tau_ref[0]
+            a1 = controls[k, sg, 1] - tau_ref[1]
+            eff += R[0] * a0 * a0 + R[1] * a1 * a1
+        eff *= T / S
+        q1 = Q[0] * ea * ea + Q[1] * ec * ec + Q[2] * ep * ep
+        form = 0.0
+        for j in range(nbr_pos.shape[0]):
+            fx = wx - nbr_pos[j, 0] - nbr_d[j, 0]
+            fy = wy - nbr_pos[j, 1] - nbr_d[j, 1]
+            form += L[0] * fx * fx + L[1] * fy * fy
+        J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + T * form

@@ -99,8 +99,9 @@ class ReachSection:
     r0: Range = (-0.5, 0.5, 9)
     segments: int = 2
     levels: int = 5
-    fine_tau_u: tuple[float, ...] = ()  # N: constant candidates at trim + these thrust offsets ...
-    fine_tau_r: tuple[float, ...] = ()  # N m: ... times these yaw-moment offsets
+    # constant candidates at trim + (fine_tau_u x fine_tau_r) offsets (N, N m); see reachset.py
+    fine_tau_u: tuple[float, ...] = tuple(round(0.3 * k, 1) for k in range(-10, 11))
+    fine_tau_r: tuple[float, ...] = (-1.2, -0.6, -0.3, -0.1, 0.0, 0.1, 0.3, 0.6, 1.2)
     substeps: int = 0  # RK4 steps per segment; 0: segment length / scenario dt
     levelset_cells: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (1.0, 0.0, 0.3))
     levelset_shape: tuple[int, int, int] = (41, 41, 41)
@@ -541,3 +542,25 @@ def add_parser(sub):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_precompute)
     return p
+
+
+def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print) -> tuple[Path, bool]:
+    """Reuse the table at ``out`` if it verifies and was built from ``cfg``; else precompute it.
+
+    Returns ``(folder, reused)``. A corrupted, truncated or stale table (other config digest or
+    schema) is rebuilt, never silently used.
+    """
+    from .tables import TableError, verify_table
+
+    out = Path(out)
+    digest = make_setup(cfg).digest
+    if out.exists():
+        try:
+            m = verify_table(out)
+            if m.get("config_digest") == digest:
+                return out, True
+            log(f"{out}: built from another config; recomputing")
+        except TableError as exc:
+            log(f"{exc}; recomputing")
+    run_precompute(cfg, out, progress=progress, log=log)
+    return out, False

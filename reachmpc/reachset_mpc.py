@@ -29,7 +29,7 @@ import shapely
 
 from .channel import NeighbourModel, decode_state, encode_state
 from .controller import Controller, Decision, SlotTracker
-from .online import blend_cells, cell_weights, interp_table
+from .online import blend_cells, cell_weights, fused_costs, interp_table
 
 
 @dataclass
@@ -193,6 +193,9 @@ class ReachSetController(Controller):
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
+        self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
+        self._Vflat = tb.V.ravel()
+        self._shape = np.asarray(tb.V.shape, np.int64)
         self.n_fallback = 0
         self.local_values = []  # LocalValue of each obstacle seen so far
         self._seen_obstacles = set()
@@ -253,11 +256,15 @@ class ReachSetController(Controller):
             self.plan = np.repeat(d.tau[None, :], self.S, 0)
             info.update(fallback="los", outside=True)
             return self._decision(t, state, d.tau, info)
-        world, ends, clamped = self.endpoints(state)
         obstacles = self.setup.scenario.visible_obstacles(t)
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-        J, excess = self.candidate_costs(t, state, world)
+        if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
+            world, ends, clamped = self.endpoints(state)
+            J, excess = self.candidate_costs(t, state, world)
+        else:  # the hot path: one numba pass (same arithmetic, tested against candidate_costs)
+            J, excess, world, clamped = self.fused_costs(t, state)
+            ends = None
         if obstacles:
             J, nrej = self._reject(J, state, world, ends, obstacles)
             info["rejected"] = nrej
@@ -322,6 +329,25 @@ class ReachSetController(Controller):
             pj = self._neighbour_position(j, k_ref + 1, t + self.T)
             J += self.T * ((world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L)
         return J, excess
+
+    def fused_costs(self, t, state):
+        """:meth:`candidate_costs` of the table's own endpoints in one numba kernel."""
+        tb, i = self.table, self.setup.index
+        k_ref = int(round(t / self.T))
+        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
+        cells = np.ravel_multi_index(tuple(np.array(corners).T), tb.endpoints.shape[:3]).astype(np.int64)
+        nbr_pos = np.array([self._neighbour_position(j, k_ref + 1, t + self.T) for j in self.nbrs]).reshape(-1, 2)
+        nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
+        K = tb.controls.shape[0]
+        J, excess, world = np.empty(K), np.empty(K), np.empty((K, 6))
+        Pu, Pr = self.velocity_weights
+        uo = tb.u_opt if tb.u_opt is not None else (tb.V, tb.V)
+        fused_costs(self._ends_flat, cells, np.asarray(w, float), np.asarray(state, float),
+                    self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
+                    self.Q, self.R, self.T, self.beta, self._Vflat, self._shape, tb.lo, tb.dx, tb.periodic,
+                    tb.outside_weight, uo[0].ravel(), uo[1].ravel(), Pu, Pr, nbr_pos, nbr_d, self.L,
+                    J, excess, world)
+        return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
         """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.local_update``)."""

@@ -249,6 +249,14 @@ class Scenario:
             a.setflags(write=False)
         return times, x_ref, tau_ref
 
+    def reference_at(self, t: float):
+        """``reference_states(t)`` for one time, from :attr:`sampled_reference` when ``t = kT``."""
+        times, x_ref, tau_ref = self.sampled_reference
+        k = int(round(t / self.mpc.T))
+        if 0 <= k < len(times) and abs(times[k] - t) < 1e-9:
+            return x_ref[k], tau_ref[k]
+        return self.reference_states(t)
+
     def initial_states(self) -> np.ndarray:
         x0, _ = self.reference_states(0.0)
         x0 = x0.copy()

@@ -142,3 +142,13 @@ def test_value_matches_brute_force_rollouts(tmp_path):
     assert np.all(J[:, 1:].min(1) >= J[:, 0] - tol)  # perturbing the table's feedback does not pay
     # and the check can fail: V of a far state is not within tol of a near state's cost
     assert not np.all(np.abs(V[::-1] - J.min(1)) <= tol)
+
+
+def test_builtin_defaults_equal_precompute_default_toml():
+    # `reachmpc run` uses the built-in defaults (no file needed after `pip install .`);
+    # precompute/default.toml spells out the same job.
+    from reachmpc.config import as_dict
+
+    a, b = (as_dict(load_config(p)) for p in (None, "precompute/default.toml"))
+    a.pop("base_dir"), b.pop("base_dir")
+    assert a == b

@@ -109,3 +109,21 @@ def test_table_step_must_match_sampling_period(table):
     sc = line_scenario(mpc={"T": 1.0})
     with pytest.raises(ValueError, match="Delta = 0.5 s differs"):
         controller(table, sc)
+
+
+def test_fused_kernel_equals_reference_costs(table):
+    from reachmpc.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("side_by_side"))
+    c = ReachSetController(table)
+    c.reset(Setup(sc, 1))  # vehicle 1 has a neighbour: the formation term is exercised
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        t = 0.5 * (10 + 7 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+        J1, ex1, w1, _ = c.fused_costs(t, x)
+        world, _, _ = c.endpoints(x)
+        J2, ex2 = c.candidate_costs(t, x, world)
+        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
+        assert np.array_equal(ex1 > 0, ex2 > 0) and np.allclose(w1, world, atol=1e-12)
