@@ -15,8 +15,9 @@ At ``t = kT`` vehicle ``i``
    and broadcasts its state and chosen sequence to its neighbours (32 + 4 S bytes).
 
 Candidates whose path ends or passes inside an obstacle grown by its safety radius are rejected.
-If the current error lies outside the value table, the step falls back to the line-of-sight slot
-tracker and says so in the diagnostics.
+If the current error lies outside the value table, ``V`` is continued beyond the box by its
+boundary value plus a quadratic penalty on the distance to the box (so the step still steers
+back and still rejects obstacle-crossing candidates); the diagnostics say so.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 import shapely
 
 from .channel import NeighbourModel, decode_state, encode_state
-from .controller import Controller, Decision, SlotTracker
+from .controller import Controller, Decision
 from .online import blend_cells, cell_weights, fused_costs, interp_table
 
 
@@ -146,6 +147,16 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+def _lead_times(p, U_s):
+    """Time constants (s) of the surge, sway and yaw velocity transients about cruise at ``U_s``:
+    ``m / (damping slope)``, i.e. ``m11 / -(X_u + 2 X_uu U_s)``, ``m22 / -Y_v``, ``m33 / -N_r``
+    (linear damping; where a set has none, the quadratic slope at 0.1 units is used)."""
+    au = p.m11 / -(p.X_u + 2 * p.X_uu * U_s)
+    av = p.m22 / (-p.Y_v if p.Y_v else -2 * p.Y_vv * 0.1)
+    ar = p.m33 / (-p.N_r if p.N_r else -2 * p.N_rr * 0.1)
+    return au, av, ar
+
+
 def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -155,8 +166,11 @@ class ReachSetController(Controller):
 
     name = "reachset"
 
-    def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True):
+    def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
+                 velocity_lead: bool = True, force_reference_path: bool = False):
         self.table = table
+        self.velocity_lead = velocity_lead
+        self.force_reference_path = force_reference_path
         self._predict = predict_neighbours
         self.local_updates = local_updates
 
@@ -178,12 +192,11 @@ class ReachSetController(Controller):
         self.L = np.asarray(sc.form.weight, float)
         self.beta = math.exp(-tb.discount * self.T)
         self.velocity_weights = _velocity_weights(p, sc.cost.R, tb.U_s) if tb.u_opt is not None else (0.0, 0.0)
+        self.lead = _lead_times(p, tb.U_s) if self.velocity_lead else None
         self.nbrs = setup.neighbours
         self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
         self.predict = sc.channel.predict if self._predict is None else self._predict
         self.comm = sc.channel.mode != "none"
-        self.fallback = SlotTracker()
-        self.fallback.reset(setup)
         self.S = tb.controls.shape[1]
         trim = np.array([p.trim_thrust(tb.U_s), 0.0])
         self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
@@ -251,15 +264,15 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         info = {"fallback": None, "outside": False}
         if not tb.inside(e0[: tb.ndim]):
+            # Outside the table: V is continued by its boundary value plus a quadratic penalty on
+            # the distance to the box (OnlineTable.value), which steers back into the table while
+            # obstacle rejection still applies; counted and reported.
             self.n_fallback += 1
-            d = self.fallback.step(t, state, [])
-            self.plan = np.repeat(d.tau[None, :], self.S, 0)
-            info.update(fallback="los", outside=True)
-            return self._decision(t, state, d.tau, info)
+            info.update(fallback="extended_value", outside=True)
         obstacles = self.setup.scenario.visible_obstacles(t)
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-        if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
+        if self.force_reference_path or obstacles or any(lv.active(t + self.T) for lv in self.local_values):
             world, ends, clamped = self.endpoints(state)
             J, excess = self.candidate_costs(t, state, world)
         else:  # the hot path: one numba pass (same arithmetic, tested against candidate_costs)
@@ -308,6 +321,15 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, : tb.ndim])
+        if tb.ndim == 3 and self.lead is not None:
+            # velocity lead: the endpoint's velocity transient about the slot's (u_s, 0, r_s)
+            # decays with the damping time constants and displaces the error by dnu / a before
+            # the kinematic table's assumption (velocities at command) holds
+            au, av, ar = self.lead
+            du, dv, dr = e1[:, 3] - s1[3], e1[:, 4], e1[:, 5] - s1[5]
+            cp, sp = np.cos(e1[:, 2]), np.sin(e1[:, 2])
+            z = np.ascontiguousarray(np.column_stack([
+                z[:, 0] + (cp * du - sp * dv) * au, z[:, 1] + (sp * du + cp * dv) * av, z[:, 2] + dr * ar]))
         Vk, excess = tb.value(z)
         for lv in self.local_values:
             if lv.active(t + self.T):
@@ -401,3 +423,21 @@ class ReachSetController(Controller):
     def inner(self, t, state, tau):
         seg = min(self.S - 1, int((t - self.t_plan) / (self.T / self.S) + 1e-9))
         return np.clip(self.plan[seg], self.params.tau_lb, self.params.tau_ub)
+
+
+_TABLES: dict = {}
+
+
+@dataclass(frozen=True)
+class ReachSetFactory:
+    """Picklable ``scenario -> [ReachSetController, ...]`` for process pools (one table load per
+    process, shared by its controllers)."""
+
+    table: str
+    local_updates: bool = True
+
+    def __call__(self, scenario):
+        key = str(self.table)
+        if key not in _TABLES:
+            _TABLES[key] = OnlineTable.from_tables(key)
+        return [ReachSetController(_TABLES[key], local_updates=self.local_updates) for _ in range(scenario.n)]

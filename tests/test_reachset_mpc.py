@@ -91,7 +91,12 @@ def test_outside_the_table_falls_back_and_says_so(table):
     c = controller(table, sc)
     x = slot_to_world(sc, 2.0, np.array([35.0, 0.0, 0.0, 1.0, 0.0, 0.0]))  # 35 m ahead: table is +-10 m
     d = c.step(2.0, x, [])
-    assert d.info["fallback"] == "los" and d.info["outside"]
+    assert d.info["fallback"] == "extended_value" and d.info["outside"]
+    # the extended value steers back: the chosen endpoint is closer to the slot than the start
+    world, _, _ = c.endpoints(x)
+    slot = c.x_ref[int(round(2.0 / c.T)) + 1, 0, :2]
+    start = c.x_ref[int(round(2.0 / c.T)), 0, :2]
+    assert np.hypot(*(world[d.info["vertex"], :2] - slot)) < np.hypot(*(x[:2] - start))
     p = sc.params
     assert np.all(d.tau >= p.tau_lb) and np.all(d.tau <= p.tau_ub) and np.all(np.isfinite(d.tau))
     assert c.n_fallback == 1
