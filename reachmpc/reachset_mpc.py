@@ -368,7 +368,7 @@ class ReachSetController(Controller):
                     self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
                     self.Q, self.R, self.T, self.beta, self._Vflat, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, uo[0].ravel(), uo[1].ravel(), Pu, Pr, nbr_pos, nbr_d, self.L,
-                    J, excess, world)
+                    np.asarray(self.lead if self.lead is not None else (0.0, 0.0, 0.0), float), J, excess, world)
         return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
