@@ -30,6 +30,7 @@ import shapely
 
 from .channel import NeighbourModel, decode_state, encode_state
 from .controller import Controller, Decision
+from .lowlevel import PlanTracker
 from .online import blend_cells, cell_weights, fused_costs, interp_table
 
 
@@ -167,8 +168,9 @@ class ReachSetController(Controller):
     name = "reachset"
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
-                 velocity_lead: bool = True, force_reference_path: bool = False):
+                 velocity_lead: bool = True, force_reference_path: bool = False, inner_loop: bool = True):
         self.table = table
+        self.inner_loop = inner_loop
         self.velocity_lead = velocity_lead
         self.force_reference_path = force_reference_path
         self._predict = predict_neighbours
@@ -202,6 +204,7 @@ class ReachSetController(Controller):
         self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
         self.plan = tb.controls[self.k_trim]
         self.t_plan = 0.0
+        self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
@@ -413,6 +416,7 @@ class ReachSetController(Controller):
 
     def _decision(self, t, state, tau, info):
         self.t_plan = t
+        self.low.plan(t, state, self.plan)
         p = self.params
         tau = np.clip(tau, p.tau_lb, p.tau_ub)
         if not self.comm:
@@ -421,8 +425,8 @@ class ReachSetController(Controller):
         return Decision(tau=tau, message=payload, size_bytes=size, info=info)
 
     def inner(self, t, state, tau):
-        seg = min(self.S - 1, int((t - self.t_plan) / (self.T / self.S) + 1e-9))
-        return np.clip(self.plan[seg], self.params.tau_lb, self.params.tau_ub)
+        """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.lowlevel.PlanTracker`."""
+        return self.low.command(t, state)
 
 
 _TABLES: dict = {}

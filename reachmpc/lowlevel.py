@@ -1,0 +1,94 @@
+"""The lower, fast layer of the seed's two-layer framework (section 2.3, "Outline").
+
+The upper layer (an MPC step at the sampling period ``T``) hands down a planned input sequence;
+this layer predicts the planned state on the simulation grid ``dt`` with the affine ZOH model
+(2.4) at ``dt`` about the current state and each planned input, and at every ``dt`` applies
+
+    tau = tau_plan + K e,   e = x_plan(t) - x(t) in the plan's heading frame,
+
+with ``K`` the discrete LQR gain of straight cruise at step ``dt`` (state weights ``Q_inner``,
+input weights the scenario's ``R``), clipped to the actuator box. Both controllers use it, so
+the comparison of their upper layers is like for like.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from .discretize import linearize, zoh
+from .model import NX, VehicleParams, wrap_angle
+
+DEFAULT_Q_INNER = (1.0, 1.0, 10.0, 5.0, 1.0, 1.0)
+
+
+def plan_frame_error(x_plan, x):
+    """``x_plan - x`` with the position error rotated into the plan's heading frame (along,
+    cross) and the heading error wrapped: the error a fixed straight-cruise gain acts on."""
+    e = np.array(x_plan, float) - x
+    c, s = np.cos(x_plan[..., 2]), np.sin(x_plan[..., 2])
+    e0, e1 = e[..., 0].copy(), e[..., 1].copy()
+    e[..., 0], e[..., 1] = c * e0 + s * e1, -s * e0 + c * e1
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
+def cruise_lqr_gain(p: VehicleParams, dt: float, R, Q=DEFAULT_Q_INNER) -> np.ndarray:
+    """Discrete LQR gain ``K`` (2 x 6) of (2.1) linearised about straight cruise at ``u_cruise``."""
+    x0 = np.array([0.0, 0.0, 0.0, p.u_cruise, 0.0, 0.0])
+    t0 = np.array([p.trim_thrust(p.u_cruise), 0.0])
+    D = zoh(*linearize(x0, t0, p), dt)
+    Rw = np.diag(np.asarray(R, float))
+    P = solve_discrete_are(D.Phi, D.Psi, np.diag(np.asarray(Q, float)), Rw)
+    return np.linalg.solve(Rw + D.Psi.T @ P @ D.Psi, D.Psi.T @ P @ D.Phi)
+
+
+class PlanTracker:
+    """Tracks a planned input sequence at the simulation rate (see module docstring)."""
+
+    def __init__(self, p: VehicleParams, dt: float, T: float, R, Q_inner=DEFAULT_Q_INNER,
+                 current=(0.0, 0.0), enabled: bool = True):
+        if len(Q_inner) != NX or any(q < 0 for q in Q_inner):
+            raise ValueError("inner_Q: must be 6 non-negative weights on (x, y, psi, u, v, r)")
+        self.p, self.dt, self.current, self.enabled = p, float(dt), current, bool(enabled)
+        self.n = int(round(T / dt))
+        self.K = cruise_lqr_gain(p, dt, R, Q_inner) if enabled else np.zeros((2, NX))
+        self.t0 = 0.0
+        self.taus = np.zeros((self.n, 2))
+        self._stale = False
+
+    def plan(self, t: float, state, taus):
+        """New plan from ``state`` at ``t``: ``taus`` (S, 2) held for ``T / S`` each.
+
+        The planned states are predicted lazily, at the first :meth:`command` of the period: this
+        is the lower layer's work, not the upper layer's.
+        """
+        taus = np.asarray(taus, float)
+        per = max(1, self.n // len(taus))
+        idx = np.minimum(np.arange(self.n) // per, len(taus) - 1)
+        self.t0 = t
+        self.taus = taus[idx]
+        self._state0 = np.asarray(state, float).copy()
+        self._stale = self.enabled
+
+    def _predict(self):
+        # (2.1) is affine in tau, so one linearisation about the period's start state serves
+        # every planned input: x+ = Phi x + Psi tau + gamma (exact ZOH at dt, eq. 2.4).
+        d = zoh(*linearize(self._state0, self.taus[0], self.p, self.current), self.dt)
+        xs = np.empty((self.n + 1, NX))
+        xs[0] = x = self._state0
+        for k in range(self.n):
+            x = d.Phi @ x + d.Psi @ self.taus[k] + d.gamma
+            xs[k + 1] = x
+        self.xs = xs
+        self._stale = False
+
+    def command(self, t: float, state) -> np.ndarray:
+        """The input at ``t`` (within the current period): planned input plus ``K e``, clipped."""
+        k = min(max(int(round((t - self.t0) / self.dt)), 0), self.n - 1)
+        tau = self.taus[k]
+        if self.enabled:
+            if self._stale:
+                self._predict()
+            tau = tau + self.K @ plan_frame_error(self.xs[k], state)
+        return np.clip(tau, self.p.tau_lb, self.p.tau_ub)

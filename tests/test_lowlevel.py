@@ -1,0 +1,45 @@
+"""The lower layer of the two-layer framework: plan prediction and tracking."""
+
+import numpy as np
+
+from reachmpc.lowlevel import PlanTracker, plan_frame_error
+from reachmpc.model import LAUV, rk4_step
+
+DT, T = 0.05, 0.5
+R = (0.02, 0.2)
+
+
+def run(tracker, x0, taus, accel):
+    tracker.plan(0.0, x0, taus)
+    x = x0.copy()
+    dev = []
+    for k in range(10):
+        tau = tracker.command(k * DT, x)
+        assert np.all(tau >= LAUV.tau_lb) and np.all(tau <= LAUV.tau_ub)
+        x = rk4_step(x, tau, DT, LAUV, accel=accel)
+        if tracker.enabled:
+            dev.append(np.linalg.norm(plan_frame_error(tracker.xs[k + 1], x)[:3]))
+    return x, dev
+
+
+def test_planned_states_match_the_nonlinear_motion_without_disturbance():
+    x0 = np.array([0.0, 0.0, 0.3, 1.0, 0.05, 0.02])
+    taus = np.array([[6.0, 1.0], [4.0, -0.5]])
+    tr = PlanTracker(LAUV, DT, T, R)
+    x, dev = run(tr, x0, taus, None)
+    assert max(dev) < 2e-3  # the affine ZOH prediction is second-order accurate over 0.5 s
+
+
+def test_inner_loop_rejects_a_disturbance():
+    x0 = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    taus = np.array([[LAUV.trim_thrust(1.0), 0.0]] * 2)
+    accel = np.array([0, 0, 0, 0.2, 0.3, 0.4])
+    closed = PlanTracker(LAUV, DT, T, R)
+    x_c, _ = run(closed, x0, taus, accel)
+    closed.plan(0.0, x0, taus)
+    closed._predict()
+    x_ref = closed.xs[-1]
+    x_o, _ = run(PlanTracker(LAUV, DT, T, R, enabled=False), x0, taus, accel)
+    err_c = np.linalg.norm(plan_frame_error(x_ref, x_c)[[0, 1, 2, 5]])
+    err_o = np.linalg.norm(plan_frame_error(x_ref, x_o)[[0, 1, 2, 5]])
+    assert err_c < 0.75 * err_o
