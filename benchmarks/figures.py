@@ -1,0 +1,98 @@
+"""Figures 2.2 and 2.3 of the seed with the decentralised LQ MPC, as PNG.
+
+* ``fig_2_2.png``: the pair with communication and noise, (mean 0, variance 0.25) and
+  (mean 0.1, variance 0.02) side by side; lines are trajectories, '+' reference waypoints.
+* ``fig_2_3.png``: left, the triangle avoiding an obstacle that appears mid-mission (grey, its
+  safety radius dotted); right, the pair with random dropouts of the link 0 -> 1 plus one long
+  outage (dash-dot, lost messages 'o' at the receiver) against the same run without dropouts.
+
+    python benchmarks/figures.py [--out figures] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from reachmpc.experiments import lqmpc_controllers  # noqa: E402
+from reachmpc.plotting import plot_trajectories  # noqa: E402
+from reachmpc.scenario import ChannelSection, NoiseSection, load_scenario, scenario_path  # noqa: E402
+from reachmpc.simulate import simulate  # noqa: E402
+
+
+def run(sc, seed=None):
+    return simulate(sc, lqmpc_controllers(sc), seed=seed)
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def figure_2_2(out: Path, duration: float | None) -> Path:
+    base = load_scenario(scenario_path("side_by_side")).with_(channel=ChannelSection(mode="ideal"))
+    if duration:
+        base = base.with_(duration=duration)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 6.5), sharey=True)
+    for ax, (mean, var) in zip(axes, ((0.0, 0.25), (0.1, 0.02))):
+        res = run(base.with_(noise=NoiseSection(mean, var)), seed=1)
+        plot_trajectories(ax, res)
+        ax.set_title(f"communication, noise mean {mean:g}, variance {var:g}", fontsize=10)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.suptitle("Fig. 2.2: side-by-side pair, LQ MPC (lines: actual, +: reference waypoints)", fontsize=11)
+    return _save(fig, out / "fig_2_2.png")
+
+
+def figure_2_3(out: Path, duration: float | None) -> Path:
+    tri = load_scenario(scenario_path("triangle_obstacle"))
+    drop = load_scenario(scenario_path("dropouts"))
+    if duration:
+        drop = drop.with_(duration=duration)
+    r_tri = run(tri)
+    r_drop = run(drop)
+    r_clean = run(drop.with_(channel=replace(drop.channel, dropouts=(), loss=replace(drop.channel.loss, kind="none"))))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 7), gridspec_kw={"width_ratios": [1, 1.15]})
+    ax = axes[0]
+    plot_trajectories(ax, r_tri, waypoint_every=5.0)
+    ob = tri.obstacles[0]
+    ax.set_title(f"triangle, obstacle appears at t = {ob.appear_time:g} s\n"
+                 f"min distance {r_tri.min_obstacle_distance:.2f} m > safety radius {ob.safety_radius:g} m",
+                 fontsize=10)
+    ax.set_ylim(40, 120)
+    ax.legend(fontsize=8, loc="lower left")
+    ax = axes[1]
+    plot_trajectories(ax, r_clean, lost=False, label_prefix="no dropouts: ")
+    plot_trajectories(ax, r_drop, style="-.", label_prefix="dropouts: ")
+    n_lost = sum(len(v) for v in r_drop.lost_times.values())
+    t0, t1, s, r = drop.channel.dropouts[0]
+    ax.set_title(f"pair: random dropouts on both links + outage of link {s} -> {r}, {t0:g}-{t1:g} s\n"
+                 f"({n_lost} messages lost, 'o'); dash-dot: with dropouts", fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Fig. 2.3: obstacle avoidance (left) and communication dropouts (right), LQ MPC", fontsize=11)
+    return _save(fig, out / "fig_2_3.png")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="figures", help="output folder (default: figures)")
+    ap.add_argument("--quick", action="store_true", help="100 s missions for the pair")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    duration = 100.0 if args.quick else None
+    for f in (figure_2_2(out, duration), figure_2_3(out, duration)):
+        print(f"wrote {f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

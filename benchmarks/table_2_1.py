@@ -1,0 +1,94 @@
+"""Reproduce the seed's Table 2.1 with the decentralised LQ MPC (section 2.3).
+
+The pair side by side on the sine wave at 1 m/s (``reachmpc/data/side_by_side.toml``); three
+communication modes (none; ideal; 0.1 s delay = 150 m, with prediction) x three noise levels,
+10 seeds each, the no-noise no-delay case, and the delay rows without prediction to test the
+third conclusion. Prints our mean (std) beside the seed's numbers, checks the seed's three
+conclusions, and times the LQ MPC step for N_p in {10, 20, 40}.
+
+    python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from reachmpc.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE,
+                                  check_conclusions, lqmpc_controllers, run_cells,
+                                  step_time_benchmark, table_cells)
+
+
+def format_table(results) -> str:
+    """The seed's layout: one line per row and noise level block, ours then (seed)."""
+    by = {(v["cell"]["row"], tuple(v["cell"]["noise"])): v["metrics"] for v in results.values()}
+    head = f"{'':32}" + "".join(f"{f'mean={m:g} var={v:g}':^44}" for m, v in NOISES)
+    sub = f"{'':32}" + "".join("".join(f"{k:>11}" for k in METRICS) for _ in NOISES)
+    lines = [head, sub]
+    for row in ("none", "ideal", "delay", "delay-nopred"):
+        if not any(r == row for r, _ in by):
+            continue
+        ours, seed = f"{ROW_TITLES[row]:32}", f"{'  seed':32}"
+        for nz in NOISES:
+            m = by.get((row, nz))
+            for j, k in enumerate(METRICS):
+                ours += f"{m[k]['mean']:>11.1f}" if m else f"{'-':>11}"
+                s = SEED_TABLE.get(row, {}).get(nz)
+                seed += f"{'(' + format(s[j], '.1f') + ')':>11}" if s else f"{'':>11}"
+        lines += [ours, seed]
+    nom = by.get(("ideal", (0.0, 0.0)))
+    if nom:
+        lines.append("no noise, no delay: " + ", ".join(
+            f"{k} = {nom[k]['mean']:.1f} (seed {s})" for k, s in zip(METRICS, SEED_NOMINAL)))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 60 s missions, short timing (< 1 min)")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 2)")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    ap.add_argument("--json", default=None, help="write every cell (mean, std, values) here")
+    ap.add_argument("--no-speed", action="store_true", help="skip the step-time section")
+    args = ap.parse_args(argv)
+    if args.jobs < 1 or (args.seeds is not None and args.seeds < 1):
+        ap.error("--jobs and --seeds must be >= 1")
+    n_seeds = args.seeds or (2 if args.quick else 10)
+    duration = 60.0 if args.quick else None
+    t0 = time.perf_counter()
+    results = run_cells(lqmpc_controllers, table_cells(), range(n_seeds), jobs=args.jobs,
+                        duration=duration, progress=sys.stderr.isatty() or bool(os.environ.get("TQDM")))
+    print(f"Table 2.1 (LQ MPC, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; "
+          "seed's values in parentheses; units of reachmpc.metrics)")
+    print(format_table(results))
+    bad = [k for k, v in results.items() if not v["finite"]]
+    fb = sum(v["fallbacks"] for v in results.values())
+    print(f"non-finite runs: {len(bad)}; solver fallbacks (all runs): {fb}")
+    concl = check_conclusions(results)
+    print("Seed's conclusions in our numbers:")
+    for c in concl:
+        print(f"  [{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['id']} {c['text']} ({c['detail']})")
+    speed = None
+    if not args.no_speed:
+        speed = step_time_benchmark(lqmpc_controllers, duration=15.0 if args.quick else 60.0)
+        print("LQ MPC step time (whole step: estimates, linearisation, QP update, solve), ms:")
+        for N, per in speed.items():
+            print(f"  N_p = {N:>2}: " + "; ".join(f"{v}: median {s['median_ms']:.2f}, p99 {s['p99_ms']:.2f}"
+                                                 for v, s in per.items()))
+    print(f"total {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": results,
+               "seed_table": {r: {f"{m:g},{v:g}": s for (m, v), s in d.items()} for r, d in SEED_TABLE.items()},
+               "seed_nominal": SEED_NOMINAL, "conclusions": concl, "step_time": speed}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,477 @@
+"""The seed's decentralised LQ MPC (section 2.3, eqs. 2.3-2.6, steps 1-7).
+
+Vehicle ``i`` solves, at every sampling instant ``t = mT``, the LQ problem (LQP^i) over the
+prediction horizon ``N_p`` for itself and its formation neighbours ``G(i)``:
+
+    min  sum_{j in V} sum_{k=1}^{N_p} ||y_k^{ref,j} - y_k^j||^2_Q + ||tau_{k-1}^j - tau_ref||^2_R
+         + sum_{(a,b) in E(V)} sum_k ||D (y_k^a - y_k^b) - d^ab_k||^2_L            (2.3)
+    s.t. x_{k+1}^j = Phi_k^j x_k^j + Psi_k^j tau_k^j + gamma_k^j,  x_0^j = x_t^j      (2.4)
+         y_k^j = C x_k^j = (x, y, psi)                                                (2.5)
+         x_k^j in [x_LB, x_UB] (soft),  tau_k^j in [tau_LB, tau_UB]                   (2.6)
+         obstacle half-planes n . (x, y)_k^j >= b (soft, see :mod:`reachmpc.obstacles`)
+
+with ``V = {i} u G(i)``. As (2.4)-(2.6) hold for every ``j in V``, the neighbours' inputs are
+decision variables too; (2.3) as printed lists vehicle ``i``'s terms only, and we add the
+neighbours' own trajectory and effort terms (same ``Q``, ``R``) so that their predicted inputs
+are well posed (otherwise ``i`` would assume its neighbours do all the formation keeping for
+free). ``E(V)`` are the formation edges with both ends in ``V``; for the pair this is exactly
+(2.3). With identical data, the two vehicles of the pair solve the same problem.
+
+Linearisation and deviation variables. ``Phi_k, Psi_k, gamma_k`` are the exact ZOH
+discretisation (:func:`reachmpc.discretize.zoh`) of (2.1) linearised about a *nominal*
+trajectory, re-computed at every step: it starts at the current estimates and follows the
+previous optimal prediction (shifted by one period; the reference before the first solve) under
+the shifted plan plus a fixed LQR correction towards it (:meth:`LQMPC._solve`). The QP is
+written in deviations ``dx_k = x_k - xbar_k``, ``dtau_k = tau_k - taubar_k`` (``dx_0 = 0``,
+``dx_{k+1} = Phi_k dx_k + Psi_k dtau_k``); heading errors ``psibar - psi_ref`` are wrapped.
+
+Solver. OSQP on the sparse (non-condensed) form, set up once in :meth:`LQMPC.reset`; each step
+updates ``q, l, u`` and the values ``Ax`` of the fixed sparsity pattern (``P`` is constant) and
+warm-starts. State bounds and obstacle half-planes carry free slacks with a large quadratic
+penalty, so disturbances cannot make the QP infeasible. A step whose status is not ``solved``
+(infeasible, max-iter, ...) falls back to the shifted previous plan, clipped to the bounds, and
+is counted (``Decision.info["fallback"]``, ``["n_fallback"]``).
+
+Neighbour data (steps 2-3). Every step sends the own state and the first ``plan_steps`` planned
+inputs (:func:`reachmpc.channel.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
+message). Neighbour ``j``'s initial state ``x_t^j`` is, in this order:
+
+* channel mode ``none``: no data ever -- ``j`` is assumed to sit at its reference slot, applying
+  the feed-forward ``tau_ref`` (source ``"reference"``);
+* a new message arrived: with ``predict = true`` its state is propagated through the delay by a
+  :class:`reachmpc.channel.NeighbourModel` running the transmitted plan (``"predicted"``); with
+  ``predict = false`` the stale state is used as is (``"stale"``);
+* no new message (lost or late), after a first solve: the vehicle's own model of ``j``, i.e.
+  the state its previous QP predicted for ``j`` at ``t`` (``"model"``);
+* nothing received yet: the reference slot (``"reference"``).
+
+Two layers (section 2.3, "Outline"). :meth:`LQMPC.step` is the upper layer at the sampling period
+``T``; with ``control_horizon = c`` it re-solves every ``c`` periods and applies the plan in
+between (steps 5-7). :meth:`LQMPC.inner` is the fast low-level loop at the simulation step:
+``tau = tau_plan + K (x_plan(t) - x(t))`` clipped to the actuator box, with ``x_plan`` the own
+plan over the current period (affine ZOH model at ``dt``) and ``K`` a fixed discrete LQR gain of
+the straight-cruise linearisation, applied to the error expressed in the plan's heading frame
+(the shared :class:`reachmpc.lowlevel.PlanTracker`, so both controllers have the same lower layer).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .channel import NeighbourModel, encode_state
+from .controller import Controller, Decision, Setup
+from .discretize import linearize
+from .lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
+from .model import NU, NX, wrap_angle
+from .obstacles import HalfPlaneObstacle, starboard_normal
+
+_NB = 3  # bounded states per step: u, v, r
+
+
+def expm_batched(M, order: int = 12):
+    """Matrix exponential of a batch ``(..., n, n)``: scaling and squaring with a degree-12
+    Taylor polynomial (Horner), error below 1e-13 after scaling to norm <= 1/2. For the small
+    ZOH generators here it is an order of magnitude faster than a per-matrix Pade loop."""
+    M = np.asarray(M, float)
+    norm = np.max(np.sum(np.abs(M), axis=-1)) if M.size else 0.0
+    sq = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    A = M / 2.0**sq
+    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    E = eye + A / order
+    for k in range(order - 1, 0, -1):
+        E = eye + (A @ E) / k
+    for _ in range(sq):
+        E = E @ E
+    return E
+
+
+def zoh_fast(A, B, c, T: float):
+    """Exact ZOH of ``xdot = A x + B tau + c`` over ``T`` (Van Loan, as
+    :func:`reachmpc.discretize.zoh`), batched with :func:`expm_batched`: ``Phi, Psi, gamma``."""
+    A = np.asarray(A, float)
+    n = NX + NU + 1
+    M = np.zeros(A.shape[:-2] + (n, n))
+    M[..., :NX, :NX] = A
+    M[..., :NX, NX : NX + NU] = B
+    M[..., :NX, -1] = c
+    E = expm_batched(T * M)
+    return E[..., :NX, :NX], E[..., :NX, NX : NX + NU], E[..., :NX, -1]
+
+
+class LQMPC(Controller):
+    """Decentralised LQ MPC of seed section 2.3 (see the module docstring).
+
+    Parameters
+    ----------
+    u_bounds : (float, float)
+        Soft surge-speed bounds of (2.6), m/s.
+    v_max : float
+        Soft sway-speed bound ``|v| <= v_max``, m/s.
+    r_max : float or None
+        Soft yaw-rate bound, rad/s (None: the vehicle's ``r_max``, the DUNE 30 deg/s cap).
+    slack_weight, obstacle_weight : float
+        Quadratic penalties on the state-bound and obstacle slacks.
+    obstacle_margin : float
+        Extra growth of each obstacle beyond its ``safety_radius`` in the constraints, m.
+    plan_steps : int
+        Planned inputs sent with the state (8 fit a 64-byte message).
+    inner_gain : bool
+        Use the fast low-level loop (False: zero-order hold of the MPC input).
+    inner_Q : 6 floats
+        LQR state weights of the low-level gain on (along, cross, psi, u, v, r) errors.
+    osqp_settings : dict
+        Overrides of the OSQP settings (tolerances, ``max_iter``, ...).
+    """
+
+    name = "lqmpc"
+    SIDE_TIE = 0.5  # m: closer than this to the obstacle's centre line counts as head-on
+
+    def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
+                 obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
+                 inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None):
+        if not (len(u_bounds) == 2 and u_bounds[0] < u_bounds[1]):
+            raise ValueError(f"u_bounds must be (low, high) with low < high, got {u_bounds!r}")
+        for nm, val in (("v_max", v_max), ("slack_weight", slack_weight),
+                        ("obstacle_weight", obstacle_weight)):
+            if not val > 0:
+                raise ValueError(f"{nm} must be > 0, got {val!r}")
+        if r_max is not None and not r_max > 0:
+            raise ValueError(f"r_max must be > 0 or None, got {r_max!r}")
+        if not obstacle_margin >= 0:
+            raise ValueError(f"obstacle_margin must be >= 0 m, got {obstacle_margin!r}")
+        if int(plan_steps) != plan_steps or plan_steps < 0:
+            raise ValueError(f"plan_steps must be a non-negative integer, got {plan_steps!r}")
+        if len(inner_Q) != NX or any(q < 0 for q in inner_Q):
+            raise ValueError("inner_Q must be 6 non-negative weights")
+        self.u_bounds, self.v_max, self.r_max_opt = tuple(map(float, u_bounds)), float(v_max), r_max
+        self.w_slack, self.w_obs = float(slack_weight), float(obstacle_weight)
+        self.obstacle_margin, self.plan_steps = float(obstacle_margin), int(plan_steps)
+        self.inner_gain, self.inner_Q = bool(inner_gain), np.asarray(inner_Q, float)
+        self.osqp_settings = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
+                                  warm_starting=True, verbose=False, adaptive_rho=True)
+        self.osqp_settings.update(osqp_settings or {})
+
+    # ---------------------------------------------------------------------------------------
+    # Setup (step 1: initialisation)
+    # ---------------------------------------------------------------------------------------
+
+    def reset(self, setup: Setup) -> None:
+        super().reset(setup)
+        sc, p = setup.scenario, setup.params
+        self.sc, self.p, self.i = sc, p, setup.index
+        self.N, self.T, self.dt = sc.mpc.horizon, sc.mpc.T, sc.dt
+        self.c_h, self.S = sc.mpc.control_horizon, sc.substeps
+        self.V = [self.i] + list(setup.neighbours)
+        self.nV = len(self.V)
+        blk = {j: b for b, j in enumerate(self.V)}
+        self.edges = [(blk[a], blk[b]) for a, b in sc.form.edges if a in blk and b in blk]
+        r_max = p.r_max if self.r_max_opt is None else float(self.r_max_opt)
+        self.xb_lb = np.array([self.u_bounds[0], -self.v_max, -r_max])
+        self.xb_ub = np.array([self.u_bounds[1], self.v_max, r_max])
+        self.obstacles = [HalfPlaneObstacle.from_polygon(o.polygon, o.safety_radius + self.obstacle_margin,
+                                                         o.appear_time) for o in sc.obstacle_list]
+        self.nO = len(self.obstacles)
+        self.side = {}  # (block, obstacle) -> passing side +1 / -1
+        # reference on the MPC grid t = mT for the whole mission plus one horizon
+        M = int(round(sc.duration / self.T)) + self.N + 2
+        tg = np.arange(M) * self.T
+        xr, tr = sc.reference_states(tg)
+        self.xref, self.tref = xr[:, self.V], tr[:, self.V]  # (M, nV, 6), (M, nV, 2)
+        self.dref = {(a, b): sc.form.desired_offset(sc.ref, self.V[a], self.V[b], tg)
+                     for a, b in self.edges}
+        self.models = {j: NeighbourModel(p, self.dt, sc.current) for j in self.V[1:]}
+        self.mode, self.predict = sc.channel.mode, sc.channel.predict
+        self._build_qp()
+        self.tracker = PlanTracker(p, self.dt, self.T, sc.cost.R, self.inner_Q, sc.current,
+                                   enabled=self.inner_gain)  # the lower layer
+        self.K = self.tracker.K
+        self.K_T = cruise_lqr_gain(p, self.T, sc.cost.R, self.inner_Q)  # stabilises the nominal
+        self.plan_tau = None  # (nV, N, 2) absolute inputs of the last solve
+        self.plan_x = None  # (nV, N+1, 6) predicted states of the last solve
+        self.t_solve = None
+        self.n_fallback = self.n_solves = 0
+
+    def _layout(self):
+        N, nO, nV = self.N, self.nO, self.nV
+        nb = N * (NX + NU + _NB + nO)  # variables (and rows) per block
+        base = np.arange(nV)[:, None, None] * nb
+        X = base + np.arange(N * NX).reshape(N, NX)
+        U = base + N * NX + np.arange(N * NU).reshape(N, NU)
+        Sb = base + N * (NX + NU) + np.arange(N * _NB).reshape(N, _NB)
+        So = base + N * (NX + NU + _NB) + np.arange(N * nO).reshape(N, nO)
+        return nb * nV, X, U, Sb, So  # row layout mirrors the variable layout
+
+    def _build_qp(self):
+        N, nV = self.N, self.nV
+        sc = self.sc
+        n, X, U, Sb, So = self._layout()
+        self.nz, self.X, self.U, self.Sb, self.So = n, X, U, Sb, So
+        # rows: dynamics on X's indices, input box on U's, state box on Sb's, obstacles on So's
+        Rd, Ru, Rs, Ro = X, U, Sb, So
+        rows, cols = [], []
+
+        def add(r, c):
+            r, c = np.broadcast_arrays(r, c)
+            rows.append(r.ravel())
+            cols.append(c.ravel())
+
+        add(Rd, X)  # -dx_{k+1}
+        add(Rd[:, 1:, :, None], X[:, :-1, None, :])  # Phi_k dx_k, k >= 1
+        add(Rd[:, :, :, None], U[:, :, None, :])  # Psi_k dtau_k
+        add(Ru, U)  # input box
+        add(Rs, X[:, :, 3:])  # state box: dx - s
+        add(Rs, Sb)
+        add(Ro, X[:, :, None, 0])  # obstacles: n . dp + s
+        add(Ro, X[:, :, None, 1])
+        add(Ro, So)
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        nnz = rows.size
+        A = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(n, n))
+        if A.nnz != nnz:
+            raise AssertionError("duplicate entries in the QP constraint pattern")
+        self._perm = A.data.astype(np.int64) - 1  # CSC position -> entry of our value order
+        self._A = A
+        # constant cost Hessian (0.5 z'Pz): 2Q on outputs, 2L on formation, 2R, 2w on slacks
+        Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+        pr, pc, pv = [], [], []
+
+        def addp(r, c, v):
+            r, c, v = np.broadcast_arrays(r, c, v)
+            pr.append(r.ravel()), pc.append(c.ravel()), pv.append(v.ravel().astype(float))
+
+        addp(X[:, :, :3], X[:, :, :3], 2 * Q)
+        addp(U, U, 2 * R)
+        addp(Sb, Sb, 2 * self.w_slack)
+        addp(So, So, 2 * self.w_obs)
+        for a, b in self.edges:
+            for d in range(2):
+                addp(X[a, :, d], X[a, :, d], 2 * L[d])
+                addp(X[b, :, d], X[b, :, d], 2 * L[d])
+                addp(X[a, :, d], X[b, :, d], -2 * L[d])
+                addp(X[b, :, d], X[a, :, d], -2 * L[d])
+        P = sp.csc_matrix((np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n))
+        self._P = sp.triu(P, format="csc")
+        self._Pfull = P
+        # values of the constant entries, written once
+        self._l = np.zeros(n)
+        self._u = np.zeros(n)
+        # initial matrix values from the reference linearisation
+        Phi, Psi = self._linearise_reference(0)
+        self._Ax = self._A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
+        self.solver = osqp.OSQP()
+        self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
+                          -np.inf * np.ones(n), np.inf * np.ones(n), **self.osqp_settings)
+
+    def _linearise_reference(self, m):
+        xr, tr = self.xref[m : m + self.N], self.tref[m : m + self.N]  # (N, nV, ...)
+        Phi, Psi, _ = zoh_fast(*linearize(xr, tr, self.p, self.sc.current), self.T)
+        return np.swapaxes(Phi, 0, 1), np.swapaxes(Psi, 0, 1)
+
+    def _A_values(self, Phi, Psi, nrm):
+        """Constraint values in the order of :meth:`_build_qp`, permuted to CSC order."""
+        nV, N, nO = self.nV, self.N, self.nO
+        v = [
+            -np.ones(nV * N * NX),
+            Phi[:, 1:].ravel(),
+            Psi.ravel(),
+            np.ones(nV * N * NU),
+            np.ones(nV * N * _NB),
+            -np.ones(nV * N * _NB),
+            nrm[..., 0].ravel(),
+            nrm[..., 1].ravel(),
+            np.ones(nV * N * nO),
+        ]
+        return np.concatenate(v)[self._perm]
+
+    # ---------------------------------------------------------------------------------------
+    # Upper layer (steps 2-7)
+    # ---------------------------------------------------------------------------------------
+
+    def step(self, t, state, inbox):
+        state = np.asarray(state, float)
+        m = int(round(t / self.T))
+        since = None if self.t_solve is None else int(round((t - self.t_solve) / self.T))
+        x0, tau_nom, src = self._initial_states(t, m, state, inbox, since)
+        info = {"neighbour_estimates": {j: x0[b].copy() for b, j in enumerate(self.V) if b},
+                "neighbour_source": src}
+        if since is None or since >= self.c_h:
+            info.update(self._solve(t, m, x0, tau_nom))
+            since = 0
+        else:
+            info.update(status="held", fallback=False)
+        tau = np.clip(self.plan_tau[0, since], self.p.tau_lb, self.p.tau_ub)
+        info["n_fallback"], info["n_solves"] = self.n_fallback, self.n_solves
+        self.tracker.plan(t, state, tau[None])
+        plan = self.plan_tau[0, since : since + self.plan_steps] if self.plan_steps else None
+        msg, size = (None, 0) if self.mode == "none" else encode_state(t, state, plan)
+        return Decision(tau=tau, message=msg, size_bytes=size, info=info)
+
+    def _initial_states(self, t, m, state, inbox, since):
+        """Step 3: own state and neighbour estimates, with nominal input sequences."""
+        N, nV = self.N, self.nV
+        x0 = np.empty((nV, NX))
+        x0[0] = state
+        tau_nom = self._shifted_plan(m, since)
+        src = {}
+        fresh = set()
+        for msg in sorted(inbox, key=lambda mm: mm.send_time):
+            if msg.sender in self.models and self.models[msg.sender].reset_from_message(msg, self.T):
+                fresh.add(msg.sender)
+        for b, j in enumerate(self.V[1:], start=1):
+            mdl = self.models[j]
+            if j in fresh:
+                plan = mdl.plan
+                if self.predict:
+                    x0[b] = mdl.predict(t)
+                    skip = int(math.floor((t - mdl.stamp) / self.T + 1e-9))
+                    src[j] = "predicted"
+                else:
+                    x0[b] = mdl.state
+                    skip = 0
+                    src[j] = "stale"
+                if plan is not None and len(plan) > skip:
+                    seg = plan[skip : skip + N]
+                    tau_nom[b, : len(seg)] = seg
+            elif self.mode != "none" and since is not None:
+                x0[b] = self.plan_x[b, min(since, N)]
+                src[j] = "model"
+            else:
+                x0[b] = self.xref[m, b]
+                tau_nom[b] = self.tref[m : m + N, b]
+                src[j] = "reference"
+        return x0, np.clip(tau_nom, self.p.tau_lb, self.p.tau_ub), src
+
+    def _shifted_plan(self, m, since):
+        """Previous plan shifted to ``t`` (last input repeated); ``tau_ref`` before the first."""
+        if since is None:
+            return self.tref[m : m + self.N].transpose(1, 0, 2).copy()
+        s = min(since, self.N - 1)
+        tail = np.repeat(self.plan_tau[:, -1:], s, axis=1)
+        return np.concatenate([self.plan_tau[:, s:], tail], axis=1)
+
+    def _nominal(self, m, since):
+        """Linearisation trajectory ``xbar_0..N-1`` (nV, N, 6): the previous predicted
+        trajectory shifted to ``t`` (the reference trajectory before the first solve)."""
+        if since is None:
+            return self.xref[m : m + self.N].transpose(1, 0, 2).copy()
+        xb = self.plan_x[:, min(since, self.N) :]
+        pad = self.N - xb.shape[1]
+        if pad > 0:  # control horizon > 1: hold the last predicted state
+            xb = np.concatenate([xb, np.repeat(xb[:, -1:], pad, axis=1)], axis=1)
+        return xb.copy()
+
+    def _solve(self, t, m, x0, tau_shift):
+        """Steps 4-6: linearise along the nominal, update the QP in place, solve, check.
+
+        The nominal starts at the current estimates ``x0`` and follows the previous optimal
+        prediction (shifted to ``t``; the reference before the first solve) under the shifted
+        plan plus a fixed LQR correction towards it, ``taubar_k = tau_shift_k + K_T e_k``; (2.4)
+        is linearised about every ``(xbar_k, taubar_k)`` on the way, so ``dx_0 = 0`` and the
+        affine models are exact at the nominal. Rolling the open-loop shifted plan forward would
+        follow the unstable sway-yaw mode (|eig Phi| > 1); linearising about the old prediction
+        without the correction leaves the model far from the vehicle after a disturbance.
+        """
+        N, nV, p = self.N, self.nV, self.p
+        t0 = time.perf_counter()
+        target = self._nominal(m, None if self.t_solve is None else int(round((t - self.t_solve) / self.T)))
+        xbar = np.empty((nV, N + 1, NX))
+        xbar[:, 0] = x0
+        tau_nom = np.empty_like(tau_shift)
+        Phi = np.empty((nV, N, NX, NX))
+        Psi = np.empty((nV, N, NX, NU))
+        for k in range(N):
+            e = plan_frame_error(target[:, k], xbar[:, k])
+            tau_nom[:, k] = np.clip(tau_shift[:, k] + e @ self.K_T.T, p.tau_lb, p.tau_ub)
+            Ph, Ps, gam = zoh_fast(*linearize(xbar[:, k], tau_nom[:, k], p, self.sc.current), self.T)
+            Phi[:, k], Psi[:, k] = Ph, Ps
+            xbar[:, k + 1] = (Ph @ xbar[:, k, :, None] + Ps @ tau_nom[:, k, :, None])[..., 0] + gam
+        t1 = time.perf_counter()
+        q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
+        Ax = self._A_values(Phi, Psi, nrm)
+        self.solver.update(q=q, l=l, u=u, Ax=Ax)
+        self._Ax, self._q, self._l, self._u = Ax, q, l, u
+        t2 = time.perf_counter()
+        self.solver.warm_start(x=np.zeros(self.nz))
+        res = self.solver.solve(raise_error=False)
+        t3 = time.perf_counter()
+        self.n_solves += 1
+        ok = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and np.all(np.isfinite(res.x))
+        self._z = res.x.copy()
+        if ok:
+            z = res.x
+            self.plan_tau = np.clip(tau_nom + z[self.U], p.tau_lb, p.tau_ub)
+            self.plan_x = xbar.copy()
+            self.plan_x[:, 1:] += z[self.X]
+        else:  # fall back to the shifted previous plan (already clipped)
+            self.n_fallback += 1
+            self.plan_tau, self.plan_x = tau_shift, xbar
+        self.t_solve = t
+        return {"status": res.info.status, "iters": int(res.info.iter), "fallback": not ok,
+                "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
+                "t_solve_ms": 1e3 * (t3 - t2)}
+
+    def _vectors(self, t, m, xbar, tau_nom):
+        """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory."""
+        N, nV, sc = self.N, self.nV, self.sc
+        Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+        xr = self.xref[m + 1 : m + N + 1].transpose(1, 0, 2)  # (nV, N, 6) at k = 1..N
+        tr = self.tref[m : m + N].transpose(1, 0, 2)  # (nV, N, 2) at k = 0..N-1
+        xb = xbar[:, 1:]
+        q = np.zeros(self.nz)
+        e = xb[..., :3] - xr[..., :3]
+        e[..., 2] = wrap_angle(e[..., 2])
+        q[self.X[:, :, :3]] = 2 * Q * e
+        q[self.U] = 2 * R * (tau_nom - tr)
+        for a, b in self.edges:
+            f = (xb[a, :, :2] - xb[b, :, :2]) - self.dref[(a, b)][m + 1 : m + N + 1]
+            q[self.X[a, :, :2]] += 2 * L * f
+            q[self.X[b, :, :2]] -= 2 * L * f
+        l, u = np.zeros(self.nz), np.zeros(self.nz)  # dynamics rows: equality 0
+        l[self.U], u[self.U] = self.p.tau_lb - tau_nom, self.p.tau_ub - tau_nom
+        l[self.Sb], u[self.Sb] = self.xb_lb - xb[..., 3:], self.xb_ub - xb[..., 3:]
+        nrm = np.zeros((nV, N, self.nO, 2))
+        l[self.So], u[self.So] = -np.inf, np.inf
+        for o, ob in enumerate(self.obstacles):
+            if ob.appear_time > t:
+                continue
+            for b in range(nV):
+                nu = starboard_normal(xr[b, :, 2])
+                sigma = self._passing_side(b, o, ob, xbar[b, 0, :2], starboard_normal(self.xref[m, b, 2]))
+                n_k, b_k = ob.halfplanes(xb[b, :, :2], nu, sigma)
+                nrm[b, :, o] = n_k
+                l[self.So[b, :, o]] = b_k - np.einsum("ij,ij->i", n_k, xb[b, :, :2])
+        return q, l, u, nrm
+
+    def _passing_side(self, b, o, ob, pos, nu):
+        """Side on which vehicle ``b`` passes obstacle ``o``: its side at first sight (starboard
+        on a tie, as COLREG rule 14), flipped only once it is clearly beyond the other side."""
+        cross = ob.cross_track(pos, nu)
+        key = (b, o)
+        if key not in self.side:
+            self.side[key] = -1 if cross < -self.SIDE_TIE else 1
+        elif self.side[key] * cross < -ob.half_width(nu):
+            self.side[key] = -self.side[key]
+        return self.side[key]
+
+    # ---------------------------------------------------------------------------------------
+    # Lower layer
+    # ---------------------------------------------------------------------------------------
+
+    def inner(self, t, state, tau):
+        """Fast loop (:class:`reachmpc.lowlevel.PlanTracker`): ``tau_plan + K e``, clipped."""
+        return self.tracker.command(t, state)
+
+    # ---------------------------------------------------------------------------------------
+    # Introspection (tests)
+    # ---------------------------------------------------------------------------------------
+
+    def qp_data(self):
+        """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and
+        OSQP's solution ``z``. Index arrays ``X, U, Sb, So`` locate the variables in ``z``."""
+        A = sp.csc_matrix((self._Ax, self._A.indices, self._A.indptr), shape=self._A.shape)
+        return self._Pfull.toarray(), self._q.copy(), A.toarray(), self._l.copy(), self._u.copy(), self._z.copy()
