@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -33,16 +32,10 @@ from reachmpc.reference import Formation  # noqa: E402
 from reachmpc.scenario import FormationSection, load_scenario, scenario_path  # noqa: E402
 from reachmpc.simulate import simulate  # noqa: E402
 
-QUICK_TABLE = {"grid.e_along": [-20.0, 20.0, 41], "grid.e_cross": [-20.0, 20.0, 41], "grid.e_psi": 24,
-               "reach.levelset_cells": []}
-
-
 def get_table(args) -> str:
-    if args.table:
-        folder, reused = ensure_table(load_config(None), args.table, progress=False, log=lambda *a: None)
-    else:
-        out = Path(tempfile.mkdtemp(prefix="reachmpc-compare-")) / "quick"
-        folder, reused = ensure_table(load_config(None, QUICK_TABLE), out, progress=False, log=lambda *a: None)
+    """The default table (reused when valid, else built: about 20 s): the same one the README's
+    main job uses, also in --quick mode (a coarser grid resolves the obstacle too poorly)."""
+    folder, reused = ensure_table(load_config(None), args.table, progress=False, log=lambda *a: None)
     print(f"table: {folder} ({'reused' if reused else 'built'})")
     return str(folder)
 
@@ -77,13 +70,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes for the Table 2.1 cells")
-    ap.add_argument("--table", default=None,
-                    help="table folder (reused if valid, else built from the built-in default config); "
-                         "default: tables/default, or a small temporary table with --quick")
+    ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
+                    help="table folder, reused if valid, else built from the built-in default config "
+                         "(default: tables/default)")
     ap.add_argument("--json", default=None, help="write every number here")
     args = ap.parse_args(argv)
-    if args.table is None and not args.quick:
-        args.table = str(ROOT / "tables" / "default")
     seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 10)))
     duration = 60.0 if args.quick else None
     cells = table_cells(no_prediction=False)
