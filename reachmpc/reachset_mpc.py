@@ -334,9 +334,10 @@ class ReachSetController(Controller):
             z = np.ascontiguousarray(np.column_stack([
                 z[:, 0] + (cp * du - sp * dv) * au, z[:, 1] + (sp * du + cp * dv) * av, z[:, 2] + dr * ar]))
         Vk, excess = tb.value(z)
-        for lv in self.local_values:
-            if lv.active(t + self.T):
-                Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
+        raw = np.ascontiguousarray(e1[:, : tb.ndim])
+        for lv in self.local_values:  # obstacle-updated V at the endpoint itself (no lead: the
+            if lv.active(t + self.T):  # obstacle is where it is, whatever the velocity transient)
+                Vk = np.maximum(Vk, lv.evaluate(t + self.T, raw, lambda q: tb.value(q)[0]))
         # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
         # about the nominal trim; the reference speed varies along the sine)
         dev = tb.controls - self.tau_ref[k_ref, i]
