@@ -1,14 +1,15 @@
-"""Figures in the style of the seed's Figs. 2.2 and 2.3, written as PNG (headless Agg backend)."""
+"""Figures in the style of the seed's Figs. 2.2 and 2.3, written as PNG.
+
+:func:`save_figure` draws on a bare :class:`matplotlib.figure.Figure` (Agg canvas), so it works
+headless and never changes the global pyplot backend (notebooks keep their inline plots).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 COLOURS = ("tab:green", "tab:red", "tab:blue", "tab:orange", "tab:purple", "tab:brown")
 
@@ -44,7 +45,8 @@ def plot_trajectories(ax, res, waypoint_every: float = 10.0, style="-", label_pr
 def save_figure(results, path, titles=None, suptitle=None):
     """One panel per result, side by side; writes ``path`` (PNG) and returns it."""
     results = list(results)
-    fig, axes = plt.subplots(1, len(results), figsize=(5.2 * len(results), 6.0), squeeze=False)
+    fig = Figure(figsize=(5.2 * len(results), 6.0))
+    axes = fig.subplots(1, len(results), squeeze=False)
     for k, (ax, res) in enumerate(zip(axes[0], results)):
         plot_trajectories(ax, res)
         if titles:
@@ -57,6 +59,5 @@ def save_figure(results, path, titles=None, suptitle=None):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=110)
-    plt.close(fig)
     tmp.replace(path)
     return path
