@@ -15,10 +15,28 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
-from scipy.linalg import expm
 
 from .model import NU, NX, VehicleParams, dynamics, jacobians
+
+
+def expm_batched(M, order: int = 12):
+    """Matrix exponential of a batch ``(..., n, n)``: scaling and squaring with a degree-12
+    Taylor polynomial (Horner), error below 1e-13 after scaling to norm <= 1/2. For the small
+    ZOH generators here it is an order of magnitude faster than a per-matrix Pade loop."""
+    M = np.asarray(M, float)
+    norm = np.max(np.sum(np.abs(M), axis=-1)) if M.size else 0.0
+    sq = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
+    A = M / 2.0**sq
+    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
+    E = eye + A / order
+    for k in range(order - 1, 0, -1):
+        E = eye + (A @ E) / k
+    for _ in range(sq):
+        E = E @ E
+    return E
 
 
 @dataclass(frozen=True)
@@ -28,6 +46,9 @@ class DiscreteModel:
     Phi: np.ndarray
     Psi: np.ndarray
     gamma: np.ndarray
+
+    def __iter__(self):  # Phi, Psi, gamma = zoh(...)
+        return iter((self.Phi, self.Psi, self.gamma))
 
     def __call__(self, x, tau):
         return (
@@ -56,7 +77,7 @@ def zoh(A, B, c, T: float) -> DiscreteModel:
     M[..., :NX, :NX] = A
     M[..., :NX, NX : NX + NU] = B
     M[..., :NX, -1] = c
-    E = expm(T * M)  # scipy's expm is batched over leading axes
+    E = expm_batched(T * M)
     return DiscreteModel(E[..., :NX, :NX], E[..., :NX, NX : NX + NU], E[..., :NX, -1])
 
 

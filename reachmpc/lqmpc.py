@@ -65,7 +65,7 @@ import scipy.sparse as sp
 
 from .channel import NeighbourModel, encode_state
 from .controller import Controller, Decision, Setup
-from .discretize import linearize
+from .discretize import linearize, zoh
 from .lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
 from .model import NU, NX, wrap_angle
 from .obstacles import HalfPlaneObstacle, starboard_normal
@@ -73,34 +73,6 @@ from .obstacles import HalfPlaneObstacle, starboard_normal
 _NB = 3  # bounded states per step: u, v, r
 
 
-def expm_batched(M, order: int = 12):
-    """Matrix exponential of a batch ``(..., n, n)``: scaling and squaring with a degree-12
-    Taylor polynomial (Horner), error below 1e-13 after scaling to norm <= 1/2. For the small
-    ZOH generators here it is an order of magnitude faster than a per-matrix Pade loop."""
-    M = np.asarray(M, float)
-    norm = np.max(np.sum(np.abs(M), axis=-1)) if M.size else 0.0
-    sq = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
-    A = M / 2.0**sq
-    eye = np.broadcast_to(np.eye(M.shape[-1]), M.shape)
-    E = eye + A / order
-    for k in range(order - 1, 0, -1):
-        E = eye + (A @ E) / k
-    for _ in range(sq):
-        E = E @ E
-    return E
-
-
-def zoh_fast(A, B, c, T: float):
-    """Exact ZOH of ``xdot = A x + B tau + c`` over ``T`` (Van Loan, as
-    :func:`reachmpc.discretize.zoh`), batched with :func:`expm_batched`: ``Phi, Psi, gamma``."""
-    A = np.asarray(A, float)
-    n = NX + NU + 1
-    M = np.zeros(A.shape[:-2] + (n, n))
-    M[..., :NX, :NX] = A
-    M[..., :NX, NX : NX + NU] = B
-    M[..., :NX, -1] = c
-    E = expm_batched(T * M)
-    return E[..., :NX, :NX], E[..., :NX, NX : NX + NU], E[..., :NX, -1]
 
 
 class LQMPC(Controller):
@@ -269,7 +241,7 @@ class LQMPC(Controller):
 
     def _linearise_reference(self, m):
         xr, tr = self.xref[m : m + self.N], self.tref[m : m + self.N]  # (N, nV, ...)
-        Phi, Psi, _ = zoh_fast(*linearize(xr, tr, self.p, self.sc.current), self.T)
+        Phi, Psi, _ = zoh(*linearize(xr, tr, self.p, self.sc.current), self.T)
         return np.swapaxes(Phi, 0, 1), np.swapaxes(Psi, 0, 1)
 
     def _A_values(self, Phi, Psi, nrm):
@@ -387,7 +359,7 @@ class LQMPC(Controller):
         for k in range(N):
             e = plan_frame_error(target[:, k], xbar[:, k])
             tau_nom[:, k] = np.clip(tau_shift[:, k] + e @ self.K_T.T, p.tau_lb, p.tau_ub)
-            Ph, Ps, gam = zoh_fast(*linearize(xbar[:, k], tau_nom[:, k], p, self.sc.current), self.T)
+            Ph, Ps, gam = zoh(*linearize(xbar[:, k], tau_nom[:, k], p, self.sc.current), self.T)
             Phi[:, k], Psi[:, k] = Ph, Ps
             xbar[:, k + 1] = (Ph @ xbar[:, k, :, None] + Ps @ tau_nom[:, k, :, None])[..., 0] + gam
         t1 = time.perf_counter()

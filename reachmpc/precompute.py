@@ -402,7 +402,6 @@ def levelset_tables(setup: Setup, rs):
 def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None, progress=True,
                    command=None, log=print) -> dict:
     """The whole batch job; returns the summary dict (also stored in the manifest)."""
-    from . import hjb
     from .nauv_hjb import AXIS_NAMES, AXIS_UNITS, CONTROL_NAMES, CONTROL_UNITS
     from .tables import Axis, Labeled, save_table
 

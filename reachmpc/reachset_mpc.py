@@ -263,8 +263,7 @@ class ReachSetController(Controller):
         k_ref = int(round(t / self.T))
         if abs(k_ref * self.T - t) > 1e-9 or k_ref + 1 >= len(self.ref_times):
             raise ValueError(f"reach-set step at t = {t} s is not on the sampling grid of the mission")
-        s0, s1 = self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i]
-        e0 = self._error(state[None, :], s0)[0]
+        e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
         info = {"fallback": None, "outside": False}
         if not tb.inside(e0[: tb.ndim]):
             # Outside the table: V is continued by its boundary value plus a quadratic penalty on

@@ -7,7 +7,6 @@ default (``reachmpc/data/side_by_side.toml``) is the seed's Table 2.1 pair on th
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from importlib import resources

@@ -7,8 +7,8 @@ import shapely
 from scipy.optimize import minimize
 
 from reachmpc.controller import Setup
-from reachmpc.discretize import linearize, zoh
-from reachmpc.lqmpc import LQMPC, zoh_fast
+from reachmpc.discretize import linearize
+from reachmpc.lqmpc import LQMPC
 from reachmpc.metrics import metrics
 from reachmpc.model import LAUV
 from reachmpc.obstacles import HalfPlaneObstacle, starboard_normal
@@ -20,17 +20,20 @@ def side_by_side(**changes):
     return load_scenario(scenario_path("side_by_side")).with_(**changes)
 
 
-def test_zoh_fast_matches_scipy():
+def test_batched_expm_matches_scipy():
+    from scipy.linalg import expm
+
+    from reachmpc.discretize import expm_batched
+
     rng = np.random.default_rng(0)
     x = rng.normal(size=(7, 6))
     x[:, 3] += 1.0
     tau = rng.normal(size=(7, 2))
     A, B, c = linearize(x, tau, LAUV)
-    ref = zoh(A, B, c, 0.5)
-    Phi, Psi, gam = zoh_fast(A, B, c, 0.5)
-    np.testing.assert_allclose(Phi, ref.Phi, atol=1e-11)
-    np.testing.assert_allclose(Psi, ref.Psi, atol=1e-11)
-    np.testing.assert_allclose(gam, ref.gamma, atol=1e-11)
+    M = np.zeros((7, 9, 9))
+    M[:, :6, :6], M[:, :6, 6:8], M[:, :6, 8] = A, B, c
+    for h in (0.05, 0.5, 5.0):
+        np.testing.assert_allclose(expm_batched(h * M), expm(h * M), atol=1e-11, rtol=1e-11)
 
 
 def test_qp_matches_brute_force():

@@ -21,7 +21,6 @@ Any user class implementing these four methods (and ``state_dim``) can be solved
 from __future__ import annotations
 
 import abc
-import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Sequence
 
