@@ -29,6 +29,7 @@ import numpy as np
 import shapely
 
 from .channel import NeighbourModel, decode_state, encode_state
+from .config import ConfigError
 from .controller import Controller, Decision
 from .lowlevel import PlanTracker
 from .online import blend_cells, cell_weights, fused_costs, interp_table
@@ -185,11 +186,7 @@ class ReachSetController(Controller):
         sc, tb = setup.scenario, self.table
         self.params = p = sc.params
         self.T = sc.mpc.T
-        if abs(tb.delta - self.T) > 1e-9:
-            raise ValueError(
-                f"reach table step Delta = {tb.delta} s differs from the scenario's mpc.T = "
-                f"{self.T} s: precompute a table for this sampling period"
-            )
+        self._check_table(sc)
         self.Q = np.asarray(sc.cost.Q, float)
         self.L = np.asarray(sc.form.weight, float)
         self.beta = math.exp(-tb.discount * self.T)
@@ -217,6 +214,24 @@ class ReachSetController(Controller):
         self._seen_obstacles = set()
         if self.local_updates and sc.obstacle_list:
             self.table.local_updater()  # compile before the mission, not at the obstacle
+
+    def _check_table(self, sc):
+        """Refuse a table built for another vehicle, sampling period, speed or cost weights."""
+        tb = self.table
+        built = tb.source.manifest.get("scenario", {}) if tb.source is not None else {}
+        checks = [("mpc.T", tb.delta, sc.mpc.T)]
+        if built:
+            checks += [("vehicle.name", built.get("vehicle"), sc.params.name),
+                       ("reference.speed", built.get("U_s"), sc.reference.speed),
+                       ("cost.Q", list(built.get("Q", [])), list(sc.cost.Q)),
+                       ("cost.R", list(built.get("R", [])), list(sc.cost.R))]
+        for field, have, want in checks:
+            same = (np.allclose(have, want) if isinstance(want, (float, list)) and have is not None
+                    and np.shape(have) == np.shape(want) else have == want)
+            if not same:
+                raise ConfigError(
+                    f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "
+                    f"precompute a table for this scenario (reachmpc precompute CONFIG.toml --out DIR)")
 
     # ------------------------------------------------------------------ model flow via the table
     def _flow(self, x, k):

@@ -110,9 +110,14 @@ def test_closed_loop_converges_to_the_slot(table):
     assert all(info[0]["fallback"] is None for info in res.infos)
 
 
-def test_table_step_must_match_sampling_period(table):
-    sc = line_scenario(mpc={"T": 1.0})
-    with pytest.raises(ValueError, match="Delta = 0.5 s differs"):
+@pytest.mark.parametrize("change, field", [({"mpc": {"T": 1.0}}, "mpc.T"),
+                                           ({"cost": {"Q": [5.0, 1.0, 2.0]}}, "cost.Q"),
+                                           ({"vehicle": {"name": "REMUS100"}}, "vehicle.name")])
+def test_table_must_match_the_scenario(table, change, field):
+    from reachmpc.config import ConfigError
+
+    sc = line_scenario(**change)
+    with pytest.raises(ConfigError, match=field + ": the reach-set table was built for"):
         controller(table, sc)
 
 
