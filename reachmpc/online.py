@@ -135,7 +135,7 @@ def _wrap_pi(a):
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vflat, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, lead, J, excess, world):
+                nbr_pos, nbr_d, L, J, excess, world):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset_mpc.ReachSetController.candidate_costs`
@@ -143,8 +143,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     body-frame endpoints (``ends_flat[cell, k, :]`` with weights ``cw``), rotate and translate
     them by the pose, express them in the slot frame at ``t + Delta``, and add the discounted
     value (with the velocity-consistency term when ``Pu + Pr > 0``), the effort about ``tau_ref``,
-    the trapezoidal tracking term and the formation terms; ``lead`` (3,) are the velocity-lead
-    time constants (all zero: no lead). Writes ``J``, ``excess`` (squared
+    the trapezoidal tracking term and the formation terms. Writes ``J``, ``excess`` (squared
     distance outside the table box) and the world endpoints ``world`` (K, 6).
     """
     K = ends_flat.shape[1]
@@ -159,7 +158,6 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z = np.empty((K, d))
-    raw = np.empty((K, 3))
     E = np.zeros((K, 6))
     for ci in range(cells.shape[0]):  # cell-major: contiguous reads of each cell's endpoints
         src = ends_flat[cells[ci]]
@@ -182,21 +180,11 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         ea = c1 * ddx + s1_ * ddy
         ec = -s1_ * ddx + c1 * ddy
         ep = _wrap_pi(wp - s1[2])
-        raw[k, 0] = ea
-        raw[k, 1] = ec
-        raw[k, 2] = ep
-        if d == 3:
-            du, dv, dr = e[3] - s1[3], e[4], e[5] - s1[5]
-            cp, sp = np.cos(ep), np.sin(ep)
-            z[k, 0] = ea + (cp * du - sp * dv) * lead[0]
-            z[k, 1] = ec + (sp * du + cp * dv) * lead[1]
-            z[k, 2] = ep + dr * lead[2]
-        else:
-            z[k, 0] = ea
-            z[k, 1] = ec
-            z[k, 2] = ep
-            for a in range(3, d):
-                z[k, a] = e[a]
+        z[k, 0] = ea
+        z[k, 1] = ec
+        z[k, 2] = ep
+        for a in range(3, d):
+            z[k, a] = e[a]
     val = np.empty(K)
     _interp(Vflat, shape, lo, dx, periodic, z, val, excess)
     vel = Pu + Pr > 0.0
@@ -207,7 +195,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         _interp(uopt_u, shape, lo, dx, periodic, z, wu, scratch)
         _interp(uopt_r, shape, lo, dx, periodic, z, wr, scratch)
     for k in range(K):
-        ea, ec, ep = raw[k, 0], raw[k, 1], raw[k, 2]
+        ea, ec, ep = z[k, 0], z[k, 1], z[k, 2]
         wx, wy = world[k, 0], world[k, 1]
         v = val[k] + outside_weight * excess[k]
         if vel:

@@ -149,16 +149,6 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
-def _lead_times(p, U_s):
-    """Time constants (s) of the surge, sway and yaw velocity transients about cruise at ``U_s``:
-    ``m / (damping slope)``, i.e. ``m11 / -(X_u + 2 X_uu U_s)``, ``m22 / -Y_v``, ``m33 / -N_r``
-    (linear damping; where a set has none, the quadratic slope at 0.1 units is used)."""
-    au = p.m11 / -(p.X_u + 2 * p.X_uu * U_s)
-    av = p.m22 / (-p.Y_v if p.Y_v else -2 * p.Y_vv * 0.1)
-    ar = p.m33 / (-p.N_r if p.N_r else -2 * p.N_rr * 0.1)
-    return au, av, ar
-
-
 def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -169,10 +159,13 @@ class ReachSetController(Controller):
     name = "reachset"
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
-                 velocity_lead: bool = True, force_reference_path: bool = False, inner_loop: bool = True):
+                 velocity_weight_scale: float = 10.0, force_reference_path: bool = False,
+                 inner_loop: bool = True):
+        if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
+            raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         self.table = table
         self.inner_loop = inner_loop
-        self.velocity_lead = velocity_lead
+        self.velocity_weight_scale = float(velocity_weight_scale)
         self.force_reference_path = force_reference_path
         self._predict = predict_neighbours
         self.local_updates = local_updates
@@ -190,8 +183,8 @@ class ReachSetController(Controller):
         self.Q = np.asarray(sc.cost.Q, float)
         self.L = np.asarray(sc.form.weight, float)
         self.beta = math.exp(-tb.discount * self.T)
-        self.velocity_weights = _velocity_weights(p, sc.cost.R, tb.U_s) if tb.u_opt is not None else (0.0, 0.0)
-        self.lead = _lead_times(p, tb.U_s) if self.velocity_lead else None
+        self.velocity_weights = (tuple(self.velocity_weight_scale * w for w in _velocity_weights(p, sc.cost.R, tb.U_s))
+                                 if tb.u_opt is not None else (0.0, 0.0))
         self.nbrs = setup.neighbours
         self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
         self.predict = sc.channel.predict if self._predict is None else self._predict
@@ -338,20 +331,10 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, : tb.ndim])
-        if tb.ndim == 3 and self.lead is not None:
-            # velocity lead: the endpoint's velocity transient about the slot's (u_s, 0, r_s)
-            # decays with the damping time constants and displaces the error by dnu / a before
-            # the kinematic table's assumption (velocities at command) holds
-            au, av, ar = self.lead
-            du, dv, dr = e1[:, 3] - s1[3], e1[:, 4], e1[:, 5] - s1[5]
-            cp, sp = np.cos(e1[:, 2]), np.sin(e1[:, 2])
-            z = np.ascontiguousarray(np.column_stack([
-                z[:, 0] + (cp * du - sp * dv) * au, z[:, 1] + (sp * du + cp * dv) * av, z[:, 2] + dr * ar]))
         Vk, excess = tb.value(z)
-        raw = np.ascontiguousarray(e1[:, : tb.ndim])
-        for lv in self.local_values:  # obstacle-updated V at the endpoint itself (no lead: the
-            if lv.active(t + self.T):  # obstacle is where it is, whatever the velocity transient)
-                Vk = np.maximum(Vk, lv.evaluate(t + self.T, raw, lambda q: tb.value(q)[0]))
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
         # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
         # about the nominal trim; the reference speed varies along the sine)
         dev = tb.controls - self.tau_ref[k_ref, i]
@@ -386,7 +369,7 @@ class ReachSetController(Controller):
                     self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
                     self.Q, self.R, self.T, self.beta, self._Vflat, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, uo[0].ravel(), uo[1].ravel(), Pu, Pr, nbr_pos, nbr_d, self.L,
-                    np.asarray(self.lead if self.lead is not None else (0.0, 0.0, 0.0), float), J, excess, world)
+                    J, excess, world)
         return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
