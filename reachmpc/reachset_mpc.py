@@ -149,6 +149,17 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+def _to_world(state, body):
+    """Body-frame endpoints ``(K, 6)`` from pose ``(0, 0, 0)`` moved to ``state``'s pose (sec. 2.4)."""
+    c, s = math.cos(state[2]), math.sin(state[2])
+    world = np.empty_like(body)
+    world[:, 0] = state[0] + c * body[:, 0] - s * body[:, 1]
+    world[:, 1] = state[1] + s * body[:, 0] + c * body[:, 1]
+    world[:, 2] = state[2] + body[:, 2]
+    world[:, 3:] = body[:, 3:]
+    return world
+
+
 def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -159,14 +170,12 @@ class ReachSetController(Controller):
     name = "reachset"
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
-                 velocity_weight_scale: float = 10.0, force_reference_path: bool = False,
-                 inner_loop: bool = True):
+                 velocity_weight_scale: float = 10.0, inner_loop: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         self.table = table
         self.inner_loop = inner_loop
         self.velocity_weight_scale = float(velocity_weight_scale)
-        self.force_reference_path = force_reference_path
         self._predict = predict_neighbours
         self.local_updates = local_updates
 
@@ -229,13 +238,9 @@ class ReachSetController(Controller):
     # ------------------------------------------------------------------ model flow via the table
     def _flow(self, x, k):
         """State after one step ``Delta`` of candidate ``k`` from full state ``x`` (table lookup)."""
-        tb = self.table
-        corners, w, _ = cell_weights(tb.vel_axes, x[3:6])
-        e = w[0] * tb.endpoints[corners[0] + (k,)]
-        for c, wc in zip(corners[1:], w[1:]):
-            e = e + wc * tb.endpoints[c + (k,)]
-        c, s = math.cos(x[2]), math.sin(x[2])
-        return np.array([x[0] + c * e[0] - s * e[1], x[1] + s * e[0] + c * e[1], x[2] + e[2], e[3], e[4], e[5]])
+        corners, w, _ = cell_weights(self.table.vel_axes, x[3:6])
+        body = sum(wc * self.table.endpoints[c + (k,)] for c, wc in zip(corners, w))
+        return _to_world(x, body[None, :])[0]
 
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
@@ -282,7 +287,7 @@ class ReachSetController(Controller):
         obstacles = self.setup.scenario.visible_obstacles(t)
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-        if self.force_reference_path or obstacles or any(lv.active(t + self.T) for lv in self.local_values):
+        if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
             world, ends, clamped = self.endpoints(state)
             J, excess = self.candidate_costs(t, state, world)
         else:  # the hot path: one numba pass (same arithmetic, tested against candidate_costs)
@@ -307,13 +312,7 @@ class ReachSetController(Controller):
         tb = self.table
         corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
         ends = blend_cells(tb.endpoints, corners, w)
-        c, s = math.cos(state[2]), math.sin(state[2])
-        world = np.empty_like(ends)
-        world[:, 0] = state[0] + c * ends[:, 0] - s * ends[:, 1]
-        world[:, 1] = state[1] + s * ends[:, 0] + c * ends[:, 1]
-        world[:, 2] = state[2] + ends[:, 2]
-        world[:, 3:] = ends[:, 3:]
-        return world, ends, clamped
+        return _to_world(state, ends), ends, clamped
 
     def candidate_costs(self, t, state, world):
         """Cost (2.7) of every candidate with world endpoints ``world`` (K, 6) at ``t + Delta``.

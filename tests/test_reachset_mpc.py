@@ -137,3 +137,32 @@ def test_fused_kernel_equals_reference_costs(table):
         J2, ex2 = c.candidate_costs(t, x, world)
         assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
         assert np.array_equal(ex1 > 0, ex2 > 0) and np.allclose(w1, world, atol=1e-12)
+
+
+def test_neighbour_prediction_through_the_delay(table):
+    from reachmpc.channel import Message, encode_state
+    from reachmpc.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(
+        channel=load_scenario({"channel": {"mode": "delay", "delay": 0.1}}).channel)
+    c = ReachSetController(table)
+    c.reset(Setup(sc, 1))
+    xr, _ = sc.reference_states(10.0)
+    x0 = xr[0] + np.array([0.3, -0.2, 0.05, 0.05, 0.02, 0.03])
+    k = len(c.table.controls) - 3  # a fine candidate (constant input near trim)
+    plan = c.table.controls[k]
+    payload, size = encode_state(10.0, x0, plan)
+    c._read_inbox([Message(0, 1, 10.0, payload, size, 10.1)])
+    # truth: the sender applies its plan for one period, then trim (what the model assumes)
+    x = x0.copy()
+    for tau in (plan[0], plan[0], plan[1], plan[1]):
+        for _ in range(5):
+            x = rk4_step(x, tau, 0.025, sc.params)
+    trim = c.table.controls[c.k_trim]
+    for tau in (trim[0], trim[1]):
+        for _ in range(10):
+            x = rk4_step(x, tau, 0.025, sc.params)
+    pred = c._neighbour_position(0, int(round(10.5 / c.T)) + 1, 11.0)
+    stale = x0[:2]
+    assert np.linalg.norm(pred - x[:2]) < 0.05
+    assert np.linalg.norm(stale - x[:2]) > 0.5
