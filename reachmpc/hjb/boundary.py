@@ -13,6 +13,8 @@ import enum
 import jax.numpy as jnp
 from jax import lax
 
+from .options import parse_option
+
 
 class BoundaryCondition(enum.Enum):
     """How ghost cells beyond an axis end are filled.
@@ -38,13 +40,7 @@ class BoundaryCondition(enum.Enum):
 
     @classmethod
     def parse(cls, value, field: str = "boundary") -> "BoundaryCondition":
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(str(value).lower())
-        except ValueError:
-            names = ", ".join(repr(m.value) for m in cls)
-            raise ValueError(f"{field}: unknown boundary condition {value!r}; use one of {names}") from None
+        return parse_option(cls, value, field, "boundary condition")
 
 
 def pad_axis(v, axis: int, width: int, bc: BoundaryCondition):

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import enum
 
+from .options import parse_option
+
 
 class Dissipation(enum.Enum):
     GLOBAL_LF = "global_lf"
@@ -25,13 +27,7 @@ class Dissipation(enum.Enum):
 
     @classmethod
     def parse(cls, value) -> "Dissipation":
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(str(value).lower())
-        except ValueError:
-            names = ", ".join(repr(m.value) for m in cls)
-            raise ValueError(f"hamiltonian: unknown numerical Hamiltonian {value!r}; use one of {names}") from None
+        return parse_option(cls, value, "hamiltonian", "numerical Hamiltonian")
 
 
 def lax_friedrichs_rate(dynamics, coef, alphas, lefts, rights, reverse: bool = False):

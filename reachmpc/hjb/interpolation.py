@@ -13,6 +13,7 @@ import itertools
 import numpy as np
 
 from .grid import Grid, _namespace
+from .options import parse_option
 
 
 class Outside(enum.Enum):
@@ -29,12 +30,7 @@ class Outside(enum.Enum):
 
     @classmethod
     def parse(cls, value) -> "Outside":
-        if isinstance(value, cls):
-            return value
-        try:
-            return cls(str(value).lower())
-        except ValueError:
-            raise ValueError(f"outside: unknown policy {value!r}; use 'clamp' or 'extrapolate'") from None
+        return parse_option(cls, value, "outside", "policy")
 
 
 def interpolate(grid: Grid, values, points, *, outside: str | Outside = "clamp"):

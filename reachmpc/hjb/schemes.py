@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .boundary import pad_axis
+from .options import parse_option
 
 
 class Scheme(enum.Enum):
@@ -39,15 +40,8 @@ class Scheme(enum.Enum):
 
     @classmethod
     def parse(cls, value) -> "Scheme":
-        if isinstance(value, cls):
-            return value
-        aliases = {"first_order": "upwind1", "upwind": "upwind1", "weno": "weno5"}
-        key = aliases.get(str(value).lower(), str(value).lower())
-        try:
-            return cls(key)
-        except ValueError:
-            names = ", ".join(repr(m.value) for m in cls)
-            raise ValueError(f"scheme: unknown scheme {value!r}; use one of {names}") from None
+        return parse_option(cls, value, "scheme", "scheme",
+                            aliases={"first_order": "upwind1", "upwind": "upwind1", "weno": "weno5"})
 
 
 def _minabs(a, b):
