@@ -21,6 +21,15 @@ value is valid for every slot motion of the scenario. Two problems:
   dynamics :func:`reachmpc.model.control_affine` (the one definition, eq. 2.1) evaluated at pose
   ``(0, 0, e_psi)``, with ``[U_s, 0]`` subtracted from the position rows; running cost
   ``q(e) + w' R w`` with the scenario's ``R``.
+* ``yaw4``: state ``(e_along, e_cross, e_psi, r)``, controls ``w = (u - U_s, tau_r)`` (kinematic
+  surge command, yaw moment in N m), ``v = 0``; the position/heading rows are kinematic3's with
+  ``r`` a state, the yaw row is (2.1)'s at ``v = 0`` (``m33 rdot = tau_r + N_r r + N_rr |r| r``),
+  both taken from :func:`reachmpc.model.control_affine` at ``(0, 0, e_psi, U_s, 0, r)``::
+
+      f0 = [U_s (cos e_psi - 1), U_s sin e_psi, r, (N_r r + N_rr |r| r) / m33]
+      G  = [[cos e_psi, 0], [sin e_psi, 0], [0, 0], [0, 1 / m33]]
+
+  running cost ``q(e) + R_kin,u w_u^2 + R_r tau_r^2`` (``R_r`` the scenario's yaw-moment weight).
 
 Heading cost: ``Q_psi * 2 (1 - cos e_psi)`` (equal to ``Q_psi e_psi^2`` to fourth order and
 periodic, so the periodic heading axis carries a smooth cost).
@@ -35,17 +44,22 @@ import numpy as np
 
 from .model import VehicleParams, control_affine
 
-PROBLEMS = ("kinematic3", "full6")
+PROBLEMS = ("kinematic3", "full6", "yaw4")
 AXIS_NAMES = {
     "kinematic3": ("e_along", "e_cross", "e_psi"),
     "full6": ("e_along", "e_cross", "e_psi", "u", "v", "r"),
+    "yaw4": ("e_along", "e_cross", "e_psi", "r"),
 }
 AXIS_UNITS = {
     "kinematic3": ("m", "m", "rad"),
     "full6": ("m", "m", "rad", "m/s", "m/s", "rad/s"),
+    "yaw4": ("m", "m", "rad", "rad/s"),
 }
-CONTROL_NAMES = {"kinematic3": ("u - U_s", "r"), "full6": ("tau_u - tau_trim", "tau_r")}
-CONTROL_UNITS = {"kinematic3": ("m/s", "rad/s"), "full6": ("N", "N m")}
+CONTROL_NAMES = {"kinematic3": ("u - U_s", "r"), "full6": ("tau_u - tau_trim", "tau_r"),
+                 "yaw4": ("u - U_s", "tau_r")}
+CONTROL_UNITS = {"kinematic3": ("m/s", "rad/s"), "full6": ("N", "N m"), "yaw4": ("m/s", "N m")}
+#: columns of the 6-state slot-frame error (e_along, e_cross, e_psi, u, v, r) each table axis is
+STATE_COLUMNS = {"kinematic3": (0, 1, 2), "full6": (0, 1, 2, 3, 4, 5), "yaw4": (0, 1, 2, 5)}
 
 
 def steady_speed(p: VehicleParams, thrust: float) -> float:
@@ -95,6 +109,12 @@ class NAUVProblem:
             c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
             z = xp.zeros_like(c)
             return xp.stack([U * (c - 1.0), U * s, z], axis=-1)
+        if self.kind == "yaw4":
+            f0m, _ = control_affine(self.params, xp=xp)
+            z = xp.zeros_like(x[..., 0])
+            x6 = xp.stack([z, z, x[..., 2], z + U, z, x[..., 3]], axis=-1)  # pose (0,0,e_psi), v = 0
+            f = f0m(x6)
+            return xp.stack([f[..., 0] - U, f[..., 1], f[..., 2], f[..., 5]], axis=-1)
         f0m, _ = control_affine(self.params, xp=xp)
         _, Gm = control_affine(self.params)  # constant 6 x 2, NumPy
         trim = xp.asarray(Gm @ np.asarray(self.tau_trim), dtype=x.dtype)
@@ -108,6 +128,13 @@ class NAUVProblem:
             c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
             z, o = xp.zeros_like(c), xp.ones_like(c)
             return xp.stack([xp.stack([c, z], -1), xp.stack([s, z], -1), xp.stack([z, o], -1)], -2)
+        if self.kind == "yaw4":
+            _, Gm = control_affine(self.params)  # yaw row: d rdot / d tau_r = 1 / m33
+            c, s = xp.cos(x[..., 2]), xp.sin(x[..., 2])
+            z = xp.zeros_like(c)
+            b = z + float(Gm[5, 1])
+            return xp.stack([xp.stack([c, z], -1), xp.stack([s, z], -1), xp.stack([z, z], -1),
+                             xp.stack([z, b], -1)], -2)
         _, Gm = control_affine(self.params)
         return np.asarray(Gm)
 
@@ -175,6 +202,11 @@ def make_problem(kind: str, scenario, omega_max: float, U_s: float | None = None
         r_ss = steady_yaw_rate(p)
         R = kinematic_weights(p, scenario.cost.R, U)
         lb, ub = (u_min - U, -r_ss), (u_max - U, r_ss)
+    elif kind == "yaw4":
+        u_max = steady_speed(p, p.tau_u_max)
+        u_min = steady_speed(p, max(p.tau_u_min, 0.0))
+        R = (kinematic_weights(p, scenario.cost.R, U)[0], float(scenario.cost.R[1]))
+        lb, ub = (u_min - U, -p.tau_r_max), (u_max - U, p.tau_r_max)
     else:
         R = tuple(float(r) for r in scenario.cost.R)
         lb = (p.tau_u_min - trim[0], -p.tau_r_max)

@@ -135,7 +135,7 @@ def _wrap_pi(a):
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vflat, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, J, excess, world):
+                nbr_pos, nbr_d, L, J, excess, world, zcols):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset_mpc.ReachSetController.candidate_costs`
@@ -144,7 +144,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     them by the pose, express them in the slot frame at ``t + Delta``, and add the discounted
     value (with the velocity-consistency term when ``Pu + Pr > 0``), the effort about ``tau_ref``,
     the trapezoidal tracking term and the formation terms. Writes ``J``, ``excess`` (squared
-    distance outside the table box) and the world endpoints ``world`` (K, 6).
+    distance outside the table box) and the world endpoints ``world`` (K, 6). ``zcols``: the
+    columns of the 6-state slot-frame error that are the table's axes (first three always
+    ``0, 1, 2``; ``3, 4, 5`` full6, ``5`` yaw4).
     """
     K = ends_flat.shape[1]
     S = controls.shape[1]
@@ -184,7 +186,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         z[k, 1] = ec
         z[k, 2] = ep
         for a in range(3, d):
-            z[k, a] = e[a]
+            z[k, a] = e[zcols[a]]
     val = np.empty(K)
     _interp(Vflat, shape, lo, dx, periodic, z, val, excess)
     vel = Pu + Pr > 0.0

@@ -56,7 +56,7 @@ class GridSection:
     e_psi: int = 48
     u: Optional[Range] = None  # full6 only
     v: Optional[Range] = None
-    r: Optional[Range] = None
+    r: Optional[Range] = None  # full6 and yaw4
 
     def __post_init__(self):
         for name in ("e_along", "e_cross", "u", "v", "r"):
@@ -145,10 +145,14 @@ class PrecomputeConfig:
         if self.problem == "full6":
             for n in ("u", "v", "r"):
                 check(getattr(self.grid, n) is not None, f"grid.{n}", "required for problem = 'full6'")
+        if self.problem == "yaw4":
+            check(self.grid.r is not None, "grid.r", "required for problem = 'yaw4'")
 
     def axis_ranges(self):
         g = self.grid
-        names = ["e_along", "e_cross", "e_psi"] + (["u", "v", "r"] if self.problem == "full6" else [])
+        from .nauv_hjb import AXIS_NAMES
+
+        names = list(AXIS_NAMES[self.problem])
         out = []
         for n in names:
             out.append((n, (-math.pi, math.pi, g.e_psi), True) if n == "e_psi" else (n, getattr(g, n), False))

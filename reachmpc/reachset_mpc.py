@@ -60,6 +60,9 @@ class OnlineTable:
     U_s: float = 1.0
     source: object = None  # the reachmpc.tables.Table it came from (for local value updates)
     outside_weight: float = 100.0
+    # columns of the 6-state slot-frame error (e_along, e_cross, e_psi, u, v, r) that are the
+    # table's axes: (0, 1, 2) kinematic3, (0, ..., 5) full6, (0, 1, 2, 5) yaw4; None: from V.ndim
+    state_cols: tuple | None = None
 
     def __post_init__(self):
         self.V = np.ascontiguousarray(self.V, dtype=np.float64)
@@ -68,6 +71,11 @@ class OnlineTable:
         self.periodic = np.asarray(self.periodic, bool)
         if self.u_opt is not None:
             self.u_opt = [np.ascontiguousarray(self.u_opt[..., k], dtype=np.float64) for k in range(self.u_opt.shape[-1])]
+        if self.state_cols is None:
+            self.state_cols = tuple(range(self.V.ndim))
+        self.state_cols = tuple(int(c) for c in self.state_cols)
+        if len(self.state_cols) != self.V.ndim:
+            raise ValueError(f"state_cols {self.state_cols} do not match a {self.V.ndim}-axis table")
         self.hi = self.lo + self.dx * (np.asarray(self.V.shape) - np.where(self.periodic, 0, 1))
 
     @property
@@ -88,6 +96,7 @@ class OnlineTable:
 
     @classmethod
     def from_tables(cls, path) -> "OnlineTable":
+        from .nauv_hjb import STATE_COLUMNS
         from .tables import TableError, load_table
 
         t = load_table(path)
@@ -109,6 +118,7 @@ class OnlineTable:
             u_opt=t.u_opt if t.manifest["problem"]["kind"] == "kinematic3" else None,
             U_s=float(t.manifest["scenario"]["U_s"]),
             source=t,
+            state_cols=STATE_COLUMNS[t.manifest["problem"]["kind"]],
         )
 
     def local_updater(self):
@@ -211,6 +221,7 @@ class ReachSetController(Controller):
         self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
         self._Vflat = tb.V.ravel()
         self._shape = np.asarray(tb.V.shape, np.int64)
+        self._zcols = np.asarray(tb.state_cols, np.int64)
         self.n_fallback = 0
         self.local_values = []  # LocalValue of each obstacle seen so far
         self._seen_obstacles = set()
@@ -278,7 +289,7 @@ class ReachSetController(Controller):
             raise ValueError(f"reach-set step at t = {t} s is not on the sampling grid of the mission")
         e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
         info = {"fallback": None, "outside": False}
-        if not tb.inside(e0[: tb.ndim]):
+        if not tb.inside(e0[list(tb.state_cols)]):
             # Outside the table: V is continued by its boundary value plus a quadratic penalty on
             # the distance to the box (OnlineTable.value), which steers back into the table while
             # obstacle rejection still applies; counted and reported.
@@ -329,7 +340,7 @@ class ReachSetController(Controller):
         s0, s1 = self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i]
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
-        z = np.ascontiguousarray(e1[:, : tb.ndim])
+        z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
         Vk, excess = tb.value(z)
         for lv in self.local_values:
             if lv.active(t + self.T):
@@ -368,7 +379,7 @@ class ReachSetController(Controller):
                     self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
                     self.Q, self.R, self.T, self.beta, self._Vflat, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, uo[0].ravel(), uo[1].ravel(), Pu, Pr, nbr_pos, nbr_d, self.L,
-                    J, excess, world)
+                    J, excess, world, self._zcols)
         return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):

@@ -166,3 +166,55 @@ def test_neighbour_prediction_through_the_delay(table):
     stale = x0[:2]
     assert np.linalg.norm(pred - x[:2]) < 0.05
     assert np.linalg.norm(stale - x[:2]) > 0.5
+
+
+# ------------------------------------------------------------------ yaw4 (yaw-rate state in V)
+YAW4_SMALL = {**SMALL, "grid.e_psi": 12, "grid.r": [-0.5, 0.5, 5], "solver.max_time": 6.0}
+
+
+def test_yaw4_dynamics_are_the_model_at_zero_sway():
+    from reachmpc.model import dynamics
+    from reachmpc.precompute import make_setup
+
+    pr = make_setup(load_config("precompute/yaw4.toml")).problem
+    assert pr.kind == "yaw4" and pr.ndim == 4 and pr.u_ub[1] == pr.params.tau_r_max == -pr.u_lb[1]
+    rng = np.random.default_rng(0)
+    x = rng.uniform([-5, -5, -3, -0.5], [5, 5, 3, 0.5], (200, 4))
+    w = rng.uniform(pr.u_lb, pr.u_ub, (200, 2))
+    om = rng.uniform(-0.02, 0.02, (200, 1))
+    zero = np.zeros(200)
+    f = dynamics(np.column_stack([zero, zero, x[:, 2], pr.U_s + w[:, 0], zero, x[:, 3]]),
+                 np.column_stack([zero, w[:, 1]]), pr.params)
+    ref = np.column_stack([f[:, 0] - pr.U_s + om[:, 0] * x[:, 1], f[:, 1] - om[:, 0] * x[:, 0],
+                           f[:, 2] - om[:, 0], f[:, 5]])
+    assert np.max(np.abs(pr.rhs(x, w, om) - ref)) < 1e-12
+
+
+@pytest.fixture(scope="module")
+def yaw4_table(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tables") / "yaw4"
+    run_precompute(load_config("precompute/yaw4.toml", YAW4_SMALL), out, progress=False, log=lambda *a: None)
+    return OnlineTable.from_tables(out)
+
+
+def test_yaw4_table_fused_equals_reference_and_closes_the_loop(yaw4_table):
+    from reachmpc.scenario import scenario_path
+
+    tb = yaw4_table
+    assert tb.V.ndim == 4 and tb.state_cols == (0, 1, 2, 5) and tb.u_opt is None
+    sc = load_scenario(scenario_path("side_by_side"))
+    c = ReachSetController(tb)
+    c.reset(Setup(sc, 1))
+    rng = np.random.default_rng(0)
+    for k in range(4):
+        t = 0.5 * (10 + 7 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.1])
+        J1, ex1, w1, _ = c.fused_costs(t, x)
+        world, _, _ = c.endpoints(x)
+        J2, ex2 = c.candidate_costs(t, x, world)
+        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
+        assert np.array_equal(ex1 > 0, ex2 > 0)
+    res = simulate(line_scenario(initial_error=[0.0, 2.0, 0.0], duration=15.0), lambda i: ReachSetController(tb))
+    assert all(info[0]["fallback"] is None for info in res.infos)
+    assert np.all(np.isfinite(res.x))
