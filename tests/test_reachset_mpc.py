@@ -121,22 +121,28 @@ def test_table_must_match_the_scenario(table, change, field):
         controller(table, sc)
 
 
-def test_fused_kernel_equals_reference_costs(table):
+def assert_fused_equals_reference(tb, n, scale):
+    """The numba kernel and the NumPy reference agree on n perturbed states of vehicle 1 of the
+    pair (vehicle 1 has a neighbour, so the formation term is exercised)."""
     from reachmpc.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(table)
-    c.reset(Setup(sc, 1))  # vehicle 1 has a neighbour: the formation term is exercised
+    c = ReachSetController(tb)
+    c.reset(Setup(sc, 1))
     rng = np.random.default_rng(0)
-    for k in range(5):
+    for k in range(n):
         t = 0.5 * (10 + 7 * k)
         xr, _ = sc.reference_states(t)
-        x = xr[1] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+        x = xr[1] + rng.normal(scale=scale)
         J1, ex1, w1, _ = c.fused_costs(t, x)
         world, _, _ = c.endpoints(x)
         J2, ex2 = c.candidate_costs(t, x, world)
         assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
         assert np.array_equal(ex1 > 0, ex2 > 0) and np.allclose(w1, world, atol=1e-12)
+
+
+def test_fused_kernel_equals_reference_costs(table):
+    assert_fused_equals_reference(table, 5, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
 
 
 def test_neighbour_prediction_through_the_delay(table):
@@ -198,23 +204,9 @@ def yaw4_table(tmp_path_factory):
 
 
 def test_yaw4_table_fused_equals_reference_and_closes_the_loop(yaw4_table):
-    from reachmpc.scenario import scenario_path
-
     tb = yaw4_table
     assert tb.V.ndim == 4 and tb.state_cols == (0, 1, 2, 5) and tb.u_opt is None
-    sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(tb)
-    c.reset(Setup(sc, 1))
-    rng = np.random.default_rng(0)
-    for k in range(4):
-        t = 0.5 * (10 + 7 * k)
-        xr, _ = sc.reference_states(t)
-        x = xr[1] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.1])
-        J1, ex1, w1, _ = c.fused_costs(t, x)
-        world, _, _ = c.endpoints(x)
-        J2, ex2 = c.candidate_costs(t, x, world)
-        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
-        assert np.array_equal(ex1 > 0, ex2 > 0)
+    assert_fused_equals_reference(tb, 4, [1.0, 1.0, 0.2, 0.1, 0.05, 0.1])
     res = simulate(line_scenario(initial_error=[0.0, 2.0, 0.0], duration=15.0), lambda i: ReachSetController(tb))
     assert all(info[0]["fallback"] is None for info in res.infos)
     assert np.all(np.isfinite(res.x))
