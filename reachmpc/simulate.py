@@ -156,15 +156,14 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
             taus[k] = tau
             xs[k + 1] = x
-            for ob in obstacles:
-                if ob.appear_time <= tk + dt:
-                    pts = shapely.points(x[:, 0], x[:, 1])
-                    dists = shapely.distance(ob.polygon, pts)
-                    min_dist = min(min_dist, float(dists.min()))
-                    collisions += int(np.sum(dists <= 0.0))
-    lost = {}
-    for (s_, r_), link in channel._links.items():
-        lost[(s_, r_)] = np.asarray(channel.dropped_times(s_, r_))
+            visible = [ob for ob in obstacles if ob.appear_time <= tk + dt]
+            pts = shapely.points(x[:, 0], x[:, 1]) if visible else None
+            for ob in visible:
+                dists = shapely.distance(ob.polygon, pts)
+                min_dist = min(min_dist, float(dists.min()))
+                collisions += int(np.sum(dists <= 0.0))
+    stats = channel.stats()
+    lost = {link: np.asarray(channel.dropped_times(*link)) for link in stats["links"]}
     return SimResult(
         scenario=sc,
         controller=getattr(ctrls[0], "name", type(ctrls[0]).__name__),
@@ -175,7 +174,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         tau_ref=tau_ref,
         step_times=step_times,
         infos=infos,
-        channel_stats=channel.stats(),
+        channel_stats=stats,
         lost_times=lost,
         message_bytes=msg_bytes,
         min_obstacle_distance=min_dist,
