@@ -79,7 +79,9 @@ def cmd_simulate(args) -> int:
     m = metrics(res)
     out = Path(args.out)
     data = {"scenario": sc.name, "controller": args.controller, "metrics": m,
-            "step_time": step_time_stats(res), "channel": {f"{k}": v for k, v in res.channel_stats.items()},
+            "step_time": step_time_stats(res),
+            "channel": {"total": res.channel_stats["total"],
+                        "links": {f"{a}->{b}": v for (a, b), v in res.channel_stats["links"].items()}},
             "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance}
     write_json_atomic(out / "metrics.json", data)
     fig = save_figure([res], out / "trajectories.png", titles=[f"{sc.name}: {args.controller}"])

@@ -57,10 +57,11 @@ def test_cli_missing_file(tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
-def test_cli_simulate_writes_metrics_and_figure(tmp_path):
+@pytest.mark.parametrize("controller", ["los", "lqmpc"])
+def test_cli_simulate_writes_metrics_and_figure(tmp_path, controller):
     good = tmp_path / "s.toml"
     good.write_text('duration = 10.0\n')
-    r = subprocess.run([sys.executable, "-m", "reachmpc.cli", "simulate", str(good), "--controller", "los",
+    r = subprocess.run([sys.executable, "-m", "reachmpc.cli", "simulate", str(good), "--controller", controller,
                         "--out", str(tmp_path / "o"), "--quiet"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     import json
@@ -68,3 +69,6 @@ def test_cli_simulate_writes_metrics_and_figure(tmp_path):
     data = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert set(data["metrics"]) == {"TM", "FM", "CM", "C"}
     assert (tmp_path / "o" / "trajectories.png").stat().st_size > 1000
+    if controller == "lqmpc":  # it talks: the channel counters of both links are reported
+        assert set(data["channel"]["links"]) == {"0->1", "1->0"}
+        assert data["channel"]["total"]["sent"] == 2 * 20
