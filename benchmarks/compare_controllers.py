@@ -23,14 +23,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from reachmpc.experiments import (  # noqa: E402
-    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, lqmpc_controllers, run_cells, table_cells)
-from reachmpc.metrics import metrics  # noqa: E402
-from reachmpc.precompute import ensure_table, load_config  # noqa: E402
-from reachmpc.reachset_mpc import ReachSetFactory  # noqa: E402
-from reachmpc.reference import Formation  # noqa: E402
-from reachmpc.scenario import FormationSection, load_scenario, scenario_path  # noqa: E402
-from reachmpc.simulate import simulate  # noqa: E402
+from reachmpc.sim.metrics import metrics  # noqa: E402
+from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
+from reachmpc.reachset.controller import ReachSetFactory  # noqa: E402
+from reachmpc.mission.reference import Formation  # noqa: E402
+from reachmpc.mission.scenario import FormationSection, load_scenario, scenario_path  # noqa: E402
+from reachmpc.sim.simulate import simulate  # noqa: E402
 
 def get_table(args) -> str:
     """The default table (reused when valid, else built: about 20 s): the same one the README's

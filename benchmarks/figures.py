@@ -27,11 +27,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from reachmpc.experiments import lqmpc_controllers  # noqa: E402
-from reachmpc.metrics import metrics  # noqa: E402
-from reachmpc.plotting import plot_trajectories  # noqa: E402
-from reachmpc.scenario import ChannelSection, NoiseSection, load_scenario, scenario_path  # noqa: E402
-from reachmpc.simulate import simulate  # noqa: E402
+from reachmpc.sim.experiments import lqmpc_controllers  # noqa: E402
+from reachmpc.sim.metrics import metrics  # noqa: E402
+from reachmpc.sim.plotting import plot_trajectories  # noqa: E402
+from reachmpc.mission.scenario import ChannelSection, NoiseSection, load_scenario, scenario_path  # noqa: E402
+from reachmpc.sim.simulate import simulate  # noqa: E402
 
 
 CONTROLLER = {"name": "lqmpc", "make": lqmpc_controllers, "title": "LQ MPC"}
@@ -114,8 +114,8 @@ def main(argv=None) -> int:
     written = []
     for name in names:
         if name == "reachset":
-            from reachmpc.precompute import ensure_table, load_config
-            from reachmpc.reachset_mpc import ReachSetFactory
+            from reachmpc.reachset.precompute import ensure_table, load_config
+            from reachmpc.reachset.controller import ReachSetFactory
 
             folder, _ = ensure_table(load_config(None), args.table, progress=False, log=lambda *a: None)
             CONTROLLER.update(name="reachset", make=ReachSetFactory(str(folder)), title="reach-set MPC")

@@ -30,44 +30,21 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from reachmpc import hjb  # noqa: E402
+from reachmpc.hjb.systems import air3d  # noqa: E402
+from reachmpc.hjb.systems.air3d import HI, HORIZON, LO, RADIUS, TURN, V_A, V_B  # noqa: E402
 
-LO = (-6.0, -10.0, 0.0)
-HI = (20.0, 10.0, 2 * math.pi)
-V_A = V_B = 5.0
-TURN = 1.0
-RADIUS = 5.0
-HORIZON = 2.8
 CFL = 0.75
 
 
-def air3d_dynamics() -> hjb.ControlAffineDynamics:
-    def f0(x):
-        psi = x[..., 2]
-        return jnp.stack([-V_A + V_B * jnp.cos(psi), V_B * jnp.sin(psi), jnp.zeros_like(psi)], axis=-1)
-
-    def G(x):  # evader turn rate a
-        return jnp.stack([x[..., 1], -x[..., 0], -jnp.ones_like(x[..., 0])], axis=-1)[..., None]
-
-    return hjb.ControlAffineDynamics(
-        f0, G, [-TURN], [TURN], d_G=[[0.0], [0.0], [1.0]], d_lb=[-TURN], d_ub=[TURN],
-        control_mode="max", disturbance_mode="min",
-    )
-
-
 def run_reachmpc(shape, hamiltonian, repeats):
-    grid = hjb.Grid.from_bounds(LO, HI, shape, periodic=[2], boundary="away_from_zero")
-    v0 = np.linalg.norm(grid.states()[..., :2], axis=-1) - RADIUS
-    dyn = air3d_dynamics()
-    settings = hjb.SolverSettings(scheme="weno5", hamiltonian=hamiltonian, rk_order=3, cfl=CFL)
     t0 = time.perf_counter()
-    sol = hjb.solve(grid, dyn, v0, [0.0, -HORIZON], settings=settings, tube="min_hamiltonian")
+    sol = air3d.solve(shape, hamiltonian, CFL)
     sol.final.block_until_ready()
     first = time.perf_counter() - t0
     warm = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        sol = hjb.solve(grid, dyn, v0, [0.0, -HORIZON], settings=settings, tube="min_hamiltonian")
+        sol = air3d.solve(shape, hamiltonian, CFL)
         sol.final.block_until_ready()
         warm.append(time.perf_counter() - t0)
     w = min(warm) if warm else first

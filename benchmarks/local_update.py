@@ -3,7 +3,7 @@
 The triangle scenario (reachmpc/data/triangle_obstacle.toml): straight line at 1 m/s, obstacle
 square 70..78 x -4..4 m appearing at t = 40 s, safety radius 2 m; slot of vehicle 0. The
 kinematic 3-state table is solved here with the precompute pipeline's problem, grid and settings
-(reachmpc.precompute.make_setup; eno2 + RK2, discount 1 / (N_p T)), then the update at t0 = 40 s
+(reachmpc.reachset.precompute.make_setup; eno2 + RK2, discount 1 / (N_p T)), then the update at t0 = 40 s
 is timed against the same chunked computation on the whole table grid (both compiled beforehand).
 
     python benchmarks/local_update.py --quick            # 41 x 41 x 24 table, 1 m cells
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from reachmpc import hjb  # noqa: E402
-from reachmpc.local_update import LocalUpdater, scenario_slot_pose  # noqa: E402
-from reachmpc.precompute import load_config, make_setup  # noqa: E402
+from reachmpc.reachset.local_update import LocalUpdater, scenario_slot_pose  # noqa: E402
+from reachmpc.reachset.precompute import load_config, make_setup  # noqa: E402
 
 
 def build_table(n_pos, n_psi, extent):

@@ -1,6 +1,6 @@
 """Precompute cost against grid size and dimension (issue 5): time, peak memory, point updates/s.
 
-Cases: the two NAUV value problems of reachmpc.nauv_hjb (kinematic3: 3 axes, full6: 6 axes, at
+Cases: the two NAUV value problems of reachmpc.reachset.problems (kinematic3: 3 axes, full6: 6 axes, at
 several grid sizes) and, for 3 to 6 axes, a chain-of-integrators value problem with the same
 scheme (ENO2 + TVD-RK2, local LF), which isolates the dimension. Each case runs in its own
 subprocess (so ru_maxrss is that case's peak) for a fixed amount of solver time, after one
@@ -33,7 +33,7 @@ if case["kind"] == "chain":
                                     running_cost=lambda x: (x ** 2).sum(-1))
     discount = 0.1
 else:
-    from reachmpc.precompute import load_config, make_setup
+    from reachmpc.reachset.precompute import load_config, make_setup
     names = ["e_along", "e_cross", "e_psi", "u", "v", "r"]
     over = {}
     base = load_config(case["config"])

@@ -18,9 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from reachmpc.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE,
-                                  check_conclusions, lqmpc_controllers, run_cells,
-                                  step_time_benchmark, table_cells)
+from reachmpc.sim.experiments import METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, check_conclusions, lqmpc_controllers, run_cells, step_time_benchmark, table_cells
 
 
 def format_table(results) -> str:
@@ -63,7 +61,7 @@ def main(argv=None) -> int:
     results = run_cells(lqmpc_controllers, table_cells(), range(n_seeds), jobs=args.jobs,
                         duration=duration, progress=sys.stderr.isatty() or bool(os.environ.get("TQDM")))
     print(f"Table 2.1 (LQ MPC, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; "
-          "seed's values in parentheses; units of reachmpc.metrics)")
+          "seed's values in parentheses; units of reachmpc.sim.metrics)")
     print(format_table(results))
     bad = [k for k, v in results.items() if not v["finite"]]
     fb = sum(v["fallbacks"] for v in results.values())

@@ -61,8 +61,8 @@ def build_table(overrides: dict | None = None, config=DEFAULT_CONFIG, log=print)
     Uses the documented batch job, ``run_precompute(load_config(config, overrides), out, ...)``.
     Built under a private name and renamed into place, so two kernels never see half a table.
     """
-    from reachmpc.precompute import load_config, run_precompute
-    from reachmpc.tables import TableError, verify_table
+    from reachmpc.reachset.precompute import load_config, run_precompute
+    from reachmpc.reachset.tables import TableError, verify_table
 
     overrides = table_overrides() if overrides is None else dict(overrides)
     cfg_key = hashlib.sha256(json.dumps([str(config), overrides], sort_keys=True).encode()).hexdigest()[:12]
@@ -95,9 +95,9 @@ def build_table(overrides: dict | None = None, config=DEFAULT_CONFIG, log=print)
 # ----------------------------------------------------------------------------------- Table 2.1
 def format_table_2_1(results: dict, seed_table=None, nominal=None) -> str:
     """Text table in the seed's layout: rows (communication mode, controller), blocks of TM FM CM C
-    per noise level. ``results`` maps a controller name to :func:`reachmpc.experiments.run_cells`
+    per noise level. ``results`` maps a controller name to :func:`reachmpc.sim.experiments.run_cells`
     output; the seed's values (``seed_table``) are printed in parentheses under each row."""
-    from reachmpc.experiments import METRICS, NOISES, ROW_TITLES
+    from reachmpc.sim.experiments import METRICS, NOISES, ROW_TITLES
 
     width = 9
     head = f"{'':44}" + "".join(f"{f'mean={m:g} var={v:g}':^{4 * width}}" for m, v in NOISES)

@@ -13,8 +13,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .config import ConfigError
-from .tables import TableError
+from reachmpc.mission.config import ConfigError
+from reachmpc.reachset.tables import TableError
 
 CONTROLLERS = ("lqmpc", "reachset", "los")
 DEFAULT_TABLE = "tables/default"
@@ -23,16 +23,16 @@ DEFAULT_TABLE = "tables/default"
 def make_controllers(name: str, scenario, **options):
     """One controller per vehicle of ``scenario``, by registry name."""
     if name == "los":
-        from .controller import SlotTracker
+        from reachmpc.control.los import SlotTracker
 
         return [SlotTracker(**options) for _ in range(scenario.n)]
     if name == "reachset":
-        from .reachset_mpc import OnlineTable, ReachSetController
+        from reachmpc.reachset.controller import OnlineTable, ReachSetController
 
         table = OnlineTable.from_tables(options.pop("table", DEFAULT_TABLE))
         return [ReachSetController(table, **options) for _ in range(scenario.n)]
     if name == "lqmpc":
-        from .lqmpc import LQMPC
+        from reachmpc.lqmpc.controller import LQMPC
 
         return [LQMPC(**options) for _ in range(scenario.n)]
     raise ConfigError(f"--controller: unknown controller '{name}', choose one of {list(CONTROLLERS)}")
@@ -50,7 +50,7 @@ def write_json_atomic(path, data) -> Path:
 
 
 def _resolve_scenario(arg):
-    from .scenario import load_scenario, scenario_path
+    from reachmpc.mission.scenario import load_scenario, scenario_path
 
     if arg is None:
         return load_scenario(None)
@@ -69,9 +69,9 @@ def format_table(rows: dict) -> str:
 
 
 def cmd_simulate(args) -> int:
-    from .metrics import metrics, step_time_stats
-    from .plotting import save_figure
-    from .simulate import simulate
+    from reachmpc.sim.metrics import metrics, step_time_stats
+    from reachmpc.sim.plotting import save_figure
+    from reachmpc.sim.simulate import simulate
 
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
@@ -93,10 +93,10 @@ def cmd_simulate(args) -> int:
 def cmd_run(args) -> int:
     """The main job on embedded defaults: precompute (or reuse) the default table, run every
     controller on the seed's side-by-side scenario, print the comparison, write the figures."""
-    from .metrics import metrics, step_time_stats
-    from .plotting import save_figure
-    from .precompute import ensure_table, load_config
-    from .simulate import simulate
+    from reachmpc.sim.metrics import metrics, step_time_stats
+    from reachmpc.sim.plotting import save_figure
+    from reachmpc.reachset.precompute import ensure_table, load_config
+    from reachmpc.sim.simulate import simulate
 
     out = Path(args.out)
     if "reachset" in args.controllers:
@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 
-    from .precompute import add_parser as add_precompute_parser
+    from reachmpc.reachset.precompute import add_parser as add_precompute_parser
 
     add_precompute_parser(sub)
     return ap

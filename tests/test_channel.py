@@ -1,4 +1,4 @@
-"""Tests of the acoustic channel and the neighbour model (reachmpc.channel)."""
+"""Tests of the acoustic channel and the neighbour model (reachmpc.sim.channel)."""
 
 import math
 
@@ -7,20 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reachmpc.channel import (
-    EVOLOGICS_IM_MAX_BYTES,
-    AcousticChannel,
-    Bernoulli,
-    ChannelConfig,
-    DuneRange,
-    GilbertElliott,
-    LinkState,
-    NeighbourModel,
-    NoLoss,
-    decode_state,
-    encode_state,
-)
-from reachmpc.model import LAUV, rk4_step
+from reachmpc.control.messages import EVOLOGICS_IM_MAX_BYTES, decode_state, encode_state
+from reachmpc.sim.channel import AcousticChannel, Bernoulli, ChannelConfig, DuneRange, GilbertElliott, LinkState, NoLoss
+from reachmpc.control.neighbours import NeighbourModel
+from reachmpc.vehicle.model import LAUV, rk4_step
 
 N_MSG = 10_000
 PAYLOAD = np.zeros(7)

@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from reachmpc.config import ConfigError
-from reachmpc.scenario import load_scenario
+from reachmpc.mission.config import ConfigError
+from reachmpc.mission.scenario import load_scenario
 
 
 @pytest.mark.parametrize(
@@ -34,7 +34,7 @@ def test_bad_scenarios_name_the_field(data, field):
 
 
 def test_embedded_scenarios_load():
-    from reachmpc.scenario import scenario_path
+    from reachmpc.mission.scenario import scenario_path
 
     for name in ("side_by_side", "triangle_obstacle", "dropouts"):
         sc = load_scenario(scenario_path(name))

@@ -3,8 +3,8 @@
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from reachmpc.discretize import discretize, linearize, zoh
-from reachmpc.model import LAUV, dynamics, rk4_step
+from reachmpc.vehicle.discretize import discretize, linearize, zoh
+from reachmpc.vehicle.model import LAUV, dynamics, rk4_step
 
 T = 0.5
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from reachmpc import hjb
-from reachmpc.model import LAUV, control_affine
+from reachmpc.vehicle.model import LAUV, control_affine
 
 
 def box_holonomic():

@@ -1,4 +1,4 @@
-"""Obstacle local value update (reachmpc.local_update; docs/local_update.md).
+"""Obstacle local value update (reachmpc.reachset.local_update; docs/local_update.md).
 
 A small kinematic 3-state table (31 x 31 x 16, 1 m cells, the triangle scenario's LAUV, Q, R,
 discount 0.1 1/s) is solved once per module; the slot moves along +x at 1 m/s; the obstacle is a
@@ -10,9 +10,9 @@ import pytest
 import shapely
 
 from reachmpc import hjb
-from reachmpc.local_update import LocalUpdater, RegionError, scenario_slot_pose, signed_distance
-from reachmpc.nauv_hjb import make_problem
-from reachmpc.scenario import load_scenario, scenario_path
+from reachmpc.reachset.local_update import LocalUpdater, RegionError, scenario_slot_pose, signed_distance
+from reachmpc.reachset.problems import make_problem
+from reachmpc.mission.scenario import load_scenario, scenario_path
 
 SETTINGS = hjb.SolverSettings(scheme="eno2", rk_order=2)
 DISCOUNT = 0.1

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from reachmpc.lowlevel import PlanTracker, plan_frame_error
-from reachmpc.model import LAUV, rk4_step
+from reachmpc.control.lowlevel import PlanTracker, plan_frame_error
+from reachmpc.vehicle.model import LAUV, rk4_step
 
 DT, T = 0.05, 0.5
 R = (0.02, 0.2)

@@ -6,14 +6,14 @@ import pytest
 import shapely
 from scipy.optimize import minimize
 
-from reachmpc.controller import Setup
-from reachmpc.discretize import linearize
-from reachmpc.lqmpc import LQMPC
-from reachmpc.metrics import metrics
-from reachmpc.model import LAUV
-from reachmpc.obstacles import HalfPlaneObstacle, starboard_normal
-from reachmpc.scenario import ChannelSection, MPCSection, load_scenario, scenario_path
-from reachmpc.simulate import simulate
+from reachmpc.control.interface import Setup
+from reachmpc.vehicle.discretize import linearize
+from reachmpc.lqmpc.controller import LQMPC
+from reachmpc.sim.metrics import metrics
+from reachmpc.vehicle.model import LAUV
+from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
+from reachmpc.mission.scenario import ChannelSection, MPCSection, load_scenario, scenario_path
+from reachmpc.sim.simulate import simulate
 
 
 def side_by_side(**changes):
@@ -23,7 +23,7 @@ def side_by_side(**changes):
 def test_batched_expm_matches_scipy():
     from scipy.linalg import expm
 
-    from reachmpc.discretize import expm_batched
+    from reachmpc.vehicle.discretize import expm_batched
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(7, 6))

@@ -7,16 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reachmpc.model import (
-    LAUV,
-    REMUS100,
-    control_affine,
-    dynamics,
-    get_params,
-    jacobians,
-    kinetic_energy,
-    rk4_step,
-)
+from reachmpc.vehicle.model import LAUV, REMUS100, control_affine, dynamics, get_params, jacobians, kinetic_energy, rk4_step
 
 jax.config.update("jax_enable_x64", True)
 

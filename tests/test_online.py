@@ -3,7 +3,7 @@
 import numpy as np
 
 from reachmpc.hjb import Grid, interpolate
-from reachmpc.online import blend_cells, cell_weights, interp_table
+from reachmpc.reachset.kernels import blend_cells, cell_weights, interp_table
 
 
 def test_numba_interpolation_matches_solver_interpolation():

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from reachmpc import cli, hjb
-from reachmpc.config import ConfigError
-from reachmpc.precompute import Interrupted, checkpoint_path, load_config, make_setup, run_precompute
-from reachmpc.tables import load_table
+from reachmpc.mission.config import ConfigError
+from reachmpc.reachset.precompute import Interrupted, checkpoint_path, load_config, make_setup, run_precompute
+from reachmpc.reachset.tables import load_table
 
 SMALL = {  # a reduced default: seconds, not minutes
     "grid.e_along": [-8.0, 8.0, 17], "grid.e_cross": [-8.0, 8.0, 17], "grid.e_psi": 12,
@@ -80,7 +80,7 @@ def test_cli_help_and_errors(capsys):
 
 
 def test_full6_uses_the_model_definition():
-    from reachmpc.model import LAUV, dynamics
+    from reachmpc.vehicle.model import LAUV, dynamics
 
     st = make_setup(load_config("precompute/full6.toml"))
     pr = st.problem
@@ -147,7 +147,7 @@ def test_value_matches_brute_force_rollouts(tmp_path):
 def test_builtin_defaults_equal_precompute_default_toml():
     # `reachmpc run` uses the built-in defaults (no file needed after `pip install .`);
     # precompute/default.toml spells out the same job.
-    from reachmpc.config import as_dict
+    from reachmpc.mission.config import as_dict
 
     a, b = (as_dict(load_config(p)) for p in (None, "precompute/default.toml"))
     a.pop("base_dir"), b.pop("base_dir")

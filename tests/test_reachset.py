@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from reachmpc.model import LAUV
-from reachmpc.reachset import (candidate_controls, compute_reach_sets, convex_hull, effort_cost,
-                               simulate_sequences)
+from reachmpc.vehicle.model import LAUV
+from reachmpc.reachset.reach_sets import candidate_controls, compute_reach_sets, convex_hull, effort_cost, simulate_sequences
 
 DELTA, SUB = 0.5, 5
 AXES = (np.array([0.2, 1.0, 1.8]), np.array([-0.3, 0.0, 0.3]), np.array([-0.5, 0.0, 0.5]))
@@ -81,8 +80,8 @@ def test_padding_is_harmless(reach):
 
 
 def test_fine_candidates_near_trim_are_constant_and_inside_the_box():
-    from reachmpc.model import LAUV
-    from reachmpc.reachset import candidate_controls
+    from reachmpc.vehicle.model import LAUV
+    from reachmpc.reachset.reach_sets import candidate_controls
 
     trim = (LAUV.trim_thrust(1.0), 0.0)
     base = candidate_controls(LAUV, 2, 5)

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from reachmpc.controller import Setup
-from reachmpc.model import rk4_step
-from reachmpc.precompute import load_config, run_precompute
-from reachmpc.reachset_mpc import OnlineTable, ReachSetController
-from reachmpc.scenario import load_scenario
-from reachmpc.simulate import simulate
+from reachmpc.control.interface import Setup
+from reachmpc.vehicle.model import rk4_step
+from reachmpc.reachset.precompute import load_config, run_precompute
+from reachmpc.reachset.controller import OnlineTable, ReachSetController
+from reachmpc.mission.scenario import load_scenario
+from reachmpc.sim.simulate import simulate
 
 SMALL = {
     "grid.e_along": [-10.0, 10.0, 21], "grid.e_cross": [-10.0, 10.0, 21], "grid.e_psi": 16,
@@ -114,7 +114,7 @@ def test_closed_loop_converges_to_the_slot(table):
                                            ({"cost": {"Q": [5.0, 1.0, 2.0]}}, "cost.Q"),
                                            ({"vehicle": {"name": "REMUS100"}}, "vehicle.name")])
 def test_table_must_match_the_scenario(table, change, field):
-    from reachmpc.config import ConfigError
+    from reachmpc.mission.config import ConfigError
 
     sc = line_scenario(**change)
     with pytest.raises(ConfigError, match=field + ": the reach-set table was built for"):
@@ -124,7 +124,7 @@ def test_table_must_match_the_scenario(table, change, field):
 def assert_fused_equals_reference(tb, n, scale):
     """The numba kernel and the NumPy reference agree on n perturbed states of vehicle 1 of the
     pair (vehicle 1 has a neighbour, so the formation term is exercised)."""
-    from reachmpc.scenario import scenario_path
+    from reachmpc.mission.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side"))
     c = ReachSetController(tb)
@@ -146,8 +146,8 @@ def test_fused_kernel_equals_reference_costs(table):
 
 
 def test_neighbour_prediction_through_the_delay(table):
-    from reachmpc.channel import Message, encode_state
-    from reachmpc.scenario import scenario_path
+    from reachmpc.control.messages import Message, encode_state
+    from reachmpc.mission.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side")).with_(
         channel=load_scenario({"channel": {"mode": "delay", "delay": 0.1}}).channel)
@@ -179,8 +179,8 @@ YAW4_SMALL = {**SMALL, "grid.e_psi": 12, "grid.r": [-0.5, 0.5, 5], "solver.max_t
 
 
 def test_yaw4_dynamics_are_the_model_at_zero_sway():
-    from reachmpc.model import dynamics
-    from reachmpc.precompute import make_setup
+    from reachmpc.vehicle.model import dynamics
+    from reachmpc.reachset.precompute import make_setup
 
     pr = make_setup(load_config("precompute/yaw4.toml")).problem
     assert pr.kind == "yaw4" and pr.ndim == 4 and pr.u_ub[1] == pr.params.tau_r_max == -pr.u_lb[1]

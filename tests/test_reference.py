@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from reachmpc.model import LAUV, dynamics
-from reachmpc.reference import Formation, SineReference, slot_states
+from reachmpc.vehicle.model import LAUV, dynamics
+from reachmpc.mission.reference import Formation, SineReference, slot_states
 
 
 def test_sine_travels_along_track_at_nominal_speed():
@@ -28,7 +28,7 @@ def test_slot_states_are_kinematically_consistent():
 
 
 def test_feedforward_holds_straight_cruise():
-    from reachmpc.reference import LineReference
+    from reachmpc.mission.reference import LineReference
 
     x, tau = slot_states(LineReference(speed=1.2), (0.0, 0.0), np.array([5.0]), LAUV)
     assert np.allclose(dynamics(x, tau, LAUV)[..., 3:], 0.0, atol=1e-9)

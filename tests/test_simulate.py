@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from reachmpc.controller import Controller, Decision, SlotTracker
-from reachmpc.metrics import metrics
-from reachmpc.model import rk4_step
-from reachmpc.scenario import load_scenario
-from reachmpc.simulate import ControllerError, simulate
+from reachmpc.control.interface import Controller, Decision
+from reachmpc.control.los import SlotTracker
+from reachmpc.sim.metrics import metrics
+from reachmpc.vehicle.model import rk4_step
+from reachmpc.mission.scenario import load_scenario
+from reachmpc.sim.simulate import ControllerError, simulate
 
 
 def short(**over):

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from reachmpc.tables import Axis, Labeled, TableError, load_table, save_table, sha256_file
+from reachmpc.reachset.tables import Axis, Labeled, TableError, load_table, save_table, sha256_file
 
 
 def _write(folder, V=None):

@@ -4,7 +4,7 @@ Over one MPC step ``Delta`` (the scenario's ``T``) the vehicle starts at the bod
 pose ``(0, 0, 0)``, with velocities ``(u0, v0, r0)`` from a grid of velocity cells. A fixed set
 of ``K`` candidate control sequences (piecewise constant, ``S`` segments, each input from a
 ``levels x levels`` grid of the actuator box, corners included) is simulated through the full
-model (2.1) with :func:`reachmpc.model.rk4_step`, vectorised over cells and candidates. Each
+model (2.1) with :func:`reachmpc.vehicle.model.rk4_step`, vectorised over cells and candidates. Each
 endpoint is a point of the reach set ``R(t + Delta, (t, x(t)))`` of the extended system of (2.7):
 its state (6) and the effort part of the running cost, ``int (tau - tau_trim)' R (tau - tau_trim)
 dt`` (exact for piecewise-constant inputs); the tracking part of ``l`` depends on the slot and is
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from .model import VehicleParams, rk4_step
+from reachmpc.vehicle.model import VehicleParams, rk4_step
 
 
 def candidate_controls(p: VehicleParams, segments: int = 2, levels: int = 5, fine_u=(), fine_r=(),
@@ -193,7 +193,7 @@ def levelset_reach(vel_lo, vel_hi, box_lo, box_hi, shape, Delta: float, scheme: 
     """
     import jax.numpy as jnp
 
-    from . import hjb
+    from reachmpc import hjb
 
     grid = hjb.Grid.from_bounds(box_lo, box_hi, shape, boundary="away_from_zero")
 
@@ -218,7 +218,7 @@ def compare_levelset(hull: Hull, endpoints, grid, phi, samples: int = 20000, see
     ``hull_in_levelset``: fraction of the polytope's volume inside it; ``iou``: intersection over
     union (Monte Carlo on ``samples`` uniform points in the grid box).
     """
-    from .hjb import interpolate
+    from reachmpc.hjb import interpolate
 
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(grid.lo), np.asarray(grid.hi)

@@ -8,7 +8,7 @@ prediction horizon ``N_p`` for itself and its formation neighbours ``G(i)``:
     s.t. x_{k+1}^j = Phi_k^j x_k^j + Psi_k^j tau_k^j + gamma_k^j,  x_0^j = x_t^j      (2.4)
          y_k^j = C x_k^j = (x, y, psi)                                                (2.5)
          x_k^j in [x_LB, x_UB] (soft),  tau_k^j in [tau_LB, tau_UB]                   (2.6)
-         obstacle half-planes n . (x, y)_k^j >= b (soft, see :mod:`reachmpc.obstacles`)
+         obstacle half-planes n . (x, y)_k^j >= b (soft, see :mod:`reachmpc.lqmpc.obstacles`)
 
 with ``V = {i} u G(i)``. As (2.4)-(2.6) hold for every ``j in V``, the neighbours' inputs are
 decision variables too; (2.3) as printed lists vehicle ``i``'s terms only, and we add the
@@ -18,7 +18,7 @@ free). ``E(V)`` are the formation edges with both ends in ``V``; for the pair th
 (2.3). With identical data, the two vehicles of the pair solve the same problem.
 
 Linearisation and deviation variables. ``Phi_k, Psi_k, gamma_k`` are the exact ZOH
-discretisation (:func:`reachmpc.discretize.zoh`) of (2.1) linearised about a *nominal*
+discretisation (:func:`reachmpc.vehicle.discretize.zoh`) of (2.1) linearised about a *nominal*
 trajectory, re-computed at every step: it starts at the current estimates and follows the
 previous optimal prediction (shifted by one period; the reference before the first solve) under
 the shifted plan plus a fixed LQR correction towards it (:meth:`LQMPC._solve`). The QP is
@@ -33,13 +33,13 @@ penalty, so disturbances cannot make the QP infeasible. A step whose status is n
 is counted (``Decision.info["fallback"]``, ``["n_fallback"]``).
 
 Neighbour data (steps 2-3). Every step sends the own state and the first ``plan_steps`` planned
-inputs (:func:`reachmpc.channel.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
+inputs (:func:`reachmpc.control.messages.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
 message). Neighbour ``j``'s initial state ``x_t^j`` is, in this order:
 
 * channel mode ``none``: no data ever -- ``j`` is assumed to sit at its reference slot, applying
   the feed-forward ``tau_ref`` (source ``"reference"``);
 * a new message arrived: with ``predict = true`` its state is propagated through the delay by a
-  :class:`reachmpc.channel.NeighbourModel` running the transmitted plan (``"predicted"``); with
+  :class:`reachmpc.control.neighbours.NeighbourModel` running the transmitted plan (``"predicted"``); with
   ``predict = false`` the stale state is used as is (``"stale"``);
 * no new message (lost or late), after a first solve: the vehicle's own model of ``j``, i.e.
   the state its previous QP predicted for ``j`` at ``t`` (``"model"``);
@@ -51,7 +51,7 @@ between (steps 5-7). :meth:`LQMPC.inner` is the fast low-level loop at the simul
 ``tau = tau_plan + K (x_plan(t) - x(t))`` clipped to the actuator box, with ``x_plan`` the own
 plan over the current period (affine ZOH model at ``dt``) and ``K`` a fixed discrete LQR gain of
 the straight-cruise linearisation, applied to the error expressed in the plan's heading frame
-(the shared :class:`reachmpc.lowlevel.PlanTracker`, so both controllers have the same lower layer).
+(the shared :class:`reachmpc.control.lowlevel.PlanTracker`, so both controllers have the same lower layer).
 """
 
 from __future__ import annotations
@@ -63,12 +63,13 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .channel import NeighbourModel, encode_state
-from .controller import Controller, Decision, Setup
-from .discretize import linearize, zoh
-from .lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
-from .model import NU, NX, wrap_angle
-from .obstacles import HalfPlaneObstacle, starboard_normal
+from reachmpc.control.neighbours import NeighbourModel
+from reachmpc.control.messages import encode_state
+from reachmpc.control.interface import Controller, Decision, Setup
+from reachmpc.vehicle.discretize import linearize, zoh
+from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
+from reachmpc.vehicle.model import NU, NX, wrap_angle
+from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 
 _NB = 3  # bounded states per step: u, v, r
 
@@ -435,7 +436,7 @@ class LQMPC(Controller):
     # ---------------------------------------------------------------------------------------
 
     def inner(self, t, state, tau):
-        """Fast loop (:class:`reachmpc.lowlevel.PlanTracker`): ``tau_plan + K e``, clipped."""
+        """Fast loop (:class:`reachmpc.control.lowlevel.PlanTracker`): ``tau_plan + K e``, clipped."""
         return self.tracker.command(t, state)
 
     # ---------------------------------------------------------------------------------------

@@ -182,7 +182,7 @@ class Table:
 
     ``V`` on ``axes`` (the slot-frame grid); ``grad`` (``grid + (ndim,)``) and ``u_opt``
     (``grid + (m,)``) for cheap control extraction; ``reach`` the one-step reach sets
-    (:class:`reachmpc.reachset.ReachSets`); ``arrays`` every array by ``"file/name"``.
+    (:class:`reachmpc.reachset.reach_sets.ReachSets`); ``arrays`` every array by ``"file/name"``.
     """
 
     folder: Path
@@ -204,7 +204,7 @@ class Table:
 
     def grid(self):
         """The :class:`reachmpc.hjb.Grid` of ``V``."""
-        from .hjb import Grid
+        from reachmpc.hjb import Grid
 
         lo = [a.coords[0] for a in self.axes]
         hi = [a.coords[0] + a.period if a.periodic else a.coords[-1] for a in self.axes]
@@ -216,7 +216,7 @@ class Table:
 
         Returns ``(values, outside_mask)``; periodic axes wrap.
         """
-        from .hjb import interpolate
+        from reachmpc.hjb import interpolate
 
         return interpolate(self.grid(), self.V, np.asarray(points, dtype=np.float64), outside=outside)
 
@@ -296,7 +296,7 @@ def load_table(folder) -> Table:
                  for n in vdims)
     reach = None
     if "reach/endpoints" in arrays:
-        from .reachset import ReachSets
+        from reachmpc.reachset.reach_sets import ReachSets
 
         g = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("reach/")}
         reach = ReachSets(axes=(coords["u0"], coords["v0"], coords["r0"]),

@@ -1,27 +1,19 @@
-"""Acoustic channel between AUVs and model-based prediction of neighbours.
+"""Acoustic channel between AUVs (seed sec. 2.3: delayed, lossy state exchange).
 
-The seed (shared/seed/000_f5ff03ad873e3452.txt, sec. 2.3) exchanges state data and planned
-controls over acoustic modems, with delays and dropouts; "missing sampled data [is replaced] by
-simulated data" and "the model state value is reset when a message with the true state data of
-other AUVs is received". This module provides both halves:
-
-* :class:`AcousticChannel` -- a discrete-event channel. A message sent at ``t`` over distance
-  ``d`` with ``s`` bytes arrives at ``t + d / c + 8 s / bit_rate`` (plus optional jitter), may be
-  lost (:class:`Bernoulli`, bursty :class:`GilbertElliott`, DUNE's :class:`DuneRange`, or an
-  explicit dropout schedule), duplicated or reordered, and is handed to the receiver only once
-  its arrival time has passed.
-* :class:`NeighbourModel` -- one vehicle's model of one neighbour: reset on each (newer) message,
-  integrated forward through the delay with the same RK4 integrator as the simulator
-  (:func:`reachmpc.model.rk4_step`), applying the neighbour's transmitted plan when known.
+:class:`AcousticChannel` is a discrete-event channel. A message sent at ``t`` over distance ``d``
+with ``s`` bytes arrives at ``t + d / c + 8 s / bit_rate`` (plus optional jitter), may be lost
+(:class:`Bernoulli`, bursty :class:`GilbertElliott`, DUNE's :class:`DuneRange`, or an explicit
+dropout schedule), duplicated or reordered, and is handed to the receiver only once its arrival
+time has passed. What travels is a :class:`reachmpc.control.messages.Message`; the wire format
+of its payload and the receivers' neighbour models belong to the controllers
+(:mod:`reachmpc.control.messages`, :mod:`reachmpc.control.neighbours`).
 
 Numbers (shared/reference/vehicle_and_channel.md, section "Acoustic channel"):
 
 * speed of sound 1500 m/s, i.e. 0.1 s per 150 m -- the seed's "0.1 sec delay" case;
 * DUNE simulated modem (LSTS/dune ``Simulators/AcousticModem``, ``etc/auv/simulator.ini``):
   100 bit/s, max range 3000 m, delivery probability
-  ``p = exp(-d^2 / (2 750^2)) exp(-s^2 / (2 800^2))`` (d in m, s in bytes);
-* EvoLogics S2CR "instant messages" carry at most 64 bytes (DUNE ``Transports/Evologics``),
-  hence the compact payload of :func:`encode_state` (32 bytes for a state, +4 bytes per plan step).
+  ``p = exp(-d^2 / (2 750^2)) exp(-s^2 / (2 800^2))`` (d in m, s in bytes).
 """
 
 from __future__ import annotations
@@ -32,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .model import NU, NX, VehicleParams, rk4_step
+from reachmpc.control.messages import Message
 
 #: Speed of sound in sea water, m/s (reference file; DUNE simulated modem).
 SOUND_SPEED = 1500.0
@@ -40,101 +32,6 @@ SOUND_SPEED = 1500.0
 DUNE_BIT_RATE = 100.0
 #: DUNE simulated modem maximum range, m.
 DUNE_MAX_RANGE = 3000.0
-#: Largest EvoLogics S2CR instant message, bytes (DUNE ``Transports/Evologics``).
-EVOLOGICS_IM_MAX_BYTES = 64
-
-_STAMP_BYTES = 8  # float64 timestamp
-_STATE_BYTES = NX * 4  # x, y, psi, u, v, r as float32
-_PLAN_STEP_BYTES = NU * 2  # tau_u, tau_r as float16
-_TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
-
-
-# --------------------------------------------------------------------------------------------
-# Messages and payload encoding
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class Message:
-    """One acoustic message as seen by the receiver.
-
-    Parameters
-    ----------
-    sender, receiver : int
-        Vehicle indices.
-    send_time : float
-        Time the message left the sender, s.
-    payload : numpy.ndarray
-        Content (float array, e.g. from :func:`encode_state`).
-    size_bytes : int
-        Size on the wire; enters the transmission time and DUNE's loss model.
-    arrival_time : float
-        Time the last bit reaches the receiver, s; never earlier than ``send_time``.
-    seq : int
-        Per-link sequence number assigned by the channel (duplicates share it).
-    duplicate : bool
-        True for an extra copy created by the channel's duplication model.
-    """
-
-    sender: int
-    receiver: int
-    send_time: float
-    payload: np.ndarray
-    size_bytes: int
-    arrival_time: float
-    seq: int = 0
-    duplicate: bool = False
-
-    @property
-    def delay(self) -> float:
-        """End-to-end delay ``arrival_time - send_time``, s."""
-        return self.arrival_time - self.send_time
-
-
-def encode_state(t: float, x, plan=None) -> tuple[np.ndarray, int]:
-    """Pack a time-stamped state (and optional control plan) into a compact payload.
-
-    Wire format: float64 timestamp (8 bytes), ``x, y, psi, u, v, r`` as float32 (24 bytes), then
-    each plan step ``(tau_u, tau_r)`` as float16 (4 bytes). A bare state is 32 bytes and a state
-    with an 8-step plan is 64 bytes, both within an EvoLogics instant message (64 bytes; a full
-    IMC EstimatedState is 110 bytes and would take 8.8 s at DUNE's 100 bit/s).
-
-    Parameters
-    ----------
-    t : float
-        Time stamp of the state, s.
-    x : array_like, shape (6,)
-        State ``[x, y, psi, u, v, r]``.
-    plan : array_like, shape (N, 2), optional
-        Planned inputs ``tau_k`` for the periods ``[t + kT, t + (k+1)T)``.
-
-    Returns
-    -------
-    payload : numpy.ndarray, float64
-        ``[t, x (rounded to float32), plan.ravel() (rounded to float16)]``: exactly the values
-        the receiver would decode.
-    size_bytes : int
-        Size of the wire format.
-    """
-    x = np.asarray(x, dtype=float)
-    if x.shape != (NX,):
-        raise ValueError(f"state must have shape ({NX},), got {x.shape}")
-    parts = [np.array([float(t)]), x.astype(np.float32).astype(float)]
-    size = _STAMP_BYTES + _STATE_BYTES
-    if plan is not None:
-        plan = np.asarray(plan, dtype=float).reshape(-1, NU)
-        parts.append(plan.astype(np.float16).astype(float).ravel())
-        size += _PLAN_STEP_BYTES * plan.shape[0]
-    return np.concatenate(parts), size
-
-
-def decode_state(payload) -> tuple[float, np.ndarray, np.ndarray | None]:
-    """Inverse of :func:`encode_state`: ``(t, x, plan)``, ``plan`` is None when absent."""
-    payload = np.asarray(payload, dtype=float)
-    if payload.size < 1 + NX or (payload.size - 1 - NX) % NU:
-        raise ValueError(f"payload of length {payload.size} is not an encoded state")
-    plan = payload[1 + NX :].reshape(-1, NU) if payload.size > 1 + NX else None
-    return float(payload[0]), payload[1 : 1 + NX].copy(), plan
 
 
 # --------------------------------------------------------------------------------------------
@@ -492,176 +389,3 @@ class AcousticChannel:
         self._counter += 1
         queue = self._queues.setdefault(msg.receiver, [])
         heapq.heappush(queue, (msg.arrival_time, self._counter, msg))
-
-
-# --------------------------------------------------------------------------------------------
-# Neighbour model
-# --------------------------------------------------------------------------------------------
-
-
-class NeighbourModel:
-    """A vehicle's running model of one neighbour (seed sec. 2.3, MPC step 3).
-
-    Holds the latest known state of the neighbour with its time stamp and, optionally, the
-    neighbour's planned inputs (period ``plan_dt``, starting at the stamp). :meth:`predict`
-    integrates (2.1) forward from the stamp with :func:`reachmpc.model.rk4_step`, applying the
-    plan (holding its last entry after the end) or, without a plan, straight-cruise trim
-    (``tau_u = p.trim_thrust(u_stamp)`` clipped to the actuator box, ``tau_r = 0``).
-
-    Integration grid: plan period ``k`` is split into ``ceil(plan_dt / dt_sim)`` equal RK4
-    substeps; after the plan (or without one) the substep is ``dt_sim``. Node times are computed
-    from the stamp by multiplication, never accumulated. The model caches the latest node it
-    reached, so increasing queries cost O(new steps) and the result does not depend on the
-    query history; a query between nodes adds one partial step from the preceding node (not
-    cached). This matches a simulator that steps the true vehicle on the same grid exactly.
-
-    Parameters
-    ----------
-    params : VehicleParams
-        The neighbour's model.
-    dt_sim : float
-        Largest RK4 substep, s.
-    current : tuple of float
-        Assumed constant NED water current, m/s.
-    """
-
-    def __init__(self, params: VehicleParams, dt_sim: float, current=(0.0, 0.0)):
-        if not dt_sim > 0:
-            raise ValueError(f"dt_sim must be > 0, got {dt_sim!r}")
-        self.params = params
-        self.dt_sim = float(dt_sim)
-        self.current = (float(current[0]), float(current[1]))
-        self.stamp: float | None = None
-        self.state: np.ndarray | None = None
-        self.plan: np.ndarray | None = None
-        self.plan_dt: float | None = None
-        self.n_resets = 0
-        self._segments: list = []
-        self._cache = None  # (segment index, node index, state)
-
-    # -- updates ---------------------------------------------------------------------------
-
-    def reset(self, msg_time: float, state, plan=None, plan_dt: float | None = None) -> bool:
-        """Reset the model to a received true state (seed: "the model state value is reset").
-
-        Messages older than the current stamp (overtaken by a newer one) are ignored.
-
-        Parameters
-        ----------
-        msg_time : float
-            Time stamp of ``state`` (the sender's send time), s.
-        state : array_like, shape (6,)
-        plan : array_like, shape (N, 2), optional
-            Neighbour's planned inputs over ``[msg_time + k plan_dt, msg_time + (k+1) plan_dt)``.
-        plan_dt : float, optional
-            Plan period ``T``; required with ``plan``.
-
-        Returns
-        -------
-        bool
-            True if the model was reset, False if the message was stale.
-        """
-        if self.stamp is not None and msg_time < self.stamp:
-            return False
-        state = np.array(state, dtype=float)
-        if state.shape != (NX,) or not np.all(np.isfinite(state)):
-            raise ValueError(f"state must be a finite array of shape ({NX},), got {state!r}")
-        if plan is not None:
-            plan = np.array(plan, dtype=float).reshape(-1, NU)
-            if plan.shape[0] == 0:
-                plan = None
-            elif plan_dt is None or not plan_dt > 0:
-                raise ValueError("a plan needs plan_dt > 0")
-        p = self.params
-        self.stamp = float(msg_time)
-        self.state = state
-        self.plan = None if plan is None else np.clip(plan, p.tau_lb, p.tau_ub)
-        self.plan_dt = None if plan is None else float(plan_dt)
-        self.n_resets += 1
-        self._segments = self._build_segments()
-        self._cache = (0, 0, state.copy())
-        return True
-
-    def reset_from_message(self, msg: Message, plan_dt: float | None = None) -> bool:
-        """Decode a :func:`encode_state` payload and :meth:`reset` to it."""
-        t, x, plan = decode_state(msg.payload)
-        return self.reset(t, x, plan, plan_dt if plan is not None else None)
-
-    # -- queries ---------------------------------------------------------------------------
-
-    def age(self, t: float) -> float:
-        """Staleness ``t - stamp`` of the model's data, s (inf before the first message)."""
-        return math.inf if self.stamp is None else t - self.stamp
-
-    def control_at(self, t: float) -> np.ndarray:
-        """The input the model assumes the neighbour applies at time ``t``."""
-        self._require()
-        return self._segments[self._segment_of(t)][3].copy()
-
-    def predict(self, t: float) -> np.ndarray:
-        """Predicted neighbour state at time ``t >= stamp``.
-
-        Raises
-        ------
-        RuntimeError
-            Before the first :meth:`reset`.
-        ValueError
-            For ``t`` earlier than the stamp.
-        """
-        self._require()
-        if t < self.stamp - _TIME_TOL:
-            raise ValueError(f"cannot predict backwards: t={t} < stamp={self.stamp}")
-        k_t = self._segment_of(t)
-        t0, h, n, tau = self._segments[k_t]
-        j_t = min(int(math.floor((t - t0 + _TIME_TOL) / h)), n)
-        k, j, x = self._cache
-        if (k, j) > (k_t, j_t):  # query behind the cache: restart from the stamp
-            k, j, x = 0, 0, self.state.copy()
-        p, c = self.params, self.current
-        while (k, j) < (k_t, j_t):
-            t0k, hk, nk, tauk = self._segments[k]
-            if j >= nk:
-                k, j = k + 1, 0
-                continue
-            x = rk4_step(x, tauk, hk, p, c)
-            j += 1
-        self._cache = (k, j, x)
-        rem = t - (t0 + j_t * h)
-        if rem > _TIME_TOL:
-            x = rk4_step(x, tau, rem, p, c)
-        return x.copy()
-
-    # -- internals -------------------------------------------------------------------------
-
-    def _require(self):
-        if self.stamp is None:
-            raise RuntimeError("NeighbourModel has no data yet: call reset() first")
-
-    def _build_segments(self):
-        """``(t_start, substep, n_substeps, tau)`` per plan period, then an open-ended tail."""
-        p, segs = self.params, []
-        if self.plan is not None:
-            n = max(1, math.ceil(self.plan_dt / self.dt_sim - 1e-9))
-            h = self.plan_dt / n
-            for k, tau in enumerate(self.plan):
-                segs.append((self.stamp + k * self.plan_dt, h, n, tau))
-            tail_tau = self.plan[-1]
-            tail_t0 = self.stamp + len(self.plan) * self.plan_dt
-        else:
-            tau_u = float(np.clip(p.trim_thrust(self.state[3]), p.tau_u_min, p.tau_u_max))
-            tail_tau = np.array([tau_u, 0.0])
-            tail_t0 = self.stamp
-        segs.append((tail_t0, self.dt_sim, math.inf, tail_tau))
-        return segs
-
-    def _segment_of(self, t: float) -> int:
-        """Index of the segment containing ``t`` (nodes within the tolerance go right)."""
-        k = 0
-        # plan segments are few (N ~ 10); a linear scan from the plan period index is enough
-        if self.plan_dt is not None:
-            k = min(max(int((t - self.stamp) / self.plan_dt), 0), len(self._segments) - 1)
-        while k + 1 < len(self._segments) and t >= self._segments[k + 1][0] - _TIME_TOL:
-            k += 1
-        while k > 0 and t < self._segments[k][0] - _TIME_TOL:
-            k -= 1
-        return k

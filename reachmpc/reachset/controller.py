@@ -28,16 +28,17 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from .channel import NeighbourModel, decode_state, encode_state
-from .config import ConfigError
-from .controller import Controller, Decision
-from .lowlevel import PlanTracker
-from .online import blend_cells, cell_weights, fused_costs, interp_table
+from reachmpc.control.neighbours import NeighbourModel
+from reachmpc.control.messages import decode_state, encode_state
+from reachmpc.mission.config import ConfigError
+from reachmpc.control.interface import Controller, Decision
+from reachmpc.control.lowlevel import PlanTracker
+from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table
 
 
 @dataclass
 class OnlineTable:
-    """The arrays the online step needs, in the layout of :mod:`reachmpc.tables`.
+    """The arrays the online step needs, in the layout of :mod:`reachmpc.reachset.tables`.
 
     ``V`` on a regular grid (``lo``, ``dx``, ``periodic`` per axis) over the slot-frame error state:
     the first three axes are ``(e_along, e_cross, e_psi)``, a 6-state table adds ``(u, v, r)``.
@@ -58,7 +59,7 @@ class OnlineTable:
     discount: float = 0.0  # 1/s: V is the discounted cost-to-go, weighted exp(-discount delta)
     u_opt: np.ndarray | None = None  # grid + (2,): optimal kinematic command (u - U_s, r) of V
     U_s: float = 1.0
-    source: object = None  # the reachmpc.tables.Table it came from (for local value updates)
+    source: object = None  # the reachmpc.reachset.tables.Table it came from (for local value updates)
     outside_weight: float = 100.0
     # columns of the 6-state slot-frame error (e_along, e_cross, e_psi, u, v, r) that are the
     # table's axes: (0, 1, 2) kinematic3, (0, ..., 5) full6, (0, 1, 2, 5) yaw4; None: from V.ndim
@@ -96,8 +97,8 @@ class OnlineTable:
 
     @classmethod
     def from_tables(cls, path) -> "OnlineTable":
-        from .nauv_hjb import STATE_COLUMNS
-        from .tables import TableError, load_table
+        from reachmpc.reachset.problems import STATE_COLUMNS
+        from reachmpc.reachset.tables import TableError, load_table
 
         t = load_table(path)
         if t.reach is None:
@@ -122,14 +123,14 @@ class OnlineTable:
         )
 
     def local_updater(self):
-        """The :class:`reachmpc.local_update.LocalUpdater` of this table (built and compiled once,
+        """The :class:`reachmpc.reachset.local_update.LocalUpdater` of this table (built and compiled once,
         shared by every vehicle using the table)."""
         if getattr(self, "_updater", None) is None:
             if self.source is None:
                 raise ValueError("local value updates need a table loaded with OnlineTable.from_tables")
-            from .config import build
-            from .local_update import LocalUpdater
-            from .precompute import PrecomputeConfig, make_setup
+            from reachmpc.mission.config import build
+            from reachmpc.reachset.local_update import LocalUpdater
+            from reachmpc.reachset.precompute import PrecomputeConfig, make_setup
 
             setup = make_setup(build(PrecomputeConfig, dict(self.source.manifest["config"])))
             self._updater = LocalUpdater(setup.problem, setup.grid, self.source.V, discount=setup.discount,
@@ -146,7 +147,7 @@ def _velocity_weights(p, R, U_s):
     solution of ``d(dnu)/dt = -a dnu + tau / m`` (``a`` the damping slope about cruise), state weight
     the kinematic control weight ``R_kin`` and input weight the scenario's ``R`` (docs/design.md 7).
     """
-    from .nauv_hjb import kinematic_weights
+    from reachmpc.reachset.problems import kinematic_weights
 
     Rk = kinematic_weights(p, R, U_s)
     out = []
@@ -383,8 +384,8 @@ class ReachSetController(Controller):
         return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
-        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.local_update``)."""
-        from .local_update import scenario_slot_pose
+        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``)."""
+        from reachmpc.reachset.local_update import scenario_slot_pose
 
         for ob in obstacles:
             key = id(ob)
@@ -433,7 +434,7 @@ class ReachSetController(Controller):
         return Decision(tau=tau, message=payload, size_bytes=size, info=info)
 
     def inner(self, t, state, tau):
-        """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.lowlevel.PlanTracker`."""
+        """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""
         return self.low.command(t, state)
 
 

@@ -1,14 +1,14 @@
 """``reachmpc precompute``: the offline half of the reach-set MPC (seed sec. 2.4, eqs. 2.7-2.8).
 
-One batch job builds a table folder (:mod:`reachmpc.tables`) holding
+One batch job builds a table folder (:mod:`reachmpc.reachset.tables`) holding
 
-1. the value function ``V`` of the slot-frame problem (:mod:`reachmpc.nauv_hjb`), solved with the
+1. the value function ``V`` of the slot-frame problem (:mod:`reachmpc.reachset.problems`), solved with the
    HJB solver (:mod:`reachmpc.hjb`) by marching the discounted equation ``lam V = H(e, grad V)``
    backward from ``V = 0`` in **chunks** of a fixed solver time until the chunk residual
    ``max |V_end - V_start| / chunk_time`` falls below ``converge_tol``; plus its central-difference
    gradient and the pointwise optimal control ``argmin_w [grad V . f + l]`` on the grid;
 2. the one-step reach sets of the full model (2.1) on a grid of initial velocities
-   (:mod:`reachmpc.reachset`), as candidate endpoints and convex polytopes;
+   (:mod:`reachmpc.reachset.reach_sets`), as candidate endpoints and convex polytopes;
 3. level-set reach sets (HJB forward mode) for a few velocity cells, compared with the polytopes.
 
 Checkpoints hold ``V`` after a whole number of chunks; each chunk is one solver call over the same
@@ -33,8 +33,8 @@ from typing import Optional
 
 import numpy as np
 
-from . import __version__ as _version
-from .config import ConfigError, as_dict, build, check, read_toml
+from reachmpc import __version__ as _version
+from reachmpc.mission.config import ConfigError, as_dict, build, check, read_toml
 
 Range = tuple[float, float, int]
 
@@ -139,7 +139,7 @@ class PrecomputeConfig:
     base_dir: str = ""  # set by the loader (folder of the TOML), for relative scenario paths
 
     def __post_init__(self):
-        from .nauv_hjb import PROBLEMS
+        from reachmpc.reachset.problems import PROBLEMS
 
         check(self.problem in PROBLEMS, "problem", f"must be one of {list(PROBLEMS)}")
         if self.problem == "full6":
@@ -150,7 +150,7 @@ class PrecomputeConfig:
 
     def axis_ranges(self):
         g = self.grid
-        from .nauv_hjb import AXIS_NAMES
+        from reachmpc.reachset.problems import AXIS_NAMES
 
         names = list(AXIS_NAMES[self.problem])
         out = []
@@ -159,7 +159,7 @@ class PrecomputeConfig:
         return out
 
     def load_scenario(self):
-        from .scenario import load_scenario, scenario_path
+        from reachmpc.mission.scenario import load_scenario, scenario_path
 
         p = Path(self.scenario)
         if p.suffix == ".toml":
@@ -220,8 +220,8 @@ class Setup:
 
 
 def make_setup(cfg: PrecomputeConfig) -> Setup:
-    from . import hjb
-    from .nauv_hjb import make_problem, scenario_turn_rate
+    from reachmpc import hjb
+    from reachmpc.reachset.problems import make_problem, scenario_turn_rate
 
     sc = cfg.load_scenario()
     if any(c != 0 for c in sc.current):
@@ -297,7 +297,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     """
     from tqdm import tqdm
 
-    from . import hjb
+    from reachmpc import hjb
 
     s = setup.cfg.solver
     ck = checkpoint_path(out)
@@ -351,7 +351,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
 
 def control_tables(setup: Setup, V):
     """Central-difference ``grad V`` and the pointwise optimal control on the grid."""
-    from . import hjb
+    from reachmpc import hjb
 
     V64 = np.asarray(V, dtype=np.float64)
     grad = setup.grid.gradient(V64, xp=np)
@@ -363,7 +363,7 @@ def control_tables(setup: Setup, V):
 def reach_tables(setup: Setup, progress=True):
     from tqdm import tqdm
 
-    from .reachset import compute_reach_sets
+    from reachmpc.reachset.reach_sets import compute_reach_sets
 
     r, sc = setup.cfg.reach, setup.scenario
     Delta = sc.mpc.T
@@ -381,7 +381,7 @@ def reach_tables(setup: Setup, progress=True):
 
 def levelset_tables(setup: Setup, rs):
     """Forward level-set reach sets for ``reach.levelset_cells``, compared with the polytopes."""
-    from .reachset import compare_levelset, levelset_reach
+    from reachmpc.reachset.reach_sets import compare_levelset, levelset_reach
 
     r = setup.cfg.reach
     arrays, axes, report = {}, {}, []
@@ -406,8 +406,8 @@ def levelset_tables(setup: Setup, rs):
 def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None, progress=True,
                    command=None, log=print) -> dict:
     """The whole batch job; returns the summary dict (also stored in the manifest)."""
-    from .nauv_hjb import AXIS_NAMES, AXIS_UNITS, CONTROL_NAMES, CONTROL_UNITS
-    from .tables import Axis, Labeled, save_table
+    from reachmpc.reachset.problems import AXIS_NAMES, AXIS_UNITS, CONTROL_NAMES, CONTROL_UNITS
+    from reachmpc.reachset.tables import Axis, Labeled, save_table
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -553,7 +553,7 @@ def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print) -> tup
     Returns ``(folder, reused)``. A corrupted, truncated or stale table (other config digest or
     schema) is rebuilt, never silently used.
     """
-    from .tables import TableError, verify_table
+    from reachmpc.reachset.tables import TableError, verify_table
 
     out = Path(out)
     digest = make_setup(cfg).digest

@@ -3,7 +3,7 @@
 Timeline of one sampling period ``[kT, (k+1)T)`` (seed section 2.3, steps 2-7):
 
 1. every vehicle's controller gets its own state and the messages that have *arrived* by ``kT``;
-   its :meth:`~reachmpc.controller.Controller.step` returns a command and an optional message,
+   its :meth:`~reachmpc.control.interface.Controller.step` returns a command and an optional message,
    which the channel sends to each formation neighbour (distance from the true positions);
 2. one process-noise draw ``w ~ N(mean, variance)`` per vehicle and axis is added to
    ``(udot, vdot, rdot)`` for the whole period (units m/s^2, m/s^2, rad/s^2);
@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from .channel import AcousticChannel, Bernoulli, ChannelConfig, DuneRange, GilbertElliott, NoLoss
-from .controller import Controller, Setup
-from .model import NX, rk4_step
+from reachmpc.sim.channel import AcousticChannel, Bernoulli, ChannelConfig, DuneRange, GilbertElliott, NoLoss
+from reachmpc.control.interface import Controller, Setup
+from reachmpc.vehicle.model import NX, rk4_step
 
 
 class ControllerError(RuntimeError):

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .model import NU, NX, VehicleParams, dynamics, jacobians
+from reachmpc.vehicle.model import NU, NX, VehicleParams, dynamics, jacobians
 
 
 def expm_batched(M, order: int = 12):

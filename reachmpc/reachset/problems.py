@@ -18,13 +18,13 @@ value is valid for every slot motion of the scenario. Two problems:
   running cost ``q(e) + R_kin,u w_u^2 + R_kin,r w_r^2`` with ``R_kin = diag(R_u k_u^2, R_r k_r^2)``,
   ``k_u = -(X_u + 2 X_uu U_s)``, ``k_r = -N_r`` (the steady damping slopes, sec. 7).
 * ``full6``: state ``(e_along, e_cross, e_psi, u, v, r)``, control ``w = tau - tau_trim(U_s)``,
-  dynamics :func:`reachmpc.model.control_affine` (the one definition, eq. 2.1) evaluated at pose
+  dynamics :func:`reachmpc.vehicle.model.control_affine` (the one definition, eq. 2.1) evaluated at pose
   ``(0, 0, e_psi)``, with ``[U_s, 0]`` subtracted from the position rows; running cost
   ``q(e) + w' R w`` with the scenario's ``R``.
 * ``yaw4``: state ``(e_along, e_cross, e_psi, r)``, controls ``w = (u - U_s, tau_r)`` (kinematic
   surge command, yaw moment in N m), ``v = 0``; the position/heading rows are kinematic3's with
   ``r`` a state, the yaw row is (2.1)'s at ``v = 0`` (``m33 rdot = tau_r + N_r r + N_rr |r| r``),
-  both taken from :func:`reachmpc.model.control_affine` at ``(0, 0, e_psi, U_s, 0, r)``::
+  both taken from :func:`reachmpc.vehicle.model.control_affine` at ``(0, 0, e_psi, U_s, 0, r)``::
 
       f0 = [U_s (cos e_psi - 1), U_s sin e_psi, r, (N_r r + N_rr |r| r) / m33]
       G  = [[cos e_psi, 0], [sin e_psi, 0], [0, 0], [0, 1 / m33]]
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model import VehicleParams, control_affine
+from reachmpc.vehicle.model import VehicleParams, control_affine
 
 PROBLEMS = ("kinematic3", "full6", "yaw4")
 AXIS_NAMES = {
@@ -160,7 +160,7 @@ class NAUVProblem:
 
     def hjb_dynamics(self):
         """The :class:`reachmpc.hjb.ControlAffineDynamics` of (2.8) for this problem."""
-        from . import hjb
+        from reachmpc import hjb
 
         G = self.G(np.zeros(self.ndim)) if self.kind == "full6" else (lambda x: self.G(x, _ns(x)))
         kw = {}

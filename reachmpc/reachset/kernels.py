@@ -138,7 +138,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 nbr_pos, nbr_d, L, J, excess, world, zcols):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
-    The same arithmetic as :meth:`reachmpc.reachset_mpc.ReachSetController.candidate_costs`
+    The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
     without local obstacle values (tests check the two agree to 1e-9): blend the velocity cells'
     body-frame endpoints (``ends_flat[cell, k, :]`` with weights ``cw``), rotate and translate
     them by the pose, express them in the slot frame at ``t + Delta``, and add the discounted

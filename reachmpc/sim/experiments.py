@@ -3,7 +3,7 @@
 A :class:`Cell` is one communication mode and one noise level of the table; :func:`run_cells`
 runs cells times seeds in parallel (joblib) for any controller factory
 ``make_controllers(scenario) -> [Controller, ...]`` (module-level, so it pickles), and returns
-mean and standard deviation over seeds of TM, FM, CM and C (:mod:`reachmpc.metrics`).
+mean and standard deviation over seeds of TM, FM, CM and C (:mod:`reachmpc.sim.metrics`).
 :func:`check_conclusions` tests the seed's three conclusions on such results, and
 :func:`step_time_benchmark` times the upper-layer step for several horizons.
 """
@@ -15,9 +15,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .metrics import metrics
-from .scenario import MPCSection, NoiseSection, load_scenario, scenario_path
-from .simulate import simulate
+from reachmpc.sim.metrics import metrics
+from reachmpc.mission.scenario import MPCSection, NoiseSection, load_scenario, scenario_path
+from reachmpc.sim.simulate import simulate
 
 METRICS = ("TM", "FM", "CM", "C")
 #: The seed's noise levels (mean, variance) of Table 2.1.
@@ -76,8 +76,8 @@ def table_cells(no_prediction: bool = True) -> list[Cell]:
 
 
 def lqmpc_controllers(scenario):
-    """Controller factory of the LQ MPC (one :class:`~reachmpc.lqmpc.LQMPC` per vehicle)."""
-    from .lqmpc import LQMPC
+    """Controller factory of the LQ MPC (one :class:`~reachmpc.lqmpc.controller.LQMPC` per vehicle)."""
+    from reachmpc.lqmpc.controller import LQMPC
 
     return [LQMPC() for _ in range(scenario.n)]
 

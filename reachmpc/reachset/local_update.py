@@ -1,6 +1,6 @@
 """Local value update when an obstacle emerges (seed sec. 2.4, last paragraph; docs/local_update.md).
 
-The offline value ``V(e)`` (:mod:`reachmpc.nauv_hjb`, :mod:`reachmpc.precompute`) lives in the
+The offline value ``V(e)`` (:mod:`reachmpc.reachset.problems`, :mod:`reachmpc.reachset.precompute`) lives in the
 frame of the vehicle's formation slot. A world-fixed obstacle therefore *moves* in that frame: at
 time ``tau`` the slot-frame point ``e`` sits at ``p_s(tau) + R(psi_s(tau)) e_p`` in the world.
 The seed notes that "for the case of obstacle emergence, V has to be updated only in the region
@@ -22,7 +22,7 @@ obstacle is overcome". :class:`LocalUpdater` does exactly that:
   nothing recompiles between chunks or between obstacles.
 
 :class:`LocalValue` holds ``V`` at the chunk boundary times and interpolates it (multilinear in
-space with :func:`reachmpc.online.interp_table`, linear in time); outside its time window or its
+space with :func:`reachmpc.reachset.kernels.interp_table`, linear in time); outside its time window or its
 region the caller uses the table ``V`` (:meth:`LocalValue.evaluate` does the blend).
 :meth:`LocalUpdater.full_resolve` runs the same chunked computation on the whole table grid (the
 reference the local update is measured against; also the fallback when the obstacle's swept
@@ -40,8 +40,8 @@ import numpy as np
 import shapely
 import shapely.affinity
 
-from . import hjb
-from .online import interp_table
+from reachmpc import hjb
+from reachmpc.reachset.kernels import interp_table
 
 __all__ = ["LocalUpdater", "LocalValue", "RegionError", "scenario_slot_pose", "signed_distance"]
 
@@ -296,10 +296,10 @@ class LocalUpdater:
 
     Parameters
     ----------
-    problem : :class:`reachmpc.nauv_hjb.NAUVProblem` the table was solved for (its dynamics object
+    problem : :class:`reachmpc.reachset.problems.NAUVProblem` the table was solved for (its dynamics object
         is built once here unless ``dynamics`` is given, e.g. ``precompute.Setup.dynamics``).
     grid, V : the table grid and its value.
-    discount : the table's discount ``lam`` (1/s; :mod:`reachmpc.precompute` default
+    discount : the table's discount ``lam`` (1/s; :mod:`reachmpc.reachset.precompute` default
         ``1 / (N_p T)``). The same discount keeps the old stationary ``V`` a fixed point, so the
         update changes ``V`` only through the obstacle.
     sub_shape / sub_fraction : the window: nodes per axis (``None`` = whole axis; periodic axes are

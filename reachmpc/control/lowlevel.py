@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from .discretize import linearize, zoh
-from .model import NX, VehicleParams, wrap_angle
+from reachmpc.vehicle.discretize import linearize, zoh
+from reachmpc.vehicle.model import NX, VehicleParams, wrap_angle
 
 DEFAULT_Q_INNER = (1.0, 1.0, 10.0, 5.0, 1.0, 1.0)
 

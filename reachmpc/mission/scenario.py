@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from .config import ConfigError, build, check, read_toml
-from .model import VehicleParams, get_params
-from .reference import Formation, LineReference, SineReference, slot_states
+from reachmpc.mission.config import ConfigError, build, check, read_toml
+from reachmpc.vehicle.model import VehicleParams, get_params
+from reachmpc.mission.reference import Formation, LineReference, SineReference, slot_states
 
 
 @dataclass(frozen=True)
@@ -26,7 +26,7 @@ class VehicleSection:
     overrides: dict = field(default_factory=dict)  # e.g. {m = 20.0}
 
     def __post_init__(self):
-        from .model import PARAMETER_SETS
+        from reachmpc.vehicle.model import PARAMETER_SETS
 
         check(self.name in PARAMETER_SETS, "name",
               f"unknown vehicle '{self.name}': choose one of {sorted(PARAMETER_SETS)}")

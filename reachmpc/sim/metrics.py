@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import wrap_angle
+from reachmpc.vehicle.model import wrap_angle
 
 
 def metrics(res) -> dict:
-    """TM, FM, CM, C of a :class:`~reachmpc.simulate.SimResult` (formulas in the module doc)."""
+    """TM, FM, CM, C of a :class:`~reachmpc.sim.simulate.SimResult` (formulas in the module doc)."""
     sc = res.scenario
     p = sc.params
     dt = sc.dt

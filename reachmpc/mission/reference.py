@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .model import VehicleParams
+from reachmpc.vehicle.model import VehicleParams
 
 
 def rot(psi):

@@ -1,0 +1,183 @@
+"""A vehicle's model of its neighbours (seed sec. 2.3, MPC step 3: "generate estimates of the
+neighbours' state by running their models"; "the model state value is reset when a message with
+the true state data of other AUVs is received")."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from reachmpc.control.messages import Message, decode_state
+from reachmpc.vehicle.model import NU, NX, VehicleParams, rk4_step
+
+_TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
+
+
+
+class NeighbourModel:
+    """A vehicle's running model of one neighbour (seed sec. 2.3, MPC step 3).
+
+    Holds the latest known state of the neighbour with its time stamp and, optionally, the
+    neighbour's planned inputs (period ``plan_dt``, starting at the stamp). :meth:`predict`
+    integrates (2.1) forward from the stamp with :func:`reachmpc.vehicle.model.rk4_step`, applying the
+    plan (holding its last entry after the end) or, without a plan, straight-cruise trim
+    (``tau_u = p.trim_thrust(u_stamp)`` clipped to the actuator box, ``tau_r = 0``).
+
+    Integration grid: plan period ``k`` is split into ``ceil(plan_dt / dt_sim)`` equal RK4
+    substeps; after the plan (or without one) the substep is ``dt_sim``. Node times are computed
+    from the stamp by multiplication, never accumulated. The model caches the latest node it
+    reached, so increasing queries cost O(new steps) and the result does not depend on the
+    query history; a query between nodes adds one partial step from the preceding node (not
+    cached). This matches a simulator that steps the true vehicle on the same grid exactly.
+
+    Parameters
+    ----------
+    params : VehicleParams
+        The neighbour's model.
+    dt_sim : float
+        Largest RK4 substep, s.
+    current : tuple of float
+        Assumed constant NED water current, m/s.
+    """
+
+    def __init__(self, params: VehicleParams, dt_sim: float, current=(0.0, 0.0)):
+        if not dt_sim > 0:
+            raise ValueError(f"dt_sim must be > 0, got {dt_sim!r}")
+        self.params = params
+        self.dt_sim = float(dt_sim)
+        self.current = (float(current[0]), float(current[1]))
+        self.stamp: float | None = None
+        self.state: np.ndarray | None = None
+        self.plan: np.ndarray | None = None
+        self.plan_dt: float | None = None
+        self.n_resets = 0
+        self._segments: list = []
+        self._cache = None  # (segment index, node index, state)
+
+    # -- updates ---------------------------------------------------------------------------
+
+    def reset(self, msg_time: float, state, plan=None, plan_dt: float | None = None) -> bool:
+        """Reset the model to a received true state (seed: "the model state value is reset").
+
+        Messages older than the current stamp (overtaken by a newer one) are ignored.
+
+        Parameters
+        ----------
+        msg_time : float
+            Time stamp of ``state`` (the sender's send time), s.
+        state : array_like, shape (6,)
+        plan : array_like, shape (N, 2), optional
+            Neighbour's planned inputs over ``[msg_time + k plan_dt, msg_time + (k+1) plan_dt)``.
+        plan_dt : float, optional
+            Plan period ``T``; required with ``plan``.
+
+        Returns
+        -------
+        bool
+            True if the model was reset, False if the message was stale.
+        """
+        if self.stamp is not None and msg_time < self.stamp:
+            return False
+        state = np.array(state, dtype=float)
+        if state.shape != (NX,) or not np.all(np.isfinite(state)):
+            raise ValueError(f"state must be a finite array of shape ({NX},), got {state!r}")
+        if plan is not None:
+            plan = np.array(plan, dtype=float).reshape(-1, NU)
+            if plan.shape[0] == 0:
+                plan = None
+            elif plan_dt is None or not plan_dt > 0:
+                raise ValueError("a plan needs plan_dt > 0")
+        p = self.params
+        self.stamp = float(msg_time)
+        self.state = state
+        self.plan = None if plan is None else np.clip(plan, p.tau_lb, p.tau_ub)
+        self.plan_dt = None if plan is None else float(plan_dt)
+        self.n_resets += 1
+        self._segments = self._build_segments()
+        self._cache = (0, 0, state.copy())
+        return True
+
+    def reset_from_message(self, msg: Message, plan_dt: float | None = None) -> bool:
+        """Decode a :func:`encode_state` payload and :meth:`reset` to it."""
+        t, x, plan = decode_state(msg.payload)
+        return self.reset(t, x, plan, plan_dt if plan is not None else None)
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def age(self, t: float) -> float:
+        """Staleness ``t - stamp`` of the model's data, s (inf before the first message)."""
+        return math.inf if self.stamp is None else t - self.stamp
+
+    def control_at(self, t: float) -> np.ndarray:
+        """The input the model assumes the neighbour applies at time ``t``."""
+        self._require()
+        return self._segments[self._segment_of(t)][3].copy()
+
+    def predict(self, t: float) -> np.ndarray:
+        """Predicted neighbour state at time ``t >= stamp``.
+
+        Raises
+        ------
+        RuntimeError
+            Before the first :meth:`reset`.
+        ValueError
+            For ``t`` earlier than the stamp.
+        """
+        self._require()
+        if t < self.stamp - _TIME_TOL:
+            raise ValueError(f"cannot predict backwards: t={t} < stamp={self.stamp}")
+        k_t = self._segment_of(t)
+        t0, h, n, tau = self._segments[k_t]
+        j_t = min(int(math.floor((t - t0 + _TIME_TOL) / h)), n)
+        k, j, x = self._cache
+        if (k, j) > (k_t, j_t):  # query behind the cache: restart from the stamp
+            k, j, x = 0, 0, self.state.copy()
+        p, c = self.params, self.current
+        while (k, j) < (k_t, j_t):
+            t0k, hk, nk, tauk = self._segments[k]
+            if j >= nk:
+                k, j = k + 1, 0
+                continue
+            x = rk4_step(x, tauk, hk, p, c)
+            j += 1
+        self._cache = (k, j, x)
+        rem = t - (t0 + j_t * h)
+        if rem > _TIME_TOL:
+            x = rk4_step(x, tau, rem, p, c)
+        return x.copy()
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _require(self):
+        if self.stamp is None:
+            raise RuntimeError("NeighbourModel has no data yet: call reset() first")
+
+    def _build_segments(self):
+        """``(t_start, substep, n_substeps, tau)`` per plan period, then an open-ended tail."""
+        p, segs = self.params, []
+        if self.plan is not None:
+            n = max(1, math.ceil(self.plan_dt / self.dt_sim - 1e-9))
+            h = self.plan_dt / n
+            for k, tau in enumerate(self.plan):
+                segs.append((self.stamp + k * self.plan_dt, h, n, tau))
+            tail_tau = self.plan[-1]
+            tail_t0 = self.stamp + len(self.plan) * self.plan_dt
+        else:
+            tau_u = float(np.clip(p.trim_thrust(self.state[3]), p.tau_u_min, p.tau_u_max))
+            tail_tau = np.array([tau_u, 0.0])
+            tail_t0 = self.stamp
+        segs.append((tail_t0, self.dt_sim, math.inf, tail_tau))
+        return segs
+
+    def _segment_of(self, t: float) -> int:
+        """Index of the segment containing ``t`` (nodes within the tolerance go right)."""
+        k = 0
+        # plan segments are few (N ~ 10); a linear scan from the plan period index is enough
+        if self.plan_dt is not None:
+            k = min(max(int((t - self.stamp) / self.plan_dt), 0), len(self._segments) - 1)
+        while k + 1 < len(self._segments) and t >= self._segments[k + 1][0] - _TIME_TOL:
+            k += 1
+        while k > 0 and t < self._segments[k][0] - _TIME_TOL:
+            k -= 1
+        return k
