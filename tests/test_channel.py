@@ -228,14 +228,17 @@ def test_encode_decode_roundtrip_and_sizes():
     x = np.array([12.3456789, -7.1, 0.3, 1.01, -0.02, 0.004])
     payload, size = encode_state(123.456789012345, x)
     assert size == 32 <= EVOLOGICS_IM_MAX_BYTES
-    t, xd, plan = decode_state(payload)
-    assert t == 123.456789012345 and plan is None
-    np.testing.assert_allclose(xd, x, rtol=1e-6)
+    d = decode_state(payload)
+    assert d.stamp == 123.457 and d.plan is None and d.plan_dt is None  # stamp in whole ms
+    np.testing.assert_allclose(d.state, x, rtol=1e-6)
     plan_in = np.array([[5.0, 0.1]] * 8)
-    payload, size = encode_state(1.0, x, plan_in)
+    payload, size = encode_state(1.0, x, plan_in, 0.25)
     assert size == 64 == EVOLOGICS_IM_MAX_BYTES
-    _, _, plan = decode_state(payload)
-    np.testing.assert_allclose(plan, plan_in, rtol=1e-3)
+    d = decode_state(payload)
+    np.testing.assert_allclose(d.plan, plan_in, rtol=1e-3)
+    assert d.plan_dt == 0.25  # the plan's period travels with it
+    with pytest.raises(ValueError, match="plan_dt"):
+        encode_state(1.0, x, plan_in)
 
 
 # ------------------------------------------------------------------------------ neighbour model
@@ -307,7 +310,7 @@ def test_neighbour_model_through_the_channel():
     nm = NeighbourModel(LAUV, dt)
     assert nm.reset_from_message(msg)
     assert nm.age(msg.arrival_time) == pytest.approx(0.1)
-    x_dec = decode_state(msg.payload)[1]
+    x_dec = decode_state(msg.payload).state
     trim = np.array([LAUV.trim_thrust(x_dec[3]), 0.0])
     np.testing.assert_array_equal(nm.predict(msg.arrival_time), _simulate(x_dec, [trim], dt, 2))
     np.testing.assert_allclose(nm.predict(2.1), _simulate(X_TRUE, [trim], dt, 2), atol=1e-5)

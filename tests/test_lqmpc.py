@@ -40,7 +40,7 @@ def test_qp_matches_brute_force():
     """OSQP (tight tolerances) and SLSQP agree on the same small QP with active bounds."""
     sc = side_by_side(initial_error=(0.0, 6.0, 0.8), mpc=MPCSection(horizon=3, T=0.5))
     c = LQMPC(osqp_settings=dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True))
-    c.reset(Setup(sc, 0))
+    c.reset(Setup.for_vehicle(sc, 0))
     d = c.step(0.0, sc.initial_states()[0], [])
     assert not d.info["fallback"]
     P, q, A, l, u, z_osqp = c.qp_data()
@@ -63,7 +63,7 @@ def test_qp_matches_brute_force():
 def test_fallback_uses_shifted_plan_and_counts():
     sc = side_by_side()
     c = LQMPC(osqp_settings=dict(max_iter=1))
-    c.reset(Setup(sc, 0))
+    c.reset(Setup.for_vehicle(sc, 0))
     x = sc.initial_states()[0]
     d0 = c.step(0.0, x, [])
     assert d0.info["fallback"] and d0.info["status"] != "solved"

@@ -37,7 +37,7 @@ def line_scenario(heading=0.0, origin=(0.0, 0.0), **kw):
 
 def controller(table, sc):
     c = ReachSetController(table)
-    c.reset(Setup(sc, 0))
+    c.reset(Setup.for_vehicle(sc, 0))
     return c
 
 
@@ -128,7 +128,7 @@ def assert_fused_equals_reference(tb, n, scale):
 
     sc = load_scenario(scenario_path("side_by_side"))
     c = ReachSetController(tb)
-    c.reset(Setup(sc, 1))
+    c.reset(Setup.for_vehicle(sc, 1))
     rng = np.random.default_rng(0)
     for k in range(n):
         t = 0.5 * (10 + 7 * k)
@@ -152,12 +152,12 @@ def test_neighbour_prediction_through_the_delay(table):
     sc = load_scenario(scenario_path("side_by_side")).with_(
         channel=load_scenario({"channel": {"mode": "delay", "delay": 0.1}}).channel)
     c = ReachSetController(table)
-    c.reset(Setup(sc, 1))
+    c.reset(Setup.for_vehicle(sc, 1))
     xr, _ = sc.reference_states(10.0)
     x0 = xr[0] + np.array([0.3, -0.2, 0.05, 0.05, 0.02, 0.03])
     k = len(c.table.controls) - 3  # a fine candidate (constant input near trim)
     plan = c.table.controls[k]
-    payload, size = encode_state(10.0, x0, plan)
+    payload, size = encode_state(10.0, x0, plan, c.T / c.S)
     c._read_inbox([Message(0, 1, 10.0, payload, size, 10.1)])
     # truth: the sender applies its plan for one period, then trim (what the model assumes)
     x = x0.copy()

@@ -34,7 +34,7 @@ class Hold(Controller):
     def __init__(self, tau):
         self.tau = np.asarray(tau, float)
 
-    def step(self, t, state, inbox):
+    def step(self, t, state, inbox, obstacles=()):
         return Decision(self.tau)
 
 
@@ -58,7 +58,7 @@ class Wild(Controller):
     def __init__(self, tau):
         self.tau = tau
 
-    def step(self, t, state, inbox):
+    def step(self, t, state, inbox, obstacles=()):
         return Decision(np.asarray(self.tau, float))
 
 

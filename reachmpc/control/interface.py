@@ -11,21 +11,38 @@ hold). The simulator calls exactly these methods and never branches on the contr
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from reachmpc.vehicle.model import VehicleParams, wrap_angle
+from reachmpc.vehicle.model import VehicleParams
 
 
 @dataclass(frozen=True)
 class Setup:
-    """What a vehicle's controller knows before the mission: scenario and its own index."""
+    """What a vehicle's controller may know before the mission.
 
-    scenario: "object"  # reachmpc.mission.scenario.Scenario
+    ``scenario`` is the mission as planned (reference, formation, cost, horizon, vehicle) without
+    its obstacles: those reach the controller through :meth:`Controller.step` once they are
+    visible. ``communicate`` says whether messages are exchanged at all (the seed's "no
+    communication" case), ``predict`` whether neighbour data is predicted through the delay
+    (seed sec. 2.3, "a prediction model was used to mitigate the impact of the delay"), and
+    ``max_obstacles`` how many obstacles the mission area may hold (so a controller can size its
+    problem and compile its obstacle machinery before the mission, not when one appears).
+    """
+
+    scenario: "object"  # reachmpc.mission.scenario.Scenario, obstacles removed
     index: int
+    communicate: bool = True
+    predict: bool = True
+    max_obstacles: int = 0
+
+    @classmethod
+    def for_vehicle(cls, scenario, index: int) -> "Setup":
+        """The setup the simulator hands vehicle ``index`` of ``scenario``."""
+        return cls(scenario.with_(obstacles=()), index, communicate=scenario.channel.mode != "none",
+                   predict=bool(scenario.channel.predict), max_obstacles=len(scenario.obstacles))
 
     @property
     def params(self) -> VehicleParams:
@@ -56,8 +73,9 @@ class Controller(ABC):
         self.setup = setup
 
     @abstractmethod
-    def step(self, t: float, state: np.ndarray, inbox: list) -> Decision:
-        """Upper layer at ``t = k T``: own state estimate ``(6,)`` and delivered messages."""
+    def step(self, t: float, state: np.ndarray, inbox: list, obstacles: tuple = ()) -> Decision:
+        """Upper layer at ``t = k T``: own state estimate ``(6,)``, the messages delivered since
+        the last step and the obstacles visible now (:class:`reachmpc.mission.scenario.Obstacle`)."""
 
     def inner(self, t: float, state: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Lower layer at every simulation step; default: hold the upper layer's ``tau``."""

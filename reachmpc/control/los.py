@@ -25,7 +25,7 @@ class SlotTracker(Controller):
                  k_psi: float = 6.0, k_r: float = 4.0):
         self.lookahead, self.k_along, self.k_u, self.k_psi, self.k_r = lookahead, k_along, k_u, k_psi, k_r
 
-    def step(self, t, state, inbox):
+    def step(self, t, state, inbox, obstacles=()):
         sc, i, p = self.setup.scenario, self.setup.index, self.setup.params
         xr, taur = sc.reference_at(t)
         xr, taur = xr[i], taur[i]

@@ -16,9 +16,10 @@ from reachmpc.vehicle.model import NU, NX
 #: Largest EvoLogics S2CR instant message, bytes (DUNE ``Transports/Evologics``).
 EVOLOGICS_IM_MAX_BYTES = 64
 
-_STAMP_BYTES = 8  # float64 timestamp
+_HEADER_BYTES = 8  # uint32 time stamp (ms), uint16 plan period (ms), uint8 version, uint8 spare
 _STATE_BYTES = NX * 4  # x, y, psi, u, v, r as float32
 _PLAN_STEP_BYTES = NU * 2  # tau_u, tau_r as float16
+_HEAD = 2  # payload entries before the state: stamp (s), plan period (s; 0 without a plan)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,47 +59,56 @@ class Message:
         return self.arrival_time - self.send_time
 
 
-def encode_state(t: float, x, plan=None) -> tuple[np.ndarray, int]:
-    """Pack a time-stamped state (and optional control plan) into a compact payload.
+@dataclass(frozen=True)
+class StateMessage:
+    """A decoded state payload: time stamp (s), state ``(6,)``, planned inputs ``(N, 2)`` or None,
+    and the plan period (s; each plan entry holds for ``plan_dt`` from ``stamp + k plan_dt``)."""
 
-    Wire format: float64 timestamp (8 bytes), ``x, y, psi, u, v, r`` as float32 (24 bytes), then
-    each plan step ``(tau_u, tau_r)`` as float16 (4 bytes). A bare state is 32 bytes and a state
-    with an 8-step plan is 64 bytes, both within an EvoLogics instant message (64 bytes; a full
-    IMC EstimatedState is 110 bytes and would take 8.8 s at DUNE's 100 bit/s).
+    stamp: float
+    state: np.ndarray
+    plan: np.ndarray | None = None
+    plan_dt: float | None = None
 
-    Parameters
-    ----------
-    t : float
-        Time stamp of the state, s.
-    x : array_like, shape (6,)
-        State ``[x, y, psi, u, v, r]``.
-    plan : array_like, shape (N, 2), optional
-        Planned inputs ``tau_k`` for the periods ``[t + kT, t + (k+1)T)``.
 
-    Returns
-    -------
-    payload : numpy.ndarray, float64
-        ``[t, x (rounded to float32), plan.ravel() (rounded to float16)]``: exactly the values
-        the receiver would decode.
-    size_bytes : int
-        Size of the wire format.
+def encode_state(t: float, x, plan=None, plan_dt: float | None = None) -> tuple[np.ndarray, int]:
+    """Pack a time-stamped state (and optional control plan with its period) into a payload.
+
+    Wire format: an 8-byte header (time stamp as uint32 milliseconds, the plan period as uint16
+    milliseconds, a format version and a spare byte), ``x, y, psi, u, v, r`` as float32
+    (24 bytes), then each plan step ``(tau_u, tau_r)`` as float16 (4 bytes). A bare state is
+    32 bytes and a state with an 8-step plan is 64 bytes, both within an EvoLogics instant message
+    (64 bytes; a full IMC EstimatedState is 110 bytes and would take 8.8 s at DUNE's 100 bit/s).
+    The plan period travels with the plan, so controllers with different plan steps (the LQ MPC
+    plans at ``T``, the reach-set MPC at ``T / S``) predict each other correctly.
+
+    Returns ``(payload, size_bytes)``: ``payload`` is the float64 array
+    ``[stamp, plan_dt or 0, x (rounded to float32), plan.ravel() (rounded to float16)]``, exactly
+    the values the receiver would decode.
     """
     x = np.asarray(x, dtype=float)
     if x.shape != (NX,):
         raise ValueError(f"state must have shape ({NX},), got {x.shape}")
-    parts = [np.array([float(t)]), x.astype(np.float32).astype(float)]
-    size = _STAMP_BYTES + _STATE_BYTES
+    stamp = round(float(t) * 1000.0) / 1000.0
+    head = [stamp, 0.0]
+    parts = [None, x.astype(np.float32).astype(float)]
+    size = _HEADER_BYTES + _STATE_BYTES
     if plan is not None:
         plan = np.asarray(plan, dtype=float).reshape(-1, NU)
+        if plan.shape[0]:
+            if plan_dt is None or not plan_dt > 0:
+                raise ValueError("a plan needs its period plan_dt > 0 s")
+            head[1] = round(float(plan_dt) * 1000.0) / 1000.0
         parts.append(plan.astype(np.float16).astype(float).ravel())
         size += _PLAN_STEP_BYTES * plan.shape[0]
+    parts[0] = np.array(head)
     return np.concatenate(parts), size
 
 
-def decode_state(payload) -> tuple[float, np.ndarray, np.ndarray | None]:
-    """Inverse of :func:`encode_state`: ``(t, x, plan)``, ``plan`` is None when absent."""
+def decode_state(payload) -> StateMessage:
+    """Inverse of :func:`encode_state`."""
     payload = np.asarray(payload, dtype=float)
-    if payload.size < 1 + NX or (payload.size - 1 - NX) % NU:
+    if payload.size < _HEAD + NX or (payload.size - _HEAD - NX) % NU:
         raise ValueError(f"payload of length {payload.size} is not an encoded state")
-    plan = payload[1 + NX :].reshape(-1, NU) if payload.size > 1 + NX else None
-    return float(payload[0]), payload[1 : 1 + NX].copy(), plan
+    plan = payload[_HEAD + NX:].reshape(-1, NU) if payload.size > _HEAD + NX else None
+    plan_dt = float(payload[1]) if plan is not None else None
+    return StateMessage(float(payload[0]), payload[_HEAD:_HEAD + NX].copy(), plan, plan_dt)

@@ -98,10 +98,11 @@ class NeighbourModel:
         self._cache = (0, 0, state.copy())
         return True
 
-    def reset_from_message(self, msg: Message, plan_dt: float | None = None) -> bool:
-        """Decode a :func:`encode_state` payload and :meth:`reset` to it."""
-        t, x, plan = decode_state(msg.payload)
-        return self.reset(t, x, plan, plan_dt if plan is not None else None)
+    def reset_from_message(self, msg: Message) -> bool:
+        """Decode a :func:`reachmpc.control.messages.encode_state` payload and :meth:`reset` to
+        it (the plan's period travels in the payload)."""
+        d = decode_state(msg.payload)
+        return self.reset(d.stamp, d.state, d.plan, d.plan_dt)
 
     # -- queries ---------------------------------------------------------------------------
 

@@ -146,9 +146,10 @@ class LQMPC(Controller):
         r_max = p.r_max if self.r_max_opt is None else float(self.r_max_opt)
         self.xb_lb = np.array([self.u_bounds[0], -self.v_max, -r_max])
         self.xb_ub = np.array([self.u_bounds[1], self.v_max, r_max])
-        self.obstacles = [HalfPlaneObstacle.from_polygon(o.polygon, o.safety_radius + self.obstacle_margin,
-                                                         o.appear_time) for o in sc.obstacle_list]
-        self.nO = len(self.obstacles)
+        # one slot of half-plane rows per obstacle the area may hold, filled when one is seen
+        self.nO = setup.max_obstacles
+        self.obstacles: list = [None] * self.nO
+        self._seen: dict = {}  # id(obstacle) -> slot
         self.side = {}  # (block, obstacle) -> passing side +1 / -1
         # reference on the MPC grid t = mT for the whole mission plus one horizon
         M = int(round(sc.duration / self.T)) + self.N + 2
@@ -158,7 +159,7 @@ class LQMPC(Controller):
         self.dref = {(a, b): sc.form.desired_offset(sc.ref, self.V[a], self.V[b], tg)
                      for a, b in self.edges}
         self.models = {j: NeighbourModel(p, self.dt, sc.current) for j in self.V[1:]}
-        self.mode, self.predict = sc.channel.mode, sc.channel.predict
+        self.communicate, self.predict = setup.communicate, setup.predict
         self._build_qp()
         self.tracker = PlanTracker(p, self.dt, self.T, sc.cost.R, self.inner_Q, sc.current,
                                    enabled=self.inner_gain)  # the lower layer
@@ -265,8 +266,9 @@ class LQMPC(Controller):
     # Upper layer (steps 2-7)
     # ---------------------------------------------------------------------------------------
 
-    def step(self, t, state, inbox):
+    def step(self, t, state, inbox, obstacles=()):
         state = np.asarray(state, float)
+        self._see(obstacles)
         m = int(round(t / self.T))
         since = None if self.t_solve is None else int(round((t - self.t_solve) / self.T))
         x0, tau_nom, src = self._initial_states(t, m, state, inbox, since)
@@ -281,8 +283,21 @@ class LQMPC(Controller):
         info["n_fallback"], info["n_solves"] = self.n_fallback, self.n_solves
         self.tracker.plan(t, state, tau[None])
         plan = self.plan_tau[0, since : since + self.plan_steps] if self.plan_steps else None
-        msg, size = (None, 0) if self.mode == "none" else encode_state(t, state, plan)
+        msg, size = encode_state(t, state, plan, self.T) if self.communicate else (None, 0)
         return Decision(tau=tau, message=msg, size_bytes=size, info=info)
+
+    def _see(self, obstacles):
+        """Give each newly visible obstacle its slot of half-plane rows (grown by the safety radius
+        plus ``obstacle_margin``, convex hull)."""
+        for ob in obstacles:
+            if id(ob) in self._seen:
+                continue
+            if len(self._seen) >= self.nO:
+                raise ValueError(f"more obstacles visible than the mission declared ({self.nO}); "
+                                 "list every obstacle of the area in the scenario")
+            slot = self._seen[id(ob)] = len(self._seen)
+            self.obstacles[slot] = HalfPlaneObstacle.from_polygon(
+                ob.polygon, ob.safety_radius + self.obstacle_margin, ob.appear_time)
 
     def _initial_states(self, t, m, state, inbox, since):
         """Step 3: own state and neighbour estimates, with nominal input sequences."""
@@ -293,7 +308,7 @@ class LQMPC(Controller):
         src = {}
         fresh = set()
         for msg in sorted(inbox, key=lambda mm: mm.send_time):
-            if msg.sender in self.models and self.models[msg.sender].reset_from_message(msg, self.T):
+            if msg.sender in self.models and self.models[msg.sender].reset_from_message(msg):
                 fresh.add(msg.sender)
         for b, j in enumerate(self.V[1:], start=1):
             mdl = self.models[j]
@@ -310,7 +325,7 @@ class LQMPC(Controller):
                 if plan is not None and len(plan) > skip:
                     seg = plan[skip : skip + N]
                     tau_nom[b, : len(seg)] = seg
-            elif self.mode != "none" and since is not None:
+            elif self.communicate and since is not None:
                 x0[b] = self.plan_x[b, min(since, N)]
                 src[j] = "model"
             else:
@@ -410,7 +425,7 @@ class LQMPC(Controller):
         nrm = np.zeros((nV, N, self.nO, 2))
         l[self.So], u[self.So] = -np.inf, np.inf
         for o, ob in enumerate(self.obstacles):
-            if ob.appear_time > t:
+            if ob is None:
                 continue
             for b in range(nV):
                 nu = starboard_normal(xr[b, :, 2])

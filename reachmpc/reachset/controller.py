@@ -29,7 +29,7 @@ import numpy as np
 import shapely
 
 from reachmpc.control.neighbours import NeighbourModel
-from reachmpc.control.messages import decode_state, encode_state
+from reachmpc.control.messages import encode_state
 from reachmpc.mission.config import ConfigError
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
@@ -207,8 +207,8 @@ class ReachSetController(Controller):
                                  if tb.u_opt is not None else (0.0, 0.0))
         self.nbrs = setup.neighbours
         self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
-        self.predict = sc.channel.predict if self._predict is None else self._predict
-        self.comm = sc.channel.mode != "none"
+        self.predict = setup.predict if self._predict is None else self._predict
+        self.comm = setup.communicate
         self.S = tb.controls.shape[1]
         trim = np.array([p.trim_thrust(tb.U_s), 0.0])
         self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
@@ -226,7 +226,7 @@ class ReachSetController(Controller):
         self.n_fallback = 0
         self.local_values = []  # LocalValue of each obstacle seen so far
         self._seen_obstacles = set()
-        if self.local_updates and sc.obstacle_list:
+        if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
     def _check_table(self, sc):
@@ -267,6 +267,8 @@ class ReachSetController(Controller):
         if not self.predict:
             return m.state[:2]
         n = int(round((t_target - m.stamp) / self.T))
+        if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
+            return m.predict(t_target)[:2]  # a plan of another period (e.g. an LQ MPC neighbour)
         x = m.state
         for step in range(n):
             k = self.k_trim
@@ -278,11 +280,10 @@ class ReachSetController(Controller):
     def _read_inbox(self, inbox):
         for msg in inbox:
             if msg.sender in self.models:
-                ts, xs, plan = decode_state(msg.payload)
-                self.models[msg.sender].reset(ts, xs, plan, self.T / self.S if plan is not None else None)
+                self.models[msg.sender].reset_from_message(msg)
 
     # ------------------------------------------------------------------ one step of (2.7)
-    def step(self, t, state, inbox):
+    def step(self, t, state, inbox, obstacles=()):
         i, tb = self.setup.index, self.table
         self._read_inbox(inbox)
         k_ref = int(round(t / self.T))
@@ -296,7 +297,6 @@ class ReachSetController(Controller):
             # obstacle rejection still applies; counted and reported.
             self.n_fallback += 1
             info.update(fallback="extended_value", outside=True)
-        obstacles = self.setup.scenario.visible_obstacles(t)
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
         if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
@@ -430,7 +430,7 @@ class ReachSetController(Controller):
         tau = np.clip(tau, p.tau_lb, p.tau_ub)
         if not self.comm:
             return Decision(tau=tau, info=info)
-        payload, size = encode_state(t, state, self.plan)
+        payload, size = encode_state(t, state, self.plan, self.T / self.S)
         return Decision(tau=tau, message=payload, size_bytes=size, info=info)
 
     def inner(self, t, state, tau):

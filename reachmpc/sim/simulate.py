@@ -89,7 +89,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     if len(ctrls) != n:
         raise ValueError(f"need one controller per vehicle: got {len(ctrls)} for a formation of {n}")
     for i, c in enumerate(ctrls):
-        c.reset(Setup(sc, i))
+        c.reset(Setup.for_vehicle(sc, i))
     ss = np.random.SeedSequence(sc.seed if seed is None else seed)
     rng_noise, rng_chan = (np.random.default_rng(s) for s in ss.spawn(2))
     channel = AcousticChannel(channel_config(sc), rng_chan)
@@ -131,10 +131,11 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         t = m * T
         cmd = np.empty((n, 2))
         step_info = []
+        visible = sc.visible_obstacles(t)
         for i, c in enumerate(ctrls):
             inbox = channel.receive(i, t)
             t0 = time.perf_counter()
-            d = c.step(t, x[i].copy(), inbox)
+            d = c.step(t, x[i].copy(), inbox, visible)
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
             step_info.append(d.info)
@@ -156,9 +157,9 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
             taus[k] = tau
             xs[k + 1] = x
-            visible = [ob for ob in obstacles if ob.appear_time <= tk + dt]
-            pts = shapely.points(x[:, 0], x[:, 1]) if visible else None
-            for ob in visible:
+            present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
+            pts = shapely.points(x[:, 0], x[:, 1]) if present else None
+            for ob in present:
                 dists = shapely.distance(ob.polygon, pts)
                 min_dist = min(min_dist, float(dists.min()))
                 collisions += int(np.sum(dists <= 0.0))
