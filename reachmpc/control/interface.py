@@ -55,11 +55,20 @@ class Setup:
 
 @dataclass
 class Decision:
-    """Output of one upper-layer step of one vehicle."""
+    """Output of one upper-layer step of one vehicle.
+
+    ``fallback`` names why the step did not apply its optimiser's own answer (``None``: it did),
+    e.g. ``"extended_value"`` (reach-set MPC outside its table) or ``"qp_primal_infeasible"``
+    (LQ MPC, shifted previous plan applied); the simulator counts these. ``local_update`` holds the
+    statistics of a value-function update started at this step (reach-set MPC, obstacles).
+    ``info`` carries controller-specific diagnostics no other stage reads.
+    """
 
     tau: np.ndarray  # (2,) command [tau_u, tau_r]
     message: np.ndarray | None = None  # payload broadcast to neighbours (None: send nothing)
     size_bytes: int = 0
+    fallback: str | None = None
+    local_update: dict | None = None
     info: dict = field(default_factory=dict)
 
 
