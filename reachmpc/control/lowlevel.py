@@ -33,13 +33,33 @@ def plan_frame_error(x_plan, x):
     return e
 
 
+#: Discount of the fallback LQR design for vehicles whose cruise linearisation has an
+#: uncontrollable mode on the unit circle (see :func:`cruise_lqr_gain`).
+FALLBACK_DISCOUNT = 0.999
+
+
 def cruise_lqr_gain(p: VehicleParams, dt: float, R, Q=DEFAULT_Q_INNER) -> np.ndarray:
-    """Discrete LQR gain ``K`` (2 x 6) of (2.1) linearised about straight cruise at ``u_cruise``."""
+    """Discrete LQR gain ``K`` (2 x 6) of (2.1) linearised about straight cruise at ``u_cruise``.
+
+    A vehicle with quadratic drag only (REMUS 100: ``Y_v = N_r = 0``) linearises about straight
+    cruise to a model that conserves ``m22 v + m11 u_cruise psi`` (sway momentum: the quadratic
+    drag has zero slope at ``v = r = 0``): an uncontrollable mode at 1, so the discrete Riccati
+    equation has no stabilising solution. Then the gain of the discounted problem
+    ``min sum_k gamma^k (x' Q x + tau' R tau)`` (``gamma`` = :data:`FALLBACK_DISCOUNT`, the DARE
+    of ``(sqrt(gamma) Phi, sqrt(gamma) Psi)``) is used: it stabilises every controllable mode and
+    leaves the conserved one to the quadratic drag the linear model lacks.
+    """
     x0 = np.array([0.0, 0.0, 0.0, p.u_cruise, 0.0, 0.0])
     t0 = np.array([p.trim_thrust(p.u_cruise), 0.0])
     D = zoh(*linearize(x0, t0, p), dt)
     Rw = np.diag(np.asarray(R, float))
-    P = solve_discrete_are(D.Phi, D.Psi, np.diag(np.asarray(Q, float)), Rw)
+    Qw = np.diag(np.asarray(Q, float))
+    try:
+        P = solve_discrete_are(D.Phi, D.Psi, Qw, Rw)
+    except (np.linalg.LinAlgError, ValueError):
+        g = FALLBACK_DISCOUNT
+        P = solve_discrete_are(np.sqrt(g) * D.Phi, np.sqrt(g) * D.Psi, Qw, Rw)
+        return np.linalg.solve(Rw + g * D.Psi.T @ P @ D.Psi, g * D.Psi.T @ P @ D.Phi)
     return np.linalg.solve(Rw + D.Psi.T @ P @ D.Psi, D.Psi.T @ P @ D.Phi)
 
 

@@ -143,12 +143,16 @@ class ChannelSection:
     loss: LossSection = field(default_factory=LossSection)
     dropouts: tuple[tuple[float, float, int, int], ...] = ()  # (start, end, sender, receiver)
     predict: bool = True  # run neighbour models through the delay (seed: "prediction")
+    jitter_std: float = 0.0  # s: Gaussian extra delay, clipped at 0 (> 0 reorders messages)
+    duplicate_prob: float = 0.0  # probability that a delivered message arrives a second time
 
     def __post_init__(self):
         check(self.mode in ("none", "ideal", "delay", "acoustic"), "mode",
               "must be one of none, ideal, delay, acoustic")
         check(self.delay >= 0, "delay", "must be >= 0 s")
         check(self.bit_rate >= 0, "bit_rate", "must be >= 0 bit/s (0 = infinite)")
+        check(0.0 <= self.jitter_std <= 60.0, "jitter_std", "must be in [0, 60] s")
+        check(0.0 <= self.duplicate_prob <= 1.0, "duplicate_prob", "must be a probability in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -202,6 +206,8 @@ class Scenario:
         check(abs(ratio - round(ratio)) < 1e-9 and round(ratio) >= 1, "mpc.T",
               f"sampling period must be a whole multiple of dt = {self.dt}")
         check(self.seed >= 0, "seed", "must be >= 0")
+        check(self.duration >= self.mpc.T, "duration",
+              f"must be at least one sampling period mpc.T = {self.mpc.T} s (got {self.duration} s)")
         self.vehicle.params()  # validate overrides now, not at first use
 
     # -- derived objects ----------------------------------------------------------------------

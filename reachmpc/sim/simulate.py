@@ -70,6 +70,8 @@ def channel_config(sc) -> ChannelConfig:
     return ChannelConfig(
         bit_rate=ch.bit_rate or None if ch.mode == "acoustic" else None,
         fixed_delay={"ideal": 0.0, "delay": ch.delay}.get(ch.mode),
+        jitter_std=ch.jitter_std,
+        duplicate_prob=ch.duplicate_prob,
         loss=loss,
         enabled=ch.mode != "none",
         dropout_schedule=schedule,
