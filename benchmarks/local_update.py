@@ -26,8 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from reachmpc import hjb  # noqa: E402
-from reachmpc.reachset.local_update import LocalUpdater, scenario_slot_pose  # noqa: E402
-from reachmpc.reachset.precompute import load_config, make_setup  # noqa: E402
+from reachmpc.reachset.geometry import scenario_slot_pose  # noqa: E402
+from reachmpc.reachset.job_config import load_config  # noqa: E402
+from reachmpc.reachset.local_update import LocalUpdater  # noqa: E402
+from reachmpc.reachset.precompute import make_setup  # noqa: E402
 
 
 def build_table(n_pos, n_psi, extent):

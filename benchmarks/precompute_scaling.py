@@ -33,7 +33,8 @@ if case["kind"] == "chain":
                                     running_cost=lambda x: (x ** 2).sum(-1))
     discount = 0.1
 else:
-    from reachmpc.reachset.precompute import load_config, make_setup
+    from reachmpc.reachset.job_config import load_config
+    from reachmpc.reachset.precompute import make_setup
     names = ["e_along", "e_cross", "e_psi", "u", "v", "r"]
     over = {}
     base = load_config(case["config"])

@@ -95,7 +95,8 @@ def cmd_run(args) -> int:
     controller on the seed's side-by-side scenario, print the comparison, write the figures."""
     from reachmpc.sim.metrics import metrics, step_time_stats
     from reachmpc.sim.plotting import save_figure
-    from reachmpc.reachset.precompute import ensure_table, load_config
+    from reachmpc.reachset.job_config import load_config
+    from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
 
     out = Path(args.out)
@@ -160,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 
-    from reachmpc.reachset.precompute import add_parser as add_precompute_parser
+    from reachmpc.reachset.precompute_cli import add_parser as add_precompute_parser
 
     add_precompute_parser(sub)
     return ap

@@ -10,7 +10,8 @@ import pytest
 import shapely
 
 from reachmpc import hjb
-from reachmpc.reachset.local_update import LocalUpdater, RegionError, scenario_slot_pose, signed_distance
+from reachmpc.reachset.geometry import scenario_slot_pose, signed_distance
+from reachmpc.reachset.local_update import LocalUpdater, RegionError
 from reachmpc.reachset.problems import make_problem
 from reachmpc.mission.scenario import load_scenario, scenario_path
 

@@ -7,7 +7,8 @@ import pytest
 
 from reachmpc import cli, hjb
 from reachmpc.mission.config import ConfigError
-from reachmpc.reachset.precompute import Interrupted, checkpoint_path, load_config, make_setup, run_precompute
+from reachmpc.reachset.job_config import load_config
+from reachmpc.reachset.precompute import Interrupted, checkpoint_path, make_setup, run_precompute
 from reachmpc.reachset.tables import load_table
 
 SMALL = {  # a reduced default: seconds, not minutes

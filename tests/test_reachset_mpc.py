@@ -7,8 +7,10 @@ import pytest
 
 from reachmpc.control.interface import Setup
 from reachmpc.vehicle.model import rk4_step
-from reachmpc.reachset.precompute import load_config, run_precompute
-from reachmpc.reachset.controller import OnlineTable, ReachSetController
+from reachmpc.reachset.job_config import load_config
+from reachmpc.reachset.precompute import run_precompute
+from reachmpc.reachset.controller import ReachSetController
+from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.scenario import load_scenario
 from reachmpc.sim.simulate import simulate
 

@@ -23,120 +23,16 @@ back and still rejects obstacle-crossing candidates); the diagnostics say so.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 import shapely
 
 from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
-from reachmpc.mission.config import ConfigError
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table
-
-
-@dataclass
-class OnlineTable:
-    """The arrays the online step needs, in the layout of :mod:`reachmpc.reachset.tables`.
-
-    ``V`` on a regular grid (``lo``, ``dx``, ``periodic`` per axis) over the slot-frame error state:
-    the first three axes are ``(e_along, e_cross, e_psi)``, a 6-state table adds ``(u, v, r)``.
-    Reach data: velocity axes ``(u0, v0, r0)``, ``endpoints[iu, iv, ir, k] = (x, y, psi, u, v, r)``
-    after ``delta`` seconds from the body-frame origin under ``controls[k]`` (``S`` segments of
-    ``delta / S``), ``effort[iu, iv, ir, k]`` its accumulated control cost.
-    """
-
-    V: np.ndarray
-    lo: np.ndarray
-    dx: np.ndarray
-    periodic: np.ndarray
-    vel_axes: tuple
-    endpoints: np.ndarray
-    effort: np.ndarray
-    controls: np.ndarray
-    delta: float
-    discount: float = 0.0  # 1/s: V is the discounted cost-to-go, weighted exp(-discount delta)
-    u_opt: np.ndarray | None = None  # grid + (2,): optimal kinematic command (u - U_s, r) of V
-    U_s: float = 1.0
-    source: object = None  # the reachmpc.reachset.tables.Table it came from (for local value updates)
-    outside_weight: float = 100.0
-    # columns of the 6-state slot-frame error (e_along, e_cross, e_psi, u, v, r) that are the
-    # table's axes: (0, 1, 2) kinematic3, (0, ..., 5) full6, (0, 1, 2, 5) yaw4; None: from V.ndim
-    state_cols: tuple | None = None
-
-    def __post_init__(self):
-        self.V = np.ascontiguousarray(self.V, dtype=np.float64)
-        self.lo = np.asarray(self.lo, np.float64)
-        self.dx = np.asarray(self.dx, np.float64)
-        self.periodic = np.asarray(self.periodic, bool)
-        if self.u_opt is not None:
-            self.u_opt = [np.ascontiguousarray(self.u_opt[..., k], dtype=np.float64) for k in range(self.u_opt.shape[-1])]
-        if self.state_cols is None:
-            self.state_cols = tuple(range(self.V.ndim))
-        self.state_cols = tuple(int(c) for c in self.state_cols)
-        if len(self.state_cols) != self.V.ndim:
-            raise ValueError(f"state_cols {self.state_cols} do not match a {self.V.ndim}-axis table")
-        self.hi = self.lo + self.dx * (np.asarray(self.V.shape) - np.where(self.periodic, 0, 1))
-
-    @property
-    def ndim(self) -> int:
-        return self.V.ndim
-
-    def value(self, z):
-        """``V`` at points ``z`` (P, d) with a quadratic penalty beyond the box; and the excess."""
-        v, ex = interp_table(self.V, self.lo, self.dx, self.periodic, z)
-        return v + self.outside_weight * ex, ex
-
-    def inside(self, z) -> bool:
-        ok = True
-        for a in range(self.ndim):
-            if not self.periodic[a]:
-                ok &= self.lo[a] <= z[a] <= self.hi[a]
-        return bool(ok)
-
-    @classmethod
-    def from_tables(cls, path) -> "OnlineTable":
-        from reachmpc.reachset.problems import STATE_COLUMNS
-        from reachmpc.reachset.tables import TableError, load_table
-
-        t = load_table(path)
-        if t.reach is None:
-            raise TableError(f"{path}: table has no reach sets; re-run reachmpc precompute with a [reach] section")
-        axes = t.axes
-        r = t.reach
-        return cls(
-            V=t.V,
-            lo=[a.coords[0] for a in axes],
-            dx=[a.coords[1] - a.coords[0] for a in axes],
-            periodic=[a.periodic for a in axes],
-            vel_axes=tuple(np.asarray(a, float) for a in r.axes),
-            endpoints=r.endpoints,
-            effort=r.effort,
-            controls=r.controls,
-            delta=float(t.manifest["reach"]["Delta"]),
-            discount=float(t.manifest["problem"].get("discount", 0.0)),
-            u_opt=t.u_opt if t.manifest["problem"]["kind"] == "kinematic3" else None,
-            U_s=float(t.manifest["scenario"]["U_s"]),
-            source=t,
-            state_cols=STATE_COLUMNS[t.manifest["problem"]["kind"]],
-        )
-
-    def local_updater(self):
-        """The :class:`reachmpc.reachset.local_update.LocalUpdater` of this table (built and compiled once,
-        shared by every vehicle using the table)."""
-        if getattr(self, "_updater", None) is None:
-            if self.source is None:
-                raise ValueError("local value updates need a table loaded with OnlineTable.from_tables")
-            from reachmpc.mission.config import build
-            from reachmpc.reachset.local_update import LocalUpdater
-            from reachmpc.reachset.precompute import PrecomputeConfig, make_setup
-
-            setup = make_setup(build(PrecomputeConfig, dict(self.source.manifest["config"])))
-            self._updater = LocalUpdater(setup.problem, setup.grid, self.source.V, discount=setup.discount,
-                                         settings=setup.settings, dynamics=setup.dynamics, on_overflow="full")
-            self._updater.warmup(full=True)
-        return self._updater
+from reachmpc.reachset.online_table import OnlineTable
+from reachmpc.vehicle.frames import body_to_world, to_slot
 
 
 def _velocity_weights(p, R, U_s):
@@ -158,21 +54,6 @@ def _velocity_weights(p, R, U_s):
         b = 1.0 / m
         out.append(r * (-a + math.sqrt(a * a + b * b * q / r)) / (b * b))
     return tuple(out)
-
-
-def _to_world(state, body):
-    """Body-frame endpoints ``(K, 6)`` from pose ``(0, 0, 0)`` moved to ``state``'s pose (sec. 2.4)."""
-    c, s = math.cos(state[2]), math.sin(state[2])
-    world = np.empty_like(body)
-    world[:, 0] = state[0] + c * body[:, 0] - s * body[:, 1]
-    world[:, 1] = state[1] + s * body[:, 0] + c * body[:, 1]
-    world[:, 2] = state[2] + body[:, 2]
-    world[:, 3:] = body[:, 3:]
-    return world
-
-
-def _wrap(a):
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class ReachSetController(Controller):
@@ -231,28 +112,14 @@ class ReachSetController(Controller):
 
     def _check_table(self, sc):
         """Refuse a table built for another vehicle, sampling period, speed or cost weights."""
-        tb = self.table
-        built = tb.source.manifest.get("scenario", {}) if tb.source is not None else {}
-        checks = [("mpc.T", tb.delta, sc.mpc.T)]
-        if built:
-            checks += [("vehicle.name", built.get("vehicle"), sc.params.name),
-                       ("reference.speed", built.get("U_s"), sc.reference.speed),
-                       ("cost.Q", list(built.get("Q", [])), list(sc.cost.Q)),
-                       ("cost.R", list(built.get("R", [])), list(sc.cost.R))]
-        for field, have, want in checks:
-            same = (np.allclose(have, want) if isinstance(want, (float, list)) and have is not None
-                    and np.shape(have) == np.shape(want) else have == want)
-            if not same:
-                raise ConfigError(
-                    f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "
-                    f"precompute a table for this scenario (reachmpc precompute CONFIG.toml --out DIR)")
+        self.table.check_scenario(sc)
 
     # ------------------------------------------------------------------ model flow via the table
     def _flow(self, x, k):
         """State after one step ``Delta`` of candidate ``k`` from full state ``x`` (table lookup)."""
         corners, w, _ = cell_weights(self.table.vel_axes, x[3:6])
         body = sum(wc * self.table.endpoints[c + (k,)] for c, wc in zip(corners, w))
-        return _to_world(x, body[None, :])[0]
+        return body_to_world(x, body[None, :])[0]
 
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
@@ -324,7 +191,7 @@ class ReachSetController(Controller):
         tb = self.table
         corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
         ends = blend_cells(tb.endpoints, corners, w)
-        return _to_world(state, ends), ends, clamped
+        return body_to_world(state, ends), ends, clamped
 
     def candidate_costs(self, t, state, world):
         """Cost (2.7) of every candidate with world endpoints ``world`` (K, 6) at ``t + Delta``.
@@ -385,7 +252,7 @@ class ReachSetController(Controller):
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
         """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``)."""
-        from reachmpc.reachset.local_update import scenario_slot_pose
+        from reachmpc.reachset.geometry import scenario_slot_pose
 
         for ob in obstacles:
             key = id(ob)
@@ -419,38 +286,21 @@ class ReachSetController(Controller):
 
     def _error(self, X, slot):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""
-        c, s = math.cos(slot[2]), math.sin(slot[2])
-        dx, dy = X[:, 0] - slot[0], X[:, 1] - slot[1]
-        return np.column_stack([c * dx + s * dy, -s * dx + c * dy, _wrap(X[:, 2] - slot[2]), X[:, 3:6]])
+        return to_slot(X, slot)
 
     def _decision(self, t, state, tau, info):
         self.t_plan = t
         self.low.plan(t, state, self.plan)
         p = self.params
         tau = np.clip(tau, p.tau_lb, p.tau_ub)
+        # the typed fields; info keeps "fallback"/"local_update" too while sim/experiments and the
+        # benchmarks still read them there
+        typed = dict(fallback=info.get("fallback"), local_update=info.get("local_update"))
         if not self.comm:
-            return Decision(tau=tau, info=info)
+            return Decision(tau=tau, info=info, **typed)
         payload, size = encode_state(t, state, self.plan, self.T / self.S)
-        return Decision(tau=tau, message=payload, size_bytes=size, info=info)
+        return Decision(tau=tau, message=payload, size_bytes=size, info=info, **typed)
 
     def inner(self, t, state, tau):
         """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""
         return self.low.command(t, state)
-
-
-_TABLES: dict = {}
-
-
-@dataclass(frozen=True)
-class ReachSetFactory:
-    """Picklable ``scenario -> [ReachSetController, ...]`` for process pools (one table load per
-    process, shared by its controllers)."""
-
-    table: str
-    local_updates: bool = True
-
-    def __call__(self, scenario):
-        key = str(self.table)
-        if key not in _TABLES:
-            _TABLES[key] = OnlineTable.from_tables(key)
-        return [ReachSetController(_TABLES[key], local_updates=self.local_updates) for _ in range(scenario.n)]

@@ -38,12 +38,14 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 import shapely
-import shapely.affinity
 
 from reachmpc import hjb
+from reachmpc.reachset.geometry import (check_obstacle, layer_mask, sample_poses, signed_distance, subgrid,
+                                       swept_footprint, update_window)
 from reachmpc.reachset.kernels import interp_table
+from reachmpc.vehicle.frames import angle_difference, points_to_slot, points_to_world
 
-__all__ = ["LocalUpdater", "LocalValue", "RegionError", "scenario_slot_pose", "signed_distance"]
+__all__ = ["LocalUpdater", "LocalValue", "RegionError"]
 
 _OVERFLOW = ("full", "report", "raise")
 
@@ -51,109 +53,6 @@ _OVERFLOW = ("full", "report", "raise")
 class RegionError(ValueError):
     """The current error or the obstacle's swept region does not fit the update window
     (raised with ``on_overflow="raise"``)."""
-
-
-# ----------------------------------------------------------------------------- geometry
-def _check_obstacle(obstacle) -> shapely.Geometry:
-    if not isinstance(obstacle, (shapely.Polygon, shapely.MultiPolygon)):
-        raise ValueError(f"obstacle: expected a shapely Polygon or MultiPolygon (grown by the safety radius), "
-                         f"got {type(obstacle).__name__}")
-    if obstacle.is_empty or not obstacle.area > 0:
-        raise ValueError("obstacle: empty polygon (no area); pass the obstacle grown by its safety radius, "
-                         "e.g. Obstacle.grown")
-    if not obstacle.is_valid:
-        raise ValueError(f"obstacle: invalid polygon ({shapely.is_valid_reason(obstacle)}); "
-                         "fix it with shapely.make_valid")
-    xy = np.asarray(shapely.get_coordinates(obstacle))
-    if not np.all(np.isfinite(xy)):
-        raise ValueError("obstacle: has non-finite vertices")
-    return obstacle
-
-
-def _segments(poly) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end points ``(E, 2)`` of every edge of every ring of ``poly``."""
-    A, B = [], []
-    for ring in shapely.get_rings(poly):
-        c = np.asarray(ring.coords, dtype=np.float64)[:, :2]
-        A.append(c[:-1])
-        B.append(c[1:])
-    return np.concatenate(A), np.concatenate(B)
-
-
-def signed_distance(poly, xy, far: float = 1.0, block: int = 1 << 15) -> np.ndarray:
-    """Signed distance of the points ``xy`` (``(..., 2)``) to ``poly``: ``< 0`` inside.
-
-    Exact within ``far`` metres of the polygon's bounding box; farther out it returns the distance
-    to the bounding box, a lower bound (< true distance) that is still positive (the constraint
-    only needs the sign and the depth inside).
-    """
-    xy = np.asarray(xy, dtype=np.float64)
-    pts = xy.reshape(-1, 2)
-    x0, y0, x1, y1 = poly.bounds
-    bx = np.maximum(np.maximum(x0 - pts[:, 0], pts[:, 0] - x1), 0.0)
-    by = np.maximum(np.maximum(y0 - pts[:, 1], pts[:, 1] - y1), 0.0)
-    out = np.hypot(bx, by)
-    near = np.flatnonzero(out <= far)
-    if near.size:
-        A, B = _segments(poly)
-        AB = B - A
-        L2 = np.maximum(np.sum(AB * AB, -1), 1e-300)
-        for s in range(0, near.size, block):
-            idx = near[s:s + block]
-            P = pts[idx]
-            AP = P[:, None, :] - A[None]
-            u = np.clip(np.sum(AP * AB[None], -1) / L2[None], 0.0, 1.0)
-            D = AP - u[..., None] * AB[None]
-            d = np.sqrt(np.min(np.sum(D * D, -1), axis=1))
-            inside = shapely.contains_xy(poly, P[:, 0], P[:, 1])
-            out[idx] = np.where(inside, -d, d)
-    return out.reshape(xy.shape[:-1])
-
-
-def scenario_slot_pose(scenario, vehicle: int = 0) -> Callable:
-    """``tau -> (p_s, psi_s)`` of vehicle ``vehicle``'s formation slot (vectorised over ``tau``)."""
-    if not 0 <= vehicle < scenario.n:
-        raise ValueError(f"vehicle: must be in 0..{scenario.n - 1}, got {vehicle}")
-
-    def pose(t):
-        xs, _ = scenario.reference_states(np.asarray(t, dtype=float))
-        x = xs[..., vehicle, :]
-        return x[..., :2], x[..., 2]
-
-    return pose
-
-
-def _sample_poses(slot_pose, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Slot positions ``(S, 2)`` and headings ``(S,)`` at ``taus``; tries one vectorised call."""
-    S = taus.size
-    try:
-        p, psi = slot_pose(taus)
-        p, psi = np.asarray(p, np.float64), np.asarray(psi, np.float64)
-        if p.shape != (S, 2) or psi.shape != (S,):
-            raise TypeError
-    except Exception:  # a scalar-only callable
-        out = [slot_pose(float(t)) for t in taus]
-        p = np.array([np.asarray(o[0], np.float64).reshape(2) for o in out])
-        psi = np.array([float(np.asarray(o[1]).reshape(())) for o in out])
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(psi))):
-        raise ValueError("slot_pose: returned non-finite positions or headings")
-    return p, psi
-
-
-def _to_slot(xy: np.ndarray, p: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """World points ``xy`` (V, 2) in the slot frames ``(p, psi)`` (S,): ``(S, V, 2)``."""
-    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
-    dx = xy[None, :, 0] - p[:, None, 0]
-    dy = xy[None, :, 1] - p[:, None, 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
-
-
-def _to_world(ep: np.ndarray, p: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """Slot-frame points ``ep`` (N, 2) at poses (S,): world ``(S, N, 2)``."""
-    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
-    x = p[:, None, 0] + c * ep[None, :, 0] - s * ep[None, :, 1]
-    y = p[:, None, 1] + s * ep[None, :, 0] + c * ep[None, :, 1]
-    return np.stack([x, y], -1)
 
 
 # ----------------------------------------------------------------------------- result
@@ -238,66 +137,14 @@ class LocalValue:
 
 
 # ----------------------------------------------------------------------------- updater
-def _window(grid: hjb.Grid, sub_shape, sub_fraction) -> tuple:
-    """Centred index window (slices) of ``grid``: all of a periodic axis, ``m`` nodes about the
-    node nearest 0 (shifted to stay inside the grid) on the others."""
-    nd = grid.ndim
-    if sub_shape is not None:
-        sub_shape = list(sub_shape)
-        if len(sub_shape) != nd:
-            raise ValueError(f"sub_shape: give {nd} entries (None = whole axis), got {len(sub_shape)}")
-    out = []
-    for a, (n, per, c) in enumerate(zip(grid.shape, grid.periodic, grid.coordinate_vectors)):
-        if per:
-            if sub_shape is not None and sub_shape[a] not in (None, n):
-                raise ValueError(f"sub_shape: axis {a} is periodic; it is kept whole ({n} nodes), got {sub_shape[a]}")
-            out.append(slice(0, n))
-            continue
-        if sub_shape is not None:
-            m = n if sub_shape[a] is None else int(sub_shape[a])
-        else:
-            m = int(round(sub_fraction * n)) if a < 2 else n  # velocity axes (full6): whole
-            m += (m % 2 == 0) and m < n  # odd: symmetric about the centre node
-        if not 3 <= m <= n:
-            raise ValueError(f"sub_shape: axis {a} needs 3..{n} nodes, got {m}")
-        centre = int(np.argmin(np.abs(c)))
-        i0 = min(max(centre - m // 2, 0), n - m)
-        out.append(slice(i0, i0 + m))
-    return tuple(out)
-
-
-def _subgrid(grid: hjb.Grid, window) -> hjb.Grid:
-    cv = grid.coordinate_vectors
-    lo, hi, shape = [], [], []
-    for c, w, per, a_lo, a_hi in zip(cv, window, grid.periodic, grid.lo, grid.hi):
-        if per:
-            lo.append(a_lo), hi.append(a_hi), shape.append(len(c))
-        else:
-            lo.append(c[w.start]), hi.append(c[w.stop - 1]), shape.append(w.stop - w.start)
-    return hjb.Grid.from_bounds(lo, hi, shape, periodic=[i for i, p in enumerate(grid.periodic) if p],
-                                boundary=list(grid.boundary))
-
-
-def _layer_mask(shape, periodic, layer: int) -> np.ndarray:
-    m = np.zeros(shape, bool)
-    for a, (n, per) in enumerate(zip(shape, periodic)):
-        if per or layer == 0:
-            continue
-        idx = [slice(None)] * len(shape)
-        idx[a] = slice(0, layer)
-        m[tuple(idx)] = True
-        idx[a] = slice(n - layer, n)
-        m[tuple(idx)] = True
-    return m
-
-
 class LocalUpdater:
     """Obstacle-triggered local re-solve of the slot-frame value ``V`` (docs/local_update.md).
 
     Parameters
     ----------
-    problem : :class:`reachmpc.reachset.problems.NAUVProblem` the table was solved for (its dynamics object
-        is built once here unless ``dynamics`` is given, e.g. ``precompute.Setup.dynamics``).
+    problem : :class:`reachmpc.reachset.problems.SlotFrameProblem` the table was solved for (its dynamics object
+        is built once here unless ``dynamics`` is given, e.g. ``precompute.Setup.dynamics``). :meth:`reachmpc.reachset.online_table.OnlineTable.local_updater`
+        builds all of these from the table's :class:`reachmpc.reachset.spec.TableSpec`.
     grid, V : the table grid and its value.
     discount : the table's discount ``lam`` (1/s; :mod:`reachmpc.reachset.precompute` default
         ``1 / (N_p T)``). The same discount keeps the old stationary ``V`` a fixed point, so the
@@ -349,14 +196,14 @@ class LocalUpdater:
         self.settings, self.layer, self.on_overflow = settings, layer, on_overflow
         self.samples_per_cell = float(samples_per_cell)
         self.dynamics = dynamics if dynamics is not None else problem.hjb_dynamics()
-        self.window = _window(grid, sub_shape, sub_fraction)
-        self.sub_grid = _subgrid(grid, self.window)
+        self.window = update_window(grid, sub_shape, sub_fraction)
+        self.sub_grid = subgrid(grid, self.window)
         if any(not p and n < 2 * layer + 3 for n, p in zip(self.sub_grid.shape, self.sub_grid.periodic)):
             raise ValueError(f"sub_shape: {self.sub_grid.shape} leaves fewer than 3 free nodes per axis "
                              f"inside the held layer of {layer} nodes")
         self.V_sub = np.ascontiguousarray(V[self.window])
-        self.mask_sub = _layer_mask(self.sub_grid.shape, self.sub_grid.periodic, layer)
-        self.mask_full = _layer_mask(grid.shape, grid.periodic, layer)
+        self.mask_sub = layer_mask(self.sub_grid.shape, self.sub_grid.periodic, layer)
+        self.mask_full = layer_mask(grid.shape, grid.periodic, layer)
         dx = self.grid.spacings
         self.dx_pos = min(dx[0], dx[1])
         if constraint_scale is None:
@@ -410,8 +257,8 @@ class LocalUpdater:
         cap = self.horizon_max if self.horizon == "auto" else min(float(self.horizon), self.horizon_max)
         ds = max(self.chunk / 8.0, 0.05)
         taus = t0 + np.arange(0.0, cap + 0.5 * ds, ds)
-        p, psi = _sample_poses(slot_pose, taus)
-        along = _to_slot(verts, p, psi)[..., 0].max(axis=1)  # frontmost obstacle point per time
+        p, psi = sample_poses(slot_pose, taus)
+        along = points_to_slot(verts, p, psi)[..., 0].max(axis=1)  # frontmost obstacle point per time
         capped = False
         if self.horizon == "auto":
             behind = np.flatnonzero(along < -self.pass_margin)
@@ -436,13 +283,7 @@ class LocalUpdater:
                 rep["reasons"].append(f"e0 = {np.round(e0, 3).tolist()} outside the updated region "
                                       f"[{np.round(lo[~per], 2).tolist()}, {np.round(hi[~per], 2).tolist()}]")
         keep = taus <= t0 + H + 1e-9
-        polys = []
-        for pk, sk in zip(p[keep], psi[keep]):
-            c, s = math.cos(sk), math.sin(sk)
-            polys.append(shapely.affinity.affine_transform(obstacle, [c, s, -s, c, -(c * pk[0] + s * pk[1]),
-                                                                      s * pk[0] - c * pk[1]]))
-        hulls = [shapely.convex_hull(shapely.union(a, b)) for a, b in zip(polys[:-1], polys[1:])] or polys
-        sweep = shapely.union_all(hulls)
+        sweep = swept_footprint(obstacle, p[keep], psi[keep])
         box = shapely.box(lo[0], lo[1], hi[0], hi[1])
         strip = shapely.box(lo[0], -1e9, hi[0], 1e9)
         part = shapely.intersection(sweep, strip)
@@ -471,15 +312,15 @@ class LocalUpdater:
         E = np.stack(np.meshgrid(cv[0], cv[1], indexing="ij"), -1).reshape(-1, 2)
         # slot-frame speed of a world point: |v_s| + |omega_s| |e|, bounded from the sampled poses
         tt = t0 + np.linspace(0.0, H, max(3, int(H / 0.25) + 1))
-        pp, ps = _sample_poses(slot_pose, tt)
+        pp, ps = sample_poses(slot_pose, tt)
         dt = np.diff(tt)
         v = np.linalg.norm(np.diff(pp, axis=0), axis=1) / dt
-        w = np.abs(np.angle(np.exp(1j * np.diff(ps)))) / dt
+        w = np.abs(angle_difference(ps[1:], ps[:-1])) / dt
         speed = float(np.max(v + w * np.max(np.linalg.norm(E, axis=1)))) if v.size else 0.0
         ns = max(2, int(math.ceil(self.chunk * speed * self.samples_per_cell / self.dx_pos)) + 1)
         taus = t0 + (np.arange(n_chunks)[:, None] + np.linspace(0.0, 1.0, ns)[None]) * self.chunk
-        p, psi = _sample_poses(slot_pose, taus.ravel())
-        W = _to_world(E, p, psi)  # (n_chunks * ns, N, 2)
+        p, psi = sample_poses(slot_pose, taus.ravel())
+        W = points_to_world(E, p, psi)  # (n_chunks * ns, N, 2)
         depth = (-signed_distance(obstacle, W)).reshape(n_chunks, ns, -1).max(axis=1)
         shp2 = g.shape[:2]
         c = depth.reshape((n_chunks,) + shp2 + (1,) * (g.ndim - 2))
@@ -521,7 +362,7 @@ class LocalUpdater:
         return LocalValue(times, values, g, window, self.layer, stats, report)
 
     def _prepare(self, obstacle, slot_pose, t0, e0):
-        obstacle = _check_obstacle(obstacle)
+        obstacle = check_obstacle(obstacle)
         if not callable(slot_pose):
             raise ValueError("slot_pose: expected a callable tau -> (p_s (2,), psi_s)")
         if not (isinstance(t0, (int, float, np.floating, np.integer)) and math.isfinite(t0)):

@@ -14,7 +14,9 @@ One batch job builds a table folder (:mod:`reachmpc.reachset.tables`) holding
 Checkpoints hold ``V`` after a whole number of chunks; each chunk is one solver call over the same
 time interval with the same (CFL) step count, so a resumed run repeats exactly the computation of
 an uninterrupted one and gives bit-identical arrays. The table is written to a temporary folder
-next to the target and renamed into place.
+next to the target and renamed into place. The TOML schema is :mod:`reachmpc.reachset.job_config`,
+the command line :mod:`reachmpc.reachset.precompute_cli`; the table contract the job fills is
+:class:`reachmpc.reachset.spec.TableSpec` (manifest key ``"spec"``).
 """
 
 from __future__ import annotations
@@ -27,181 +29,15 @@ import resource
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from reachmpc import __version__ as _version
-from reachmpc.mission.config import ConfigError, as_dict, build, check, read_toml
-
-Range = tuple[float, float, int]
-
-
-def _check_range(r, name, periodic=False):
-    if r is None:
-        return
-    lo, hi, n = r
-    check(hi > lo, name, f"needs hi > lo, got [{lo}, {hi}]")
-    check(n >= 3, name, f"needs at least 3 nodes, got {n}")
-
-
-@dataclass(frozen=True)
-class GridSection:
-    """Slot-frame grid: ``[lo, hi, n]`` per axis; ``e_psi`` is periodic on ``[-pi, pi)`` (n nodes)."""
-
-    e_along: Range = (-20.0, 20.0, 81)
-    e_cross: Range = (-20.0, 20.0, 81)
-    e_psi: int = 48
-    u: Optional[Range] = None  # full6 only
-    v: Optional[Range] = None
-    r: Optional[Range] = None  # full6 and yaw4
-
-    def __post_init__(self):
-        for name in ("e_along", "e_cross", "u", "v", "r"):
-            _check_range(getattr(self, name), name)
-        check(self.e_psi >= 4, "e_psi", f"needs at least 4 nodes, got {self.e_psi}")
-
-
-@dataclass(frozen=True)
-class SolverSection:
-    """HJB solver settings and the stopping rule (seed eq. 2.8, discounted, stationary)."""
-
-    scheme: str = "eno2"
-    rk_order: int = 2
-    cfl: float = 0.75
-    dtype: str = "float32"
-    discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario
-    omega_max: Optional[float] = None  # rad/s; default: the scenario's largest slot turn rate
-    chunk_time: float = 2.0  # s of solver time per chunk (the checkpoint granularity)
-    converge_tol: float = 1e-3  # relative residual, see relative_residual()
-    max_time: float = 400.0  # s: stop (unconverged) after this much solver time
-
-    def __post_init__(self):
-        check(self.scheme in ("upwind1", "eno2", "eno3", "weno5"), "scheme", "one of upwind1, eno2, eno3, weno5")
-        check(self.rk_order in (1, 2, 3), "rk_order", "must be 1, 2 or 3")
-        check(0 < self.cfl <= 1, "cfl", "must be in (0, 1]")
-        check(self.dtype in ("float32", "float64"), "dtype", "must be 'float32' or 'float64'")
-        check(self.discount is None or self.discount > 0, "discount", "must be > 0 1/s")
-        check(self.omega_max is None or self.omega_max >= 0, "omega_max", "must be >= 0 rad/s")
-        check(self.chunk_time > 0, "chunk_time", "must be > 0 s")
-        check(self.converge_tol > 0, "converge_tol", "must be > 0")
-        check(self.max_time >= self.chunk_time, "max_time", "must be >= chunk_time")
-
-
-@dataclass(frozen=True)
-class ReachSection:
-    """Velocity grid of the one-step reach sets and the candidate control sequences (eq. 2.7)."""
-
-    u0: Range = (0.2, 1.8, 9)
-    v0: Range = (-0.3, 0.3, 5)
-    r0: Range = (-0.5, 0.5, 9)
-    segments: int = 2
-    levels: int = 5
-    # constant candidates at trim + (fine_tau_u x fine_tau_r) offsets (N, N m); see reachset.py
-    fine_tau_u: tuple[float, ...] = tuple(round(0.3 * k, 1) for k in range(-10, 11))
-    fine_tau_r: tuple[float, ...] = (-1.2, -0.6, -0.3, -0.1, 0.0, 0.1, 0.3, 0.6, 1.2)
-    substeps: int = 0  # RK4 steps per segment; 0: segment length / scenario dt
-    levelset_cells: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (1.0, 0.0, 0.3))
-    levelset_shape: tuple[int, int, int] = (41, 41, 41)
-
-    def __post_init__(self):
-        for name in ("u0", "v0", "r0"):
-            _check_range(getattr(self, name), name)
-        check(1 <= self.segments <= 4, "segments", "must be in 1..4 (levels^(2 segments) candidates)")
-        check(2 <= self.levels <= 9, "levels", "must be in 2..9 (includes the box corners)")
-        check(self.substeps >= 0, "substeps", "must be >= 0 (0 = from the scenario's dt)")
-        check(all(n >= 9 for n in self.levelset_shape), "levelset_shape", "needs >= 9 nodes per axis")
-
-
-@dataclass(frozen=True)
-class JobSection:
-    checkpoint_chunks: int = 25  # checkpoint after this many chunks ...
-    checkpoint_seconds: float = 30.0  # ... or this many wall-clock seconds, whichever first
-
-    def __post_init__(self):
-        check(self.checkpoint_chunks >= 1, "checkpoint_chunks", "must be >= 1")
-        check(self.checkpoint_seconds > 0, "checkpoint_seconds", "must be > 0 s")
-
-
-@dataclass(frozen=True)
-class PrecomputeConfig:
-    """A precompute TOML (``precompute/*.toml``); see ``tables/README.md``."""
-
-    name: str = "nauv3"
-    scenario: str = "side_by_side"  # embedded scenario name or TOML path (relative to this file)
-    problem: str = "kinematic3"
-    grid: GridSection = field(default_factory=GridSection)
-    solver: SolverSection = field(default_factory=SolverSection)
-    reach: ReachSection = field(default_factory=ReachSection)
-    job: JobSection = field(default_factory=JobSection)
-    base_dir: str = ""  # set by the loader (folder of the TOML), for relative scenario paths
-
-    def __post_init__(self):
-        from reachmpc.reachset.problems import PROBLEMS
-
-        check(self.problem in PROBLEMS, "problem", f"must be one of {list(PROBLEMS)}")
-        if self.problem == "full6":
-            for n in ("u", "v", "r"):
-                check(getattr(self.grid, n) is not None, f"grid.{n}", "required for problem = 'full6'")
-        if self.problem == "yaw4":
-            check(self.grid.r is not None, "grid.r", "required for problem = 'yaw4'")
-
-    def axis_ranges(self):
-        g = self.grid
-        from reachmpc.reachset.problems import AXIS_NAMES
-
-        names = list(AXIS_NAMES[self.problem])
-        out = []
-        for n in names:
-            out.append((n, (-math.pi, math.pi, g.e_psi), True) if n == "e_psi" else (n, getattr(g, n), False))
-        return out
-
-    def load_scenario(self):
-        from reachmpc.mission.scenario import load_scenario, scenario_path
-
-        p = Path(self.scenario)
-        if p.suffix == ".toml":
-            if not p.is_absolute() and self.base_dir:
-                p = Path(self.base_dir) / p
-            return load_scenario(p)
-        return load_scenario(scenario_path(self.scenario))
-
-
-def _set_dotted(data: dict, key: str, value):
-    parts = key.split(".")
-    d = data
-    for k in parts[:-1]:
-        d = d.setdefault(k, {})
-        if not isinstance(d, dict):
-            raise ConfigError(f"--set {key}: '{k}' is not a section")
-    d[parts[-1]] = value
-
-
-def parse_override(text: str):
-    """``KEY=VALUE`` with a TOML value, e.g. ``grid.e_psi=24`` or ``grid.e_along=[-10,10,21]``."""
-    import tomllib
-
-    key, sep, val = text.partition("=")
-    if not sep or not key.strip():
-        raise ConfigError(f"--set {text!r}: use KEY=VALUE, e.g. grid.e_psi=24")
-    try:
-        value = tomllib.loads(f"v = {val.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = val.strip()  # a bare string
-    return key.strip(), value
-
-
-def load_config(path=None, overrides=None) -> PrecomputeConfig:
-    """Read a precompute TOML (``None``: the built-in defaults) with dotted ``overrides``."""
-    data = {} if path is None else read_toml(path)
-    for key, value in (overrides.items() if isinstance(overrides, dict) else (overrides or [])):
-        _set_dotted(data, key, value)
-    if "base_dir" in data:
-        raise ConfigError("base_dir: set by reachmpc, not a config key")
-    data["base_dir"] = str(Path(path).resolve().parent) if path is not None else ""
-    return build(PrecomputeConfig, data)
+from reachmpc.mission.config import ConfigError, as_dict
+from reachmpc.reachset.job_config import JobSection, PrecomputeConfig
+from reachmpc.reachset.spec import AxisSpec, SchemeSpec, TableSpec
 
 
 # ------------------------------------------------------------------------------ the job
@@ -217,32 +53,46 @@ class Setup:
     settings: object
     discount: float
     digest: str
+    spec: TableSpec
+
+
+def make_spec(cfg: PrecomputeConfig, sc, problem, settings, discount: float, digest: str) -> TableSpec:
+    """The :class:`TableSpec` of the job ``cfg`` on scenario ``sc`` (the table contract)."""
+    axes = tuple(AxisSpec(name, a.units, float(r[0]), float(r[1]), int(r[2]), bool(per), float(a.period))
+                 for name, r, per, a in cfg.axis_ranges())
+    return TableSpec(
+        problem_name=problem.name, axes=axes, state_columns=tuple(problem.state_columns), U_s=float(problem.U_s),
+        discount=float(discount), Delta=float(sc.mpc.T), T=float(sc.mpc.T), N_p=int(sc.mpc.horizon),
+        vehicle=sc.params.name, vehicle_params=sc.params.as_dict(),
+        Q=tuple(float(q) for q in sc.cost.Q), R=tuple(float(r) for r in sc.cost.R),
+        control_names=tuple(problem.control_names), control_units=tuple(problem.control_units),
+        control_lb=tuple(float(v) for v in problem.u_lb), control_ub=tuple(float(v) for v in problem.u_ub),
+        control_weights=tuple(float(v) for v in problem.R), tau_trim=tuple(float(v) for v in problem.tau_trim),
+        omega_max=float(problem.omega_max), current=tuple(float(c) for c in sc.current),
+        scheme=SchemeSpec.from_settings(settings), velocity_consistency=bool(problem.velocity_consistency),
+        config_digest=digest, scenario=sc.name)
 
 
 def make_setup(cfg: PrecomputeConfig) -> Setup:
-    from reachmpc import hjb
-    from reachmpc.reachset.problems import make_problem, scenario_turn_rate
+    from reachmpc.reachset.problems import scenario_turn_rate
 
     sc = cfg.load_scenario()
     if any(c != 0 for c in sc.current):
         raise ConfigError("scenario.current: the slot-frame tables assume no water current (set current = [0, 0])")
     omega = cfg.solver.omega_max if cfg.solver.omega_max is not None else scenario_turn_rate(sc)
     try:
-        problem = make_problem(cfg.problem, sc, omega)
+        problem = cfg.problem_class().from_scenario(sc, omega)
     except ValueError as exc:
         raise ConfigError(f"problem: {exc}") from None
-    ranges = cfg.axis_ranges()
-    lo = [r[1][0] for r in ranges]
-    hi = [r[1][1] for r in ranges]
-    shape = [r[1][2] for r in ranges]
-    grid = hjb.Grid.from_bounds(lo, hi, shape, periodic=[i for i, r in enumerate(ranges) if r[2]])
     s = cfg.solver
-    settings = hjb.SolverSettings(scheme=s.scheme, rk_order=s.rk_order, cfl=s.cfl, dtype=s.dtype)
+    settings = cfg.settings()
     discount = s.discount if s.discount is not None else 1.0 / (sc.mpc.horizon * sc.mpc.T)
     blob = json.dumps({"cfg": as_dict(replace(cfg, base_dir="", job=JobSection())), "scenario": as_dict(sc)},
                       sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()
-    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest)
+    spec = make_spec(cfg, sc, problem, settings, float(discount), digest)
+    grid = spec.grid()
+    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec)
 
 
 def checkpoint_path(out) -> Path:
@@ -406,7 +256,6 @@ def levelset_tables(setup: Setup, rs):
 def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None, progress=True,
                    command=None, log=print) -> dict:
     """The whole batch job; returns the summary dict (also stored in the manifest)."""
-    from reachmpc.reachset.problems import AXIS_NAMES, AXIS_UNITS, CONTROL_NAMES, CONTROL_UNITS
     from reachmpc.reachset.tables import Axis, Labeled, save_table
 
     t0 = time.perf_counter()
@@ -423,7 +272,7 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
     ls_arrays, ls_axes, ls_report = levelset_tables(setup, rs) if cfg.reach.levelset_cells else ({}, {}, [])
     t_ls = time.perf_counter() - t1
 
-    names, units = AXIS_NAMES[cfg.problem], AXIS_UNITS[cfg.problem]
+    names, units = tuple(pr.axis_names), tuple(pr.axis_units)
     axes = {n: Axis(n, u, c, per, 2 * math.pi if per else 0.0)
             for n, u, c, per in zip(names, units, g.coordinate_vectors, g.periodic)}
     for n, u, c in zip(("u0", "v0", "r0"), ("m/s", "m/s", "rad/s"), rs.axes):
@@ -435,8 +284,8 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
         "value/V": Labeled(V, names, "cost", "discounted cost-to-go V(e) of (2.8), slot frame"),
         "value/grad_V": Labeled(grad, names + ("component",), "cost per axis unit",
                                 "central-difference gradient of V; last axis follows the grid axes"),
-        "value/u_opt": Labeled(u_opt, names + ("control",), ",".join(CONTROL_UNITS[cfg.problem]),
-                               "pointwise argmin_w [grad V . f + l]: " + ", ".join(CONTROL_NAMES[cfg.problem])),
+        "value/u_opt": Labeled(u_opt, names + ("control",), ",".join(pr.control_units),
+                               "pointwise argmin_w [grad V . f + l]: " + ", ".join(pr.control_names)),
         "reach/endpoints": Labeled(rs.endpoints, cell + ("candidate", "state"), "m,m,rad,m/s,m/s,rad/s",
                                    "state at Delta of each candidate from pose (0,0,0), body frame at t"),
         "reach/controls": Labeled(rs.controls, ("candidate", "segment", "input"), "N,N m",
@@ -473,13 +322,14 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
         "command": command or f"reachmpc precompute CONFIG.toml --out {out}",
         "config": as_dict(replace(cfg, base_dir="")),
         "config_digest": setup.digest,
+        "spec": setup.spec.to_dict(),
         "scenario": {"name": sc.name, "Q": list(sc.cost.Q), "R": list(sc.cost.R), "T": sc.mpc.T,
                      "horizon": sc.mpc.horizon, "U_s": pr.U_s, "vehicle": sc.vehicle.name},
         "model_params": sc.params.as_dict(),
         "problem": {"kind": cfg.problem, "axes": list(names), "units": list(units),
-                    "controls": list(CONTROL_NAMES[cfg.problem]), "control_units": list(CONTROL_UNITS[cfg.problem]),
+                    "controls": list(pr.control_names), "control_units": list(pr.control_units),
                     "control_lb": list(pr.u_lb), "control_ub": list(pr.u_ub), "control_weights": list(pr.R),
-                    "Q": list(pr.Q), "heading_cost": "Q_psi * 2 (1 - cos e_psi)", "omega_max": pr.omega_max,
+                    "Q": list(pr.Q), "heading_cost": pr.heading_cost, "omega_max": pr.omega_max,
                     "discount": setup.discount, "tau_trim": list(pr.tau_trim),
                     "value_definition": "V(e) = min_w max_omega int_0^inf exp(-discount t) l dt"},
         "scheme": {"spatial": cfg.solver.scheme, "rk_order": cfg.solver.rk_order, "cfl": cfg.solver.cfl,
@@ -497,56 +347,6 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
     return summary
 
 
-def format_summary(s: dict, out) -> str:
-    w = s["wall_s"]
-    return "\n".join([
-        f"wrote {out}",
-        f"  grid        {'x'.join(map(str, s['grid_shape']))} = {s['grid_points']:,} points",
-        f"  solve       {s['chunks']} chunks, {s['steps']} steps (dt {s['dt']:.4g} s), "
-        f"residual {s['residual']:.3g} ({'converged' if s['converged'] else 'NOT converged'})",
-        f"  time        reach {w['reach']:.1f} s, value {w['value_this_run']:.1f} s, "
-        f"tables+levelset {w['tables_and_levelset']:.1f} s, total {w['total_this_run']:.1f} s",
-        f"  peak memory {s['peak_rss_mb']:.0f} MB (ru_maxrss)",
-    ])
-
-
-def cmd_precompute(args) -> int:
-    """CLI entry (``reachmpc precompute``)."""
-    overrides = [parse_override(t) for t in (args.set or [])]
-    cfg = load_config(args.config, overrides)
-    cmd = f"reachmpc precompute {args.config} --out {args.out}" + "".join(f" --set {t}" for t in (args.set or []))
-    try:
-        summary = run_precompute(cfg, args.out, resume=args.resume, max_chunks=args.max_chunks,
-                                 progress=not args.quiet, command=cmd)
-    except Interrupted as exc:
-        print(f"reachmpc: {exc}; continue with --resume", file=sys.stderr)
-        return 3
-    print(format_summary(summary, args.out))
-    return 0
-
-
-def add_parser(sub):
-    """Register ``precompute`` on the CLI's subparsers."""
-    p = sub.add_parser(
-        "precompute",
-        help="offline tables for the reach-set MPC: value function (HJB) and one-step reach sets",
-        description="Solve the slot-frame HJB value function and the one-step reach sets of the NAUV "
-                    "(seed sec. 2.4) and write a verified table folder (tables/README.md).",
-    )
-    p.add_argument("config", help="precompute TOML, e.g. precompute/default.toml")
-    p.add_argument("--out", required=True, help="table folder to write, e.g. tables/default (replaced atomically)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from OUT.checkpoint.npz of an interrupted run (bit-identical result)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a config value (TOML syntax), e.g. --set grid.e_psi=24 "
-                        "--set 'grid.e_along=[-10,10,21]'; repeatable")
-    p.add_argument("--max-chunks", type=int, default=None, metavar="N",
-                   help="stop after N solver chunks of this run, right after a checkpoint (exit 3; for testing --resume)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=cmd_precompute)
-    return p
-
-
 def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print) -> tuple[Path, bool]:
     """Reuse the table at ``out`` if it verifies and was built from ``cfg``; else precompute it.
 
@@ -560,7 +360,7 @@ def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print) -> tup
     if out.exists():
         try:
             m = verify_table(out)
-            if m.get("config_digest") == digest:
+            if m.get("config_digest") == digest and "spec" in m:
                 return out, True
             log(f"{out}: built from another config; recomputing")
         except TableError as exc:

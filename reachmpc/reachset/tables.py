@@ -2,7 +2,8 @@
 
 Layout (``tables/README.md`` documents it for readers without reachmpc)::
 
-    NAME/manifest.json   schema, version, config, model parameters, axes, scheme, residual,
+    NAME/manifest.json   schema, version, the table contract "spec" (:class:`reachmpc.reachset.spec.TableSpec`),
+                         config, model parameters, axes, scheme, residual,
                          sha256 and size of every file, sha256/shape/dtype/dims of every array
     NAME/value.h5        V and its control tables on the slot-frame grid (seed eq. 2.8)
     NAME/reach.h5        one-step reach sets on the velocity grid (seed eq. 2.7)
@@ -182,7 +183,9 @@ class Table:
 
     ``V`` on ``axes`` (the slot-frame grid); ``grad`` (``grid + (ndim,)``) and ``u_opt``
     (``grid + (m,)``) for cheap control extraction; ``reach`` the one-step reach sets
-    (:class:`reachmpc.reachset.reach_sets.ReachSets`); ``arrays`` every array by ``"file/name"``.
+    (:class:`reachmpc.reachset.reach_sets.ReachSets`); ``arrays`` every array by ``"file/name"``;
+    ``spec`` the typed table contract (:class:`reachmpc.reachset.spec.TableSpec`) from the
+    manifest's ``"spec"``.
     """
 
     folder: Path
@@ -193,6 +196,7 @@ class Table:
     u_opt: np.ndarray | None
     reach: object | None
     arrays: dict = field(repr=False)
+    spec: object | None = None  # reachmpc.reachset.spec.TableSpec (None: a table without a "spec" key)
 
     @property
     def config(self) -> dict:
@@ -301,5 +305,13 @@ def load_table(folder) -> Table:
         g = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("reach/")}
         reach = ReachSets(axes=(coords["u0"], coords["v0"], coords["r0"]),
                           **{k: g[k] for k in ReachSets.__dataclass_fields__ if k != "axes"})
+    spec = None
+    if "spec" in m:
+        from reachmpc.reachset.spec import TableSpec
+
+        try:
+            spec = TableSpec.from_dict(m["spec"])
+        except (TypeError, ValueError, KeyError) as exc:
+            raise TableError(f"{folder / MANIFEST}: unreadable spec ({exc}); {_fix(folder, m)}") from None
     return Table(folder, m, arrays["value/V"], axes, arrays.get("value/grad_V"), arrays.get("value/u_opt"),
-                 reach, arrays)
+                 reach, arrays, spec)

@@ -13,7 +13,17 @@ This module is the one definition of these transforms; the numba kernels of
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+def _cos_sin(psi):
+    """``cos, sin`` of a heading: ``math`` for a scalar (one slot or pose), NumPy for arrays."""
+    if np.ndim(psi) == 0:
+        a = float(psi)
+        return math.cos(a), math.sin(a)
+    return np.cos(psi), np.sin(psi)
 
 
 def wrap_angle(a):
@@ -42,7 +52,7 @@ def to_slot(X, slot):
     """
     X = np.asarray(X, np.float64)
     slot = np.asarray(slot, np.float64)
-    c, s = np.cos(slot[..., 2]), np.sin(slot[..., 2])
+    c, s = _cos_sin(slot[..., 2])
     dx, dy = X[..., 0] - slot[..., 0], X[..., 1] - slot[..., 1]
     out = np.empty(np.broadcast_shapes(X.shape, slot[..., :1].shape[:-1] + (X.shape[-1],)))
     out[..., 0] = c * dx + s * dy
@@ -75,7 +85,7 @@ def body_to_world(pose, body):
     (not wrapped); velocity columns (body frame) are unchanged.
     """
     body = np.asarray(body, np.float64)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    c, s = _cos_sin(pose[2])
     world = np.empty_like(body)
     world[..., 0] = pose[0] + c * body[..., 0] - s * body[..., 1]
     world[..., 1] = pose[1] + s * body[..., 0] + c * body[..., 1]
