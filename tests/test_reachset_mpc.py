@@ -147,6 +147,30 @@ def test_fused_kernel_equals_reference_costs(table):
     assert_fused_equals_reference(table, 5, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
 
 
+def test_kernel_transforms_agree_with_frames(table):
+    """The numba kernel's inline body->world and world->slot copies equal reachmpc.vehicle.frames."""
+    from reachmpc.mission.scenario import scenario_path
+    from reachmpc.reachset.kernels import blend_cells, cell_weights
+    from reachmpc.vehicle.frames import body_to_world, to_slot, wrap_angle
+
+    sc = load_scenario(scenario_path("side_by_side"))
+    c = ReachSetController(table)
+    c.reset(Setup.for_vehicle(sc, 0))
+    rng = np.random.default_rng(3)
+    for k in range(4):
+        t = 0.5 * (8 + 11 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[0] + rng.normal(scale=[2.0, 2.0, 3.0, 0.1, 0.05, 0.05])
+        _, _, world, _ = c.fused_costs(t, x)
+        corners, w, _ = cell_weights(table.vel_axes, x[3:6])
+        ref = body_to_world(x, blend_cells(table.endpoints, corners, w))
+        np.testing.assert_allclose(world, ref, rtol=0, atol=1e-12)
+        e = to_slot(world, c.x_ref[int(round(t / c.T)) + 1, 0])
+        np.testing.assert_array_equal(e, c._error(world, c.x_ref[int(round(t / c.T)) + 1, 0]))
+        assert np.all((e[:, 2] >= -np.pi) & (e[:, 2] < np.pi))
+        np.testing.assert_array_equal(wrap_angle(e[:, 2]), e[:, 2])
+
+
 def test_neighbour_prediction_through_the_delay(table):
     from reachmpc.control.messages import Message, encode_state
     from reachmpc.mission.scenario import scenario_path
