@@ -53,6 +53,17 @@ def _solver_settings(s):
         raise ConfigError(str(exc)) from None
 
 
+class GridSection(dict):
+    """The ``[grid]`` table: axis name -> ``(lo, hi, n)`` or a periodic axis' node count; items are
+    also attributes (``cfg.grid.e_along``)."""
+
+    def __getattr__(self, name):
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
 @dataclass(frozen=True)
 class SolverSection:
     """HJB solver settings and the stopping rule (seed eq. 2.8, discounted, stationary)."""
@@ -142,7 +153,7 @@ class PrecomputeConfig:
         if unknown:
             raise ConfigError(f"grid.{unknown[0]}: unknown key for problem = {self.problem!r}; "
                               f"allowed keys here are {allowed}")
-        grid = {}
+        grid = GridSection()
         for a in axes:
             value = self.grid.get(a.name, a.default)
             check(value is not None, f"grid.{a.name}", f"required for problem = {self.problem!r}")

@@ -36,7 +36,7 @@ import numpy as np
 
 from reachmpc import __version__ as _version
 from reachmpc.mission.config import ConfigError, as_dict
-from reachmpc.reachset.job_config import JobSection, PrecomputeConfig
+from reachmpc.reachset.job_config import JobSection, PrecomputeConfig, load_config  # noqa: F401 (older callers)
 from reachmpc.reachset.spec import AxisSpec, SchemeSpec, TableSpec
 
 
