@@ -23,12 +23,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from reachmpc.control.registry import factory  # noqa: E402
+from reachmpc.sim.experiments import (  # noqa: E402
+    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, run_cells, table_cells)
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
-from reachmpc.reachset.controller import ReachSetFactory  # noqa: E402
 from reachmpc.mission.reference import Formation  # noqa: E402
 from reachmpc.mission.scenario import FormationSection, load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
+
 
 def get_table(args) -> str:
     """The default table (reused when valid, else built: about 20 s): the same one the README's
@@ -39,7 +42,7 @@ def get_table(args) -> str:
 
 
 def controllers(table):
-    return {"lqmpc": lqmpc_controllers, "reachset": ReachSetFactory(table)}
+    return {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table)}
 
 
 def mission(make, sc, seed=0):
@@ -48,9 +51,8 @@ def mission(make, sc, seed=0):
     st = res.step_times[1:].ravel() * 1e3
     return {**m, "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance,
             "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
-            "message_bytes": int(max(res.message_bytes)) if res.message_bytes else 0,
-            "fallbacks": int(sum(bool(d.get("fallback")) for s in res.infos for d in s)),
-            "local_updates": [d["local_update"] for s in res.infos for d in s if "local_update" in d]}
+            "message_bytes": res.max_message_bytes, "fallbacks": res.fallback_count,
+            "local_updates": [r.stats for r in res.local_updates]}
 
 
 def step_times(make, n, duration, seed=0):
@@ -92,14 +94,14 @@ def main(argv=None):
     wins = []
     for label in res["lqmpc"]:
         a, b = res["lqmpc"][label], res["reachset"][label]
-        cell = a["cell"]
-        seed_vals = SEED_NOMINAL if tuple(cell["noise"]) == (0.0, 0.0) else SEED_TABLE.get(cell["row"], {}).get(
-            tuple(cell["noise"]))
-        title = f"{ROW_TITLES[cell['row']]} ({cell['noise'][0]:g}, {cell['noise'][1]:g})"
-        vals = [a["metrics"][k]["mean"] for k in METRICS] + [b["metrics"][k]["mean"] for k in METRICS]
+        cell = a.cell
+        seed_vals = SEED_NOMINAL if tuple(cell.noise) == (0.0, 0.0) else SEED_TABLE.get(cell.row, {}).get(
+            tuple(cell.noise))
+        title = f"{ROW_TITLES[cell.row]} ({cell.noise[0]:g}, {cell.noise[1]:g})"
+        vals = [a.mean(k) for k in METRICS] + [b.mean(k) for k in METRICS]
         print(title.ljust(44) + "".join(f"{v:>11.2f}" for v in vals) + f"{seed_vals[3] if seed_vals else float('nan'):>9.1f}")
-        wins.append(b["metrics"]["C"]["mean"] < a["metrics"]["C"]["mean"])
-        out["cells"][label] = {"lqmpc": a, "reachset": b, "seed": seed_vals}
+        wins.append(b.mean("C") < a.mean("C"))
+        out["cells"][label] = {"lqmpc": a.to_json(), "reachset": b.to_json(), "seed": seed_vals}
 
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"

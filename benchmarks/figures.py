@@ -27,14 +27,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from reachmpc.sim.experiments import lqmpc_controllers  # noqa: E402
+from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.plotting import plot_trajectories  # noqa: E402
 from reachmpc.mission.scenario import ChannelSection, NoiseSection, load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 
 
-CONTROLLER = {"name": "lqmpc", "make": lqmpc_controllers, "title": "LQ MPC"}
+CONTROLLER = {"name": "lqmpc", "make": factory("lqmpc"), "title": "LQ MPC"}
 RUNS: dict = {}
 
 
@@ -115,12 +115,10 @@ def main(argv=None) -> int:
     for name in names:
         if name == "reachset":
             from reachmpc.reachset.precompute import ensure_table, load_config
-            from reachmpc.reachset.controller import ReachSetFactory
-
             folder, _ = ensure_table(load_config(None), args.table, progress=False, log=lambda *a: None)
-            CONTROLLER.update(name="reachset", make=ReachSetFactory(str(folder)), title="reach-set MPC")
+            CONTROLLER.update(name="reachset", make=factory("reachset", table=str(folder)), title="reach-set MPC")
         else:
-            CONTROLLER.update(name="lqmpc", make=lqmpc_controllers, title="LQ MPC")
+            CONTROLLER.update(name="lqmpc", make=factory("lqmpc"), title="LQ MPC")
         for f in (figure_2_2(out, duration), figure_2_3(out, duration)):
             print(f"wrote {f}")
             written.append(str(f))

@@ -18,12 +18,14 @@ import sys
 import time
 from pathlib import Path
 
-from reachmpc.sim.experiments import METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, check_conclusions, lqmpc_controllers, run_cells, step_time_benchmark, table_cells
+from reachmpc.control.registry import factory
+from reachmpc.sim.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, check_conclusions,
+                                      find_cell, run_cells, step_time_benchmark, table_cells)
 
 
 def format_table(results) -> str:
     """The seed's layout: one line per row and noise level block, ours then (seed)."""
-    by = {(v["cell"]["row"], tuple(v["cell"]["noise"])): v["metrics"] for v in results.values()}
+    by = {(v.cell.row, tuple(v.cell.noise)): v for v in results.values()}
     head = f"{'':32}" + "".join(f"{f'mean={m:g} var={v:g}':^44}" for m, v in NOISES)
     sub = f"{'':32}" + "".join("".join(f"{k:>11}" for k in METRICS) for _ in NOISES)
     lines = [head, sub]
@@ -34,14 +36,14 @@ def format_table(results) -> str:
         for nz in NOISES:
             m = by.get((row, nz))
             for j, k in enumerate(METRICS):
-                ours += f"{m[k]['mean']:>11.1f}" if m else f"{'-':>11}"
+                ours += f"{m.mean(k):>11.1f}" if m else f"{'-':>11}"
                 s = SEED_TABLE.get(row, {}).get(nz)
                 seed += f"{'(' + format(s[j], '.1f') + ')':>11}" if s else f"{'':>11}"
         lines += [ours, seed]
-    nom = by.get(("ideal", (0.0, 0.0)))
+    nom = find_cell(results, "ideal", (0.0, 0.0))
     if nom:
         lines.append("no noise, no delay: " + ", ".join(
-            f"{k} = {nom[k]['mean']:.1f} (seed {s})" for k, s in zip(METRICS, SEED_NOMINAL)))
+            f"{k} = {nom.mean(k):.1f} (seed {s})" for k, s in zip(METRICS, SEED_NOMINAL)))
     return "\n".join(lines)
 
 
@@ -58,13 +60,14 @@ def main(argv=None) -> int:
     n_seeds = args.seeds or (2 if args.quick else 10)
     duration = 60.0 if args.quick else None
     t0 = time.perf_counter()
-    results = run_cells(lqmpc_controllers, table_cells(), range(n_seeds), jobs=args.jobs,
+    lqmpc = factory("lqmpc")
+    results = run_cells(lqmpc, table_cells(), range(n_seeds), jobs=args.jobs,
                         duration=duration, progress=sys.stderr.isatty() or bool(os.environ.get("TQDM")))
     print(f"Table 2.1 (LQ MPC, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; "
           "seed's values in parentheses; units of reachmpc.sim.metrics)")
     print(format_table(results))
-    bad = [k for k, v in results.items() if not v["finite"]]
-    fb = sum(v["fallbacks"] for v in results.values())
+    bad = [k for k, v in results.items() if not v.finite]
+    fb = sum(v.fallbacks for v in results.values())
     print(f"non-finite runs: {len(bad)}; solver fallbacks (all runs): {fb}")
     concl = check_conclusions(results)
     print("Seed's conclusions in our numbers:")
@@ -72,14 +75,14 @@ def main(argv=None) -> int:
         print(f"  [{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['id']} {c['text']} ({c['detail']})")
     speed = None
     if not args.no_speed:
-        speed = step_time_benchmark(lqmpc_controllers, duration=15.0 if args.quick else 60.0)
+        speed = step_time_benchmark(lqmpc, duration=15.0 if args.quick else 60.0)
         print("LQ MPC step time (whole step: estimates, linearisation, QP update, solve), ms:")
         for N, per in speed.items():
             print(f"  N_p = {N:>2}: " + "; ".join(f"{v}: median {s['median_ms']:.2f}, p99 {s['p99_ms']:.2f}"
                                                  for v, s in per.items()))
     print(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:
-        out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": results,
+        out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": {k: v.to_json() for k, v in results.items()},
                "seed_table": {r: {f"{m:g},{v:g}": s for (m, v), s in d.items()} for r, d in SEED_TABLE.items()},
                "seed_nominal": SEED_NOMINAL, "conclusions": concl, "step_time": speed}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -96,15 +96,14 @@ def build_table(overrides: dict | None = None, config=DEFAULT_CONFIG, log=print)
 def format_table_2_1(results: dict, seed_table=None, nominal=None) -> str:
     """Text table in the seed's layout: rows (communication mode, controller), blocks of TM FM CM C
     per noise level. ``results`` maps a controller name to :func:`reachmpc.sim.experiments.run_cells`
-    output; the seed's values (``seed_table``) are printed in parentheses under each row."""
+    output (``{label: CellResult}``); the seed's values (``seed_table``) are printed in parentheses under each row."""
     from reachmpc.sim.experiments import METRICS, NOISES, ROW_TITLES
 
     width = 9
     head = f"{'':44}" + "".join(f"{f'mean={m:g} var={v:g}':^{4 * width}}" for m, v in NOISES)
     sub = f"{'':44}" + "".join("".join(f"{k:>{width}}" for k in METRICS) for _ in NOISES)
     lines = [head, sub]
-    by = {name: {(v["cell"]["row"], tuple(v["cell"]["noise"])): v["metrics"] for v in res.values()}
-          for name, res in results.items()}
+    by = {name: {(v.cell.row, tuple(v.cell.noise)): v for v in res.values()} for name, res in results.items()}
     rows = [r for r in ("none", "ideal", "delay", "delay-nopred")
             if any((r, nz) in b for b in by.values() for nz in NOISES)]
     for row in rows:
@@ -112,7 +111,7 @@ def format_table_2_1(results: dict, seed_table=None, nominal=None) -> str:
             s = f"{ROW_TITLES[row] + ' | ' + name:44}"
             for nz in NOISES:
                 m = b.get((row, nz))
-                s += "".join(f"{m[k]['mean']:>{width}.1f}" if m else f"{'-':>{width}}" for k in METRICS)
+                s += "".join(f"{m.mean(k):>{width}.1f}" if m else f"{'-':>{width}}" for k in METRICS)
             lines.append(s)
         if seed_table and row in seed_table:
             s = f"{ROW_TITLES[row] + ' | seed (LQ MPC)':44}"
@@ -123,7 +122,7 @@ def format_table_2_1(results: dict, seed_table=None, nominal=None) -> str:
     for name, b in by.items():
         nom = b.get(("ideal", (0.0, 0.0)))
         if nom:
-            txt = ", ".join(f"{k} = {nom[k]['mean']:.1f}" for k in METRICS)
+            txt = ", ".join(f"{k} = {nom.mean(k):.1f}" for k in METRICS)
             if nominal:
                 txt += "   (seed: " + ", ".join(f"{k} = {x:g}" for k, x in zip(METRICS, nominal)) + ")"
             lines.append(f"no noise, no delay | {name}: {txt}")
@@ -131,13 +130,8 @@ def format_table_2_1(results: dict, seed_table=None, nominal=None) -> str:
 
 
 def mean_metric(results: dict, row: str, noise, key: str = "C") -> float:
-    for v in results.values():
-        if v["cell"]["row"] == row and tuple(v["cell"]["noise"]) == tuple(noise):
-            return v["metrics"][key]["mean"]
-    return float("nan")
+    """Mean of ``key`` over the seeds of the cell (``row``, ``noise``); NaN if it was not run."""
+    from reachmpc.sim.experiments import find_cell
 
-
-def fallback_count(res) -> int:
-    """Controller steps whose ``Decision.info["fallback"]`` is set (LQ MPC: QP not solved;
-    reach-set MPC: slot-frame error outside the value table)."""
-    return int(sum(bool(d.get("fallback")) for step in res.infos for d in step))
+    v = find_cell(results, row, noise)
+    return float("nan") if v is None else v.mean(key)

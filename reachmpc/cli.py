@@ -13,29 +13,17 @@ import sys
 import tempfile
 from pathlib import Path
 
+from reachmpc.control.registry import CONTROLLERS, DEFAULT_TABLE, UnknownController, make_controllers
 from reachmpc.mission.config import ConfigError
 from reachmpc.reachset.tables import TableError
 
-CONTROLLERS = ("lqmpc", "reachset", "los")
-DEFAULT_TABLE = "tables/default"
 
-
-def make_controllers(name: str, scenario, **options):
-    """One controller per vehicle of ``scenario``, by registry name."""
-    if name == "los":
-        from reachmpc.control.los import SlotTracker
-
-        return [SlotTracker(**options) for _ in range(scenario.n)]
-    if name == "reachset":
-        from reachmpc.reachset.controller import OnlineTable, ReachSetController
-
-        table = OnlineTable.from_tables(options.pop("table", DEFAULT_TABLE))
-        return [ReachSetController(table, **options) for _ in range(scenario.n)]
-    if name == "lqmpc":
-        from reachmpc.lqmpc.controller import LQMPC
-
-        return [LQMPC(**options) for _ in range(scenario.n)]
-    raise ConfigError(f"--controller: unknown controller '{name}', choose one of {list(CONTROLLERS)}")
+def _controllers(name: str, scenario, **options):
+    """:func:`reachmpc.control.registry.make_controllers`, an unknown name being a user error."""
+    try:
+        return make_controllers(name, scenario, **options)
+    except UnknownController:
+        raise ConfigError(f"--controller: unknown controller '{name}', choose one of {list(CONTROLLERS)}") from None
 
 
 def write_json_atomic(path, data) -> Path:
@@ -75,13 +63,12 @@ def cmd_simulate(args) -> int:
 
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
-    res = simulate(sc, make_controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
+    res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
     m = metrics(res)
     out = Path(args.out)
     data = {"scenario": sc.name, "controller": args.controller, "metrics": m,
             "step_time": step_time_stats(res),
-            "channel": {"total": res.channel_stats["total"],
-                        "links": {f"{a}->{b}": v for (a, b), v in res.channel_stats["links"].items()}},
+            "channel": res.channel_stats.to_json(),
             "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance}
     write_json_atomic(out / "metrics.json", data)
     fig = save_figure([res], out / "trajectories.png", titles=[f"{sc.name}: {args.controller}"])
@@ -106,7 +93,7 @@ def cmd_run(args) -> int:
     rows, results, data = {}, [], {}
     for name in args.controllers:
         opts = {"table": args.table} if name == "reachset" else {}
-        res = simulate(sc, make_controllers(name, sc, **opts), progress=not args.quiet)
+        res = simulate(sc, _controllers(name, sc, **opts), progress=not args.quiet)
         m = metrics(res)
         st = step_time_stats(res)
         rows[name] = {**m, **st}
@@ -144,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="main job: default table, LQ MPC vs reach-set MPC on the side-by-side pair")
     r.add_argument("scenario", nargs="?", default=None, help="scenario TOML or embedded name (default: side_by_side)")
     r.add_argument("--out", default="results", help="output folder (default: results)")
-    r.add_argument("--controllers", nargs="+", default=["lqmpc", "reachset"], choices=CONTROLLERS,
+    r.add_argument("--controllers", nargs="+", default=["lqmpc", "reachset"], choices=list(CONTROLLERS),
                    help="controllers to compare (default: lqmpc reachset)")
     r.add_argument("--table", default=DEFAULT_TABLE,
                    help=f"table folder, reused if valid for the default config, else precomputed (default: {DEFAULT_TABLE})")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from reachmpc.control.interface import Controller, Decision
-from reachmpc.vehicle.model import wrap_angle
+from reachmpc.vehicle.frames import wrap_angle
 
 
 class SlotTracker(Controller):

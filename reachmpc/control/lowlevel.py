@@ -17,7 +17,8 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from reachmpc.vehicle.discretize import linearize, zoh
-from reachmpc.vehicle.model import NX, VehicleParams, wrap_angle
+from reachmpc.vehicle.frames import wrap_angle
+from reachmpc.vehicle.model import NX, VehicleParams
 
 DEFAULT_Q_INNER = (1.0, 1.0, 10.0, 5.0, 1.0, 1.0)
 

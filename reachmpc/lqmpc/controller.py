@@ -30,7 +30,9 @@ updates ``q, l, u`` and the values ``Ax`` of the fixed sparsity pattern (``P`` i
 warm-starts. State bounds and obstacle half-planes carry free slacks with a large quadratic
 penalty, so disturbances cannot make the QP infeasible. A step whose status is not ``solved``
 (infeasible, max-iter, ...) falls back to the shifted previous plan, clipped to the bounds, and
-is counted (``Decision.info["fallback"]``, ``["n_fallback"]``).
+is counted: ``Decision.fallback`` names the failed solve (``"qp_"`` and OSQP's status, e.g.
+``"qp_maximum_iterations_reached"``, or ``"qp_non_finite"``), ``Decision.info["n_fallback"]``
+counts them.
 
 Neighbour data (steps 2-3). Every step sends the own state and the first ``plan_steps`` planned
 inputs (:func:`reachmpc.control.messages.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
@@ -61,19 +63,16 @@ import time
 
 import numpy as np
 import osqp
-import scipy.sparse as sp
 
 from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision, Setup
 from reachmpc.vehicle.discretize import linearize, zoh
 from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
-from reachmpc.vehicle.model import NU, NX, wrap_angle
+from reachmpc.vehicle.frames import wrap_angle
+from reachmpc.vehicle.model import NU, NX
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
-
-_NB = 3  # bounded states per step: u, v, r
-
-
+from reachmpc.lqmpc.qp import SparseQP
 
 
 class LQMPC(Controller):
@@ -170,97 +169,19 @@ class LQMPC(Controller):
         self.t_solve = None
         self.n_fallback = self.n_solves = 0
 
-    def _layout(self):
-        N, nO, nV = self.N, self.nO, self.nV
-        nb = N * (NX + NU + _NB + nO)  # variables (and rows) per block
-        base = np.arange(nV)[:, None, None] * nb
-        X = base + np.arange(N * NX).reshape(N, NX)
-        U = base + N * NX + np.arange(N * NU).reshape(N, NU)
-        Sb = base + N * (NX + NU) + np.arange(N * _NB).reshape(N, _NB)
-        So = base + N * (NX + NU + _NB) + np.arange(N * nO).reshape(N, nO)
-        return nb * nV, X, U, Sb, So  # row layout mirrors the variable layout
-
     def _build_qp(self):
-        N, nV = self.N, self.nV
+        """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
+        linearisation; its index arrays ``X, U, Sb, So`` locate the variables."""
         sc = self.sc
-        n, X, U, Sb, So = self._layout()
-        self.nz, self.X, self.U, self.Sb, self.So = n, X, U, Sb, So
-        # rows: dynamics on X's indices, input box on U's, state box on Sb's, obstacles on So's
-        Rd, Ru, Rs, Ro = X, U, Sb, So
-        rows, cols = [], []
-
-        def add(r, c):
-            r, c = np.broadcast_arrays(r, c)
-            rows.append(r.ravel())
-            cols.append(c.ravel())
-
-        add(Rd, X)  # -dx_{k+1}
-        add(Rd[:, 1:, :, None], X[:, :-1, None, :])  # Phi_k dx_k, k >= 1
-        add(Rd[:, :, :, None], U[:, :, None, :])  # Psi_k dtau_k
-        add(Ru, U)  # input box
-        add(Rs, X[:, :, 3:])  # state box: dx - s
-        add(Rs, Sb)
-        add(Ro, X[:, :, None, 0])  # obstacles: n . dp + s
-        add(Ro, X[:, :, None, 1])
-        add(Ro, So)
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        nnz = rows.size
-        A = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(n, n))
-        if A.nnz != nnz:
-            raise AssertionError("duplicate entries in the QP constraint pattern")
-        self._perm = A.data.astype(np.int64) - 1  # CSC position -> entry of our value order
-        self._A = A
-        # constant cost Hessian (0.5 z'Pz): 2Q on outputs, 2L on formation, 2R, 2w on slacks
-        Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
-        pr, pc, pv = [], [], []
-
-        def addp(r, c, v):
-            r, c, v = np.broadcast_arrays(r, c, v)
-            pr.append(r.ravel()), pc.append(c.ravel()), pv.append(v.ravel().astype(float))
-
-        addp(X[:, :, :3], X[:, :, :3], 2 * Q)
-        addp(U, U, 2 * R)
-        addp(Sb, Sb, 2 * self.w_slack)
-        addp(So, So, 2 * self.w_obs)
-        for a, b in self.edges:
-            for d in range(2):
-                addp(X[a, :, d], X[a, :, d], 2 * L[d])
-                addp(X[b, :, d], X[b, :, d], 2 * L[d])
-                addp(X[a, :, d], X[b, :, d], -2 * L[d])
-                addp(X[b, :, d], X[a, :, d], -2 * L[d])
-        P = sp.csc_matrix((np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n))
-        self._P = sp.triu(P, format="csc")
-        self._Pfull = P
-        # values of the constant entries, written once
-        self._l = np.zeros(n)
-        self._u = np.zeros(n)
-        # initial matrix values from the reference linearisation
         Phi, Psi = self._linearise_reference(0)
-        self._Ax = self._A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
-        self.solver = osqp.OSQP()
-        self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
-                          -np.inf * np.ones(n), np.inf * np.ones(n), **self.osqp_settings)
+        self.qp = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+                           self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings)
+        self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
 
     def _linearise_reference(self, m):
         xr, tr = self.xref[m : m + self.N], self.tref[m : m + self.N]  # (N, nV, ...)
         Phi, Psi, _ = zoh(*linearize(xr, tr, self.p, self.sc.current), self.T)
         return np.swapaxes(Phi, 0, 1), np.swapaxes(Psi, 0, 1)
-
-    def _A_values(self, Phi, Psi, nrm):
-        """Constraint values in the order of :meth:`_build_qp`, permuted to CSC order."""
-        nV, N, nO = self.nV, self.N, self.nO
-        v = [
-            -np.ones(nV * N * NX),
-            Phi[:, 1:].ravel(),
-            Psi.ravel(),
-            np.ones(nV * N * NU),
-            np.ones(nV * N * _NB),
-            -np.ones(nV * N * _NB),
-            nrm[..., 0].ravel(),
-            nrm[..., 1].ravel(),
-            np.ones(nV * N * nO),
-        ]
-        return np.concatenate(v)[self._perm]
 
     # ---------------------------------------------------------------------------------------
     # Upper layer (steps 2-7)
@@ -274,17 +195,19 @@ class LQMPC(Controller):
         x0, tau_nom, src = self._initial_states(t, m, state, inbox, since)
         info = {"neighbour_estimates": {j: x0[b].copy() for b, j in enumerate(self.V) if b},
                 "neighbour_source": src}
+        fallback = None
         if since is None or since >= self.c_h:
-            info.update(self._solve(t, m, x0, tau_nom))
+            fallback, solve_info = self._solve(t, m, x0, tau_nom)
+            info.update(solve_info)
             since = 0
         else:
-            info.update(status="held", fallback=False)
+            info.update(status="held")
         tau = np.clip(self.plan_tau[0, since], self.p.tau_lb, self.p.tau_ub)
         info["n_fallback"], info["n_solves"] = self.n_fallback, self.n_solves
         self.tracker.plan(t, state, tau[None])
         plan = self.plan_tau[0, since : since + self.plan_steps] if self.plan_steps else None
         msg, size = encode_state(t, state, plan, self.T) if self.communicate else (None, 0)
-        return Decision(tau=tau, message=msg, size_bytes=size, info=info)
+        return Decision(tau=tau, message=msg, size_bytes=size, fallback=fallback, info=info)
 
     def _see(self, obstacles):
         """Give each newly visible obstacle its slot of half-plane rows (grown by the safety radius
@@ -363,6 +286,9 @@ class LQMPC(Controller):
         affine models are exact at the nominal. Rolling the open-loop shifted plan forward would
         follow the unstable sway-yaw mode (|eig Phi| > 1); linearising about the old prediction
         without the correction leaves the model far from the vehicle after a disturbance.
+
+        Returns ``(fallback, info)``: ``fallback`` is None when the QP solved, else the reason
+        (``"qp_<OSQP status>"`` or ``"qp_non_finite"``), and the shifted plan is kept.
         """
         N, nV, p = self.N, self.nV, self.p
         t0 = time.perf_counter()
@@ -380,16 +306,13 @@ class LQMPC(Controller):
             xbar[:, k + 1] = (Ph @ xbar[:, k, :, None] + Ps @ tau_nom[:, k, :, None])[..., 0] + gam
         t1 = time.perf_counter()
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
-        Ax = self._A_values(Phi, Psi, nrm)
-        self.solver.update(q=q, l=l, u=u, Ax=Ax)
-        self._Ax, self._q, self._l, self._u = Ax, q, l, u
+        self.qp.update(q, l, u, self.qp.A_values(Phi, Psi, nrm))
         t2 = time.perf_counter()
-        self.solver.warm_start(x=np.zeros(self.nz))
-        res = self.solver.solve(raise_error=False)
+        res = self.qp.solve()
         t3 = time.perf_counter()
         self.n_solves += 1
-        ok = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and np.all(np.isfinite(res.x))
-        self._z = res.x.copy()
+        solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        ok = solved and np.all(np.isfinite(res.x))
         if ok:
             z = res.x
             self.plan_tau = np.clip(tau_nom + z[self.U], p.tau_lb, p.tau_ub)
@@ -399,9 +322,10 @@ class LQMPC(Controller):
             self.n_fallback += 1
             self.plan_tau, self.plan_x = tau_shift, xbar
         self.t_solve = t
-        return {"status": res.info.status, "iters": int(res.info.iter), "fallback": not ok,
-                "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
-                "t_solve_ms": 1e3 * (t3 - t2)}
+        fallback = None if ok else "qp_" + ("non_finite" if solved else str(res.info.status)).replace(" ", "_")
+        return fallback, {"status": res.info.status, "iters": int(res.info.iter),
+                          "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
+                          "t_solve_ms": 1e3 * (t3 - t2)}
 
     def _vectors(self, t, m, xbar, tau_nom):
         """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory."""
@@ -461,5 +385,4 @@ class LQMPC(Controller):
     def qp_data(self):
         """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and
         OSQP's solution ``z``. Index arrays ``X, U, Sb, So`` locate the variables in ``z``."""
-        A = sp.csc_matrix((self._Ax, self._A.indices, self._A.indptr), shape=self._A.shape)
-        return self._Pfull.toarray(), self._q.copy(), A.toarray(), self._l.copy(), self._u.copy(), self._z.copy()
+        return self.qp.data()

@@ -13,13 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from reachmpc.vehicle.frames import angle_difference, rot
 from reachmpc.vehicle.model import VehicleParams
-
-
-def rot(psi):
-    """Rotation matrices ``R(psi)`` (body to NED), shape ``psi.shape + (2, 2)``."""
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
 
 @dataclass(frozen=True)
@@ -100,11 +95,11 @@ def slot_states(reference, offset, t, params: VehicleParams, eps: float = 1e-3):
     pos, psi, u = kin(t)
     _, psi_p, u_p = kin(t + eps)
     _, psi_m, u_m = kin(t - eps)
-    r = np.angle(np.exp(1j * (psi_p - psi_m))) / (2 * eps)
+    r = angle_difference(psi_p, psi_m) / (2 * eps)
     udot = (u_p - u_m) / (2 * eps)
     _, psi_pp, _ = kin(t + 2 * eps)
     _, psi_mm, _ = kin(t - 2 * eps)
-    rdot = (np.angle(np.exp(1j * (psi_pp - psi))) - np.angle(np.exp(1j * (psi - psi_mm)))) / (4 * eps**2)
+    rdot = (angle_difference(psi_pp, psi) - angle_difference(psi, psi_mm)) / (4 * eps**2)
     x = np.stack([pos[..., 0], pos[..., 1], psi, u, np.zeros_like(u), r], -1)
     p = params
     tau = np.stack(

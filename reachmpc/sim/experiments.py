@@ -2,8 +2,10 @@
 
 A :class:`Cell` is one communication mode and one noise level of the table; :func:`run_cells`
 runs cells times seeds in parallel (joblib) for any controller factory
-``make_controllers(scenario) -> [Controller, ...]`` (module-level, so it pickles), and returns
-mean and standard deviation over seeds of TM, FM, CM and C (:mod:`reachmpc.sim.metrics`).
+``make_controllers(scenario) -> [Controller, ...]`` (picklable, e.g.
+``reachmpc.control.registry.factory("lqmpc")``), and returns one :class:`CellResult` per cell:
+the :class:`RunResult` of every seed and the mean and standard deviation over seeds of TM, FM,
+CM and C (:mod:`reachmpc.sim.metrics`).
 :func:`check_conclusions` tests the seed's three conclusions on such results, and
 :func:`step_time_benchmark` times the upper-layer step for several horizons.
 """
@@ -11,7 +13,7 @@ mean and standard deviation over seeds of TM, FM, CM and C (:mod:`reachmpc.sim.m
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -75,26 +77,77 @@ def table_cells(no_prediction: bool = True) -> list[Cell]:
     return cells
 
 
-def lqmpc_controllers(scenario):
-    """Controller factory of the LQ MPC (one :class:`~reachmpc.lqmpc.controller.LQMPC` per vehicle)."""
-    from reachmpc.lqmpc.controller import LQMPC
+@dataclass(frozen=True)
+class RunResult:
+    """One closed-loop run of one cell: its ``seed``, ``metrics`` (TM, FM, CM, C), the number of
+    upper-layer steps that fell back (:attr:`SimResult.fallback_count`) and whether states and
+    inputs stayed finite."""
 
-    return [LQMPC() for _ in range(scenario.n)]
+    seed: int
+    metrics: dict
+    fallbacks: int
+    finite: bool
 
 
-def run_one(make_controllers, scenario, seed: int) -> dict:
+@dataclass(frozen=True)
+class MetricStats:
+    """One metric over the seeds of a cell: ``mean``, ``std`` and the per-seed ``values``."""
+
+    mean: float
+    std: float
+    values: list
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean, "std": self.std, "values": list(self.values)}
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """Every seed of one :class:`Cell`: ``runs`` (:class:`RunResult`), ``metrics`` (name ->
+    :class:`MetricStats`), the fallback total and whether every run stayed finite."""
+
+    cell: Cell
+    seeds: list
+    runs: list
+    metrics: dict = field(default_factory=dict)
+    fallbacks: int = 0
+    finite: bool = True
+
+    @classmethod
+    def from_runs(cls, cell: Cell, seeds, runs) -> "CellResult":
+        return cls(
+            cell=cell, seeds=list(seeds), runs=list(runs),
+            metrics={k: MetricStats(float(np.mean([r.metrics[k] for r in runs])),
+                                    float(np.std([r.metrics[k] for r in runs])),
+                                    [float(r.metrics[k]) for r in runs]) for k in METRICS},
+            fallbacks=int(sum(r.fallbacks for r in runs)),
+            finite=all(r.finite for r in runs),
+        )
+
+    def mean(self, key: str = "C") -> float:
+        return self.metrics[key].mean
+
+    def to_json(self) -> dict:
+        """The result format of the benchmarks' JSON: ``{"cell", "seeds", "metrics", "fallbacks",
+        "finite"}``."""
+        c = self.cell
+        return {"cell": {"mode": c.mode, "noise": list(c.noise), "predict": c.predict, "row": c.row},
+                "seeds": list(self.seeds),
+                "metrics": {k: m.to_json() for k, m in self.metrics.items()},
+                "fallbacks": self.fallbacks, "finite": self.finite}
+
+
+def run_one(make_controllers, scenario, seed: int) -> RunResult:
     """One closed-loop run: metrics plus fallback count and a finiteness check."""
     res = simulate(scenario, make_controllers(scenario), seed=seed)
-    out = metrics(res)
-    out["fallbacks"] = int(sum(bool(d.get("fallback")) for step in res.infos for d in step))
-    out["finite"] = bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau)))
-    return out
+    return RunResult(int(seed), metrics(res), res.fallback_count,
+                     bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau))))
 
 
 def run_cells(make_controllers, cells, seeds, jobs: int = 2, base=None, duration=None,
               progress: bool = True) -> dict:
-    """Run every cell for every seed; ``{label: {"cell", "metrics": {k: {mean, std, values}},
-    "fallbacks", "finite"}}``. ``base`` defaults to the embedded ``side_by_side`` scenario."""
+    """Run every cell for every seed: ``{cell label: CellResult}`` in the order of ``cells``.
+    ``base`` defaults to the embedded ``side_by_side`` scenario."""
     from joblib import Parallel, delayed
 
     base = load_scenario(scenario_path("side_by_side")) if base is None else base
@@ -109,26 +162,21 @@ def run_cells(make_controllers, cells, seeds, jobs: int = 2, base=None, duration
 
         gen = tqdm(gen, total=len(tasks), desc="Table 2.1 runs")
     runs = list(gen)
-    out = {}
-    for c in cells:
-        rs = [r for (cc, _), r in zip(tasks, runs) if cc == c]
-        out[c.label] = {
-            "cell": {"mode": c.mode, "noise": list(c.noise), "predict": c.predict, "row": c.row},
-            "seeds": seeds,
-            "metrics": {k: {"mean": float(np.mean([r[k] for r in rs])),
-                            "std": float(np.std([r[k] for r in rs])),
-                            "values": [float(r[k]) for r in rs]} for k in METRICS},
-            "fallbacks": int(sum(r["fallbacks"] for r in rs)),
-            "finite": all(r["finite"] for r in rs),
-        }
-    return out
+    return {c.label: CellResult.from_runs(c, seeds, [r for (cc, _), r in zip(tasks, runs) if cc == c])
+            for c in cells}
+
+
+def find_cell(results: dict, row: str, noise) -> CellResult | None:
+    """The :class:`CellResult` of table row ``row`` and noise level ``noise`` (None if absent)."""
+    for v in results.values():
+        if v.cell.row == row and tuple(v.cell.noise) == tuple(noise):
+            return v
+    return None
 
 
 def _get(results, row, noise, key="C"):
-    for v in results.values():
-        if v["cell"]["row"] == row and tuple(v["cell"]["noise"]) == tuple(noise):
-            return v["metrics"][key]["mean"]
-    return math.nan
+    v = find_cell(results, row, noise)
+    return math.nan if v is None else v.mean(key)
 
 
 def check_conclusions(results) -> list[dict]:
@@ -157,7 +205,7 @@ def check_conclusions(results) -> list[dict]:
     d3 = [_get(results, "ideal", nz, k) < _get(results, "none", nz, k) for nz in NOISES for k in ("C", "FM")]
     out.append({"id": "2", "text": "communication beats no communication (C and FM)", "holds": all(d3),
                 "detail": f"{sum(d3)}/{len(d3)} comparisons"})
-    if any(v["cell"]["row"] == "delay-nopred" for v in results.values()):
+    if any(v.cell.row == "delay-nopred" for v in results.values()):
         ideal = {nz: _get(results, "ideal", nz) for nz in NOISES}
         pred = {nz: _get(results, "delay", nz) for nz in NOISES}
         nopred = {nz: _get(results, "delay-nopred", nz) for nz in NOISES}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from reachmpc.vehicle.model import wrap_angle
+from reachmpc.vehicle.frames import wrap_angle
 
 
 def metrics(res) -> dict:

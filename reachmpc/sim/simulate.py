@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from reachmpc.sim.channel import AcousticChannel, Bernoulli, ChannelConfig, DuneRange, GilbertElliott, NoLoss
+from reachmpc.sim.channel import (AcousticChannel, Bernoulli, ChannelConfig, ChannelStats, DuneRange,
+                                  GilbertElliott, LinkStats, NoLoss)
 from reachmpc.control.interface import Controller, Setup
 from reachmpc.vehicle.model import NX, rk4_step
 
@@ -31,9 +32,28 @@ class ControllerError(RuntimeError):
     """A controller returned a command that is not finite or leaves the actuator box."""
 
 
+@dataclass(frozen=True)
+class LocalUpdateRecord:
+    """A value-function update a controller started (:attr:`Decision.local_update`)."""
+
+    t: float
+    vehicle: int
+    stats: dict
+
+
+def _empty_stats() -> ChannelStats:
+    return ChannelStats(LinkStats(None, None), {})
+
+
 @dataclass
 class SimResult:
-    """Logged closed loop. Times ``t`` (K+1,), states ``x`` (K+1, n, 6), inputs ``tau`` (K, n, 2)."""
+    """Logged closed loop. Times ``t`` (K+1,), states ``x`` (K+1, n, 6), inputs ``tau`` (K, n, 2).
+
+    Per upper-layer step ``m`` and vehicle ``i``: ``step_times[m, i]`` (wall s),
+    ``fallbacks[m][i]`` (:attr:`Decision.fallback`), ``infos[m][i]`` (free diagnostics); every
+    :attr:`Decision.local_update` in ``local_updates`` and the size of every message sent in
+    ``message_bytes``.
+    """
 
     scenario: object
     controller: str
@@ -44,15 +64,27 @@ class SimResult:
     tau_ref: np.ndarray
     step_times: np.ndarray  # (M, n) wall seconds of each upper-layer step
     infos: list = field(default_factory=list)  # per MPC step, list of n info dicts
-    channel_stats: dict = field(default_factory=dict)
+    channel_stats: ChannelStats = field(default_factory=_empty_stats)
     lost_times: dict = field(default_factory=dict)  # (sender, receiver) -> send times lost
-    message_bytes: list = field(default_factory=list)
+    message_bytes: list = field(default_factory=list)  # int, one per message sent
+    fallbacks: list = field(default_factory=list)  # per MPC step, list of n (str | None)
+    local_updates: list = field(default_factory=list)  # LocalUpdateRecord, in step order
     min_obstacle_distance: float = float("inf")
     collisions: int = 0
 
     @property
     def n(self) -> int:
         return self.x.shape[1]
+
+    @property
+    def fallback_count(self) -> int:
+        """Upper-layer steps (all vehicles) that fell back (:attr:`Decision.fallback` set)."""
+        return int(sum(bool(f) for step in self.fallbacks for f in step))
+
+    @property
+    def max_message_bytes(self) -> int:
+        """Largest message sent (0 without messages)."""
+        return int(max(self.message_bytes)) if self.message_bytes else 0
 
 
 def channel_config(sc) -> ChannelConfig:
@@ -103,7 +135,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     xs = np.empty((K + 1, n, NX))
     taus = np.empty((K, n, 2))
     step_times = np.empty((M, n))
-    infos, msg_bytes = [], []
+    infos, msg_bytes, fallbacks, local_updates = [], [], [], []
     x = sc.initial_states()
     xs[0] = x
     lb, ub = p.tau_lb, p.tau_ub
@@ -130,7 +162,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     for m in iterator:
         t = m * T
         cmd = np.empty((n, 2))
-        step_info = []
+        step_info, step_fb = [], []
         visible = sc.visible_obstacles(t)
         for i, c in enumerate(ctrls):
             inbox = channel.receive(i, t)
@@ -139,12 +171,18 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
             step_info.append(d.info)
+            fb = d.fallback if d.fallback is not None else d.info.get("fallback")  # TEMP-BRIDGE: d.fallback
+            step_fb.append(fb)
+            lu = d.local_update if d.local_update is not None else d.info.get("local_update")  # TEMP-BRIDGE
+            if lu is not None:
+                local_updates.append(LocalUpdateRecord(t, i, lu))
             if d.message is not None:
                 msg_bytes.append(d.size_bytes)
                 for j in neighbours[i]:
                     dist = float(np.hypot(*(x[i, :2] - x[j, :2])))
                     channel.send(i, j, t, d.message, d.size_bytes, dist)
         infos.append(step_info)
+        fallbacks.append(step_fb)
         accel = np.zeros((n, NX))
         if sd > 0 or sc.noise.mean != 0:
             accel[:, 3:] = rng_noise.normal(sc.noise.mean, sd, size=(n, 3))
@@ -164,7 +202,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                 min_dist = min(min_dist, float(dists.min()))
                 collisions += int(np.sum(dists <= 0.0))
     stats = channel.stats()
-    lost = {link: np.asarray(channel.dropped_times(*link)) for link in stats["links"]}
+    lost = {link: np.asarray(channel.dropped_times(*link)) for link in stats.links}
     return SimResult(
         scenario=sc,
         controller=getattr(ctrls[0], "name", type(ctrls[0]).__name__),
@@ -178,6 +216,8 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         channel_stats=stats,
         lost_times=lost,
         message_bytes=msg_bytes,
+        fallbacks=fallbacks,
+        local_updates=local_updates,
         min_obstacle_distance=min_dist,
         collisions=collisions,
     )

@@ -280,8 +280,3 @@ def jacobians(x, tau, p: VehicleParams):
     B[..., 3, 0] = 1.0 / m11
     B[..., 5, 1] = 1.0 / m33
     return A, B
-
-
-def wrap_angle(a):
-    """Wrap an angle (array) to ``[-pi, pi)``."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi

@@ -1,0 +1,145 @@
+"""The sparse (non-condensed) QP of the LQ MPC (:mod:`reachmpc.lqmpc.controller`) and its OSQP solver.
+
+Variables, per block ``b`` of the vehicles ``V = {i} u G(i)``, for ``k = 0..N-1``: the state
+deviations ``dx_{k+1}`` (``X``), the input deviations ``dtau_k`` (``U``), the slacks of the soft
+bounds on ``(u, v, r)`` (``Sb``) and one slack per obstacle slot (``So``). The constraint rows
+mirror the variable layout: dynamics ``Phi_k dx_k + Psi_k dtau_k - dx_{k+1} = 0`` on ``X``'s
+indices, the input box on ``U``'s, ``dx - s`` within the state box on ``Sb``'s and
+``n . dp + s >= b`` on ``So``'s. The sparsity pattern and the cost Hessian ``P`` are fixed at
+setup; every step writes the values ``Ax`` of the pattern and ``q, l, u`` and warm-starts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from reachmpc.vehicle.model import NU, NX
+
+NB = 3  # bounded states per step: u, v, r
+
+
+class SparseQP:
+    """Layout, fixed pattern and OSQP solver of the LQ MPC's QP (see the module docstring).
+
+    Parameters
+    ----------
+    N, nV, nO : int
+        Horizon, number of vehicle blocks, obstacle slots.
+    edges : list of (int, int)
+        Formation edges between blocks.
+    Q, R, L : array_like
+        Output, input and formation weights of (2.3).
+    w_slack, w_obs : float
+        Quadratic penalties on the state-bound and obstacle slacks.
+    Phi, Psi : numpy.ndarray
+        ``(nV, N, 6, 6)``, ``(nV, N, 6, 2)``: the matrix values OSQP is set up with.
+    settings : dict
+        OSQP settings.
+    """
+
+    def __init__(self, N, nV, nO, edges, Q, R, L, w_slack, w_obs, Phi, Psi, settings):
+        self.N, self.nV, self.nO = N, nV, nO
+        n, X, U, Sb, So = self._layout()
+        self.nz, self.X, self.U, self.Sb, self.So = n, X, U, Sb, So
+        # rows: dynamics on X's indices, input box on U's, state box on Sb's, obstacles on So's
+        Rd, Ru, Rs, Ro = X, U, Sb, So
+        rows, cols = [], []
+
+        def add(r, c):
+            r, c = np.broadcast_arrays(r, c)
+            rows.append(r.ravel())
+            cols.append(c.ravel())
+
+        add(Rd, X)  # -dx_{k+1}
+        add(Rd[:, 1:, :, None], X[:, :-1, None, :])  # Phi_k dx_k, k >= 1
+        add(Rd[:, :, :, None], U[:, :, None, :])  # Psi_k dtau_k
+        add(Ru, U)  # input box
+        add(Rs, X[:, :, 3:])  # state box: dx - s
+        add(Rs, Sb)
+        add(Ro, X[:, :, None, 0])  # obstacles: n . dp + s
+        add(Ro, X[:, :, None, 1])
+        add(Ro, So)
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        nnz = rows.size
+        A = sp.csc_matrix((np.arange(1, nnz + 1, dtype=float), (rows, cols)), shape=(n, n))
+        if A.nnz != nnz:
+            raise AssertionError("duplicate entries in the QP constraint pattern")
+        self._perm = A.data.astype(np.int64) - 1  # CSC position -> entry of our value order
+        self._A = A
+        # constant cost Hessian (0.5 z'Pz): 2Q on outputs, 2L on formation, 2R, 2w on slacks
+        Q, R, L = np.asarray(Q), np.asarray(R), np.asarray(L)
+        pr, pc, pv = [], [], []
+
+        def addp(r, c, v):
+            r, c, v = np.broadcast_arrays(r, c, v)
+            pr.append(r.ravel()), pc.append(c.ravel()), pv.append(v.ravel().astype(float))
+
+        addp(X[:, :, :3], X[:, :, :3], 2 * Q)
+        addp(U, U, 2 * R)
+        addp(Sb, Sb, 2 * w_slack)
+        addp(So, So, 2 * w_obs)
+        for a, b in edges:
+            for d in range(2):
+                addp(X[a, :, d], X[a, :, d], 2 * L[d])
+                addp(X[b, :, d], X[b, :, d], 2 * L[d])
+                addp(X[a, :, d], X[b, :, d], -2 * L[d])
+                addp(X[b, :, d], X[a, :, d], -2 * L[d])
+        P = sp.csc_matrix((np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n))
+        self._P = sp.triu(P, format="csc")
+        self._Pfull = P
+        # values of the constant entries, written once
+        self._l = np.zeros(n)
+        self._u = np.zeros(n)
+        self._q = np.zeros(n)
+        self._z = np.zeros(n)
+        # initial matrix values (the caller's linearisation, no obstacle normals yet)
+        self._Ax = self.A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
+        self.solver = osqp.OSQP()
+        self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
+                          -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
+
+    def _layout(self):
+        N, nO, nV = self.N, self.nO, self.nV
+        nb = N * (NX + NU + NB + nO)  # variables (and rows) per block
+        base = np.arange(nV)[:, None, None] * nb
+        X = base + np.arange(N * NX).reshape(N, NX)
+        U = base + N * NX + np.arange(N * NU).reshape(N, NU)
+        Sb = base + N * (NX + NU) + np.arange(N * NB).reshape(N, NB)
+        So = base + N * (NX + NU + NB) + np.arange(N * nO).reshape(N, nO)
+        return nb * nV, X, U, Sb, So  # row layout mirrors the variable layout
+
+    def A_values(self, Phi, Psi, nrm):
+        """Constraint values in the order of the pattern's construction, permuted to CSC order."""
+        nV, N, nO = self.nV, self.N, self.nO
+        v = [
+            -np.ones(nV * N * NX),
+            Phi[:, 1:].ravel(),
+            Psi.ravel(),
+            np.ones(nV * N * NU),
+            np.ones(nV * N * NB),
+            -np.ones(nV * N * NB),
+            nrm[..., 0].ravel(),
+            nrm[..., 1].ravel(),
+            np.ones(nV * N * nO),
+        ]
+        return np.concatenate(v)[self._perm]
+
+    def update(self, q, l, u, Ax):
+        """New vectors and matrix values (same pattern)."""
+        self.solver.update(q=q, l=l, u=u, Ax=Ax)
+        self._Ax, self._q, self._l, self._u = Ax, q, l, u
+
+    def solve(self):
+        """Warm-start at ``z = 0`` (deviations from the nominal) and solve; OSQP's result."""
+        self.solver.warm_start(x=np.zeros(self.nz))
+        res = self.solver.solve(raise_error=False)
+        self._z = res.x.copy()
+        return res
+
+    def data(self):
+        """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and
+        OSQP's solution ``z``."""
+        A = sp.csc_matrix((self._Ax, self._A.indices, self._A.indptr), shape=self._A.shape)
+        return self._Pfull.toarray(), self._q.copy(), A.toarray(), self._l.copy(), self._u.copy(), self._z.copy()
