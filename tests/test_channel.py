@@ -76,14 +76,14 @@ def test_nothing_received_before_arrival_with_jitter_and_duplicates():
             assert all(m.arrival_time >= m.send_time + 32 * 8 / 100.0 for m in msgs)
             got += msgs
     assert ch.pending() == 0
-    tot = ch.stats()["total"]
-    assert tot["sent"] - tot["lost"] + tot["duplicated"] == tot["delivered"] == len(got)
+    tot = ch.stats().total
+    assert tot.sent - tot.lost + tot.duplicated == tot.delivered == len(got)
 
 
 def test_disabled_channel_carries_nothing():
     ch = AcousticChannel(ChannelConfig(enabled=False), np.random.default_rng(0))
     assert ch.send(0, 1, 0.0, PAYLOAD, 32, 10.0) is None
-    assert ch.receive(1, 1e9) == [] and ch.stats()["total"]["sent"] == 0
+    assert ch.receive(1, 1e9) == [] and ch.stats().total.sent == 0
 
 
 # ------------------------------------------------------------------------------ losses
@@ -103,7 +103,7 @@ def test_no_loss():
 def test_bernoulli_loss_rate(p):
     lost, ch = _loss_rate(Bernoulli(p))
     _within_3_sigma(lost.mean(), p, N_MSG)
-    assert ch.stats()["links"][(0, 1)]["loss_rate"] == lost.mean()
+    assert ch.stats().links[(0, 1)].loss_rate == lost.mean()
     assert len(ch.dropped_times(0, 1)) == lost.sum()
 
 
@@ -194,8 +194,8 @@ def test_reordering_and_duplicates_when_enabled():
     got = ch.receive(1, 1e6)
     send_times = [m.send_time for m in got]
     assert send_times != sorted(send_times)  # overtaking happened
-    assert sum(m.duplicate for m in got) == ch.stats()["total"]["duplicated"] > 50
-    assert len(got) == 500 + ch.stats()["total"]["duplicated"]
+    assert sum(m.duplicate for m in got) == ch.stats().total.duplicated > 50
+    assert len(got) == 500 + ch.stats().total.duplicated
     assert all(m.arrival_time >= m.send_time + 0.1 for m in got)  # jitter only adds delay
 
 
@@ -343,3 +343,31 @@ def test_stale_model_keeps_predicting_without_nan():
     assert np.all(np.isfinite(x)) and 0.5 < x[3] < 1.5 and abs(x[5]) < LAUV.r_max
     with pytest.raises(ValueError):
         nm2.predict(-1.0)
+
+
+def test_channel_stats_typed_and_json_keys():
+    """stats() is a ChannelStats of LinkStats; to_json() keys links as "sender->receiver"."""
+    from reachmpc.sim.channel import ChannelStats, LinkStats
+
+    ch = AcousticChannel(ChannelConfig(loss=Bernoulli(0.5)), np.random.default_rng(1))
+    for i in range(40):
+        ch.send(0, 1, float(i), PAYLOAD, 32, 10.0)
+        ch.send(1, 0, float(i), PAYLOAD, 32, 10.0)
+        ch.send(2, 0, float(i), PAYLOAD, 32, 10.0)
+    ch.receive(0, 20.0)
+    st = ch.stats()
+    assert isinstance(st, ChannelStats) and isinstance(st.total, LinkStats)
+    assert list(st.links) == [(0, 1), (1, 0), (2, 0)]
+    ls = st.links[(1, 0)]
+    assert (ls.sender, ls.receiver) == (1, 0) and ls.sent == 40
+    assert ls.sent - ls.lost + ls.duplicated == ls.delivered + ls.in_flight
+    assert st.total.sent == 120 and st.total.lost == sum(v.lost for v in st.links.values())
+    js = st.to_json()
+    assert set(js) == {"total", "links"}
+    assert list(js["links"]) == ["0->1", "1->0", "2->0"]
+    keys = ["sent", "lost", "delivered", "duplicated", "in_flight", "loss_rate"]
+    assert list(js["total"]) == keys and all(list(v) == keys for v in js["links"].values())
+    assert js["links"]["1->0"]["loss_rate"] == ls.loss_rate == ls.lost / 40
+    import json
+
+    json.dumps(js)  # plain JSON, no tuple keys

@@ -42,7 +42,7 @@ def test_qp_matches_brute_force():
     c = LQMPC(osqp_settings=dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True))
     c.reset(Setup.for_vehicle(sc, 0))
     d = c.step(0.0, sc.initial_states()[0], [])
-    assert not d.info["fallback"]
+    assert not d.fallback
     P, q, A, l, u, z_osqp = c.qp_data()
     eq = np.isclose(l, u)
     lo = ~eq & np.isfinite(l)
@@ -66,13 +66,15 @@ def test_fallback_uses_shifted_plan_and_counts():
     c.reset(Setup.for_vehicle(sc, 0))
     x = sc.initial_states()[0]
     d0 = c.step(0.0, x, [])
-    assert d0.info["fallback"] and d0.info["status"] != "solved"
+    assert d0.fallback and d0.info["status"] != "solved"
+    assert d0.fallback == "qp_" + d0.info["status"].replace(" ", "_")
     prev = c.plan_tau.copy()
     d1 = c.step(sc.mpc.T, x, [])
-    assert d1.info["fallback"] and d1.info["n_fallback"] == 2
+    assert d1.fallback and d1.info["n_fallback"] == 2
     np.testing.assert_allclose(d1.tau, np.clip(prev[0, 1], LAUV.tau_lb, LAUV.tau_ub))
     res = simulate(sc.with_(duration=5.0), lambda i: LQMPC(osqp_settings=dict(max_iter=1)))
-    assert sum(inf["fallback"] for step in res.infos for inf in step) == 2 * len(res.infos)
+    assert sum(bool(fb) for step in res.fallbacks for fb in step) == 2 * len(res.infos)
+    assert res.fallback_count == 2 * len(res.infos)
     assert np.all(np.isfinite(res.x))
 
 
@@ -109,7 +111,7 @@ def test_closed_loop_tracks_without_noise():
     err = np.linalg.norm(res.x[-1, :, :2] - res.x_ref[-1, :, :2], axis=-1)
     assert np.all(err < 0.05), err
     assert m["TM"] < 4.0 and m["FM"] < 5.0  # dominated by the 3 m initial offset
-    assert not any(inf["fallback"] for step in res.infos for inf in step)
+    assert not any(fb for step in res.fallbacks for fb in step) and res.fallback_count == 0
 
 
 def test_triangle_avoids_obstacle():
