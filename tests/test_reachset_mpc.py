@@ -93,7 +93,7 @@ def test_outside_the_table_falls_back_and_says_so(table):
     c = controller(table, sc)
     x = slot_to_world(sc, 2.0, np.array([35.0, 0.0, 0.0, 1.0, 0.0, 0.0]))  # 35 m ahead: table is +-10 m
     d = c.step(2.0, x, [])
-    assert d.info["fallback"] == "extended_value" and d.info["outside"]
+    assert d.fallback == "extended_value" and d.info["outside"]
     # the extended value steers back: the chosen endpoint is closer to the slot than the start
     world, _, _ = c.endpoints(x)
     slot = c.x_ref[int(round(2.0 / c.T)) + 1, 0, :2]
@@ -109,7 +109,7 @@ def test_closed_loop_converges_to_the_slot(table):
     res = simulate(sc, lambda i: ReachSetController(table))
     err = np.linalg.norm(res.x[-1, 0, :2] - res.x_ref[-1, 0, :2])
     assert err < 0.5
-    assert all(info[0]["fallback"] is None for info in res.infos)
+    assert res.fallback_count == 0
 
 
 @pytest.mark.parametrize("change, field", [({"mpc": {"T": 1.0}}, "mpc.T"),
@@ -234,5 +234,5 @@ def test_yaw4_table_fused_equals_reference_and_closes_the_loop(yaw4_table):
     assert tb.V.ndim == 4 and tb.state_cols == (0, 1, 2, 5) and tb.u_opt is None
     assert_fused_equals_reference(tb, 4, [1.0, 1.0, 0.2, 0.1, 0.05, 0.1])
     res = simulate(line_scenario(initial_error=[0.0, 2.0, 0.0], duration=15.0), lambda i: ReachSetController(tb))
-    assert all(info[0]["fallback"] is None for info in res.infos)
+    assert res.fallback_count == 0
     assert np.all(np.isfinite(res.x))

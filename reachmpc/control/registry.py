@@ -30,10 +30,8 @@ def online_table(folder):
     """The :class:`OnlineTable` of ``folder``, loaded once per process."""
     key = str(folder)
     if key not in _TABLES:
-        try:  # TEMP-BRIDGE: OnlineTable moves to reachmpc.reachset.online_table; remove at merge
-            from reachmpc.reachset.online_table import OnlineTable
-        except ImportError:  # TEMP-BRIDGE
-            from reachmpc.reachset.controller import OnlineTable
+        from reachmpc.reachset.online_table import OnlineTable
+
         _TABLES[key] = OnlineTable.from_tables(key)
     return _TABLES[key]
 

@@ -157,13 +157,15 @@ class ReachSetController(Controller):
         if abs(k_ref * self.T - t) > 1e-9 or k_ref + 1 >= len(self.ref_times):
             raise ValueError(f"reach-set step at t = {t} s is not on the sampling grid of the mission")
         e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
-        info = {"fallback": None, "outside": False}
+        info = {"outside": False}
+        self._fallback, self._local_update = None, None
         if not tb.inside(e0[list(tb.state_cols)]):
             # Outside the table: V is continued by its boundary value plus a quadratic penalty on
             # the distance to the box (OnlineTable.value), which steers back into the table while
             # obstacle rejection still applies; counted and reported.
             self.n_fallback += 1
-            info.update(fallback="extended_value", outside=True)
+            self._fallback = "extended_value"
+            info["outside"] = True
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
         if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
@@ -262,8 +264,8 @@ class ReachSetController(Controller):
             lv = self.table.local_updater().update(
                 ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3])
             self.local_values.append(lv)
-            info["local_update"] = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
-                                                                  "chunks", "steps", "horizon_s")}
+            self._local_update = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
+                                                               "chunks", "steps", "horizon_s")}
 
     def _reject(self, J, state, world, ends, obstacles):
         J = J.copy()
@@ -293,9 +295,7 @@ class ReachSetController(Controller):
         self.low.plan(t, state, self.plan)
         p = self.params
         tau = np.clip(tau, p.tau_lb, p.tau_ub)
-        # the typed fields; info keeps "fallback"/"local_update" too while sim/experiments and the
-        # benchmarks still read them there
-        typed = dict(fallback=info.get("fallback"), local_update=info.get("local_update"))
+        typed = dict(fallback=self._fallback, local_update=self._local_update)
         if not self.comm:
             return Decision(tau=tau, info=info, **typed)
         payload, size = encode_state(t, state, self.plan, self.T / self.S)

@@ -173,11 +173,9 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
             step_info.append(d.info)
-            fb = d.fallback if d.fallback is not None else d.info.get("fallback")  # TEMP-BRIDGE: d.fallback
-            step_fb.append(fb)
-            lu = d.local_update if d.local_update is not None else d.info.get("local_update")  # TEMP-BRIDGE
-            if lu is not None:
-                local_updates.append(LocalUpdateRecord(t, i, lu))
+            step_fb.append(d.fallback)
+            if d.local_update is not None:
+                local_updates.append(LocalUpdateRecord(t, i, d.local_update))
             if d.message is not None:
                 msg_bytes.append(d.size_bytes)
                 for j in neighbours[i]:
