@@ -70,6 +70,9 @@ class Decision:
     fallback: str | None = None
     local_update: dict | None = None
     info: dict = field(default_factory=dict)
+    #: the plan's own state ``[x, y, psi, u, v, r]`` at ``t + T`` (what an autopilot setpoint
+    #: needs, e.g. :mod:`reachmpc.bridge`); None for a controller without a state plan
+    planned_state: np.ndarray | None = None
 
 
 class Controller(ABC):

@@ -73,6 +73,7 @@ from reachmpc.vehicle.frames import wrap_angle
 from reachmpc.vehicle.model import NU, NX
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 from reachmpc.lqmpc.qp import SparseQP
+from reachmpc.mission.paths import as_state, sample_index
 
 
 class LQMPC(Controller):
@@ -150,13 +151,10 @@ class LQMPC(Controller):
         self.obstacles: list = [None] * self.nO
         self._seen: dict = {}  # id(obstacle) -> slot
         self.side = {}  # (block, obstacle) -> passing side +1 / -1
-        # reference on the MPC grid t = mT for the whole mission plus one horizon
-        M = int(round(sc.duration / self.T)) + self.N + 2
-        tg = np.arange(M) * self.T
-        xr, tr = sc.reference_states(tg)
-        self.xref, self.tref = xr[:, self.V], tr[:, self.V]  # (M, nV, 6), (M, nV, 2)
-        self.dref = {(a, b): sc.form.desired_offset(sc.ref, self.V[a], self.V[b], tg)
-                     for a, b in self.edges}
+        # reference on the MPC grid t = mT for the whole mission plus one horizon (extended on
+        # demand past it: the path has no fixed end)
+        self.xref = None
+        self._cover_reference(int(round(sc.duration / self.T)))
         self.models = {j: NeighbourModel(p, self.dt, sc.current) for j in self.V[1:]}
         self.communicate, self.predict = setup.communicate, setup.predict
         self._build_qp()
@@ -168,6 +166,18 @@ class LQMPC(Controller):
         self.plan_x = None  # (nV, N+1, 6) predicted states of the last solve
         self.t_solve = None
         self.n_fallback = self.n_solves = 0
+
+    def _cover_reference(self, m):
+        """Make ``xref, tref, dref`` cover grid steps ``0 .. m + N + 1`` (issue 14 item 8)."""
+        need = m + self.N + 2
+        if self.xref is not None and need <= len(self.xref):
+            return
+        M = need if self.xref is None else max(need, 2 * len(self.xref))
+        tg = np.arange(M) * self.T
+        xr, tr = self.sc.reference_states(tg)
+        self.xref, self.tref = xr[:, self.V], tr[:, self.V]  # (M, nV, 6), (M, nV, 2)
+        self.dref = {(a, b): self.sc.form.desired_offset(self.sc.ref, self.V[a], self.V[b], tg)
+                     for a, b in self.edges}
 
     def _build_qp(self):
         """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
@@ -188,9 +198,11 @@ class LQMPC(Controller):
     # ---------------------------------------------------------------------------------------
 
     def step(self, t, state, inbox, obstacles=()):
-        state = np.asarray(state, float)
+        state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
+        m = sample_index(t, self.T)  # same grid tolerance as the reach-set MPC
+        t = m * self.T
+        self._cover_reference(m)
         self._see(obstacles)
-        m = int(round(t / self.T))
         since = None if self.t_solve is None else int(round((t - self.t_solve) / self.T))
         x0, tau_nom, src = self._initial_states(t, m, state, inbox, since)
         info = {"neighbour_estimates": {j: x0[b].copy() for b, j in enumerate(self.V) if b},
@@ -207,7 +219,8 @@ class LQMPC(Controller):
         self.tracker.plan(t, state, tau[None])
         plan = self.plan_tau[0, since : since + self.plan_steps] if self.plan_steps else None
         msg, size = encode_state(t, state, plan, self.T) if self.communicate else (None, 0)
-        return Decision(tau=tau, message=msg, size_bytes=size, fallback=fallback, info=info)
+        return Decision(tau=tau, message=msg, size_bytes=size, fallback=fallback, info=info,
+                        planned_state=self.plan_x[0, min(since + 1, self.N)].copy())
 
     def _see(self, obstacles):
         """Give each newly visible obstacle its slot of half-plane rows (grown by the safety radius

@@ -32,6 +32,7 @@ from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table
 from reachmpc.reachset.online_table import OnlineTable
+from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
 
 
@@ -110,6 +111,16 @@ class ReachSetController(Controller):
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
+    def _cover_reference(self, k):
+        """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
+        item 8: the path has no fixed end; the mission's ``sampled_reference`` stays as it is)."""
+        if k + 2 <= len(self.ref_times):
+            return
+        sc = self.setup.scenario
+        self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
+        self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
+        self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
+
     def _check_table(self, sc):
         """Refuse a table built for another vehicle, sampling period, speed or cost weights."""
         self.table.check_scenario(sc)
@@ -152,10 +163,11 @@ class ReachSetController(Controller):
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
         i, tb = self.setup.index, self.table
+        state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
+        k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
+        t = k_ref * self.T
+        self._cover_reference(k_ref)
         self._read_inbox(inbox)
-        k_ref = int(round(t / self.T))
-        if abs(k_ref * self.T - t) > 1e-9 or k_ref + 1 >= len(self.ref_times):
-            raise ValueError(f"reach-set step at t = {t} s is not on the sampling grid of the mission")
         e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
         info = {"outside": False}
         self._fallback, self._local_update = None, None
@@ -181,7 +193,9 @@ class ReachSetController(Controller):
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
-        return self._decision(t, state, self.plan[0], info)
+        d = self._decision(t, state, self.plan[0], info)
+        d.planned_state = np.array(world[k], dtype=float)  # the chosen endpoint at t + T
+        return d
 
     def endpoints(self, state):
         """The reach set of ``state``: candidate endpoints in the world ``(K, 6)`` after ``Delta``.
