@@ -7,10 +7,7 @@ Every error a user can cause (bad file, bad field, bad option) is reported as on
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 from reachmpc.control.registry import CONTROLLERS, DEFAULT_TABLE, UnknownController, make_controllers
@@ -27,14 +24,11 @@ def _controllers(name: str, scenario, **options):
 
 
 def write_json_atomic(path, data) -> Path:
-    """Write JSON through a temporary file and rename, so a reader never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2, default=float)
-    os.replace(tmp, path)
-    return path
+    """Write JSON through a temporary file and rename, so a reader never sees half a file
+    (strict JSON, normal file mode: :func:`reachmpc.sim.results.write_json`)."""
+    from reachmpc.sim.results import write_json
+
+    return write_json(path, data)
 
 
 def _resolve_scenario(arg):
@@ -50,38 +44,50 @@ def _resolve_scenario(arg):
 
 def format_table(rows: dict) -> str:
     """``{label: {TM, FM, CM, C}}`` as a fixed-width table."""
-    lines = [f"{'run':<34}{'TM':>9}{'FM':>9}{'CM':>9}{'C':>11}"]
+    lines = [f"{'run':<34}{'TM':>9}{'FM':>9}{'CM':>9}{'C':>11}",
+             f"{'':<34}{'[m s^.5]':>9}{'[m s^.5]':>9}{'[s]':>9}{'[1]':>11}"]
     for label, m in rows.items():
         lines.append(f"{label:<34}{m['TM']:>9.2f}{m['FM']:>9.2f}{m['CM']:>9.2f}{m['C']:>11.1f}")
     return "\n".join(lines)
 
 
 def cmd_simulate(args) -> int:
-    from reachmpc.sim.metrics import metrics, step_time_stats
     from reachmpc.sim.plotting import save_figure
+    from reachmpc.sim.results import write_results
     from reachmpc.sim.simulate import simulate
 
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
     res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
-    m = metrics(res)
     out = Path(args.out)
-    data = {"scenario": sc.name, "controller": args.controller, "metrics": m,
-            "step_time": step_time_stats(res),
-            "channel": res.channel_stats.to_json(),
-            "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance}
-    write_json_atomic(out / "metrics.json", data)
+    written = write_results(out, sc.name, {args.controller: res})  # issue 14 item 2: shared writer
     fig = save_figure([res], out / "trajectories.png", titles=[f"{sc.name}: {args.controller}"])
-    print(format_table({f"{sc.name} / {args.controller}": m}))
-    print(f"wrote {out / 'metrics.json'} and {fig}")
+    print(format_table({f"{sc.name} / {args.controller}": written["data"]["metrics"]}))
+    print(format_run_facts(written["data"]["controllers"]))
+    print(f"wrote {written['metrics']}, {written['trajectories'][args.controller]} and {fig}")
+    return 0
+
+
+def cmd_scenarios(args) -> int:
+    """``reachmpc scenarios``: name, vehicles, duration and first comment line of each embedded one."""
+    from importlib import resources
+
+    from reachmpc.mission.scenario import load_scenario
+
+    files = sorted(p for p in resources.files("reachmpc").joinpath("data").iterdir() if p.name.endswith(".toml"))
+    print(f"{'name':<20}{'vehicles':>9}{'duration [s]':>14}  description")
+    for f in files:
+        sc = load_scenario(Path(str(f)))
+        first = next((ln.lstrip("# ").strip() for ln in f.read_text().splitlines() if ln.startswith("#")), "")
+        print(f"{f.name[:-5]:<20}{sc.n:>9}{sc.duration:>14.0f}  {first}")
     return 0
 
 
 def cmd_run(args) -> int:
     """The main job on embedded defaults: precompute (or reuse) the default table, run every
     controller on the seed's side-by-side scenario, print the comparison, write the figures."""
-    from reachmpc.sim.metrics import metrics, step_time_stats
     from reachmpc.sim.plotting import save_figure
+    from reachmpc.sim.results import write_results, write_text_atomic
     from reachmpc.reachset.job_config import load_config
     from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
@@ -91,30 +97,41 @@ def cmd_run(args) -> int:
         folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet)
         print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
     sc = _resolve_scenario(args.scenario)
-    rows, results, data = {}, [], {}
+    results = {}
     for name in args.controllers:
         opts = {"table": args.table} if name == "reachset" else {}
-        res = simulate(sc, _controllers(name, sc, **opts), progress=not args.quiet)
-        m = metrics(res)
-        st = step_time_stats(res)
-        rows[name] = {**m, **st}
-        results.append(res)
-        data[name] = {"metrics": m, "step_time": st}
-    write_json_atomic(out / "metrics.json", {"scenario": sc.name, "controllers": data})
-    fig = save_figure(results, out / f"{sc.name}.png", titles=[f"{sc.name}: {c}" for c in args.controllers])
-    table = format_comparison(rows)
-    tmp = out / ".metrics.txt.tmp"
-    tmp.write_text(table + "\n")
-    tmp.replace(out / "metrics.txt")
+        results[name] = simulate(sc, _controllers(name, sc, **opts), progress=not args.quiet)
+    written = write_results(out, sc.name, results)  # issue 14 item 2: the writer simulate uses
+    blocks = written["data"]["controllers"]
+    fig = save_figure(list(results.values()), out / f"{sc.name}.png",
+                      titles=[f"{sc.name}: {c}" for c in args.controllers])
+    table = format_comparison({name: {**b["metrics"], **b["step_time"]} for name, b in blocks.items()})
+    table += "\n" + format_run_facts(blocks)
+    write_text_atomic(out / "metrics.txt", table + "\n")
     print(table)
-    print(f"wrote {out / 'metrics.json'}, {out / 'metrics.txt'} and {fig}")
+    print(f"wrote {written['metrics']}, {out / 'metrics.txt'}, "
+          f"{', '.join(str(p) for p in written['trajectories'].values())} and {fig}")
     return 0
+
+
+def format_run_facts(blocks: dict) -> str:
+    """Channel counts, collisions, minimum obstacle distance and fallbacks per controller, with units."""
+    lines = [f"{'controller':<12}{'sent':>7}{'lost':>7}{'delivered':>11}{'collisions':>12}"
+             f"{'min obst [m]':>14}{'fallbacks':>11}{'max msg [B]':>13}"]
+    for name, b in blocks.items():
+        tot = b["channel"]["total"]
+        d = b["min_obstacle_distance"]
+        dist = f"{d:>14.2f}" if d is not None and d != float("inf") else f"{'-':>14}"
+        lines.append(f"{name:<12}{tot['sent']:>7}{tot['lost']:>7}{tot['delivered']:>11}{b['collisions']:>12}"
+                     f"{dist}{b['fallbacks']:>11}{b['max_message_bytes']:>13}")
+    return "\n".join(lines)
 
 
 def format_comparison(rows: dict) -> str:
     """``{controller: {TM, FM, CM, C, median_ms, p99_ms}}`` as a table; step-time ratio to lqmpc."""
     base = rows.get("lqmpc", {}).get("median_ms")
-    lines = [f"{'controller':<12}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'step med ms':>13}{'p99 ms':>9}{'vs lqmpc':>10}"]
+    lines = [f"{'controller':<12}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'step med':>13}{'p99':>9}{'vs lqmpc':>10}",
+             f"{'':<12}{'[m s^.5]':>8}{'[m s^.5]':>8}{'[s]':>8}{'[1]':>10}{'[ms]':>13}{'[ms]':>9}{'[x]':>10}"]
     for name, r in rows.items():
         ratio = f"{r['median_ms'] / base:>10.3f}" if base else f"{'-':>10}"
         lines.append(f"{name:<12}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
@@ -127,7 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="reachmpc",
         description="MPC for AUV formations: decentralised LQ MPC and HJB reach-set MPC.",
     )
+    from reachmpc import __version__
+
+    ap.add_argument("--version", action="version", version=f"reachmpc {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
+    sc_p = sub.add_parser("scenarios", help="list the embedded scenarios (names usable as SCENARIO)")
+    sc_p.set_defaults(func=cmd_scenarios)
 
     r = sub.add_parser("run", help="main job: default table, LQ MPC vs reach-set MPC on the side-by-side pair")
     r.add_argument("scenario", nargs="?", default=None, help="scenario TOML or embedded name (default: side_by_side)")
@@ -151,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     from reachmpc.reachset.precompute_cli import add_parser as add_precompute_parser
 
     add_precompute_parser(sub)
+    from reachmpc.bridge.cli import add_parser as add_bridge_parser
+
+    add_bridge_parser(sub)
     return ap
 
 
