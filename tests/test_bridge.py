@@ -117,8 +117,8 @@ def _run(bridges, vehicles, until):
 @needs_imcpy
 def test_closed_loop_on_loopback_udp_reaches_the_slots(tmp_path):
     """Two LQ MPC bridges, two fake LAUVs: vehicle 0 starts 4 m off its slot; from 20 s of mission
-    on both stay within 1.5 m of their slots (the simulator's own closed loop, with the model-based
-    lower layer instead of an autopilot, reaches 0.1 m). 30 s of mission at 5x: about 6 s wall."""
+    on both stay within 1.5 m of their slots (measured: 0.7 m; the simulator's own closed loop, with
+    the model-based lower layer instead of an autopilot, stays within 0.015 m). 30 s of mission at 5x: about 6 s wall."""
     from imcpy.lsf import LSFReader
 
     duration = 30.0
@@ -187,3 +187,14 @@ def test_watchdog_releases_on_stale_state_and_abort_stops(tmp_path):
     ev = [(round(t, 1), on) for t, on in v.loops_events]
     assert [on for _, on in ev] == [True, False, True, False], ev
     assert 5.0 <= ev[1][0] <= 7.0 and 8.0 <= ev[2][0] <= 9.0 and 12.0 <= ev[3][0] <= 13.0
+
+
+def test_cli_bridge_errors_are_one_line(capsys):
+    from reachmpc import cli
+
+    assert cli.main(["bridge", "imc", "side_by_side", "--index", "5", "--vehicle", "127.0.0.1:6002",
+                     "--origin", "41.1,-8.7"]) == 2
+    assert capsys.readouterr().err.strip().count("\n") == 0
+    assert cli.main(["bridge", "imc", "side_by_side", "--index", "0", "--vehicle", "nowhere",
+                     "--origin", "41.1,-8.7"]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err
