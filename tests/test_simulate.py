@@ -8,7 +8,7 @@ from reachmpc.control.los import SlotTracker
 from reachmpc.sim.metrics import metrics
 from reachmpc.vehicle.model import rk4_step
 from reachmpc.mission.scenario import load_scenario
-from reachmpc.sim.simulate import ControllerError, simulate
+from reachmpc.sim.simulate import simulate
 
 
 def short(**over):
@@ -62,12 +62,24 @@ class Wild(Controller):
         return Decision(np.asarray(self.tau, float))
 
 
-@pytest.mark.parametrize("tau, match", [([1e3, 0.0], "outside the actuator box"),
+@pytest.mark.parametrize("tau, match", [([1e3, 0.0], "actuator box"),
                                         ([np.nan, 0.0], "not two finite numbers"),
                                         ([1.0], "not two finite numbers")])
 def test_bad_commands_are_refused(tau, match):
-    with pytest.raises(ControllerError, match=match):
-        simulate(short(duration=1.0), lambda i: Wild(tau))
+    """The Controller boundary (issue 13) replaces a bad command by the safe command (trim thrust
+    of the reference speed, zero yaw moment) and records why; strict mode raises one line."""
+    from reachmpc.control.interface import ControllerOutputError
+
+    sc = short(duration=1.0)
+    res = simulate(sc, lambda i: Wild(tau))
+    p = sc.params
+    safe = [np.clip(p.trim_thrust(sc.reference.speed), p.tau_u_min, p.tau_u_max), 0.0]
+    assert np.array_equal(res.tau, np.broadcast_to(safe, res.tau.shape))
+    assert all(f == "safe:invalid_command" for step in res.fallbacks for f in step)
+    strict = Wild(tau)
+    strict.strict = True
+    with pytest.raises(ControllerOutputError, match=match):
+        simulate(sc, [strict, Wild(tau)])
 
 
 def test_metrics_of_a_known_offset():

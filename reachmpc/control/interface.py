@@ -1,22 +1,57 @@
-"""The one Controller interface every controller implements.
+"""The one Controller interface every controller implements, with a validated boundary.
 
 Decentralisation is structural: the simulator holds one :class:`Controller` per vehicle and gives
 vehicle ``i`` only its own state estimate and the messages the acoustic channel has delivered to it
-(seed section 2.3, steps 2-3). :meth:`Controller.step` runs at the sampling period ``T`` (the upper,
-MPC layer) and returns a :class:`Decision`: the command, an optional message to broadcast to the
-formation neighbours, and diagnostics. :meth:`Controller.inner` is the lower, fast layer, called at
-every simulation step ``dt`` between two MPC steps; by default it holds the command (zero-order
-hold). The simulator calls exactly these methods and never branches on the controller type.
+(seed section 2.3, steps 2-3). The upper, MPC layer runs at the sampling period ``T``; the lower,
+fast layer (:meth:`Controller.inner`) at every simulation step ``dt`` between two MPC steps (by
+default it holds the command: zero-order hold). The simulator never branches on the controller type.
+
+**The boundary** (:meth:`Controller.decide`, a template method; the simulator calls it, never
+:meth:`Controller.step` directly):
+
+1. *inputs* are checked (:mod:`reachmpc.control.validation`): ``t`` finite, not before 0, not
+   before the previous step and within ``1e-3 T`` of the grid ``k T`` (snapped onto it); the state
+   six finite numbers with a plausible position and plausible velocities for the vehicle's
+   parameters; the heading brought within ``pi`` of the slot's reference heading; every message
+   a :class:`~reachmpc.control.messages.Message` for this vehicle from a formation neighbour with
+   a finite, decodable payload, a time stamp neither in the future nor before 0, and a plan
+   period in ``(0, 1000]`` s. A bad message is **dropped and counted** (:attr:`Controller.message_drops`,
+   :attr:`Decision.dropped_messages`), never stored;
+2. the controller's own :meth:`Controller.step` runs on the checked inputs;
+3. its output is checked: a :class:`Decision` whose command is two finite numbers inside the
+   actuator box and whose message (if any) is finite.
+
+On an invalid state or time, an exception in ``step`` or an invalid command, ``decide`` returns
+the **safe command** -- surge thrust that trims the mission's reference speed (``reference.speed``,
+clipped to ``[tau_u_min, tau_u_max]``) and zero yaw moment, no message -- with
+:attr:`Decision.fallback` = ``"safe:<reason>"`` (``invalid_state``, ``invalid_time``,
+``time_went_back``, ``off_grid``, ``invalid_obstacles``, ``step_error``, ``invalid_command``) and
+the one-line reason in ``info["fallback_detail"]``; the lower layer then holds that command until
+the next valid step. Never NaN, never an exception in the control loop. With ``strict=True``
+(constructor-independent: the attribute :attr:`Controller.strict` or the keyword of ``decide``)
+an invalid input raises one :class:`ControllerInputError` line and a failing step or output one
+:class:`ControllerOutputError` line instead.
+
+Every subclass's :meth:`inner` is wrapped once at class creation (``__init_subclass__``): a
+non-finite or out-of-box fast command, or an exception, is replaced by the upper layer's command
+(if valid) or the safe command, and counted in :attr:`Controller.inner_fallbacks`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from abc import ABC, abstractmethod
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from reachmpc.control.validation import (ControllerInputError, ControllerOutputError, check_message,
+                                         check_state, check_time, first_line)
 from reachmpc.vehicle.model import VehicleParams
+
+__all__ = ["Setup", "Decision", "Controller", "ControllerInputError", "ControllerOutputError"]
 
 
 @dataclass(frozen=True)
@@ -58,10 +93,13 @@ class Decision:
     """Output of one upper-layer step of one vehicle.
 
     ``fallback`` names why the step did not apply its optimiser's own answer (``None``: it did),
-    e.g. ``"extended_value"`` (reach-set MPC outside its table) or ``"qp_primal_infeasible"``
-    (LQ MPC, shifted previous plan applied); the simulator counts these. ``local_update`` holds the
-    statistics of a value-function update started at this step (reach-set MPC, obstacles).
-    ``info`` carries controller-specific diagnostics no other stage reads.
+    e.g. ``"extended_value"`` (reach-set MPC outside its table), ``"qp_primal_infeasible"``
+    (LQ MPC, shifted previous plan applied) or ``"safe:<reason>"`` (the boundary of
+    :meth:`Controller.decide` replaced an invalid input or output by the safe command); the
+    simulator counts these. ``local_update`` holds the statistics of a value-function update
+    started at this step (reach-set MPC, obstacles). ``dropped_messages`` counts the inbox
+    messages the boundary dropped at this step. ``info`` carries controller-specific diagnostics
+    no other stage reads.
     """
 
     tau: np.ndarray  # (2,) command [tau_u, tau_r]
@@ -69,23 +107,184 @@ class Decision:
     size_bytes: int = 0
     fallback: str | None = None
     local_update: dict | None = None
+    dropped_messages: int = 0
     info: dict = field(default_factory=dict)
+
+
+def safe_command(setup: Setup) -> np.ndarray:
+    """The documented safe command of ``setup``'s vehicle: trim thrust of the reference speed
+    (``p.trim_thrust(reference.speed)``, clipped to ``[tau_u_min, tau_u_max]``), zero yaw moment."""
+    p = setup.params
+    u = float(getattr(getattr(setup.scenario, "reference", None), "speed", p.u_cruise))
+    return np.array([float(np.clip(p.trim_thrust(u), p.tau_u_min, p.tau_u_max)), 0.0])
+
+
+def _box_tol(p) -> np.ndarray:
+    return 1e-9 * np.maximum(1.0, np.abs(p.tau_ub))
+
+
+def _valid_command(tau, p) -> np.ndarray | None:
+    """``tau`` as a (2,) float array clipped onto the box if it is finite and inside it (up to
+    rounding); ``None`` otherwise."""
+    try:
+        tau = np.asarray(tau, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if tau.shape != (2,) or not np.all(np.isfinite(tau)):
+        return None
+    tol = _box_tol(p)
+    if np.any(tau < p.tau_lb - tol) or np.any(tau > p.tau_ub + tol):
+        return None
+    return np.clip(tau, p.tau_lb, p.tau_ub)
+
+
+def _guard_inner(fn):
+    """Wrap a subclass's :meth:`Controller.inner` (see module docstring)."""
+
+    @functools.wraps(fn)
+    def inner(self, t, state, tau):
+        hold = getattr(self, "_safe_hold", None)
+        if hold is not None:
+            return hold.copy()
+        p = self.setup.params
+        try:
+            out = _valid_command(fn(self, t, state, tau), p)
+        except Exception as exc:
+            if getattr(self, "strict", False):
+                raise ControllerOutputError(f"{self.name} inner loop at t = {t} s failed: "
+                                            f"{type(exc).__name__}: {first_line(exc)}") from exc
+            out = None
+        if out is None:
+            if getattr(self, "strict", False):
+                raise ControllerOutputError(f"{self.name} inner loop at t = {t} s: command is not two finite "
+                                            f"numbers inside the actuator box [{p.tau_lb}, {p.tau_ub}]")
+            self.inner_fallbacks = getattr(self, "inner_fallbacks", 0) + 1
+            out = _valid_command(tau, p)
+            if out is None:
+                out = safe_command(self.setup)
+        return out
+
+    inner._validated = True
+    return inner
 
 
 class Controller(ABC):
     """One vehicle's controller (see module docstring)."""
 
     name = "controller"
+    #: raise (ControllerInputError / ControllerOutputError) instead of returning the safe command
+    strict = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("inner")
+        if own is not None and not getattr(own, "_validated", False):
+            cls.inner = _guard_inner(own)
 
     def reset(self, setup: Setup) -> None:
-        """Prepare for a new mission; called once before the first :meth:`step`."""
+        """Prepare for a new mission; called once before the first :meth:`decide`."""
         self.setup = setup
+        self._last_t = None
+        self._safe_hold = None
+        self.message_drops = Counter()  # reason -> messages dropped at the boundary
+        self.inner_fallbacks = 0
 
+    # -- the validated boundary (template method) -------------------------------------------
+    def decide(self, t, state, inbox=(), obstacles=(), *, strict: bool | None = None) -> Decision:
+        """The upper layer at ``t = k T`` behind the validated boundary (module docstring):
+        checks ``t``, ``state`` and the messages, calls :meth:`step`, checks its decision."""
+        strict = self.strict if strict is None else bool(strict)
+        setup = getattr(self, "setup", None)
+        if setup is None:
+            raise ControllerInputError(f"{self.name}: call reset(setup) before decide()")
+        if not hasattr(self, "message_drops"):  # a subclass whose reset() skipped super().reset()
+            Controller.reset(self, setup)
+        T = setup.scenario.mpc.T
+        try:
+            t = check_time(t, T, self._last_t)
+        except ControllerInputError as exc:
+            if strict:
+                raise
+            return self._safe(exc.reason, str(exc))
+        try:
+            state = check_state(state, setup, t)
+            obstacles = tuple(obstacles or ())
+            if not all(hasattr(ob, "polygon") and hasattr(ob, "grown") for ob in obstacles):
+                raise ControllerInputError("obstacles: expected reachmpc.mission.scenario.Obstacle objects",
+                                           reason="invalid_obstacles")
+        except ControllerInputError as exc:
+            if strict:
+                raise
+            self._last_t = t
+            return self._safe(exc.reason, str(exc))
+        except TypeError:
+            exc = ControllerInputError("obstacles: expected an iterable of Obstacle objects",
+                                       reason="invalid_obstacles")
+            if strict:
+                raise exc from None
+            self._last_t = t
+            return self._safe(exc.reason, str(exc))
+        good, dropped = [], 0
+        for msg in (inbox or ()):
+            try:
+                good.append(check_message(msg, setup, t))
+            except ControllerInputError as exc:
+                if strict:
+                    raise
+                self.message_drops[exc.reason] += 1
+                dropped += 1
+        self._last_t = t
+        try:
+            d = self.step(t, state, good, obstacles)
+        except Exception as exc:
+            if strict:
+                raise ControllerOutputError(f"{self.name} step at t = {t} s failed: {type(exc).__name__}: "
+                                            f"{first_line(exc)}") from exc
+            return self._safe("step_error", f"{type(exc).__name__}: {first_line(exc)}", dropped)
+        return self._check_output(d, t, strict, dropped)
+
+    def _check_output(self, d, t, strict, dropped) -> Decision:
+        p = self.setup.params
+        tau = _valid_command(getattr(d, "tau", None), p) if isinstance(d, Decision) else None
+        if tau is None:
+            why = (f"step returned {type(d).__name__}, not a Decision" if not isinstance(d, Decision) else
+                   f"command {getattr(d, 'tau', None)!r} is not two finite numbers inside the actuator box "
+                   f"[{p.tau_lb}, {p.tau_ub}]")
+            if strict:
+                raise ControllerOutputError(f"{self.name} at t = {t} s: {why}")
+            return self._safe("invalid_command", why, dropped)
+        msg, size = d.message, d.size_bytes
+        if msg is not None:
+            try:
+                arr = np.asarray(msg, dtype=float)
+                ok = arr.ndim == 1 and arr.size > 0 and bool(np.all(np.isfinite(arr)))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok or not isinstance(size, (int, np.integer)) or size < 0:
+                if strict:
+                    raise ControllerOutputError(f"{self.name} at t = {t} s: outgoing message is not a finite "
+                                                "payload with a size >= 0 bytes")
+                self.message_drops["outgoing_invalid"] += 1
+                msg, size = None, 0
+        self._safe_hold = None
+        return dataclasses.replace(d, tau=tau, message=msg, size_bytes=int(size) if msg is not None else 0,
+                                   dropped_messages=d.dropped_messages + dropped)
+
+    def _safe(self, reason: str, detail: str, dropped: int = 0) -> Decision:
+        tau = safe_command(self.setup)
+        self._safe_hold = tau.copy()
+        return Decision(tau=tau, fallback=f"safe:{reason}", dropped_messages=dropped,
+                        info={"fallback_detail": detail})
+
+    # -- what a controller implements --------------------------------------------------------
     @abstractmethod
     def step(self, t: float, state: np.ndarray, inbox: list, obstacles: tuple = ()) -> Decision:
         """Upper layer at ``t = k T``: own state estimate ``(6,)``, the messages delivered since
-        the last step and the obstacles visible now (:class:`reachmpc.mission.scenario.Obstacle`)."""
+        the last step and the obstacles visible now (:class:`reachmpc.mission.scenario.Obstacle`).
+        Called by :meth:`decide` with checked inputs."""
 
     def inner(self, t: float, state: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Lower layer at every simulation step; default: hold the upper layer's ``tau``."""
-        return tau
+        hold = getattr(self, "_safe_hold", None)
+        return tau if hold is None else hold.copy()
+

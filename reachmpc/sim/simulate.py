@@ -169,7 +169,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         for i, c in enumerate(ctrls):
             inbox = channel.receive(i, t)
             t0 = time.perf_counter()
-            d = c.step(t, x[i].copy(), inbox, visible)
+            d = c.decide(t, x[i].copy(), inbox, visible)
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
             step_info.append(d.info)
