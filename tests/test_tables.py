@@ -43,8 +43,9 @@ def test_flipped_byte_is_refused(tmp_path):
     b = bytearray(p.read_bytes())
     b[len(b) // 2] ^= 0xFF
     p.write_bytes(bytes(b))
-    with pytest.raises(TableError, match=r"value\.h5: sha256 mismatch.*re-run reachmpc precompute x\.toml"):
+    with pytest.raises(TableError, match=r"value\.h5: sha256 mismatch.*rebuild it: reachmpc precompute CONFIG\.toml --out ") as e:
         load_table(f)
+    assert "x.toml" not in str(e.value)  # generated, not echoed from the manifest
 
 
 def test_truncated_missing_and_incompatible(tmp_path):

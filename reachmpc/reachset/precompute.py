@@ -135,11 +135,60 @@ def relative_residual(V_old, V_new, chunk_time: float, discount: float) -> float
     return d / scale
 
 
+#: grid-point updates per second of one RK2 + ENO2 step by number of axes, measured with
+#: benchmarks/precompute_scaling.py on the 2-core dev box (docs/design.md sec. 8.5), rounded down
+UPDATES_PER_S = {1: 2e7, 2: 2e7, 3: 1.5e7, 4: 5e6, 5: 2e6, 6: 1e6}
+#: a job whose worst case (solver.max_time reached) exceeds either limit needs ``force=True``
+MAX_STEPS = 200_000
+MAX_WALL_S = 6 * 3600.0
+
+
+def estimate_cost(setup: Setup) -> dict:
+    """The CFL step, step count and wall time of the value solve, before it starts.
+
+    The step is the solver's own ``dt = cfl / (max_x sum_i alpha_i(x) / dx_i + discount)``
+    (:func:`reachmpc.hjb.solver.tabulate`), each chunk ``ceil(chunk_time / dt)`` steps; the worst
+    case runs ``ceil(max_time / chunk_time)`` chunks. Wall time from :data:`UPDATES_PER_S`.
+    """
+    import jax.numpy as jnp
+
+    from reachmpc.hjb.solver import tabulate
+
+    s = setup.cfg.solver
+    _, _, bound = tabulate(setup.grid, setup.dynamics, setup.settings, jnp.float64 if setup.settings.dtype ==
+                           "float64" else jnp.float32)
+    rate = float(bound) + setup.discount
+    dt = setup.settings.cfl / rate if rate > 0 and math.isfinite(rate) else (0.0 if rate > 0 else math.inf)
+    chunks = int(math.ceil(s.max_time / s.chunk_time - 1e-9))
+    per_chunk = max(1, math.ceil(s.chunk_time / dt)) if dt > 0 and math.isfinite(dt) else (1 if dt else math.inf)
+    steps = chunks * per_chunk
+    upd = UPDATES_PER_S.get(setup.grid.ndim, 1e6)
+    return {"dt": dt, "steps_per_chunk": per_chunk, "max_chunks": chunks, "max_steps": steps,
+            "max_wall_s": steps * setup.grid.size / upd, "points": int(setup.grid.size)}
+
+
+def _fmt_s(x: float) -> str:
+    if not math.isfinite(x):
+        return "forever"
+    return f"{x:.0f} s" if x < 3600 else f"{x / 3600:.1f} h"
+
+
+def check_cost(est: dict, force: bool):
+    """Refuse a job whose worst case exceeds :data:`MAX_STEPS` or :data:`MAX_WALL_S` unless forced."""
+    if force or (est["max_steps"] <= MAX_STEPS and est["max_wall_s"] <= MAX_WALL_S):
+        return
+    raise ConfigError(
+        f"solver: CFL step {est['dt']:.3g} s gives up to {est['max_steps']:,.0f} steps on {est['points']:,} points "
+        f"(about {_fmt_s(est['max_wall_s'])} on 2 cores), beyond the limit of {MAX_STEPS:,} steps / "
+        f"{_fmt_s(MAX_WALL_S)}; lower solver.omega_max, coarsen the grid or shorten solver.max_time, "
+        "or pass --force")
+
+
 class Interrupted(Exception):
     """Raised by the ``max_chunks`` hook after checkpointing (simulates a kill, for tests)."""
 
 
-def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True, log=print):
+def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True, log=print, estimate=None):
     """March (2.8) in chunks with checkpoints; returns ``(V, info)``.
 
     ``max_chunks``: stop with :class:`Interrupted` after that many chunks of *this* call,
@@ -161,7 +210,9 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
         log(f"no checkpoint at {ck}: starting from V = 0")
     max_total = int(math.ceil(s.max_time / s.chunk_time - 1e-9))
     converged = bool(residuals) and residuals[-1] < s.converge_tol
-    bar = tqdm(total=max_total, initial=chunks, disable=not progress, unit="chunk", desc="HJB solve",
+    est = estimate or estimate_cost(setup)
+    bar = tqdm(total=max_total, initial=chunks, disable=not progress, unit="chunk",
+               desc=f"HJB solve (<= {est['max_steps']:,} steps, est. <= {_fmt_s(est['max_wall_s'])})",
                file=sys.stderr, dynamic_ncols=True)
     t_wall = last_ck = time.perf_counter()
     since_ck, this_call, dt = 0, 0, float("nan")
@@ -253,20 +304,48 @@ def levelset_tables(setup: Setup, rs):
     return arrays, axes, report
 
 
+def check_out(out) -> Path:
+    """The output folder of a job: an existing regular file is refused (never replaced), missing
+    parents are created, and temp files a killed earlier run left next to it are removed."""
+    from reachmpc.reachset.tables import clean_stale
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: an existing file, not a table folder; choose another path "
+                          "(the file is left untouched)")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create its folder ({exc.strerror or exc})") from None
+    clean_stale(out)
+    return out
+
+
 def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None, progress=True,
-                   command=None, log=print) -> dict:
-    """The whole batch job; returns the summary dict (also stored in the manifest)."""
+                   command=None, log=print, force=False) -> dict:
+    """The whole batch job; returns the summary dict (also stored in the manifest).
+
+    Refuses (:class:`ConfigError`) an ``out`` that is an existing file, ``max_chunks < 1`` and a
+    job whose estimated cost (:func:`estimate_cost`) is beyond the limits unless ``force``.
+    """
     from reachmpc.reachset.tables import Axis, Labeled, save_table
 
     t0 = time.perf_counter()
-    out = Path(out)
+    if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
+                                   or max_chunks < 1):
+        raise ConfigError(f"--max-chunks: must be an integer >= 1, got {max_chunks!r}")
+    out = check_out(out)
     setup = make_setup(cfg)
+    est = estimate_cost(setup)
+    check_cost(est, force)
     pr, g = setup.problem, setup.grid
     log(f"precompute '{cfg.name}': {cfg.problem}, grid {'x'.join(map(str, g.shape))} = {g.size:,} points, "
-        f"discount {setup.discount:g} 1/s, omega_max {pr.omega_max:.4f} rad/s")
+        f"discount {setup.discount:g} 1/s, omega_max {pr.omega_max:.4f} rad/s; CFL step {est['dt']:.3g} s, "
+        f"<= {est['max_steps']:,} steps, est. <= {_fmt_s(est['max_wall_s'])} (2-core box)")
     rs, reach_info = reach_tables(setup, progress)
     t_reach = time.perf_counter() - t0
-    V, info = solve_value(setup, out, resume=resume, max_chunks=max_chunks, progress=progress, log=log)
+    V, info = solve_value(setup, out, resume=resume, max_chunks=max_chunks, progress=progress, log=log,
+                          estimate=est)
     t1 = time.perf_counter()
     grad, u_opt = control_tables(setup, V)
     ls_arrays, ls_axes, ls_report = levelset_tables(setup, rs) if cfg.reach.levelset_cells else ({}, {}, [])

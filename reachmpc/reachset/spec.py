@@ -126,21 +126,111 @@ class TableSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TableSpec":
+        """The spec of a manifest's ``"spec"``; raises ``ValueError`` ``"spec.FIELD: ..."`` (one
+        line naming the field) on a missing, unknown, non-finite or inconsistent entry."""
+        import math
+
+        if not isinstance(d, dict):
+            raise ValueError(f"spec: expected an object, got {type(d).__name__}")
         d = dict(d)
         if d.get("version", SPEC_VERSION) != SPEC_VERSION:
-            raise ValueError(f"spec version {d.get('version')!r}, this reachmpc reads {SPEC_VERSION}")
-        d["axes"] = tuple(AxisSpec(**a) for a in d["axes"])
-        d["scheme"] = SchemeSpec(**d["scheme"])
-        d["vehicle_params"] = dict(d["vehicle_params"])
-        tuples = [f.name for f in dataclasses.fields(cls) if f.name not in ("axes", "scheme", "vehicle_params")
-                  and isinstance(d.get(f.name), list)]
-        for k in tuples:
-            d[k] = tuple(d[k])
+            raise ValueError(f"spec.version: {d.get('version')!r}, this reachmpc reads {SPEC_VERSION}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"spec: unknown key {unknown[0]!r}")
+            raise ValueError(f"spec.{unknown[0]}: unknown key")
+        for f in dataclasses.fields(cls):
+            if f.name not in d and f.default is dataclasses.MISSING:
+                raise ValueError(f"spec.{f.name}: missing")
+        try:
+            d["axes"] = tuple(AxisSpec(**a) for a in d["axes"])
+            d["scheme"] = SchemeSpec(**d["scheme"])
+            d["vehicle_params"] = dict(d["vehicle_params"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"spec: axes, scheme or vehicle_params malformed ({exc})") from None
+        for k in [f.name for f in dataclasses.fields(cls) if isinstance(d.get(f.name), list)]:
+            d[k] = tuple(d[k])
+
+        def finite(key, v, positive=False):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
+                raise ValueError(f"spec.{key}: must be a finite number{' > 0' if positive else ''}, got {v!r}")
+
+        for key in ("U_s", "discount", "Delta", "T"):
+            finite(key, d[key], positive=True)
+        finite("omega_max", d["omega_max"])
+        if isinstance(d["N_p"], bool) or not isinstance(d["N_p"], int) or d["N_p"] < 1:
+            raise ValueError(f"spec.N_p: must be an integer >= 1, got {d['N_p']!r}")
+        for key in ("Q", "R", "control_lb", "control_ub", "control_weights", "tau_trim", "current"):
+            for v in d[key]:
+                finite(key, v)
+        for k, v in d["vehicle_params"].items():
+            if k not in ("name", "source"):
+                finite(f"vehicle_params.{k}", v)
+        for a in d["axes"]:
+            finite(f"axes.{a.name}.lo", a.lo)
+            finite(f"axes.{a.name}.hi", a.hi)
+            if isinstance(a.n, bool) or not isinstance(a.n, int) or a.n < 2:
+                raise ValueError(f"spec.axes.{a.name}.n: must be an integer >= 2, got {a.n!r}")
+        from reachmpc.reachset.problems import PROBLEMS
+
+        pc = PROBLEMS.get(d["problem_name"])
+        if pc is None:
+            raise ValueError(f"spec.problem_name: {d['problem_name']!r} is not one of {tuple(PROBLEMS)}")
+        axes = tuple(a.name for a in d["axes"])
+        if axes != tuple(pc.axis_names) or tuple(d["state_columns"]) != tuple(pc.state_columns):
+            raise ValueError(f"spec.problem_name: problem {d['problem_name']!r} has axes {tuple(pc.axis_names)}, "
+                             f"the table has {axes}")
         return cls(**d)
+
+    # -- the table/scenario check ---------------------------------------------------------
+    def check_scenario(self, scenario, folder=None) -> None:
+        """Refuse a scenario this table was not built for: one :class:`reachmpc.mission.config.ConfigError`
+        line naming the scenario field and the rebuild command.
+
+        Compared: every vehicle parameter (``vehicle.*``), ``mpc.T`` (= the reach step ``Delta``),
+        ``mpc.horizon`` (``N_p``, which sets the default discount ``1 / (N_p T)``), ``cost.Q``,
+        ``cost.R``, ``current``, ``reference.speed`` (the slot speed ``U_s``) and the turn-rate
+        bound: the scenario's largest slot turn rate must not exceed the table's ``omega_max``
+        (the disturbance bound of (2.8)).
+        """
+        import numpy as np
+
+        from reachmpc.mission.config import ConfigError
+        from reachmpc.reachset.problems import scenario_turn_rate
+
+        where = f"the table {folder}" if folder is not None else "the table"
+        fix = (f"precompute a table for this scenario: reachmpc precompute CONFIG.toml --out "
+               f"{folder if folder is not None else 'DIR'} (CONFIG.toml naming scenario '{scenario.name}')")
+
+        def refuse(field, have, want):
+            raise ConfigError(f"{field}: {where} was built for {have!r}, the scenario has {want!r}; {fix}")
+
+        def same(a, b):
+            if isinstance(a, str) or isinstance(b, str) or a is None or b is None:
+                return a == b
+            a, b = np.asarray(a, float), np.asarray(b, float)
+            return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=1e-12))
+
+        sp = scenario.params.as_dict()
+        if not same(self.vehicle, sp.get("name")):
+            refuse("vehicle.name", self.vehicle, sp.get("name"))
+        for k in sorted(set(self.vehicle_params) | set(sp)):
+            if k == "source":
+                continue
+            if not same(self.vehicle_params.get(k), sp.get(k)):
+                refuse(f"vehicle.{k}", self.vehicle_params.get(k), sp.get(k))
+        checks = [("mpc.T", self.T, scenario.mpc.T), ("mpc.T", self.Delta, scenario.mpc.T),
+                  ("mpc.horizon", self.N_p, scenario.mpc.horizon),
+                  ("cost.Q", list(self.Q), list(scenario.cost.Q)), ("cost.R", list(self.R), list(scenario.cost.R)),
+                  ("current", list(self.current), list(scenario.current)),
+                  ("reference.speed", self.U_s, scenario.reference.speed)]
+        for field, have, want in checks:
+            if not same(have, want):
+                refuse(field, have, want)
+        omega = scenario_turn_rate(scenario)
+        if omega > self.omega_max * (1 + 1e-6) + 1e-12:
+            raise ConfigError(f"reference: the scenario's largest slot turn rate {omega:.4g} rad/s exceeds the "
+                              f"omega_max = {self.omega_max:.4g} rad/s {where} was built for; {fix}")
 
 
 def _plain(v):

@@ -77,9 +77,50 @@ def sha256_array(a) -> str:
     return h.hexdigest()
 
 
+#: shipped precompute configs by their ``name`` (the rebuild command is generated from these)
+SHIPPED_CONFIGS = {"nauv3": "precompute/default.toml", "nauv3_fine": "precompute/fine.toml",
+                   "nauv6": "precompute/full6.toml", "nauv4": "precompute/yaw4.toml"}
+
+
+def rebuild_command(folder, manifest=None) -> str:
+    """The command that rebuilds ``folder``, generated (never copied from the manifest): the
+    shipped config of the table's config name, else ``CONFIG.toml`` for the user's own."""
+    import shlex
+
+    cfg = (manifest or {}).get("config") if isinstance(manifest, dict) else None
+    name = cfg.get("name") if isinstance(cfg, dict) else None
+    config = SHIPPED_CONFIGS.get(name, "CONFIG.toml") if isinstance(name, str) else "CONFIG.toml"
+    return f"reachmpc precompute {config} --out {shlex.quote(str(folder))}"
+
+
 def _fix(folder, manifest=None) -> str:
-    cmd = (manifest or {}).get("command")
-    return f"re-run {cmd}" if cmd else f"re-run reachmpc precompute CONFIG.toml --out {folder}"
+    return f"rebuild it: {rebuild_command(folder, manifest)}"
+
+
+def table_digest(manifest: dict) -> str:
+    """sha256 over the whole table: the manifest (which lists every file's sha256 and every
+    array's checksum) without its ``table_digest`` key, as canonical JSON."""
+    m = {k: v for k, v in manifest.items() if k != "table_digest"}
+    m = json.loads(json.dumps(m, default=_json_default))  # the form a reader sees
+    return hashlib.sha256(json.dumps(m, sort_keys=True, allow_nan=True).encode()).hexdigest()
+
+
+def clean_stale(folder) -> list:
+    """Remove what a killed run left next to ``folder``: ``.NAME.*.tmp`` table folders,
+    ``.NAME.*.old`` folders and ``.NAME.checkpoint.npz.*.tmp`` checkpoint temp files. Returns
+    the removed paths."""
+    folder = Path(folder)
+    if not folder.parent.is_dir():
+        return []
+    removed = []
+    for pat in (f".{folder.name}.*.tmp", f".{folder.name}.*.old"):
+        for p in folder.parent.glob(pat):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 # ------------------------------------------------------------------------------------ write
@@ -120,7 +161,10 @@ def save_table(folder, manifest: dict, arrays: dict, axes: dict) -> Path:
     this function adds the schema, the axes and the checksums. Returns the folder.
     """
     folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise TableError(f"{folder}: an existing file, not a table folder; choose another path")
     folder.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(folder)
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".tmp"))
     try:
         groups: dict = {}
@@ -144,6 +188,7 @@ def save_table(folder, manifest: dict, arrays: dict, axes: dict) -> Path:
                              "hi": float(a.coords[-1]), "periodic": bool(a.periodic), "period": float(a.period)}
                          for n, a in axes.items()},
                 "arrays": arr_meta, "files": files}
+        full["table_digest"] = table_digest(full)
         with open(tmp / MANIFEST, "w") as fh:
             json.dump(full, fh, indent=2, default=_json_default)
         os.chmod(tmp, 0o755)
@@ -245,6 +290,11 @@ def _read_manifest(folder: Path) -> dict:
     for key in ("files", "arrays", "axes"):
         if not isinstance(m.get(key), dict):
             raise TableError(f"{path}: manifest lacks '{key}' (corrupted); {_fix(folder, m)}")
+    if "table_digest" not in m:
+        raise TableError(f"{path}: table_digest missing (a table made by an older reachmpc); {_fix(folder, m)}")
+    if m["table_digest"] != table_digest(m):
+        raise TableError(f"{path}: table_digest does not match the manifest (the manifest was edited or "
+                         f"files were mixed from another table); {_fix(folder, m)}")
     return m
 
 
@@ -293,6 +343,11 @@ def load_table(folder) -> Table:
     finally:
         for h in handles.values():
             h.close()
+    for key, a in arrays.items():
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+            raise TableError(f"{folder / m['arrays'][key]['file']}: array '{key}' holds {bad} NaN/inf values "
+                             f"(checksums agree: written so, not corrupted in transit); {_fix(folder, m)}")
     if "value/V" not in arrays:
         raise TableError(f"{folder}: manifest has no value/V array; {_fix(folder, m)}")
     vdims = m["arrays"]["value/V"]["dims"]
@@ -312,6 +367,16 @@ def load_table(folder) -> Table:
         try:
             spec = TableSpec.from_dict(m["spec"])
         except (TypeError, ValueError, KeyError) as exc:
-            raise TableError(f"{folder / MANIFEST}: unreadable spec ({exc}); {_fix(folder, m)}") from None
+            raise TableError(f"{folder / MANIFEST}: {exc}; {_fix(folder, m)}") from None
+        if tuple(vdims) != spec.axis_names or tuple(a.n for a in spec.axes) != tuple(arrays["value/V"].shape):
+            raise TableError(f"{folder / MANIFEST}: spec.axes {spec.axis_names} {spec.shape} do not match value/V "
+                             f"{tuple(vdims)} {arrays['value/V'].shape}; {_fix(folder, m)}")
+        for sec, key, want in (("reach", "Delta", spec.Delta), ("problem", "kind", spec.problem_name)):
+            have = m.get(sec, {}).get(key) if isinstance(m.get(sec), dict) else None
+            if have is None:
+                raise TableError(f"{folder / MANIFEST}: {sec}.{key} missing; {_fix(folder, m)}")
+            if have != want:
+                raise TableError(f"{folder / MANIFEST}: {sec}.{key} = {have!r} disagrees with the table's spec "
+                                 f"({want!r}: axes {spec.axis_names}); {_fix(folder, m)}")
     return Table(folder, m, arrays["value/V"], axes, arrays.get("value/grad_V"), arrays.get("value/u_opt"),
                  reach, arrays, spec)
