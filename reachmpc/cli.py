@@ -26,15 +26,49 @@ def _controllers(name: str, scenario, **options):
         raise ConfigError(f"--controller: unknown controller '{name}', choose one of {list(CONTROLLERS)}") from None
 
 
+def strict_json(v):
+    """``v`` with every non-finite float replaced by ``None`` (JSON ``null``) and NumPy scalars and
+    arrays as plain Python, so the file is valid JSON (RFC 8259 has no NaN or Infinity)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(v, dict):
+        return {str(k): strict_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [strict_json(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return strict_json(v.tolist())
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
 def write_json_atomic(path, data) -> Path:
-    """Write JSON through a temporary file and rename, so a reader never sees half a file."""
+    """Write strict JSON (:func:`strict_json`) through a temporary file and rename, so a reader
+    never sees half a file; mode 0644 like any other output."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
-        json.dump(data, fh, indent=2, default=float)
+        json.dump(strict_json(data), fh, indent=2, allow_nan=False)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
     return path
+
+
+def _out_folder(arg) -> Path:
+    """``--out``: a folder (created); an existing file is refused and left untouched."""
+    out = Path(arg)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: an existing file, not a folder; choose another path (the file is left untouched)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+    return out
 
 
 def _resolve_scenario(arg):
@@ -61,11 +95,15 @@ def cmd_simulate(args) -> int:
     from reachmpc.sim.plotting import save_figure
     from reachmpc.sim.simulate import simulate
 
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed: must be an integer >= 0, got {args.seed}")
+    out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
+    if args.controller == "reachset":
+        _check_table_for(args.table, sc)
     res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
     m = metrics(res)
-    out = Path(args.out)
     data = {"scenario": sc.name, "controller": args.controller, "metrics": m,
             "step_time": step_time_stats(res),
             "channel": res.channel_stats.to_json(),
@@ -86,11 +124,12 @@ def cmd_run(args) -> int:
     from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
 
-    out = Path(args.out)
-    if "reachset" in args.controllers:
-        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet)
-        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
+    out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
+    if "reachset" in args.controllers:
+        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet,
+                                      rebuild=args.rebuild, scenario=sc)
+        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
     rows, results, data = {}, [], {}
     for name in args.controllers:
         opts = {"table": args.table} if name == "reachset" else {}
@@ -109,6 +148,16 @@ def cmd_run(args) -> int:
     print(table)
     print(f"wrote {out / 'metrics.json'}, {out / 'metrics.txt'} and {fig}")
     return 0
+
+
+def _check_table_for(folder, sc):
+    """Load (verify) the table ``folder`` and refuse a scenario it was not built for."""
+    from reachmpc.reachset.tables import load_table
+
+    t = load_table(folder)
+    if t.spec is None:
+        raise TableError(f"{folder}: manifest has no spec (an older table); rebuild it")
+    t.spec.check_scenario(sc, folder)
 
 
 def format_comparison(rows: dict) -> str:
@@ -136,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controllers to compare (default: lqmpc reachset)")
     r.add_argument("--table", default=DEFAULT_TABLE,
                    help=f"table folder, reused if valid for the default config, else precomputed (default: {DEFAULT_TABLE})")
+    r.add_argument("--rebuild", action="store_true",
+                   help="replace the --table folder even if run did not build it (default: refuse)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
@@ -157,10 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    from reachmpc.control.interface import ControllerInputError, ControllerOutputError
+    from reachmpc.sim.simulate import ControllerError
+
     try:
         return args.func(args)
-    except (ConfigError, TableError) as exc:
-        print(f"reachmpc: error: {exc}", file=sys.stderr)
+    except (ConfigError, TableError, ControllerError, ControllerInputError, ControllerOutputError) as exc:
+        lines = str(exc).strip().splitlines() or [type(exc).__name__]
+        print(f"reachmpc: error: {lines[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("reachmpc: interrupted", file=sys.stderr)

@@ -426,23 +426,50 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
     return summary
 
 
-def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print) -> tuple[Path, bool]:
-    """Reuse the table at ``out`` if it verifies and was built from ``cfg``; else precompute it.
+RUN_COMMAND = "reachmpc run --table"
 
-    Returns ``(folder, reused)``. A corrupted, truncated or stale table (other config digest or
-    schema) is rebuilt, never silently used.
+
+def _built_by_run(out: Path) -> bool:
+    """Whether the table at ``out`` was written by :func:`ensure_table` (``reachmpc run``): its
+    manifest's ``command`` (also readable when the table no longer verifies) says so."""
+    try:
+        cmd = json.loads((out / "manifest.json").read_text()).get("command", "")
+    except (OSError, ValueError, AttributeError):
+        return False
+    legacy = f"reachmpc precompute CONFIG.toml --out {out}"  # what run wrote before it named itself
+    return isinstance(cmd, str) and (cmd.startswith(RUN_COMMAND) or cmd == legacy)
+
+
+def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print, rebuild=False,
+                 scenario=None) -> tuple[Path, bool]:
+    """Reuse the table at ``out`` if it loads and verifies (manifest digest, every checksum, no
+    NaN, a valid spec), was built from ``cfg`` and fits ``scenario`` (if given:
+    :meth:`TableSpec.check_scenario`); else precompute it.
+
+    Returns ``(folder, reused)``. A folder that is not a table ``reachmpc run`` built (another
+    config, made by ``reachmpc precompute``, or not a table at all) is never replaced unless
+    ``rebuild``: :class:`reachmpc.reachset.tables.TableError` says so instead.
     """
-    from reachmpc.reachset.tables import TableError, verify_table
+    from reachmpc.reachset.tables import TableError, load_table
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--table {out}: an existing file, not a table folder; choose another path")
     digest = make_setup(cfg).digest
-    if out.exists():
+    if out.is_dir() and any(out.iterdir()):
+        why = None
         try:
-            m = verify_table(out)
-            if m.get("config_digest") == digest and "spec" in m:
+            t = load_table(out)
+            if t.manifest.get("config_digest") == digest and t.spec is not None:
+                if scenario is not None:
+                    t.spec.check_scenario(scenario, out)
                 return out, True
-            log(f"{out}: built from another config; recomputing")
+            why = "built from another config"
         except TableError as exc:
-            log(f"{exc}; recomputing")
-    run_precompute(cfg, out, progress=progress, log=log)
+            why = str(exc)
+        if not (rebuild or _built_by_run(out)):
+            raise TableError(f"{out}: not a table reachmpc run built ({why.split(';')[0]}); it is left as it is: "
+                             f"pass --rebuild to replace it, or --table another folder")
+        log(f"{out}: {why.split(';')[0]}; recomputing")
+    run_precompute(cfg, out, progress=progress, log=log, command=f"{RUN_COMMAND} {out}")
     return out, False

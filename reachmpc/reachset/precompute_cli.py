@@ -32,7 +32,7 @@ def cmd_precompute(args) -> int:
     cmd = f"reachmpc precompute {args.config} --out {args.out}" + "".join(f" --set {t}" for t in (args.set or []))
     try:
         summary = run_precompute(cfg, args.out, resume=args.resume, max_chunks=args.max_chunks,
-                                 progress=not args.quiet, command=cmd)
+                                 progress=not args.quiet, command=cmd, force=args.force)
     except Interrupted as exc:
         print(f"reachmpc: {exc}; continue with --resume", file=sys.stderr)
         return 3
@@ -57,6 +57,8 @@ def add_parser(sub):
                         "--set 'grid.e_along=[-10,10,21]'; repeatable")
     p.add_argument("--max-chunks", type=int, default=None, metavar="N",
                    help="stop after N solver chunks of this run, right after a checkpoint (exit 3; for testing --resume)")
+    p.add_argument("--force", action="store_true",
+                   help="run even if the estimated step count or wall time is beyond the limit")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_precompute)
     return p
