@@ -21,13 +21,23 @@ class ConfigError(ValueError):
 
 def read_toml(path) -> dict:
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file '{path}' is a folder: pass the path of a TOML file")
     if not path.is_file():
         raise ConfigError(f"config file '{path}' does not exist: pass the path of a TOML file")
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the file ({exc.strerror or type(exc).__name__})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+                          "save the file as UTF-8") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        raise ConfigError(f"{path}: not valid TOML ({str(exc).splitlines()[0]})") from None
 
 
 def _type_name(tp) -> str:
@@ -92,7 +102,11 @@ def build(cls, data: dict, where: str = ""):
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     prefix = f"{where}." if where else ""
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)
+    for key in unknown:
+        if isinstance(key, str) and key.strip() in fields:
+            where_sp = "trailing" if key.rstrip() != key else "leading"
+            raise ConfigError(f"{prefix}{key!r}: the key has a {where_sp} space; write '{key.strip()}'")
     if unknown:
         raise ConfigError(
             f"{prefix}{unknown[0]}: unknown key; allowed keys here are {sorted(fields)}"

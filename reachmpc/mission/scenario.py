@@ -71,8 +71,12 @@ class FormationSection:
     def __post_init__(self):
         check(len(self.offsets) >= 1, "offsets", "empty formation: give at least one [along, cross] offset")
         n = len(self.offsets)
+        seen: dict = {}
         for k, (i, j) in enumerate(self.edges):
             check(0 <= i < n and 0 <= j < n and i != j, f"edges[{k}]", f"must link two different vehicles in 0..{n - 1}")
+            key = (min(i, j), max(i, j))
+            check(key not in seen, f"edges[{k}]", f"[{i}, {j}] duplicates edges[{seen.get(key)}]: list each link once")
+            seen[key] = k
         check(all(w >= 0 for w in self.weight), "weight", "formation weights L^ij must be >= 0")
 
     def build(self) -> Formation:
@@ -153,6 +157,8 @@ class ChannelSection:
         check(self.bit_rate >= 0, "bit_rate", "must be >= 0 bit/s (0 = infinite)")
         check(0.0 <= self.jitter_std <= 60.0, "jitter_std", "must be in [0, 60] s")
         check(0.0 <= self.duplicate_prob <= 1.0, "duplicate_prob", "must be a probability in [0, 1]")
+        for k, (t0, t1, s, r) in enumerate(self.dropouts):
+            check(0.0 <= t0 <= t1, f"dropouts[{k}]", f"window [{t0:g}, {t1:g}] s must have 0 <= start <= end")
 
 
 @dataclass(frozen=True)
@@ -209,6 +215,56 @@ class Scenario:
         check(self.duration >= self.mpc.T, "duration",
               f"must be at least one sampling period mpc.T = {self.mpc.T} s (got {self.duration} s)")
         self.vehicle.params()  # validate overrides now, not at first use
+        self._check_semantics()
+
+    #: a mission whose logs (states, inputs, references, diagnostics) would exceed this is refused
+    MAX_LOG_BYTES = 2e9
+    #: the LQ MPC's QP (every vehicle and its neighbours over N_p steps) must stay below this
+    MAX_QP_VARIABLES = 5e6
+
+    def log_bytes(self) -> float:
+        """Estimated memory of :func:`reachmpc.sim.simulate.simulate`'s logs, bytes: per simulation
+        step and vehicle the state, reference (6 + 6 floats) and input, feed-forward (2 + 2), and
+        per MPC step and vehicle about 1 kB of decision diagnostics."""
+        K = self.duration / self.dt
+        M = self.duration / self.mpc.T
+        return 8.0 * 16 * K * self.n + 1024.0 * M * self.n
+
+    def _check_semantics(self):
+        """What the types cannot say (issue 13): links exist, the mission fits in memory, the
+        reference is within full thrust, no vehicle starts inside an obstacle."""
+        from reachmpc.control.validation import steady_speed
+
+        n = self.n
+        edges = {(min(i, j), max(i, j)) for i, j in self.formation.edges}
+        for k, (t0, t1, s, r) in enumerate(self.channel.dropouts):
+            check(0 <= s < n and 0 <= r < n and s != r, f"channel.dropouts[{k}]",
+                  f"sender {s} / receiver {r} must be two different vehicles in 0..{n - 1}")
+            check((min(s, r), max(s, r)) in edges, f"channel.dropouts[{k}]",
+                  f"link {s}->{r} is not a formation edge (edges: {sorted(edges)}): no messages flow on it")
+        need = self.log_bytes()
+        check(need <= self.MAX_LOG_BYTES, "duration",
+              f"the mission needs about {need / 1e9:.1f} GB of logs ({self.duration / self.dt:,.0f} steps x {n} "
+              f"vehicles), above {self.MAX_LOG_BYTES / 1e9:.0f} GB: shorten duration, raise dt or split the mission")
+        nbr = max(len(self.form.neighbours(i)) for i in range(n)) if n else 0
+        nz = self.mpc.horizon * (1 + nbr) * 8
+        check(nz <= self.MAX_QP_VARIABLES, "mpc.horizon",
+              f"the LQ MPC's QP would have {nz:,} variables (N_p x (1 + neighbours) x 8), above "
+              f"{self.MAX_QP_VARIABLES:,.0f}: shorten the horizon")
+        p = self.params
+        u_full = steady_speed(p)
+        _, x_ref, _ = self.sampled_reference
+        u_slot = float(np.max(np.abs(x_ref[..., 3])))
+        check(u_slot <= u_full, "reference.speed",
+              f"the slots need up to {u_slot:.3g} m/s but full thrust (tau_u_max = {p.tau_u_max:g} N) holds "
+              f"{u_full:.3g} m/s for vehicle {p.name}: lower the speed (or the formation's spread)")
+        x0 = self.initial_states()
+        for k, ob in enumerate(self.obstacles):
+            poly = shapely.Polygon(ob.polygon)
+            for i in range(n):
+                check(not poly.intersects(shapely.Point(x0[i, 0], x0[i, 1])), f"obstacles[{k}]",
+                      f"vehicle {i} starts inside it at ({x0[i, 0]:.3g}, {x0[i, 1]:.3g}) m: move the obstacle "
+                      "or the start")
 
     # -- derived objects ----------------------------------------------------------------------
     @cached_property
