@@ -1,0 +1,95 @@
+"""Tables that cannot be mixed or misused (issue 13, item 3; issue 14, item 4's first part)."""
+
+import json
+import shutil
+
+import pytest
+
+from reachmpc.cli import main
+from reachmpc.mission.config import ConfigError
+from reachmpc.mission.scenario import load_scenario
+from reachmpc.reachset.tables import TableError, load_table, sha256_file
+
+from small_table import build_small_table
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    return build_small_table(tmp_path_factory.mktemp("misuse") / "small")
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"vehicle": {"name": "LAUV", "overrides": {"m": 20.0}}}, "vehicle.m"),
+    ({"vehicle": {"name": "LAUV", "overrides": {"X_uu": -3.0}}}, "vehicle.X_uu"),
+    ({"vehicle": {"name": "REMUS100"}}, "vehicle.name"),
+    ({"mpc": {"T": 0.25}}, "mpc.T"),
+    ({"mpc": {"horizon": 40}}, "mpc.horizon"),
+    ({"cost": {"Q": [2.0, 1.0, 2.0]}}, "cost.Q"),
+    ({"cost": {"R": [0.02, 0.4]}}, "cost.R"),
+    ({"current": [0.1, 0.0]}, "current"),
+    ({"reference": {"kind": "sine", "wavelength": 100.0}}, "reference"),  # turns faster than omega_max
+])
+def test_a_table_refuses_a_scenario_it_was_not_built_for(small, change, field):
+    spec = load_table(small).spec
+    spec.check_scenario(load_scenario(None), small)  # the scenario it was built for passes
+    with pytest.raises(ConfigError) as e:
+        spec.check_scenario(load_scenario(change), small)
+    msg = str(e.value)
+    assert msg.startswith(f"{field}:") and "reachmpc precompute" in msg and "\n" not in msg, msg
+
+
+def test_files_swapped_in_from_another_table_are_refused(small, tmp_path):
+    other = build_small_table(tmp_path / "other", **{"solver.max_time": 20.0})
+    mixed = tmp_path / "mixed"
+    shutil.copytree(small, mixed)
+    shutil.copy(other / "value.h5", mixed / "value.h5")
+    with pytest.raises(TableError, match="value.h5: .*(sha256|bytes)"):
+        load_table(mixed)
+
+
+def _snapshot(folder):
+    return {p.name: sha256_file(p) for p in sorted(folder.iterdir())}
+
+
+def test_run_never_overwrites_a_table_it_did_not_build(small, tmp_path, capsys):
+    mine = tmp_path / "custom"
+    shutil.copytree(small, mine)  # built by `reachmpc precompute`, not by run
+    before = _snapshot(mine)
+    rc = main(["run", "--table", str(mine), "--controllers", "reachset", "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--rebuild" in err and "\n" not in err, err
+    assert _snapshot(mine) == before  # byte-identical
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("mine")
+    assert main(["run", "--table", str(junk), "--controllers", "reachset", "--out", str(tmp_path / "r"),
+                 "--quiet"]) == 2
+    assert (junk / "notes.txt").read_text() == "mine"
+
+
+def test_run_reverifies_a_table_before_reuse(tmp_path, capsys, monkeypatch):
+    """A table run built is reused only while it verifies; an edited manifest is rebuilt."""
+    import reachmpc.reachset.precompute as pc
+
+    built = []
+    real = pc.run_precompute
+
+    def counting(cfg, out, **kw):
+        built.append(out)
+        return real(cfg, out, **kw)
+
+    from small_table import ROOT, SMALL
+    from reachmpc.reachset.job_config import load_config
+
+    monkeypatch.setattr(pc, "run_precompute", counting)
+    cfg = load_config(ROOT / "precompute/default.toml", SMALL)
+    out = tmp_path / "t"
+    assert pc.ensure_table(cfg, out, progress=False, log=lambda *a: None) == (out, False)
+    assert pc.ensure_table(cfg, out, progress=False, log=lambda *a: None) == (out, True)
+    m = json.loads((out / "manifest.json").read_text())
+    m["spec"]["discount"] *= 2
+    (out / "manifest.json").write_text(json.dumps(m))
+    logs = []
+    assert pc.ensure_table(cfg, out, progress=False, log=logs.append) == (out, False)
+    assert "table_digest" in logs[0] and len(built) == 2
+    load_table(out)
