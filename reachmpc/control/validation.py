@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 import numpy as np
 
@@ -61,12 +62,12 @@ def velocity_limits(p) -> tuple[float, float]:
 
 
 def _number(v, what: str, reason: str) -> float:
-    if isinstance(v, bool):
-        raise ControllerInputError(f"{what}: expected a number, got {v!r}", reason)
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        raise ControllerInputError(f"{what}: expected a number, got {type(v).__name__}", reason) from None
+    """``v`` as a float if it is a real number (not a bool, not a string)."""
+    if isinstance(v, np.ndarray) and v.shape == ():
+        v = v[()]
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise ControllerInputError(f"{what}: expected a number, got {type(v).__name__} {v!r:.40}", reason)
+    return float(v)
 
 
 def check_time(t, T: float, last_t: float | None) -> float:
