@@ -206,6 +206,7 @@ class Controller(ABC):
             if strict:
                 raise
             return self._safe(exc.reason, str(exc))
+        self._last_t = t  # a valid time is the controller's "now", whatever else the call holds
         try:
             state = check_state(state, setup, t)
             obstacles = tuple(obstacles or ())
@@ -215,14 +216,12 @@ class Controller(ABC):
         except ControllerInputError as exc:
             if strict:
                 raise
-            self._last_t = t
             return self._safe(exc.reason, str(exc))
         except TypeError:
             exc = ControllerInputError("obstacles: expected an iterable of Obstacle objects",
                                        reason="invalid_obstacles")
             if strict:
                 raise exc from None
-            self._last_t = t
             return self._safe(exc.reason, str(exc))
         good, dropped = [], 0
         for msg in (inbox or ()):
@@ -233,7 +232,6 @@ class Controller(ABC):
                     raise
                 self.message_drops[exc.reason] += 1
                 dropped += 1
-        self._last_t = t
         try:
             d = self.step(t, state, good, obstacles)
         except Exception as exc:

@@ -16,7 +16,11 @@ from pathlib import Path
 
 
 class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the field and the fix."""
+    """A configuration value is invalid; the message names the field and the fix (always one
+    line: line breaks a value carried into it are shown as ``\\n``)."""
+
+    def __init__(self, message=""):
+        super().__init__(str(message).replace("\r", "\\r").replace("\n", "\\n"))
 
 
 def read_toml(path) -> dict:
