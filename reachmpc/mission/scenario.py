@@ -253,7 +253,17 @@ class Scenario:
               f"{self.MAX_QP_VARIABLES:,.0f}: shorten the horizon")
         p = self.params
         u_full = steady_speed(p)
-        _, x_ref, _ = self.sampled_reference
+        check(self.reference.speed <= u_full, "reference.speed",
+              f"{self.reference.speed:.3g} m/s is above what full thrust (tau_u_max = {p.tau_u_max:g} N) holds, "
+              f"{u_full:.3g} m/s for vehicle {p.name}: lower the speed")
+        try:
+            with np.errstate(over="raise", invalid="raise", divide="raise"):
+                _, x_ref, _ = self.sampled_reference
+        except (OverflowError, FloatingPointError, ValueError) as exc:
+            raise ConfigError(f"reference: the reference trajectory cannot be evaluated over the mission "
+                              f"({type(exc).__name__}); check amplitude, wavelength and origin") from None
+        check(bool(np.all(np.isfinite(x_ref))), "reference", "the reference trajectory is not finite over the "
+              "mission; check amplitude, wavelength and origin")
         u_slot = float(np.max(np.abs(x_ref[..., 3])))
         check(u_slot <= u_full, "reference.speed",
               f"the slots need up to {u_slot:.3g} m/s but full thrust (tau_u_max = {p.tau_u_max:g} N) holds "
