@@ -31,6 +31,18 @@ def write_json_atomic(path, data) -> Path:
     return write_json(path, data)
 
 
+def _out_folder(arg) -> Path:
+    """``--out``: a folder (created); an existing file is refused and left untouched."""
+    out = Path(arg)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: an existing file, not a folder; choose another path (the file is left untouched)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create the folder ({exc.strerror or exc})") from None
+    return out
+
+
 def _resolve_scenario(arg):
     from reachmpc.mission.scenario import load_scenario, scenario_path
 
@@ -56,8 +68,13 @@ def cmd_simulate(args) -> int:
     from reachmpc.sim.results import write_results
     from reachmpc.sim.simulate import simulate
 
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed: must be an integer >= 0, got {args.seed}")
+    out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
+    if args.controller == "reachset":
+        _check_table_for(args.table, sc)
     res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
     out = Path(args.out)
     written = write_results(out, sc.name, {args.controller: res})  # issue 14 item 2: shared writer
@@ -92,11 +109,12 @@ def cmd_run(args) -> int:
     from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
 
-    out = Path(args.out)
-    if "reachset" in args.controllers:
-        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet)
-        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
+    out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
+    if "reachset" in args.controllers:
+        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet,
+                                      rebuild=args.rebuild, scenario=sc)
+        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
     results = {}
     for name in args.controllers:
         opts = {"table": args.table} if name == "reachset" else {}
@@ -125,6 +143,16 @@ def format_run_facts(blocks: dict) -> str:
         lines.append(f"{name:<12}{tot['sent']:>7}{tot['lost']:>7}{tot['delivered']:>11}{b['collisions']:>12}"
                      f"{dist}{b['fallbacks']:>11}{b['max_message_bytes']:>13}")
     return "\n".join(lines)
+
+
+def _check_table_for(folder, sc):
+    """Load (verify) the table ``folder`` and refuse a scenario it was not built for."""
+    from reachmpc.reachset.tables import load_table
+
+    t = load_table(folder)
+    if t.spec is None:
+        raise TableError(f"{folder}: manifest has no spec (an older table); rebuild it")
+    t.spec.check_scenario(sc, folder)
 
 
 def format_comparison(rows: dict) -> str:
@@ -158,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controllers to compare (default: lqmpc reachset)")
     r.add_argument("--table", default=DEFAULT_TABLE,
                    help=f"table folder, reused if valid for the default config, else precomputed (default: {DEFAULT_TABLE})")
+    r.add_argument("--rebuild", action="store_true",
+                   help="replace the --table folder even if run did not build it (default: refuse)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
@@ -182,10 +212,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    from reachmpc.control.interface import ControllerInputError, ControllerOutputError
+    from reachmpc.sim.simulate import ControllerError
+
     try:
         return args.func(args)
-    except (ConfigError, TableError) as exc:
-        print(f"reachmpc: error: {exc}", file=sys.stderr)
+    except (ConfigError, TableError, ControllerError, ControllerInputError, ControllerOutputError) as exc:
+        lines = str(exc).strip().splitlines() or [type(exc).__name__]
+        print(f"reachmpc: error: {lines[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("reachmpc: interrupted", file=sys.stderr)
