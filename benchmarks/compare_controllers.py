@@ -41,8 +41,23 @@ def get_table(args) -> str:
     return str(folder)
 
 
-def controllers(table):
-    return {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table)}
+#: formation-in-value tables (docs/design.md sec. 7.1): position weight Q + m L for the Laplacian
+#: eigenvalues m of the missions' local formation graphs (pair: 2, triangle: 3)
+FORMATION_MODES = (2, 3)
+
+
+def get_value_tables(args) -> tuple:
+    out = []
+    for m in FORMATION_MODES:
+        cfg = load_config(ROOT / "precompute" / f"formation_n{m}.toml")
+        folder, reused = ensure_table(cfg, ROOT / "tables" / f"formation_n{m}", progress=False, log=lambda *a: None)
+        print(f"table: {folder} ({'reused' if reused else 'built'})")
+        out.append(str(folder))
+    return tuple(out)
+
+
+def controllers(table, value_tables=()):
+    return {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table, value_tables=value_tables)}
 
 
 def mission(make, sc, seed=0):
@@ -81,7 +96,7 @@ def main(argv=None):
     if args.quick:
         cells = [cells[0], Cell("none", (0.0, 0.1)), Cell("ideal", (0.0, 0.25)), Cell("delay", (0.1, 0.02))]
     table = get_table(args)
-    ctrls = controllers(table)
+    ctrls = controllers(table, get_value_tables(args))
     t0 = time.perf_counter()
     out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {}}
 

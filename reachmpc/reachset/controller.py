@@ -62,10 +62,13 @@ class ReachSetController(Controller):
     name = "reachset"
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
-                 velocity_weight_scale: float = 10.0, inner_loop: bool = True):
+                 velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = ()):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
-        self.table = table
+        self.base_table = self.table = table
+        # formation-in-value tables (docs/design.md sec. 7.1): folders or OnlineTables, one per
+        # weight Q + n L needed; vehicle i picks the one for its neighbour count n_i in reset
+        self.value_tables = tuple(value_tables)
         self.inner_loop = inner_loop
         self.velocity_weight_scale = float(velocity_weight_scale)
         self._predict = predict_neighbours
@@ -77,10 +80,13 @@ class ReachSetController(Controller):
 
     def reset(self, setup):
         super().reset(setup)
-        sc, tb = setup.scenario, self.table
+        sc = setup.scenario
         self.params = p = sc.params
         self.T = sc.mpc.T
-        self._check_table(sc)
+        self.table = tb = self._select_table(sc, setup)
+        # endpoint weight of the formation term over the step: the whole step when it is the only
+        # formation term (one-step), the trapezoid's half when the value carries it (sec. 7.1)
+        self._form_T = 0.5 * self.T if self.formation_value else self.T
         self.Q = np.asarray(sc.cost.Q, float)
         self.L = np.asarray(sc.form.weight, float)
         self.beta = math.exp(-tb.discount * self.T)
@@ -101,7 +107,9 @@ class ReachSetController(Controller):
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
-        self._Vflat = tb.V.ravel()
+        self._Vstack = np.ascontiguousarray(np.stack([t.V.ravel() for t in self.mode_tables]))
+        self._Ustack = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel()
+                                                       for t in self.mode_tables])) for c in (0, 1)]
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         self.n_fallback = 0
@@ -110,9 +118,69 @@ class ReachSetController(Controller):
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
-    def _check_table(self, sc):
-        """Refuse a table built for another vehicle, sampling period, speed or cost weights."""
-        self.table.check_scenario(sc)
+    def _select_table(self, sc, setup) -> OnlineTable:
+        """The value tables of this vehicle, one per cooperative mode (docs/design.md sec. 7.1).
+
+        Without ``value_tables`` (or without neighbours): the table of the scenario's own ``Q``, the
+        formation term entering over the one step of (2.7) only. With them: for each eigenvalue
+        ``mu`` of the local formation graph's Laplacian that involves this vehicle, the table of
+        position weight ``Q + l mu`` (:mod:`reachmpc.reachset.formation_value`), read at
+        ``P_ii (e - c_mu)`` and weighted ``1 / P_ii``. Refuses (one line) when a weight has no table.
+        Returns the table whose reach sets the step uses (the ``mu = 0`` one, the scenario's ``Q``).
+        """
+        from reachmpc.mission.config import ConfigError
+        from reachmpc.reachset.formation_value import check_isotropic, mode_weights, modes
+
+        n = len(setup.neighbours)
+        self.formation_value = bool(self.value_tables) and n > 0
+        base = self.base_table
+        base.check_scenario(sc)
+        if not self.formation_value:
+            self.mode_tables, self.mode_scale, self.mode_coef = [base], np.ones(1), np.zeros((1, n))
+            return base
+        l = check_isotropic(sc.form.weight)
+        cands = [base]
+        for t in self.value_tables:
+            if not isinstance(t, OnlineTable):
+                from reachmpc.control.registry import online_table
+
+                t = online_table(t)
+            cands.append(t)
+        tabs, scale, coef = [], [], []
+        for mu, Pii, c in modes(sc.form, setup.index):
+            want = mode_weights(sc.cost.Q, l, mu)
+            m = f"{mu:g}"
+            rebuild = f"reachmpc precompute precompute/formation_n{m}.toml --out tables/formation_n{m}"
+            hit = [t for t in cands if t.spec is not None and np.allclose(list(t.spec.Q), want)]
+            if not hit:
+                raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {m} needs a value table with "
+                                  f"Q + {m} L = {want}, none of value_tables has it; {rebuild}")
+            t = hit[0]
+            t.check_scenario(sc, value_Q=want, what=f"Q + {m} L, formation in the value", rebuild=rebuild)
+            if t.V.shape != base.V.shape or not (np.allclose(t.lo, base.lo) and np.allclose(t.dx, base.dx)):
+                raise ConfigError(f"value_tables: the table for Q + {m} L has another grid than {base.V.shape}; "
+                                  f"build all formation tables on the default grid ({rebuild})")
+            tabs.append(t)
+            scale.append(Pii)
+            coef.append(c)
+        self.mode_tables, self.mode_scale, self.mode_coef = tabs, np.asarray(scale), np.asarray(coef).reshape(len(tabs), n)
+        return base
+
+    def _mode_shifts(self, s1, nbr_pos, nbr_d):
+        """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 2)``, slot frame at ``t + Delta``:
+        ``e~_j`` is neighbour ``j``'s predicted position plus ``d^ij`` in this vehicle's slot frame."""
+        M = len(self.mode_tables)
+        if not self.formation_value or len(nbr_pos) == 0:
+            return np.zeros((M, 2))
+        c, s = math.cos(s1[2]), math.sin(s1[2])
+        q = nbr_pos + nbr_d - s1[:2]
+        et = np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
+        return -self.mode_coef @ et
+
+    def _neighbour_data(self, k_ref, t):
+        nbr_pos = np.array([self._neighbour_position(j, k_ref + 1, t + self.T) for j in self.nbrs]).reshape(-1, 2)
+        nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
+        return nbr_pos, nbr_d
 
     # ------------------------------------------------------------------ model flow via the table
     def _flow(self, x, k):
@@ -211,10 +279,25 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
-        Vk, excess = tb.value(z)
+        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        Vk, excess = np.zeros(len(z)), np.zeros(len(z))
+        wu, wr = np.zeros(len(z)), np.zeros(len(z))
+        for m, (tm, a) in enumerate(zip(self.mode_tables, self.mode_scale)):
+            zl = z.copy()  # where mode m's value is read: P_ii (e - c_mu) (design sec. 7.1)
+            zl[:, :2] -= shifts[m]
+            zl[:, :3] *= a
+            v, ex = tm.value(zl)
+            Vk += v / a
+            excess += ex
+            if tm.u_opt is not None:
+                wu += interp_table(tm.u_opt[0], tm.lo, tm.dx, tm.periodic, zl)[0]
+                wr += interp_table(tm.u_opt[1], tm.lo, tm.dx, tm.periodic, zl)[0]
         for lv in self.local_values:
             if lv.active(t + self.T):
-                Vk = np.maximum(Vk, lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]))
+                # the obstacle's increment over V, at the endpoint's true slot-frame position
+                V0 = tb.value(z)[0]
+                Vk = Vk + np.maximum(lv.evaluate(t + self.T, z, lambda q: tb.value(q)[0]) - V0, 0.0)
         # effort of (2.2) about the slot's actual feed-forward input (the stored table effort is
         # about the nominal trim; the reference speed varies along the sine)
         dev = tb.controls - self.tau_ref[k_ref, i]
@@ -223,14 +306,11 @@ class ReachSetController(Controller):
         J = self.beta * Vk + effort + 0.5 * self.T * (q0 + (e1[:, :3] ** 2) @ self.Q)
         if tb.u_opt is not None:
             Pu, Pr = self.velocity_weights
-            wu, _ = interp_table(tb.u_opt[0], tb.lo, tb.dx, tb.periodic, z)
-            wr, _ = interp_table(tb.u_opt[1], tb.lo, tb.dx, tb.periodic, z)
             # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
             # moves at s1's speed and turn rate, so they are fed forward
             J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
-        for j in self.nbrs:
-            pj = self._neighbour_position(j, k_ref + 1, t + self.T)
-            J += self.T * ((world[:, :2] - pj - self.d_ref[j][k_ref + 1]) ** 2 @ self.L)
+        for pj, dj in zip(nbr_pos, nbr_d):
+            J += self._form_T * ((world[:, :2] - pj - dj) ** 2 @ self.L)
         return J, excess
 
     def fused_costs(self, t, state):
@@ -239,17 +319,16 @@ class ReachSetController(Controller):
         k_ref = int(round(t / self.T))
         corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
         cells = np.ravel_multi_index(tuple(np.array(corners).T), tb.endpoints.shape[:3]).astype(np.int64)
-        nbr_pos = np.array([self._neighbour_position(j, k_ref + 1, t + self.T) for j in self.nbrs]).reshape(-1, 2)
-        nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
+        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
         K = tb.controls.shape[0]
         J, excess, world = np.empty(K), np.empty(K), np.empty((K, 6))
         Pu, Pr = self.velocity_weights
-        uo = tb.u_opt if tb.u_opt is not None else (tb.V, tb.V)
         fused_costs(self._ends_flat, cells, np.asarray(w, float), np.asarray(state, float),
                     self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
-                    self.Q, self.R, self.T, self.beta, self._Vflat, self._shape, tb.lo, tb.dx, tb.periodic,
-                    tb.outside_weight, uo[0].ravel(), uo[1].ravel(), Pu, Pr, nbr_pos, nbr_d, self.L,
-                    J, excess, world, self._zcols)
+                    self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+                    tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T,
+                    J, excess, world, self._zcols, shifts, self.mode_scale)
         return J, excess, world, clamped
 
     def _update_for_obstacles(self, t, obstacles, e0, info):

@@ -134,8 +134,8 @@ def _wrap_pi(a):
 
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
-                Vflat, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, J, excess, world, zcols):
+                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -146,7 +146,12 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     the trapezoidal tracking term and the formation terms. Writes ``J``, ``excess`` (squared
     distance outside the table box) and the world endpoints ``world`` (K, 6). ``zcols``: the
     columns of the 6-state slot-frame error that are the table's axes (first three always
-    ``0, 1, 2``; ``3, 4, 5`` full6, ``5`` yaw4).
+    ``0, 1, 2``; ``3, 4, 5`` full6, ``5`` yaw4). ``Vstack`` / ``uopt_u`` / ``uopt_r`` ``(M, N)``:
+    one flattened table per cooperative mode (docs/design.md sec. 7.1), mode ``m`` read at
+    ``mscale[m] (z - mshift[m])`` (position shift ``(M, 2)``, scale on the first three axes) and
+    weighted ``1 / mscale[m]``; one mode with scale 1 and no shift is the plain table; the
+    tracking term at ``z``; ``Tf`` weighs the endpoint formation term (``T``, or ``T / 2`` when
+    the value carries the formation term: the trapezoid, like the tracking term).
     """
     K = ends_flat.shape[1]
     S = controls.shape[1]
@@ -160,6 +165,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z = np.empty((K, d))
+    q1s = np.empty(K)
     E = np.zeros((K, 6))
     for ci in range(cells.shape[0]):  # cell-major: contiguous reads of each cell's endpoints
         src = ends_flat[cells[ci]]
@@ -182,24 +188,44 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         ea = c1 * ddx + s1_ * ddy
         ec = -s1_ * ddx + c1 * ddy
         ep = _wrap_pi(wp - s1[2])
+        q1s[k] = Q[0] * ea * ea + Q[1] * ec * ec + Q[2] * ep * ep
         z[k, 0] = ea
         z[k, 1] = ec
         z[k, 2] = ep
         for a in range(3, d):
             z[k, a] = e[zcols[a]]
-    val = np.empty(K)
-    _interp(Vflat, shape, lo, dx, periodic, z, val, excess)
+    M = Vstack.shape[0]
     vel = Pu + Pr > 0.0
+    vsum = np.zeros(K)
     wu = np.zeros(K)
     wr = np.zeros(K)
-    if vel:
-        scratch = np.empty(K)
-        _interp(uopt_u, shape, lo, dx, periodic, z, wu, scratch)
-        _interp(uopt_r, shape, lo, dx, periodic, z, wr, scratch)
+    excess[:] = 0.0
+    zm = np.empty((K, d))
+    val = np.empty(K)
+    ex = np.empty(K)
+    tmp = np.empty(K)
+    for m in range(M):
+        a = mscale[m]
+        for k in range(K):
+            zm[k, 0] = a * (z[k, 0] - mshift[m, 0])
+            zm[k, 1] = a * (z[k, 1] - mshift[m, 1])
+            zm[k, 2] = a * z[k, 2]
+            for b in range(3, d):
+                zm[k, b] = z[k, b]
+        _interp(Vstack[m], shape, lo, dx, periodic, zm, val, ex)
+        for k in range(K):
+            vsum[k] += (val[k] + outside_weight * ex[k]) / a
+            excess[k] += ex[k]
+        if vel:
+            _interp(uopt_u[m], shape, lo, dx, periodic, zm, tmp, ex)
+            for k in range(K):
+                wu[k] += tmp[k]
+            _interp(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
+            for k in range(K):
+                wr[k] += tmp[k]
     for k in range(K):
-        ea, ec, ep = z[k, 0], z[k, 1], z[k, 2]
         wx, wy = world[k, 0], world[k, 1]
-        v = val[k] + outside_weight * excess[k]
+        v = vsum[k]
         if vel:
             du = world[k, 3] - s1[3] - wu[k]
             dr = world[k, 5] - s1[5] - wr[k]
@@ -210,10 +236,10 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             a1 = controls[k, sg, 1] - tau_ref[1]
             eff += R[0] * a0 * a0 + R[1] * a1 * a1
         eff *= T / S
-        q1 = Q[0] * ea * ea + Q[1] * ec * ec + Q[2] * ep * ep
+        q1 = q1s[k]
         form = 0.0
         for j in range(nbr_pos.shape[0]):
             fx = wx - nbr_pos[j, 0] - nbr_d[j, 0]
             fy = wy - nbr_pos[j, 1] - nbr_d[j, 1]
             form += L[0] * fx * fx + L[1] * fy * fy
-        J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + T * form
+        J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + Tf * form

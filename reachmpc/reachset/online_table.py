@@ -133,17 +133,24 @@ class OnlineTable:
             self._updater.warmup(full=True)
         return self._updater
 
-    def check_scenario(self, sc):
+    def check_scenario(self, sc, value_Q=None, what: str = "", rebuild: str = ""):
         """Refuse a scenario whose vehicle, sampling period, speed or cost weights differ from the
-        ones the table was built for (its spec); raises :class:`reachmpc.mission.config.ConfigError`."""
+        ones the table was built for (its spec); raises :class:`reachmpc.mission.config.ConfigError`.
+
+        ``value_Q``: the state weights the value must carry when they are not the scenario's own
+        ``cost.Q`` (the formation-in-value table of vehicle ``i`` carries ``Q + n_i L`` on the
+        position, docs/design.md sec. 7.1); ``what`` says why (in the message), ``rebuild`` the
+        command that builds the right table.
+        """
         from reachmpc.mission.config import ConfigError
 
         checks = [("mpc.T", self.delta, sc.mpc.T)]
         spec = self.spec
+        wantQ = list(sc.cost.Q) if value_Q is None else [float(q) for q in value_Q]
         if spec is not None:
             checks += [("vehicle.name", spec.vehicle, sc.params.name),
                        ("reference.speed", spec.U_s, sc.reference.speed),
-                       ("cost.Q", list(spec.Q), list(sc.cost.Q)),
+                       ("cost.Q" + (f" ({what})" if what else ""), list(spec.Q), wantQ),
                        ("cost.R", list(spec.R), list(sc.cost.R))]
         for field, have, want in checks:
             same = (np.allclose(have, want) if isinstance(want, (float, list)) and have is not None
@@ -151,4 +158,4 @@ class OnlineTable:
             if not same:
                 raise ConfigError(
                     f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "
-                    f"precompute a table for this scenario (reachmpc precompute CONFIG.toml --out DIR)")
+                    f"precompute a table for this scenario ({rebuild or 'reachmpc precompute CONFIG.toml --out DIR'})")
