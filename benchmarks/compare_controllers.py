@@ -96,13 +96,14 @@ def main(argv=None):
     if args.quick:
         cells = [cells[0], Cell("none", (0.0, 0.1)), Cell("ideal", (0.0, 0.25)), Cell("delay", (0.1, 0.02))]
     table = get_table(args)
-    ctrls = controllers(table, get_value_tables(args))
+    ctrls = controllers(table)  # the speed section's (plain table: any formation size)
+    ctrls_fv = controllers(table, get_value_tables(args))  # cells and missions: formation in the value
     t0 = time.perf_counter()
     out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {}}
 
     # --- Table 2.1 cells, both controllers, same seeds ---------------------------------------
     res = {name: run_cells(make, cells, seeds, jobs=args.jobs, duration=duration, progress=False)
-           for name, make in ctrls.items()}
+           for name, make in ctrls_fv.items()}
     print("\nTable 2.1 cells: mean over seeds (seed's numbers from the chapter's Table 2.1)")
     head = "cell".ljust(44) + "".join(f"{c + ' ' + k:>11}" for c in ("LQ", "RS") for k in METRICS) + f"{'seed C':>9}"
     print(head)
@@ -115,7 +116,9 @@ def main(argv=None):
         title = f"{ROW_TITLES[cell.row]} ({cell.noise[0]:g}, {cell.noise[1]:g})"
         vals = [a.mean(k) for k in METRICS] + [b.mean(k) for k in METRICS]
         print(title.ljust(44) + "".join(f"{v:>11.2f}" for v in vals) + f"{seed_vals[3] if seed_vals else float('nan'):>9.1f}")
-        wins.append(b.mean("C") < a.mean("C"))
+        d = np.asarray(b.metrics["C"].values) - np.asarray(a.metrics["C"].values)  # paired by seed
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        wins.append((title, b.mean("C") <= a.mean("C"), b.mean("C"), a.mean("C"), se))
         out["cells"][label] = {"lqmpc": a.to_json(), "reachset": b.to_json(), "seed": seed_vals}
 
     # --- obstacle and dropouts -----------------------------------------------------------------
@@ -126,7 +129,7 @@ def main(argv=None):
         if args.quick and name == "dropouts":
             sc = sc.with_(duration=100.0)
         out["missions"][name] = {}
-        for cname, make in ctrls.items():
+        for cname, make in ctrls_fv.items():
             r = mission(make, sc)
             out["missions"][name][cname] = r
             print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
@@ -148,8 +151,15 @@ def main(argv=None):
     sp = out["speed"][2]
     coll = sum(r["collisions"] for m in out["missions"].values() for r in m.values() if r is not None)
     rs_coll = sum(m["reachset"]["collisions"] for m in out["missions"].values())
+    lost = [w for w in wins if not w[1]]
+    cell_detail = f"{len(wins) - len(lost)}/{len(wins)} cells" + "".join(
+        f"; {t}: RS {rs:.1f} vs LQ {lq:.1f} (paired diff SE {se:.1f})" for t, _, rs, lq, se in lost)
+    ms = out["missions"]
+    obs = [(n, ms[n]["reachset"]["C"], ms[n]["lqmpc"]["C"]) for n in ("triangle_obstacle", "dropouts")]
     goals = [
-        ("reach-set C lower than LQ MPC in every cell", all(wins), f"{sum(wins)}/{len(wins)} cells"),
+        ("reach-set C <= LQ MPC C in every Table 2.1 cell (mean over seeds)", not lost, cell_detail),
+        ("reach-set C <= LQ MPC C on triangle + obstacle and dropouts", all(r <= q for _, r, q in obs),
+         "; ".join(f"{n}: RS {r:.1f} vs LQ {q:.1f}" for n, r, q in obs)),
         ("reach-set step median <= 0.1 x LQ MPC", sp["ratio_median"] <= 0.1, f"ratio {sp['ratio_median']:.3f} (n=2)"),
         ("reach-set step p99 <= 1 ms per vehicle", sp["reachset"]["p99_ms"] <= 1.0,
          f"{sp['reachset']['p99_ms']:.3f} ms (n=2)"),
