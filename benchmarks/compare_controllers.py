@@ -1,10 +1,13 @@
 """LQ MPC (seed sec. 2.3) against the reach-set MPC (sec. 2.4), side by side in one run.
 
 Same scenarios, seeds, noise realisations and channel for both controllers: every Table 2.1 cell,
-the triangle meeting an obstacle (Fig. 2.3 left), the pair with dropouts (Fig. 2.3 right); then the
+the triangle meeting an obstacle (Fig. 2.3 left), the pair with dropouts (Fig. 2.3 right), the
+nonlinear missions of issue 9 (large initial error, sharp-turn survey, thrust saturation, five
+vehicles; docs/design.md sec. 10.2; with the line-of-sight baseline as a third controller); then the
 per-vehicle step time of each (median, p99, ratio) and its scaling with the formation size
 (n = 2, 5, 10, 20, two neighbours each). Prints TM, FM, CM, C of both beside the seed's numbers,
-and the goals: reach-set C lower than LQ MPC in every cell, step median <= 0.1 x LQ MPC,
+and the goals: reach-set C lower than LQ MPC in every cell, 10 % lower in every nonlinear mission,
+no higher than line-of-sight in every mission, step median <= 0.1 x LQ MPC,
 p99 <= 1 ms per vehicle, zero collisions.
 
     python benchmarks/compare_controllers.py --quick --json out.json
@@ -42,22 +45,91 @@ def get_table(args) -> str:
 
 
 #: formation-in-value tables (docs/design.md sec. 7.1): position weight Q + m L for the Laplacian
-#: eigenvalues m of the missions' local formation graphs (pair: 2, triangle: 3)
-FORMATION_MODES = (2, 3)
+#: eigenvalues m of the missions' local formation graphs (pair: 2, triangle: 3, chain: 1 and 3)
+FORMATION_MODES = (1, 2, 3)
+
+#: the nonlinear missions of issue 9 (docs/design.md sec. 10.2): embedded scenario -> (value table
+#: config, formation-in-value table configs) in precompute/; a table serves one nominal speed, so
+#: the 1.6 m/s saturation mission has its own
+NONLINEAR_MISSIONS = {
+    "large_error": None,
+    "survey_sharp": None,
+    "saturation": ("saturation", ("saturation_formation_n2",)),
+    "formation5": None,
+}
+
+
+def _ensure(name) -> str:
+    folder, reused = ensure_table(load_config(ROOT / "precompute" / f"{name}.toml"), ROOT / "tables" / name,
+                                  progress=False, log=lambda *a: None)
+    print(f"table: {folder} ({'reused' if reused else 'built'})")
+    return str(folder)
 
 
 def get_value_tables(args) -> tuple:
-    out = []
-    for m in FORMATION_MODES:
-        cfg = load_config(ROOT / "precompute" / f"formation_n{m}.toml")
-        folder, reused = ensure_table(cfg, ROOT / "tables" / f"formation_n{m}", progress=False, log=lambda *a: None)
-        print(f"table: {folder} ({'reused' if reused else 'built'})")
-        out.append(str(folder))
-    return tuple(out)
+    return tuple(_ensure(f"formation_n{m}") for m in FORMATION_MODES)
 
 
-def controllers(table, value_tables=()):
-    return {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table, value_tables=value_tables)}
+def _mission_run(make, sc, seed):
+    """One run of a mission: metrics, C split (:func:`cost_parts`), collisions, step times."""
+    res = simulate(sc, make(sc), seed=seed)
+    st = res.step_times[1:].ravel() * 1e3
+    return {**metrics(res), **cost_parts(res), "collisions": res.collisions,
+            "min_obstacle_distance": res.min_obstacle_distance, "median_ms": float(np.median(st)),
+            "finite": bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau)))}
+
+
+def run_missions(ctrls_of, names, seeds, jobs, quick):
+    """Every nonlinear mission, every controller, the same seeds (so the same noise realisations
+    and channel): ``{mission: {controller: {metric: mean, "C_values": [...], ...}}}``."""
+    from joblib import Parallel, delayed
+
+    tasks = []
+    for name in names:
+        sc = load_scenario(scenario_path(name))
+        if quick:
+            sc = sc.with_(duration=min(sc.duration, 60.0))
+        for cname, make in ctrls_of(name).items():
+            tasks += [(name, cname, s, make, sc) for s in seeds]
+    runs = Parallel(n_jobs=jobs)(delayed(_mission_run)(make, sc, s) for _, _, s, make, sc in tasks)
+    out = {}
+    for (name, cname, s, _, _), r in zip(tasks, runs):
+        out.setdefault(name, {}).setdefault(cname, []).append(r)
+    summary = {}
+    for name, per in out.items():
+        summary[name] = {}
+        for cname, rs in per.items():
+            d = {k: float(np.mean([r[k] for r in rs])) for k in ("TM", "FM", "CM", "C", "C_track", "C_effort",
+                                                                "C_form", "median_ms")}
+            d.update(C_values=[r["C"] for r in rs], collisions=int(sum(r["collisions"] for r in rs)),
+                     finite=all(r["finite"] for r in rs))
+            summary[name][cname] = d
+    return summary
+
+
+def cost_parts(res) -> dict:
+    """C of (2.3) split into its tracking (``Q``), effort (``R``) and formation (``L``) sums, same
+    samples and formulas as :func:`reachmpc.sim.metrics.metrics` (the three add up to its C)."""
+    from reachmpc.vehicle.frames import wrap_angle
+
+    sc = res.scenario
+    ks = np.arange(0, len(res.t) - 1, sc.substeps)
+    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+    ey = res.x_ref[ks, :, :3] - res.x[ks, :, :3]
+    ey[..., 2] = wrap_angle(ey[..., 2])
+    dtau = res.tau[ks] - res.tau_ref[ks]
+    form = 0.0
+    for i, j in sc.form.edges:
+        d = sc.form.desired_offset(sc.ref, i, j, res.t[ks])
+        form += 2.0 * float(np.sum(((res.x[ks, i, :2] - res.x[ks, j, :2]) - d) ** 2 * L))
+    return {"C_track": float(np.sum(ey**2 * Q)), "C_effort": float(np.sum(dtau**2 * R)), "C_form": form}
+
+
+def controllers(table, value_tables=(), los=False):
+    out = {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table, value_tables=value_tables)}
+    if los:
+        out["los"] = factory("los")
+    return out
 
 
 def mission(make, sc, seed=0):
@@ -97,7 +169,11 @@ def main(argv=None):
         cells = [cells[0], Cell("none", (0.0, 0.1)), Cell("ideal", (0.0, 0.25)), Cell("delay", (0.1, 0.02))]
     table = get_table(args)
     ctrls = controllers(table)  # the speed section's (plain table: any formation size)
-    ctrls_fv = controllers(table, get_value_tables(args))  # cells and missions: formation in the value
+    vtabs = get_value_tables(args)
+    ctrls_fv = controllers(table, vtabs)  # cells: formation in the value
+    ctrls_m = controllers(table, vtabs, los=True)  # missions: also the line-of-sight baseline
+    mission_tables = {n: ((_ensure(v[0]), tuple(_ensure(x) for x in v[1])) if v else (table, vtabs))
+                      for n, v in NONLINEAR_MISSIONS.items()}
     t0 = time.perf_counter()
     out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {}}
 
@@ -129,12 +205,24 @@ def main(argv=None):
         if args.quick and name == "dropouts":
             sc = sc.with_(duration=100.0)
         out["missions"][name] = {}
-        for cname, make in ctrls_fv.items():
+        for cname, make in ctrls_m.items():
             r = mission(make, sc)
             out["missions"][name][cname] = r
             print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                   f"{r['collisions']:>6d}{min(r['min_obstacle_distance'], 99.0):>7.2f}{r['median_ms']:>8.3f}"
                   f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
+
+    # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
+    nl = run_missions(lambda n: controllers(*mission_tables[n], los=True), list(NONLINEAR_MISSIONS), seeds,
+                      args.jobs, args.quick)
+    print(f"\nnonlinear missions, mean over seeds {seeds[0]}..{seeds[-1]}; C = tracking + effort + formation")
+    print(f"{'mission':<15}{'ctrl':>9}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'C trk':>9}{'C eff':>8}{'C frm':>9}"
+          f"{'med ms':>8}")
+    for name, per in nl.items():
+        out["missions"][name] = per
+        for cname, r in per.items():
+            print(f"{name:<15}{cname:>9}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
+                  f"{r['C_track']:>9.1f}{r['C_effort']:>8.1f}{r['C_form']:>9.1f}{r['median_ms']:>8.3f}")
 
     # --- step time and scaling (serial, so the two controllers meet the same machine load) ------
     ns = (2, 5) if args.quick else (2, 5, 10, 20)
@@ -149,8 +237,8 @@ def main(argv=None):
 
     # --- goals -----------------------------------------------------------------------------------
     sp = out["speed"][2]
-    coll = sum(r["collisions"] for m in out["missions"].values() for r in m.values() if r is not None)
     rs_coll = sum(m["reachset"]["collisions"] for m in out["missions"].values())
+    coll = sum(m[c]["collisions"] for m in out["missions"].values() for c in ("lqmpc", "reachset"))
     lost = [w for w in wins if not w[1]]
     cell_detail = f"{len(wins) - len(lost)}/{len(wins)} cells" + "".join(
         f"; {t}: RS {rs:.1f} vs LQ {lq:.1f} (paired diff SE {se:.1f})" for t, _, rs, lq, se in lost)
@@ -160,6 +248,12 @@ def main(argv=None):
         ("reach-set C <= LQ MPC C in every Table 2.1 cell (mean over seeds)", not lost, cell_detail),
         ("reach-set C <= LQ MPC C on triangle + obstacle and dropouts", all(r <= q for _, r, q in obs),
          "; ".join(f"{n}: RS {r:.1f} vs LQ {q:.1f}" for n, r, q in obs)),
+        ("reach-set C at least 10 % below LQ MPC in each new nonlinear mission",
+         all(nl[n]["reachset"]["C"] <= 0.9 * nl[n]["lqmpc"]["C"] for n in nl),
+         "; ".join(f"{n}: RS {nl[n]['reachset']['C']:.1f} vs LQ {nl[n]['lqmpc']['C']:.1f} "
+                   f"({100 * (nl[n]['reachset']['C'] / nl[n]['lqmpc']['C'] - 1):+.1f} %)" for n in nl)),
+        ("reach-set C <= line-of-sight C in every mission", all(m["reachset"]["C"] <= m["los"]["C"] for m in ms.values()),
+         "; ".join(f"{n}: RS {m['reachset']['C']:.1f} vs LOS {m['los']['C']:.1f}" for n, m in ms.items())),
         ("reach-set step median <= 0.1 x LQ MPC", sp["ratio_median"] <= 0.1, f"ratio {sp['ratio_median']:.3f} (n=2)"),
         ("reach-set step p99 <= 1 ms per vehicle", sp["reachset"]["p99_ms"] <= 1.0,
          f"{sp['reachset']['p99_ms']:.3f} ms (n=2)"),
@@ -169,7 +263,8 @@ def main(argv=None):
     print("\ngoals")
     for g, ok, d in goals:
         print(f"  [{'met' if ok else 'NOT met'}] {g}: {d}")
-    finite = all(v[c]["finite"] for v in out["cells"].values() for c in ("lqmpc", "reachset"))
+    finite = all(v[c]["finite"] for v in out["cells"].values() for c in ("lqmpc", "reachset")) and all(
+        m[c]["finite"] for m in nl.values() for c in m)
     out["all_finite"] = finite
     out["wall_s"] = time.perf_counter() - t0
     print(f"\nall runs finite: {finite}; wall {out['wall_s']:.1f} s")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from typing import Optional
 from importlib import resources
 from pathlib import Path
 
@@ -50,15 +51,26 @@ class ReferenceSection:
     wavelength: float = 200.0
     heading: float = 0.0
     origin: tuple[float, float] = (0.0, 0.0)
+    leg: Optional[float] = None  # lawnmower only (reachmpc/mission/survey.py): leg length, m
+    turn_radius: Optional[float] = None  # lawnmower only: radius of the half-turns, m
 
     def __post_init__(self):
-        check(self.kind in ("sine", "line"), "kind", f"must be 'sine' or 'line', got {self.kind!r}")
+        check(self.kind in ("sine", "line", "lawnmower"), "kind",
+              f"must be 'sine', 'line' or 'lawnmower', got {self.kind!r}")
+        if self.kind == "lawnmower":
+            check(self.leg is not None and self.leg > 0, "leg", "lawnmower needs leg > 0 m")
+            check(self.turn_radius is not None and self.turn_radius > 0, "turn_radius",
+                  "lawnmower needs turn_radius > 0 m")
         check(self.speed > 0, "speed", "must be > 0 m/s")
         check(self.wavelength > 0, "wavelength", "must be > 0 m")
 
     def build(self):
         if self.kind == "sine":
             return SineReference(self.speed, self.amplitude, self.wavelength, self.heading, self.origin)
+        if self.kind == "lawnmower":
+            from reachmpc.mission.survey import LawnmowerReference
+
+            return LawnmowerReference(self.speed, self.leg, self.turn_radius, self.heading, self.origin)
         return LineReference(self.speed, self.heading, self.origin)
 
 

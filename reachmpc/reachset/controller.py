@@ -62,7 +62,8 @@ class ReachSetController(Controller):
     name = "reachset"
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
-                 velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = ()):
+                 velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
+                 relax_stale: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         self.base_table = self.table = table
@@ -73,6 +74,7 @@ class ReachSetController(Controller):
         self.velocity_weight_scale = float(velocity_weight_scale)
         self._predict = predict_neighbours
         self.local_updates = local_updates
+        self.relax_stale = bool(relax_stale)
 
     @classmethod
     def from_tables(cls, path, **kw) -> "ReachSetController":
@@ -203,14 +205,26 @@ class ReachSetController(Controller):
             return m.state[:2]
         n = int(round((t_target - m.stamp) / self.T))
         if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
-            return m.predict(t_target)[:2]  # a plan of another period (e.g. an LQ MPC neighbour)
+            return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
         x = m.state
         for step in range(n):
             k = self.k_trim
             if step == 0 and m.plan is not None and len(m.plan) >= self.S:
                 k = int(np.argmin(((self.table.controls - m.plan[: self.S]) ** 2).sum((1, 2))))
             x = self._flow(x, k)
-        return x[:2]
+        return self._relax(x[:2], k_ref, j, t_target - m.stamp)
+
+    def _relax(self, pos, k_ref, j, age):
+        """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
+        open-loop prediction (trim from a stale state) drifts off the curving slot, while the
+        neighbour itself is steering back to it under the same value function. The predicted error
+        is relaxed toward the slot as ``exp(-lambda (age - 2 T))``, ``lambda`` the value's discount
+        rate (its horizon ``1 / lambda = N_p T``): derived from the table, not tuned."""
+        grace = 2.0 * self.T
+        if not self.relax_stale or age <= grace + 1e-9:
+            return pos
+        slot = self.x_ref[k_ref, j, :2]
+        return slot + (pos - slot) * math.exp(-self.table.discount * (age - grace))
 
     def _read_inbox(self, inbox):
         for msg in inbox:
