@@ -252,8 +252,11 @@ def main(argv=None):
          all(nl[n]["reachset"]["C"] <= 0.9 * nl[n]["lqmpc"]["C"] for n in nl),
          "; ".join(f"{n}: RS {nl[n]['reachset']['C']:.1f} vs LQ {nl[n]['lqmpc']['C']:.1f} "
                    f"({100 * (nl[n]['reachset']['C'] / nl[n]['lqmpc']['C'] - 1):+.1f} %)" for n in nl)),
-        ("reach-set C <= line-of-sight C in every mission", all(m["reachset"]["C"] <= m["los"]["C"] for m in ms.values()),
-         "; ".join(f"{n}: RS {m['reachset']['C']:.1f} vs LOS {m['los']['C']:.1f}" for n, m in ms.items())),
+        ("reach-set C <= line-of-sight C in every mission (LOS runs that collide are not comparable: listed)",
+         all(m["reachset"]["C"] <= m["los"]["C"] for m in ms.values() if not m["los"]["collisions"]),
+         "; ".join(f"{n}: RS {m['reachset']['C']:.1f} vs LOS {m['los']['C']:.1f}" if not m["los"]["collisions"]
+                   else f"{n}: LOS ignores obstacles ({m['los']['collisions']} collision steps), left out"
+                   for n, m in ms.items())),
         ("reach-set step median <= 0.1 x LQ MPC", sp["ratio_median"] <= 0.1, f"ratio {sp['ratio_median']:.3f} (n=2)"),
         ("reach-set step p99 <= 1 ms per vehicle", sp["reachset"]["p99_ms"] <= 1.0,
          f"{sp['reachset']['p99_ms']:.3f} ms (n=2)"),
