@@ -83,7 +83,7 @@ class OnlineTable:
     @classmethod
     def from_tables(cls, path) -> "OnlineTable":
         """Load a table folder; everything but the arrays comes from its :class:`TableSpec`."""
-        from reachmpc.reachset.tables import TableError, load_table
+        from reachmpc.reachset.tables import TableError, load_table, rebuild_command
 
         t = load_table(path)
         if t.reach is None:
@@ -91,7 +91,7 @@ class OnlineTable:
         spec = t.spec
         if spec is None:
             raise TableError(f"{path}: manifest has no 'spec' (table made by an older reachmpc); re-run "
-                             f"{t.manifest.get('command') or 'reachmpc precompute CONFIG.toml --out ' + str(path)}")
+                             f"{rebuild_command(path, t.manifest)}")
         grid = spec.grid()
         if grid.shape != t.V.shape:
             raise TableError(f"{path}: spec grid {grid.shape} does not match V {t.V.shape}; re-run reachmpc precompute")
@@ -133,17 +133,24 @@ class OnlineTable:
             self._updater.warmup(full=True)
         return self._updater
 
-    def check_scenario(self, sc):
+    def check_scenario(self, sc, value_Q=None, what: str = "", rebuild: str = ""):
         """Refuse a scenario whose vehicle, sampling period, speed or cost weights differ from the
-        ones the table was built for (its spec); raises :class:`reachmpc.mission.config.ConfigError`."""
+        ones the table was built for (its spec); raises :class:`reachmpc.mission.config.ConfigError`.
+
+        ``value_Q``: the state weights the value must carry when they are not the scenario's own
+        ``cost.Q`` (the formation-in-value table of vehicle ``i`` carries ``Q + n_i L`` on the
+        position, docs/design.md sec. 7.1); ``what`` says why (in the message), ``rebuild`` the
+        command that builds the right table.
+        """
         from reachmpc.mission.config import ConfigError
 
         checks = [("mpc.T", self.delta, sc.mpc.T)]
         spec = self.spec
+        wantQ = list(sc.cost.Q) if value_Q is None else [float(q) for q in value_Q]
         if spec is not None:
             checks += [("vehicle.name", spec.vehicle, sc.params.name),
                        ("reference.speed", spec.U_s, sc.reference.speed),
-                       ("cost.Q", list(spec.Q), list(sc.cost.Q)),
+                       ("cost.Q" + (f" ({what})" if what else ""), list(spec.Q), wantQ),
                        ("cost.R", list(spec.R), list(sc.cost.R))]
         for field, have, want in checks:
             same = (np.allclose(have, want) if isinstance(want, (float, list)) and have is not None
@@ -151,4 +158,7 @@ class OnlineTable:
             if not same:
                 raise ConfigError(
                     f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "
-                    f"precompute a table for this scenario (reachmpc precompute CONFIG.toml --out DIR)")
+                    f"precompute a table for this scenario ({rebuild or 'reachmpc precompute CONFIG.toml --out DIR'})")
+        if spec is not None:  # every vehicle parameter, N_p, current (TableSpec.check_scenario)
+            folder = self.source.folder if self.source is not None else None
+            spec.check_scenario(sc, folder, value_Q=wantQ, turn_rate=False)

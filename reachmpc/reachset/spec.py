@@ -183,7 +183,7 @@ class TableSpec:
         return cls(**d)
 
     # -- the table/scenario check ---------------------------------------------------------
-    def check_scenario(self, scenario, folder=None) -> None:
+    def check_scenario(self, scenario, folder=None, value_Q=None, turn_rate: bool = True) -> None:
         """Refuse a scenario this table was not built for: one :class:`reachmpc.mission.config.ConfigError`
         line naming the scenario field and the rebuild command.
 
@@ -191,7 +191,9 @@ class TableSpec:
         ``mpc.horizon`` (``N_p``, which sets the default discount ``1 / (N_p T)``), ``cost.Q``,
         ``cost.R``, ``current``, ``reference.speed`` (the slot speed ``U_s``) and the turn-rate
         bound: the scenario's largest slot turn rate must not exceed the table's ``omega_max``
-        (the disturbance bound of (2.8)).
+        (the disturbance bound of (2.8)). ``value_Q``: the state weights the value must carry when
+        they are not the scenario's ``cost.Q`` (formation-in-value tables carry ``Q + mu L``,
+        docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound.
         """
         import numpy as np
 
@@ -221,13 +223,14 @@ class TableSpec:
                 refuse(f"vehicle.{k}", self.vehicle_params.get(k), sp.get(k))
         checks = [("mpc.T", self.T, scenario.mpc.T), ("mpc.T", self.Delta, scenario.mpc.T),
                   ("mpc.horizon", self.N_p, scenario.mpc.horizon),
-                  ("cost.Q", list(self.Q), list(scenario.cost.Q)), ("cost.R", list(self.R), list(scenario.cost.R)),
+                  ("cost.Q", list(self.Q), list(scenario.cost.Q) if value_Q is None else [float(q) for q in value_Q]),
+                  ("cost.R", list(self.R), list(scenario.cost.R)),
                   ("current", list(self.current), list(scenario.current)),
                   ("reference.speed", self.U_s, scenario.reference.speed)]
         for field, have, want in checks:
             if not same(have, want):
                 refuse(field, have, want)
-        omega = scenario_turn_rate(scenario)
+        omega = scenario_turn_rate(scenario) if turn_rate else 0.0
         if omega > self.omega_max * (1 + 1e-6) + 1e-12:
             raise ConfigError(f"reference: the scenario's largest slot turn rate {omega:.4g} rad/s exceeds the "
                               f"omega_max = {self.omega_max:.4g} rad/s {where} was built for; {fix}")
