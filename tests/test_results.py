@@ -83,7 +83,11 @@ def test_cli_version_and_scenarios():
     r = _cli("scenarios")
     assert r.returncode == 0, r.stderr
     names = [ln.split()[0] for ln in r.stdout.splitlines()[1:]]
-    assert names == ["dropouts", "side_by_side", "triangle_obstacle"]
+    from importlib import resources
+
+    shipped = sorted(p.name[:-5] for p in resources.files("reachmpc").joinpath("data").iterdir()
+                     if p.name.endswith(".toml"))
+    assert names == shipped and {"dropouts", "side_by_side", "triangle_obstacle"} <= set(names)
     for name in names:
         assert scenario_path(name).is_file()  # every listed name loads as SCENARIO
 
