@@ -13,6 +13,9 @@ the comparison of their upper layers is like for like.
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -32,6 +35,33 @@ def plan_frame_error(x_plan, x):
     e[..., 0], e[..., 1] = c * e0 + s * e1, -s * e0 + c * e1
     e[..., 2] = wrap_angle(e[..., 2])
     return e
+
+
+@nb.njit(cache=True, nogil=True)
+def _track(x_plan, x, tau_plan, K, lb, ub):
+    """Compiled ``clip(tau_plan + K plan_frame_error(x_plan, x))``: the same operations as
+    :func:`plan_frame_error`, ``wrap_angle`` and ``np.clip`` (``K @ e`` through the same BLAS
+    call), so the result is bit-identical to the NumPy expression (tested)."""
+    e = x_plan - x
+    c, s = math.cos(x_plan[2]), math.sin(x_plan[2])
+    e0, e1 = e[0], e[1]
+    e[0], e[1] = c * e0 + s * e1, -s * e0 + c * e1
+    e[2] = (e[2] + math.pi) % (2.0 * math.pi) - math.pi
+    tau = tau_plan + np.dot(K, e)
+    for i in range(tau.shape[0]):
+        tau[i] = min(max(tau[i], lb[i]), ub[i])
+    return tau
+
+
+@nb.njit(cache=True, nogil=True)
+def _plan_states(Phi, Psi, gamma, x0, taus, xs):
+    """``xs[k + 1] = Phi xs[k] + Psi taus[k] + gamma`` from ``xs[0] = x0`` (same BLAS calls and
+    sums as the NumPy loop it replaces, so bit-identical)."""
+    x = x0.copy()
+    xs[0] = x
+    for k in range(taus.shape[0]):
+        x = np.dot(Phi, x) + np.dot(Psi, taus[k]) + gamma
+        xs[k + 1] = x
 
 
 #: Discount of the fallback LQR design for vehicles whose cruise linearisation has an
@@ -73,7 +103,8 @@ class PlanTracker:
             raise ValueError("inner_Q: must be 6 non-negative weights on (x, y, psi, u, v, r)")
         self.p, self.dt, self.current, self.enabled = p, float(dt), current, bool(enabled)
         self.n = int(round(T / dt))
-        self.K = cruise_lqr_gain(p, dt, R, Q_inner) if enabled else np.zeros((2, NX))
+        self.K = np.ascontiguousarray(cruise_lqr_gain(p, dt, R, Q_inner) if enabled else np.zeros((2, NX)))
+        self._lb, self._ub = p.tau_lb, p.tau_ub
         self.t0 = 0.0
         self.taus = np.zeros((self.n, 2))
         self._stale = False
@@ -96,16 +127,22 @@ class PlanTracker:
         # (2.1) is affine in tau, so one linearisation about the period's start state serves
         # every planned input: x+ = Phi x + Psi tau + gamma (exact ZOH at dt, eq. 2.4).
         d = zoh(*linearize(self._state0, self.taus[0], self.p, self.current), self.dt)
-        xs = np.empty((self.n + 1, NX))
-        xs[0] = x = self._state0
-        for k in range(self.n):
-            x = d.Phi @ x + d.Psi @ self.taus[k] + d.gamma
-            xs[k + 1] = x
-        self.xs = xs
+        self.xs = np.empty((self.n + 1, NX))
+        _plan_states(np.ascontiguousarray(d.Phi), np.ascontiguousarray(d.Psi), d.gamma, self._state0,
+                     np.ascontiguousarray(self.taus), self.xs)
         self._stale = False
 
     def command(self, t: float, state) -> np.ndarray:
         """The input at ``t`` (within the current period): planned input plus ``K e``, clipped."""
+        k = min(max(int(round((t - self.t0) / self.dt)), 0), self.n - 1)
+        if not self.enabled:
+            return np.clip(self.taus[k], self._lb, self._ub)
+        if self._stale:
+            self._predict()
+        return _track(self.xs[k], np.asarray(state, float), self.taus[k], self.K, self._lb, self._ub)
+
+    def command_reference(self, t: float, state) -> np.ndarray:
+        """:meth:`command` on the NumPy definitions (the reference of the tests)."""
         k = min(max(int(round((t - self.t0) / self.dt)), 0), self.n - 1)
         tau = self.taus[k]
         if self.enabled:

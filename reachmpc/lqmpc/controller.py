@@ -68,11 +68,20 @@ from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision, Setup
 from reachmpc.vehicle.discretize import linearize, zoh
-from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain, plan_frame_error
+from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
-from reachmpc.vehicle.model import NU, NX
+from reachmpc.vehicle.model import NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 from reachmpc.lqmpc.qp import SparseQP
+from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
+
+#: OSQP settings of the LQ MPC (justified in docs/lqmpc.md, "Solver settings").
+OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False, warm_starting=True,
+                     verbose=False, adaptive_rho=True, check_termination=5, adaptive_rho_interval=25)
+#: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
+#: wall-clock rule): the reference path of the tests.
+OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
+                            warm_starting=True, verbose=False, adaptive_rho=True)
 
 
 class LQMPC(Controller):
@@ -97,7 +106,14 @@ class LQMPC(Controller):
     inner_Q : 6 floats
         LQR state weights of the low-level gain on (along, cross, psi, u, v, r) errors.
     osqp_settings : dict
-        Overrides of the OSQP settings (tolerances, ``max_iter``, ...).
+        Overrides of :data:`OSQP_SETTINGS` (tolerances, ``max_iter``, ...).
+    rollout : {"compiled", "reference"}
+        Nominal rollout and ZOH along the horizon: the compiled routine
+        (:func:`reachmpc.lqmpc.rollout.nominal_rollout`) or its NumPy reference.
+    warm_start : {"shifted", "zero"}
+        OSQP's starting point: the previous solution shifted by the periods since it (primal
+        and dual), or the nominal (``dz = 0``) with the last dual iterate (the path before
+        issue 10).
     """
 
     name = "lqmpc"
@@ -105,7 +121,8 @@ class LQMPC(Controller):
 
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
-                 inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None):
+                 inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
+                 warm_start="shifted"):
         if not (len(u_bounds) == 2 and u_bounds[0] < u_bounds[1]):
             raise ValueError(f"u_bounds must be (low, high) with low < high, got {u_bounds!r}")
         for nm, val in (("v_max", v_max), ("slack_weight", slack_weight),
@@ -124,8 +141,12 @@ class LQMPC(Controller):
         self.w_slack, self.w_obs = float(slack_weight), float(obstacle_weight)
         self.obstacle_margin, self.plan_steps = float(obstacle_margin), int(plan_steps)
         self.inner_gain, self.inner_Q = bool(inner_gain), np.asarray(inner_Q, float)
-        self.osqp_settings = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
-                                  warm_starting=True, verbose=False, adaptive_rho=True)
+        if rollout not in ("compiled", "reference"):
+            raise ValueError(f"rollout must be 'compiled' or 'reference', got {rollout!r}")
+        if warm_start not in ("shifted", "zero"):
+            raise ValueError(f"warm_start must be 'shifted' or 'zero', got {warm_start!r}")
+        self.rollout, self.warm_start = rollout, warm_start
+        self.osqp_settings = dict(OSQP_SETTINGS)
         self.osqp_settings.update(osqp_settings or {})
 
     # ---------------------------------------------------------------------------------------
@@ -149,7 +170,6 @@ class LQMPC(Controller):
         self.nO = setup.max_obstacles
         self.obstacles: list = [None] * self.nO
         self._seen: dict = {}  # id(obstacle) -> slot
-        self.side = {}  # (block, obstacle) -> passing side +1 / -1
         # reference on the MPC grid t = mT for the whole mission plus one horizon
         M = int(round(sc.duration / self.T)) + self.N + 2
         tg = np.arange(M) * self.T
@@ -157,6 +177,13 @@ class LQMPC(Controller):
         self.xref, self.tref = xr[:, self.V], tr[:, self.V]  # (M, nV, 6), (M, nV, 2)
         self.dref = {(a, b): sc.form.desired_offset(sc.ref, self.V[a], self.V[b], tg)
                      for a, b in self.edges}
+        # formation terms of q for all edges at once: incidence (blocks x edges), offsets (E, M, 2)
+        self._inc = np.zeros((self.nV, len(self.edges)))
+        for e, (a, b) in enumerate(self.edges):
+            self._inc[a, e], self._inc[b, e] = 1.0, -1.0
+        self._dref = (np.stack([self.dref[ab] for ab in self.edges]) if self.edges
+                      else np.zeros((0, M, 2)))
+        self.prm, self._lb, self._ub = packed_params(p), p.tau_lb, p.tau_ub
         self.models = {j: NeighbourModel(p, self.dt, sc.current) for j in self.V[1:]}
         self.communicate, self.predict = setup.communicate, setup.predict
         self._build_qp()
@@ -168,6 +195,8 @@ class LQMPC(Controller):
         self.plan_x = None  # (nV, N+1, 6) predicted states of the last solve
         self.t_solve = None
         self.n_fallback = self.n_solves = 0
+        self._z = self._y = None  # last QP solution (deviations) for the shifted warm start
+        self._sides = np.zeros((self.nV, self.nO), int)  # passing sides, 0 = not chosen yet
 
     def _build_qp(self):
         """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
@@ -292,43 +321,47 @@ class LQMPC(Controller):
         """
         N, nV, p = self.N, self.nV, self.p
         t0 = time.perf_counter()
-        target = self._nominal(m, None if self.t_solve is None else int(round((t - self.t_solve) / self.T)))
-        xbar = np.empty((nV, N + 1, NX))
-        xbar[:, 0] = x0
-        tau_nom = np.empty_like(tau_shift)
-        Phi = np.empty((nV, N, NX, NX))
-        Psi = np.empty((nV, N, NX, NU))
-        for k in range(N):
-            e = plan_frame_error(target[:, k], xbar[:, k])
-            tau_nom[:, k] = np.clip(tau_shift[:, k] + e @ self.K_T.T, p.tau_lb, p.tau_ub)
-            Ph, Ps, gam = zoh(*linearize(xbar[:, k], tau_nom[:, k], p, self.sc.current), self.T)
-            Phi[:, k], Psi[:, k] = Ph, Ps
-            xbar[:, k + 1] = (Ph @ xbar[:, k, :, None] + Ps @ tau_nom[:, k, :, None])[..., 0] + gam
+        since = None if self.t_solve is None else int(round((t - self.t_solve) / self.T))
+        target = self._nominal(m, since)
+        roll = nominal_rollout if self.rollout == "compiled" else nominal_rollout_reference
+        extra = {"prm": self.prm} if self.rollout == "compiled" else {}
+        xbar, tau_nom, Phi, Psi = roll(x0, target, tau_shift, self.K_T, p, self.sc.current, self.T, **extra)
         t1 = time.perf_counter()
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
-        self.qp.update(q, l, u, self.qp.A_values(Phi, Psi, nrm))
+        self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm))
+        z0 = y0 = None
+        if self.warm_start == "shifted" and self._z is not None:
+            # the previous solution shifted by `since` periods: duals and slacks shifted, the
+            # primal states and inputs at the nominal (dz = 0), which is the shifted plan rolled
+            # from the current state (docs/lqmpc.md, "Solver settings")
+            z0, y0 = self.qp.shifted(self._z, since), self.qp.shifted(self._y, since)
+            z0[self.X] = 0.0
+            z0[self.U] = 0.0
         t2 = time.perf_counter()
-        res = self.qp.solve()
+        z, y, inf = self.qp.solve(z0, y0)
         t3 = time.perf_counter()
         self.n_solves += 1
-        solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
-        ok = solved and np.all(np.isfinite(res.x))
+        solved = inf.status_val == osqp.SolverStatus.OSQP_SOLVED
+        ok = solved and np.all(np.isfinite(z))
         if ok:
-            z = res.x
-            self.plan_tau = np.clip(tau_nom + z[self.U], p.tau_lb, p.tau_ub)
+            self.plan_tau = np.clip(tau_nom + z[self.U], self._lb, self._ub)
             self.plan_x = xbar.copy()
             self.plan_x[:, 1:] += z[self.X]
+            self._z, self._y = z, y
         else:  # fall back to the shifted previous plan (already clipped)
             self.n_fallback += 1
             self.plan_tau, self.plan_x = tau_shift, xbar
+            self._z = self._y = None
         self.t_solve = t
-        fallback = None if ok else "qp_" + ("non_finite" if solved else str(res.info.status)).replace(" ", "_")
-        return fallback, {"status": res.info.status, "iters": int(res.info.iter),
+        fallback = None if ok else "qp_" + ("non_finite" if solved else str(inf.status)).replace(" ", "_")
+        return fallback, {"status": inf.status, "iters": int(inf.iter), "t_osqp_ms": 1e3 * inf.solve_time,
+                          "t_osqp_update_ms": 1e3 * inf.update_time,
                           "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
                           "t_solve_ms": 1e3 * (t3 - t2)}
 
     def _vectors(self, t, m, xbar, tau_nom):
-        """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory."""
+        """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory (all blocks,
+        steps, edges and obstacles at once)."""
         N, nV, sc = self.N, self.nV, self.sc
         Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
         xr = self.xref[m + 1 : m + N + 1].transpose(1, 0, 2)  # (nV, N, 6) at k = 1..N
@@ -339,36 +372,39 @@ class LQMPC(Controller):
         e[..., 2] = wrap_angle(e[..., 2])
         q[self.X[:, :, :3]] = 2 * Q * e
         q[self.U] = 2 * R * (tau_nom - tr)
-        for a, b in self.edges:
-            f = (xb[a, :, :2] - xb[b, :, :2]) - self.dref[(a, b)][m + 1 : m + N + 1]
-            q[self.X[a, :, :2]] += 2 * L * f
-            q[self.X[b, :, :2]] -= 2 * L * f
+        if self.edges:  # sum over edges (a, b) of +-2 L (D(y_a - y_b) - d_ab) on a's and b's x, y
+            f = np.einsum("be,bkd->ekd", self._inc, xb[..., :2]) - self._dref[:, m + 1 : m + N + 1]
+            q[self.X[:, :, :2]] += np.einsum("be,ekd->bkd", self._inc, 2 * L * f)
         l, u = np.zeros(self.nz), np.zeros(self.nz)  # dynamics rows: equality 0
-        l[self.U], u[self.U] = self.p.tau_lb - tau_nom, self.p.tau_ub - tau_nom
+        l[self.U], u[self.U] = self._lb - tau_nom, self._ub - tau_nom
         l[self.Sb], u[self.Sb] = self.xb_lb - xb[..., 3:], self.xb_ub - xb[..., 3:]
         nrm = np.zeros((nV, N, self.nO, 2))
         l[self.So], u[self.So] = -np.inf, np.inf
-        for o, ob in enumerate(self.obstacles):
-            if ob is None:
-                continue
-            for b in range(nV):
-                nu = starboard_normal(xr[b, :, 2])
-                sigma = self._passing_side(b, o, ob, xbar[b, 0, :2], starboard_normal(self.xref[m, b, 2]))
-                n_k, b_k = ob.halfplanes(xb[b, :, :2], nu, sigma)
-                nrm[b, :, o] = n_k
-                l[self.So[b, :, o]] = b_k - np.einsum("ij,ij->i", n_k, xb[b, :, :2])
+        live = [(o, ob) for o, ob in enumerate(self.obstacles) if ob is not None]
+        if live:
+            nus = starboard_normal(xr[..., 2]).reshape(nV * N, 2)
+            pts = xb[..., :2].reshape(nV * N, 2)
+            nu0 = starboard_normal(self.xref[m, :, 2])  # (nV, 2)
+            for o, ob in live:  # obstacles (at most the mission's few), blocks and steps at once
+                sigma = self._passing_sides(o, ob, xbar[:, 0, :2], nu0)
+                n_k, b_k = ob.halfplanes(pts, nus, np.repeat(sigma, N)[:, None])
+                nrm[:, :, o] = n_k.reshape(nV, N, 2)
+                l[self.So[:, :, o].ravel()] = b_k - np.einsum("ij,ij->i", n_k, pts)
         return q, l, u, nrm
 
-    def _passing_side(self, b, o, ob, pos, nu):
-        """Side on which vehicle ``b`` passes obstacle ``o``: its side at first sight (starboard
-        on a tie, as COLREG rule 14), flipped only once it is clearly beyond the other side."""
-        cross = ob.cross_track(pos, nu)
-        key = (b, o)
-        if key not in self.side:
-            self.side[key] = -1 if cross < -self.SIDE_TIE else 1
-        elif self.side[key] * cross < -ob.half_width(nu):
-            self.side[key] = -self.side[key]
-        return self.side[key]
+    def _passing_sides(self, o, ob, pos, nu):
+        """Side (+1 / -1, one per block) on which each vehicle passes obstacle ``o``: its side at
+        first sight (starboard on a tie, as COLREG rule 14), flipped only once it is clearly
+        beyond the other side. ``pos`` (nV, 2) nominal start positions, ``nu`` (nV, 2) starboard
+        normals of the reference."""
+        cross = np.einsum("bi,bi->b", pos - ob.centroid, nu)
+        side = self._sides[:, o]
+        new = side == 0
+        side[new] = np.where(cross[new] < -self.SIDE_TIE, -1, 1)
+        hw = np.max(np.abs((ob.vertices - ob.centroid) @ nu.T), axis=0)  # half width per block
+        flip = ~new & (side * cross < -hw)
+        side[flip] = -side[flip]
+        return side
 
     # ---------------------------------------------------------------------------------------
     # Lower layer

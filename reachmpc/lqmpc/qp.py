@@ -89,16 +89,45 @@ class SparseQP:
         P = sp.csc_matrix((np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n))
         self._P = sp.triu(P, format="csc")
         self._Pfull = P
+        # CSC positions of the step-dependent values (Phi_k, k >= 1; Psi_k; obstacle normals),
+        # so an update writes them in place: no concatenation, no permutation per step
+        inv = np.empty(nnz, np.int64)
+        inv[self._perm] = np.arange(nnz)
+        sizes = [nV * N * NX, nV * (N - 1) * NX * NX, nV * N * NX * NU, nV * N * NU, nV * N * NB,
+                 nV * N * NB, nV * N * nO, nV * N * nO, nV * N * nO]
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        self._pos_phi = inv[starts[1] : starts[2]]
+        self._pos_psi = inv[starts[2] : starts[3]]
+        self._pos_n0 = inv[starts[6] : starts[7]]
+        self._pos_n1 = inv[starts[7] : starts[8]]
         # values of the constant entries, written once
         self._l = np.zeros(n)
         self._u = np.zeros(n)
         self._q = np.zeros(n)
         self._z = np.zeros(n)
+        self._y = np.zeros(n)
+        # warm start: entry j of a block's step k comes from step min(k + s, N - 1) when the
+        # previous solution is shifted by s periods (rows mirror the variables, so the same map
+        # shifts the duals)
+        self._step_of = np.empty(n, np.int64)
+        self._shift_base = np.empty(n, np.int64)
+        for idx, w in ((X, NX), (U, NU), (Sb, NB), (So, nO)):
+            if w == 0:
+                continue
+            k = np.broadcast_to(np.arange(N)[None, :, None], idx.shape)
+            self._step_of[idx.ravel()] = k.ravel()
+            self._shift_base[idx.ravel()] = (idx - k * w).ravel()
+        self._shift_width = np.empty(n, np.int64)
+        for idx, w in ((X, NX), (U, NU), (Sb, NB), (So, nO)):
+            if w:
+                self._shift_width[idx.ravel()] = w
         # initial matrix values (the caller's linearisation, no obstacle normals yet)
         self._Ax = self.A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
         self.solver = osqp.OSQP()
         self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
                           -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
+        self._ext = self.solver._solver  # the compiled solver: skips the wrapper's per-call checks
+        self._infty = float(self.solver.constant("OSQP_INFTY"))
 
     def _layout(self):
         N, nO, nV = self.N, self.nO, self.nV
@@ -126,17 +155,40 @@ class SparseQP:
         ]
         return np.concatenate(v)[self._perm]
 
+    def write_A(self, Phi, Psi, nrm):
+        """Write the step-dependent matrix values in place (same result as :meth:`A_values`)."""
+        Ax = self._Ax
+        Ax[self._pos_phi] = Phi[:, 1:].ravel()
+        Ax[self._pos_psi] = Psi.ravel()
+        if self.nO:
+            Ax[self._pos_n0] = nrm[..., 0].ravel()
+            Ax[self._pos_n1] = nrm[..., 1].ravel()
+        return Ax
+
     def update(self, q, l, u, Ax):
-        """New vectors and matrix values (same pattern)."""
-        self.solver.update(q=q, l=l, u=u, Ax=Ax)
+        """New vectors and matrix values (same pattern). ``l, u`` are clipped to OSQP's
+        infinity, as its Python wrapper does."""
+        inf = self._infty
+        l = np.maximum(l, -inf)
+        u = np.minimum(u, inf)
+        self._ext.update_data_vec(q=q, l=l, u=u)
+        self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
         self._Ax, self._q, self._l, self._u = Ax, q, l, u
 
-    def solve(self):
-        """Warm-start at ``z = 0`` (deviations from the nominal) and solve; OSQP's result."""
-        self.solver.warm_start(x=np.zeros(self.nz))
-        res = self.solver.solve(raise_error=False)
-        self._z = res.x.copy()
-        return res
+    def shifted(self, v, s: int):
+        """``v`` (a primal or dual vector) shifted by ``s`` steps, the last step repeated."""
+        k = np.minimum(self._step_of + s, self.N - 1)
+        return v[self._shift_base + k * self._shift_width]
+
+    def solve(self, x0=None, y0=None):
+        """Warm-start and solve: primal at ``x0`` (zeros if None: the nominal), dual at ``y0``
+        (None: OSQP keeps its last dual iterate). Returns ``(x, y, info)``, OSQP's solution and
+        info object read from the compiled solver."""
+        self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
+        self._ext.solve()
+        sol = self._ext.solution
+        self._z, self._y = np.array(sol.x), np.array(sol.y)
+        return self._z, self._y, self._ext.info
 
     def data(self):
         """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and

@@ -9,6 +9,10 @@ Timeline of one sampling period ``[kT, (k+1)T)`` (seed section 2.3, steps 2-7):
    ``(udot, vdot, rdot)`` for the whole period (units m/s^2, m/s^2, rad/s^2);
 3. ``T / dt`` RK4 steps of (2.1), each with the controller's fast :meth:`inner` command.
 
+The RK4 of all vehicles is one call of the compiled twin of (2.1)
+(:func:`reachmpc.vehicle.model.rk4_into`, bit-identical to :func:`~reachmpc.vehicle.model.rk4_step`);
+:func:`rk4_all` is the hook the tests swap for the NumPy definition to show it.
+
 Randomness comes from one seed split (``numpy.random.SeedSequence.spawn``) into independent
 streams for the noise and the channel, so the noise realisation is identical for every controller
 and a run is reproducible bit for bit.
@@ -16,6 +20,7 @@ and a run is reproducible bit for bit.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -25,7 +30,14 @@ import shapely
 from reachmpc.sim.channel import (AcousticChannel, Bernoulli, ChannelConfig, ChannelStats, DuneRange,
                                   GilbertElliott, LinkStats, NoLoss)
 from reachmpc.control.interface import Controller, Setup
-from reachmpc.vehicle.model import NX, rk4_step
+from reachmpc.vehicle.model import NX, packed_params, rk4_into
+
+
+def rk4_all(x, tau, dt, p, current, accel, prm):
+    """One RK4 step of (2.1) for every vehicle: ``x`` (n, 6), ``tau`` (n, 2), ``accel`` (n, 6)."""
+    out = np.empty_like(x)
+    rk4_into(x, tau, dt, prm, float(current[0]), float(current[1]), accel, out)
+    return out
 
 
 class ControllerError(RuntimeError):
@@ -142,6 +154,9 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     xs[0] = x
     lb, ub = p.tau_lb, p.tau_ub
     tol = 1e-9 * np.maximum(1.0, np.abs(ub))
+    lo0, lo1 = (float(v) for v in lb - tol)
+    hi0, hi1 = (float(v) for v in ub + tol)
+    prm = packed_params(p)
     sd = np.sqrt(sc.noise.variance)
     obstacles = sc.obstacle_list
     min_dist, collisions = float("inf"), 0
@@ -153,9 +168,9 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
 
     def check(tau, i, t):
         tau = np.asarray(tau, dtype=float)
-        if tau.shape != (2,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (2,) or not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
             raise ControllerError(f"vehicle {i} at t={t:.2f} s: command {tau!r} is not two finite numbers")
-        if np.any(tau < lb - tol) or np.any(tau > ub + tol):
+        if not (lo0 <= tau[0] <= hi0 and lo1 <= tau[1] <= hi1):
             raise ControllerError(
                 f"vehicle {i} at t={t:.2f} s: command {tau} outside the actuator box [{lb}, {ub}]"
             )
@@ -190,7 +205,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
             k = m * S + s
             tk = k * dt
             tau = np.stack([check(c.inner(tk, x[i].copy(), cmd[i]), i, tk) for i, c in enumerate(ctrls)])
-            x = rk4_step(x, tau, dt, p, sc.current, accel)
+            x = rk4_all(x, tau, dt, p, sc.current, accel, prm)
             if not np.all(np.isfinite(x)):
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
             taus[k] = tau

@@ -84,3 +84,97 @@ def zoh(A, B, c, T: float) -> DiscreteModel:
 def discretize(x0, tau0, T: float, p: VehicleParams, current=(0.0, 0.0)) -> DiscreteModel:
     """Linearise (2.1) about ``(x0, tau0)`` and discretise exactly with ZOH: Phi(T), Psi(T)."""
     return zoh(*linearize(x0, tau0, p, current), T)
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled twins (numba): one linearisation + exact ZOH per call, no NumPy dispatch. Same
+# algorithm as :func:`linearize` + :func:`zoh` (degree-12 Taylor, scaling and squaring), written
+# on the 6 x 9 top block of the augmented generator: its last three rows are zero, so
+# ``[[F, G], [0, 0]] @ [[E11, E12], [0, I]] = [[F E11, F E12 + G], [0, 0]]``. Agreement with the
+# NumPy path to 1e-12 is tested (tests/test_discretize.py).
+# ---------------------------------------------------------------------------------------------
+
+import numba as _nb  # noqa: E402
+
+from reachmpc.vehicle.model import dynamics_into, jacobians_into  # noqa: E402
+
+_NA = NX + NU + 1  # columns of the augmented generator
+
+
+@_nb.njit(cache=True, nogil=True)
+def zoh_into(A, B, c, T, Phi, Psi, gamma, order=12):
+    """Compiled :func:`zoh` of one affine model ``xdot = A x + B tau + c`` over ``T``: writes
+    ``Phi`` (6, 6), ``Psi`` (6, 2), ``gamma`` (6,)."""
+    n = A.shape[0]
+    m = n + B.shape[1] + 1
+    F = np.empty((n, m))  # top block of T * [[A, B, c], [0, 0, 0]]
+    for i in range(n):
+        for j in range(n):
+            F[i, j] = T * A[i, j]
+        for j in range(B.shape[1]):
+            F[i, n + j] = T * B[i, j]
+        F[i, m - 1] = T * c[i]
+    norm = 0.0
+    for i in range(n):
+        s = 0.0
+        for j in range(m):
+            s += abs(F[i, j])
+        norm = max(norm, s)
+    sq = 0
+    if norm > 0.5:
+        sq = max(0, int(math.ceil(math.log2(norm / 0.5))))
+    scale = 2.0 ** sq
+    for i in range(n):
+        for j in range(m):
+            F[i, j] = F[i, j] / scale
+    # Horner: E = I + A/order; E = I + (A @ E) / k  (top block only: E = [[E1, E2], [0, I]])
+    E = np.empty((n, m))
+    W = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            E[i, j] = F[i, j] / order + (1.0 if i == j else 0.0)
+    for k in range(order - 1, 0, -1):
+        for i in range(n):
+            for j in range(m):
+                s = F[i, j] if j >= n else 0.0  # F12 @ I
+                for l in range(n):
+                    s += F[i, l] * E[l, j]
+                W[i, j] = s / k + (1.0 if i == j else 0.0)
+        E, W = W, E
+    for _ in range(sq):  # E @ E on the top block
+        for i in range(n):
+            for j in range(m):
+                s = E[i, j] if j >= n else 0.0
+                for l in range(n):
+                    s += E[i, l] * E[l, j]
+                W[i, j] = s
+        E, W = W, E
+    for i in range(n):
+        for j in range(n):
+            Phi[i, j] = E[i, j]
+        for j in range(B.shape[1]):
+            Psi[i, j] = E[i, n + j]
+        gamma[i] = E[i, m - 1]
+
+
+@_nb.njit(cache=True, nogil=True)
+def discretize_into(x0, tau0, T, prm, cx, cy, Phi, Psi, gamma):
+    """Compiled :func:`discretize` of one vehicle (``prm`` from
+    :func:`reachmpc.vehicle.model.packed_params`): linearise (2.1) about ``(x0, tau0)``,
+    ``c = f - A x0 - B tau0``, and discretise exactly over ``T`` (eq. 2.4)."""
+    A = np.empty((6, 6))
+    B = np.empty((6, 2))
+    f = np.empty(6)
+    jacobians_into(x0, prm, A, B)
+    dynamics_into(x0, tau0, prm, cx, cy, f)
+    c = np.empty(6)
+    for i in range(6):
+        s = f[i]
+        ax = 0.0
+        for j in range(6):
+            ax += A[i, j] * x0[j]
+        bt = 0.0
+        for j in range(2):
+            bt += B[i, j] * tau0[j]
+        c[i] = s - ax - bt
+    zoh_into(A, B, c, T, Phi, Psi, gamma)

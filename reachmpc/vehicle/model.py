@@ -280,3 +280,94 @@ def jacobians(x, tau, p: VehicleParams):
     B[..., 3, 0] = 1.0 / m11
     B[..., 5, 1] = 1.0 / m33
     return A, B
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled twin of (2.1) for the simulator and the LQ MPC's rollout (numba, scalar loops).
+#
+# The expressions below are those of :func:`dynamics`, :func:`rk4_step` and :func:`jacobians`
+# with the same operation order (left-to-right products, the same sums), so the results agree
+# bit for bit with the NumPy definition on the same machine (tests/test_model_compiled.py checks
+# this over random states); :func:`dynamics` stays the one definition, these are its twin.
+# ---------------------------------------------------------------------------------------------
+
+import numba as _nb  # noqa: E402
+
+
+def packed_params(p: VehicleParams) -> np.ndarray:
+    """The coefficients the compiled twin reads, in the order
+    ``[m11, m22, m33, X_u, X_uu, Y_v, Y_vv, N_r, N_rr]`` (float64)."""
+    return np.array([p.m11, p.m22, p.m33, p.X_u, p.X_uu, p.Y_v, p.Y_vv, p.N_r, p.N_rr], float)
+
+
+@_nb.njit(cache=True, nogil=True)
+def dynamics_into(x, tau, prm, cx, cy, out):
+    """Compiled :func:`dynamics` of one vehicle: ``out[:] = f(x, tau)`` (``x`` (6,), ``tau``
+    (2,), ``prm`` from :func:`packed_params`, current ``(cx, cy)``)."""
+    m11, m22, m33 = prm[0], prm[1], prm[2]
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    c, s = math.cos(psi), math.sin(psi)
+    out[0] = u * c - v * s + cx
+    out[1] = u * s + v * c + cy
+    out[2] = r
+    out[3] = (tau[0] + m22 * v * r + prm[3] * u + prm[4] * abs(u) * u) / m11
+    out[4] = (-m11 * u * r + prm[5] * v + prm[6] * abs(v) * v) / m22
+    out[5] = (tau[1] - (m22 - m11) * u * v + prm[7] * r + prm[8] * abs(r) * r) / m33
+
+
+@_nb.njit(cache=True, nogil=True)
+def rk4_into(x, tau, dt, prm, cx, cy, accel, out):
+    """Compiled :func:`rk4_step` for ``n`` vehicles: ``x`` (n, 6), ``tau`` (n, 2), ``accel``
+    (n, 6) constant additive disturbance on ``xdot``; writes ``out`` (n, 6)."""
+    h2, h6 = 0.5 * dt, dt / 6.0
+    k1 = np.empty(6)
+    k2 = np.empty(6)
+    k3 = np.empty(6)
+    k4 = np.empty(6)
+    z = np.empty(6)
+    for i in range(x.shape[0]):
+        xi, ti, ai = x[i], tau[i], accel[i]
+        dynamics_into(xi, ti, prm, cx, cy, k1)
+        for j in range(6):
+            k1[j] = k1[j] + ai[j]
+            z[j] = xi[j] + h2 * k1[j]
+        dynamics_into(z, ti, prm, cx, cy, k2)
+        for j in range(6):
+            k2[j] = k2[j] + ai[j]
+            z[j] = xi[j] + h2 * k2[j]
+        dynamics_into(z, ti, prm, cx, cy, k3)
+        for j in range(6):
+            k3[j] = k3[j] + ai[j]
+            z[j] = xi[j] + dt * k3[j]
+        dynamics_into(z, ti, prm, cx, cy, k4)
+        for j in range(6):
+            k4[j] = k4[j] + ai[j]
+            out[i, j] = xi[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+
+@_nb.njit(cache=True, nogil=True)
+def jacobians_into(x, prm, A, B):
+    """Compiled :func:`jacobians` of one vehicle: fills ``A`` (6, 6) and ``B`` (6, 2)."""
+    m11, m22, m33 = prm[0], prm[1], prm[2]
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    c, s = math.cos(psi), math.sin(psi)
+    A[:, :] = 0.0
+    B[:, :] = 0.0
+    A[0, 2] = -u * s - v * c
+    A[0, 3] = c
+    A[0, 4] = -s
+    A[1, 2] = u * c - v * s
+    A[1, 3] = s
+    A[1, 4] = c
+    A[2, 5] = 1.0
+    A[3, 3] = (prm[3] + 2.0 * prm[4] * abs(u)) / m11
+    A[3, 4] = m22 * r / m11
+    A[3, 5] = m22 * v / m11
+    A[4, 3] = -m11 * r / m22
+    A[4, 4] = (prm[5] + 2.0 * prm[6] * abs(v)) / m22
+    A[4, 5] = -m11 * u / m22
+    A[5, 3] = -(m22 - m11) * v / m33
+    A[5, 4] = -(m22 - m11) * u / m33
+    A[5, 5] = (prm[7] + 2.0 * prm[8] * abs(r)) / m33
+    B[3, 0] = 1.0 / m11
+    B[5, 1] = 1.0 / m33
