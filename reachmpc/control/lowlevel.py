@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from reachmpc.vehicle.discretize import linearize, zoh
+from reachmpc.vehicle.discretize import linearize, zoh, zoh_single
 from reachmpc.vehicle.frames import wrap_angle
 from reachmpc.vehicle.model import NX, VehicleParams
 
@@ -123,13 +123,23 @@ class PlanTracker:
         self._state0 = np.asarray(state, float).copy()
         self._stale = self.enabled
 
-    def _predict(self):
+    def _predict(self, reference: bool = False):
         # (2.1) is affine in tau, so one linearisation about the period's start state serves
         # every planned input: x+ = Phi x + Psi tau + gamma (exact ZOH at dt, eq. 2.4).
-        d = zoh(*linearize(self._state0, self.taus[0], self.p, self.current), self.dt)
-        self.xs = np.empty((self.n + 1, NX))
-        _plan_states(np.ascontiguousarray(d.Phi), np.ascontiguousarray(d.Psi), d.gamma, self._state0,
-                     np.ascontiguousarray(self.taus), self.xs)
+        lin = linearize(self._state0, self.taus[0], self.p, self.current)
+        if reference:  # the NumPy definitions (tests): batched zoh, Python loop
+            d = zoh(*lin, self.dt)
+            xs = np.empty((self.n + 1, NX))
+            xs[0] = x = self._state0
+            for k in range(self.n):
+                x = d.Phi @ x + d.Psi @ self.taus[k] + d.gamma
+                xs[k + 1] = x
+            self.xs = xs
+        else:  # compiled, bit-identical (tests/test_lowlevel.py)
+            d = zoh_single(*lin, self.dt)
+            self.xs = np.empty((self.n + 1, NX))
+            _plan_states(np.ascontiguousarray(d.Phi), np.ascontiguousarray(d.Psi), d.gamma,
+                         self._state0, np.ascontiguousarray(self.taus), self.xs)
         self._stale = False
 
     def command(self, t: float, state) -> np.ndarray:
@@ -147,6 +157,6 @@ class PlanTracker:
         tau = self.taus[k]
         if self.enabled:
             if self._stale:
-                self._predict()
+                self._predict(reference=True)
             tau = tau + self.K @ plan_frame_error(self.xs[k], state)
         return np.clip(tau, self.p.tau_lb, self.p.tau_ub)
