@@ -68,3 +68,28 @@ def test_batched_discretisation_matches_single():
         d1 = discretize(xs[k], taus[k], T, LAUV)
         assert np.allclose(dmb.Phi[k], d1.Phi) and np.allclose(dmb.Psi[k], d1.Psi)
         assert np.allclose(dmb.gamma[k], d1.gamma)
+
+
+def test_compiled_discretisation_matches_numpy():
+    """discretize_into (compiled, structured 6 x 9 Taylor) agrees with linearize + zoh to 1e-12
+    on the operating range; zoh_single (the lower layer's) is bit-identical to zoh."""
+    from reachmpc.vehicle.discretize import discretize_into, zoh_single
+    from reachmpc.vehicle.model import REMUS100, packed_params
+
+    rng = np.random.default_rng(5)
+    for p in (LAUV, REMUS100):
+        prm = packed_params(p)
+        for _ in range(100):
+            x = rng.normal(size=6) * [40.0, 40.0, 3.0, 0.5, 0.3, 0.3] + [0, 0, 0, 1.0, 0, 0]
+            tau = rng.uniform([0.0, -4.4], [12.0, 4.4])
+            for h in (0.05, 0.5):
+                ref = discretize(x, tau, h, p, (0.1, -0.2))
+                Phi, Psi, g = np.empty((6, 6)), np.empty((6, 2)), np.empty(6)
+                discretize_into(x, tau, h, prm, 0.1, -0.2, Phi, Psi, g)
+                np.testing.assert_allclose(Phi, ref.Phi, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(Psi, ref.Psi, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(g, ref.gamma, rtol=1e-12, atol=1e-12)
+                lin = linearize(x, tau, p, (0.1, -0.2))
+                one, batched = zoh_single(*lin, h), zoh(*lin, h)
+                for a, b in zip(one, batched):
+                    np.testing.assert_array_equal(a, b)

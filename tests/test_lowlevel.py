@@ -43,3 +43,19 @@ def test_inner_loop_rejects_a_disturbance():
     err_c = np.linalg.norm(plan_frame_error(x_ref, x_c)[[0, 1, 2, 5]])
     err_o = np.linalg.norm(plan_frame_error(x_ref, x_o)[[0, 1, 2, 5]])
     assert err_c < 0.75 * err_o
+
+
+def test_compiled_command_bit_identical_to_numpy():
+    """PlanTracker.command (compiled) equals command_reference (plan_frame_error, K @ e, clip,
+    NumPy ZOH and loop) bit for bit, including saturated commands and wrapped headings."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        fast, ref = (PlanTracker(LAUV, DT, T, R) for _ in range(2))
+        x0 = rng.normal(size=6) * [5.0, 5.0, 3.0, 0.3, 0.2, 0.2] + [0, 0, 0, 1.0, 0, 0]
+        taus = rng.uniform([-2.0, -6.0], [14.0, 6.0], size=(3, 2))
+        fast.plan(0.0, x0, taus)
+        ref.plan(0.0, x0, taus)
+        for k in range(10):
+            x = x0 + rng.normal(size=6) * [1.0, 1.0, 3.5, 0.2, 0.2, 0.2]
+            np.testing.assert_array_equal(fast.command(k * DT, x), ref.command_reference(k * DT, x))
+        np.testing.assert_array_equal(fast.xs, ref.xs)

@@ -142,3 +142,113 @@ def test_bad_options_raise():
         LQMPC(u_bounds=(1.0, 0.0))
     with pytest.raises(ValueError, match="obstacle_margin"):
         LQMPC(obstacle_margin=-1.0)
+
+
+# --- issue 10: the compiled path against the reference path -----------------------------------
+
+def test_compiled_rollout_matches_reference():
+    """nominal_rollout (numba) equals the Python loop of plan_frame_error + linearize + zoh to
+    1e-9, with saturated corrections and a heading that wraps."""
+    from reachmpc.control.lowlevel import cruise_lqr_gain
+    from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
+
+    rng = np.random.default_rng(4)
+    K = cruise_lqr_gain(LAUV, 0.5, (0.02, 0.2))
+    for nV, N in ((1, 5), (3, 20), (2, 40)):
+        x0 = rng.normal(size=(nV, 6)) * [3, 3, 0.3, 0.1, 0.05, 0.05] + [0, 0, 3.1, 1.0, 0, 0]
+        tgt = np.cumsum(np.tile([0.5, 0, 0, 0, 0, 0], (nV, N, 1)), axis=1) + [0, 0, 3.1, 1.0, 0, 0]
+        tgt = tgt + rng.normal(size=(nV, N, 6)) * 0.3
+        ts = np.tile([LAUV.trim_thrust(1.0), 0.0], (nV, N, 1)) + rng.normal(size=(nV, N, 2)) * 4
+        new = nominal_rollout(x0, tgt, ts, K, LAUV, (0.05, -0.1), 0.5)
+        ref = nominal_rollout_reference(x0, tgt, ts, K, LAUV, (0.05, -0.1), 0.5)
+        assert np.any(ref[1] == LAUV.tau_ub) or np.any(ref[1] == LAUV.tau_lb)
+        for a, b in zip(new, ref):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def _vectors_loop(c, m, xbar, tau_nom):
+    """q, l, u built per edge, block and obstacle in Python loops (the pre-issue-10 code)."""
+    from reachmpc.vehicle.frames import wrap_angle
+
+    N, nV, sc = c.N, c.nV, c.sc
+    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+    xr = c.xref[m + 1 : m + N + 1].transpose(1, 0, 2)
+    tr = c.tref[m : m + N].transpose(1, 0, 2)
+    xb = xbar[:, 1:]
+    q = np.zeros(c.nz)
+    e = xb[..., :3] - xr[..., :3]
+    e[..., 2] = wrap_angle(e[..., 2])
+    q[c.X[:, :, :3]] = 2 * Q * e
+    q[c.U] = 2 * R * (tau_nom - tr)
+    for a, b in c.edges:
+        f = (xb[a, :, :2] - xb[b, :, :2]) - c.dref[(a, b)][m + 1 : m + N + 1]
+        q[c.X[a, :, :2]] += 2 * L * f
+        q[c.X[b, :, :2]] -= 2 * L * f
+    l, u = np.zeros(c.nz), np.zeros(c.nz)
+    l[c.U], u[c.U] = c.p.tau_lb - tau_nom, c.p.tau_ub - tau_nom
+    l[c.Sb], u[c.Sb] = c.xb_lb - xb[..., 3:], c.xb_ub - xb[..., 3:]
+    l[c.So], u[c.So] = -np.inf, np.inf
+    for o, ob in enumerate(c.obstacles):
+        if ob is None:
+            continue
+        for b in range(nV):
+            sigma = c._sides[b, o]  # chosen by the vectorised call just before
+            n_k, b_k = ob.halfplanes(xb[b, :, :2], starboard_normal(xr[b, :, 2]), sigma)
+            l[c.So[b, :, o]] = b_k - np.einsum("ij,ij->i", n_k, xb[b, :, :2])
+    return q, l, u
+
+
+def test_vectorised_qp_vectors_match_loops():
+    """The vectorised q, l, u (triangle: three edges, obstacle seen) equal the per-edge and
+    per-block loops, and the in-place matrix write equals the permuted concatenation."""
+    sc = load_scenario(scenario_path("triangle_obstacle"))
+    c = LQMPC()
+    c.reset(Setup.for_vehicle(sc, 0))
+    rng = np.random.default_rng(2)
+    m = 90  # the obstacle is in view at t = 45 s
+    t = m * sc.mpc.T
+    xbar = c.xref[m : m + c.N + 1].transpose(1, 0, 2) + rng.normal(size=(c.nV, c.N + 1, 6)) * 0.5
+    tau_nom = c.tref[m : m + c.N].transpose(1, 0, 2) + rng.normal(size=(c.nV, c.N, 2))
+    c._see(sc.visible_obstacles(t))
+    assert c.obstacles[0] is not None and len(c.edges) == 3
+    q, l, u, nrm = c._vectors(t, m, xbar, tau_nom)
+    q2, l2, u2 = _vectors_loop(c, m, xbar, tau_nom)
+    np.testing.assert_allclose(q, q2, rtol=1e-13, atol=1e-12)
+    np.testing.assert_array_equal(l, l2)
+    np.testing.assert_array_equal(u, u2)
+    Phi, Psi = rng.normal(size=(c.nV, c.N, 6, 6)), rng.normal(size=(c.nV, c.N, 6, 2))
+    np.testing.assert_array_equal(c.qp.write_A(Phi, Psi, nrm).copy(), c.qp.A_values(Phi, Psi, nrm))
+
+
+def test_shifted_warm_start_moves_each_step_forward():
+    sc = side_by_side(mpc=MPCSection(horizon=4, T=0.5))
+    c = LQMPC()
+    c.reset(Setup.for_vehicle(sc, 0))
+    z = np.arange(c.nz, dtype=float)
+    for s in (1, 2, 9):
+        w = c.qp.shifted(z, s)
+        for idx in (c.X, c.U, c.Sb):
+            k = np.minimum(np.arange(c.N) + s, c.N - 1)
+            np.testing.assert_array_equal(w[idx], z[idx[:, k]])
+
+
+@pytest.mark.parametrize("scenario,noise", [("side_by_side", (0.0, 0.25)), ("triangle_obstacle", (0.0, 0.1))])
+def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
+    """The new path (compiled rollout, shifted warm start, OSQP_SETTINGS) against the old one
+    (NumPy rollout, zero primal warm start, the old settings) on a fixed seed: both solve every
+    QP to the same tolerance (1e-4), so trajectories agree to well below the formation scale
+    and the metrics to 0.1 %."""
+    from reachmpc.lqmpc.controller import OSQP_SETTINGS_BEFORE
+    from reachmpc.mission.scenario import NoiseSection
+
+    sc = load_scenario(scenario_path(scenario)).with_(duration=50.0, noise=NoiseSection(*noise))
+    new = simulate(sc, lambda i: LQMPC(), seed=3)
+    old = simulate(sc, lambda i: LQMPC(rollout="reference", warm_start="zero",
+                                      osqp_settings=OSQP_SETTINGS_BEFORE), seed=3)
+    assert new.fallback_count == old.fallback_count == 0
+    assert np.max(np.abs(new.x[..., :2] - old.x[..., :2])) < 1e-2
+    assert np.max(np.abs(new.x[..., 2] - old.x[..., 2])) < 1e-3
+    mn, mo = metrics(new), metrics(old)
+    for k in mn:
+        assert abs(mn[k] - mo[k]) <= 1e-3 * abs(mo[k]) + 1e-9, (k, mn[k], mo[k])
+    assert new.collisions == old.collisions

@@ -98,3 +98,27 @@ def test_tracker_converges_without_noise():
     res = simulate(sc, lambda i: SlotTracker())
     err = np.linalg.norm(res.x[-1, :, :2] - res.x_ref[-1, :, :2], axis=-1)
     assert np.all(err < 1.0)
+
+
+def test_compiled_simulator_bit_identical_to_numpy_path(monkeypatch):
+    """The closed loop with the compiled RK4 and lower layer equals, bit for bit, the loop on the
+    NumPy definitions (model.rk4_step, PlanTracker.command_reference), noise and obstacle on; the
+    LQ MPC is the controller (it uses the shared PlanTracker and is deterministic)."""
+    import reachmpc.sim.simulate as S
+    from reachmpc.control.lowlevel import PlanTracker
+    from reachmpc.control.registry import factory
+    from reachmpc.mission.scenario import scenario_path
+
+    from reachmpc.mission.scenario import NoiseSection
+
+    sc = load_scenario(scenario_path("triangle_obstacle")).with_(duration=44.0,
+                                                                 noise=NoiseSection(mean=0.0, variance=0.1))
+    assert sc.obstacles[0].appear_time < 45.0
+    make = factory("lqmpc")
+    fast = simulate(sc, make(sc), seed=7)
+    monkeypatch.setattr(S, "rk4_all", lambda x, tau, dt, p, cur, acc, prm: rk4_step(x, tau, dt, p, cur, acc))
+    monkeypatch.setattr(PlanTracker, "command", PlanTracker.command_reference)
+    ref = simulate(sc, make(sc), seed=7)
+    np.testing.assert_array_equal(fast.x, ref.x)
+    np.testing.assert_array_equal(fast.tau, ref.tau)
+    assert fast.min_obstacle_distance == ref.min_obstacle_distance
