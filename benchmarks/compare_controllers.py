@@ -55,14 +55,124 @@ def mission(make, sc, seed=0):
             "local_updates": [r.stats for r in res.local_updates]}
 
 
-def step_times(make, n, duration, seed=0):
-    """Per-vehicle step time on a line-abreast formation of n (two neighbours each)."""
+#: Formation sizes of the speed section (fixed neighbour count: two each, line abreast).
+SPEED_NS, SPEED_NS_QUICK = (2, 5, 10, 20, 50), (2, 5)
+#: An 8 m x 8 m box across the middle of the formation, 20 m ahead, in view from the first step.
+SPEED_OBSTACLE = ((20.0, -4.0), (28.0, -4.0), (28.0, 4.0), (20.0, 4.0))
+#: Per-phase keys of the LQ MPC's step info (reachmpc.lqmpc.controller.LQMPC._solve), in ms.
+LQ_PHASES = ("t_linearise_ms", "t_update_ms", "t_solve_ms", "t_osqp_ms", "t_osqp_update_ms")
+
+
+def _stats(v):
+    v = np.asarray(v, float)
+    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(np.max(v))}
+
+
+def speed_scenario(n, duration, obstacle=False):
+    """The side-by-side mission widened to a line abreast of ``n`` (10 m apart, two neighbours
+    each), optionally with :data:`SPEED_OBSTACLE` visible from ``t = 0``."""
+    from reachmpc.mission.scenario import ObstacleSection
+
     base = load_scenario(scenario_path("side_by_side"))
     f = Formation.line_abreast(n, spacing=10.0, neighbours=2)
-    sc = base.with_(formation=FormationSection(offsets=f.offsets, edges=f.edges), duration=float(duration))
+    obs = (ObstacleSection(polygon=SPEED_OBSTACLE, appear_time=0.0, safety_radius=2.0),) if obstacle else ()
+    return base.with_(formation=FormationSection(offsets=f.offsets, edges=f.edges), duration=float(duration),
+                      obstacles=obs)
+
+
+def step_times(make, n, duration, seed=0, obstacle=False):
+    """Per-vehicle upper-layer step time (wall, ms) on :func:`speed_scenario`: median / p99 / max
+    over every vehicle and step but the first (``first_step_ms``: one-off set-up, reported apart),
+    and for the LQ MPC its phases (``phases``: rollout + ZOH, QP update, solve call, OSQP's own
+    solve and matrix-update times) and OSQP iterations."""
+    sc = speed_scenario(n, duration, obstacle)
     res = simulate(sc, make(sc), seed=seed)
-    st = res.step_times[1:].ravel() * 1e3
-    return {"median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99))}
+    st = res.step_times * 1e3
+    out = {**_stats(st[1:].ravel()), "first_step_ms": float(st[0].max()), "steps": int(st[1:].size),
+           "collisions": res.collisions}
+    infos = [inf for row in res.infos[1:] for inf in row]
+    phases = {k: _stats([inf[k] for inf in infos if k in inf]) for k in LQ_PHASES if any(k in inf for inf in infos)}
+    if phases:
+        done = [inf for inf in infos if "t_solve_ms" in inf]
+        steps = st[1:].ravel()[[k for k, inf in enumerate(infos) if "t_solve_ms" in inf]]
+        other = steps - np.array([inf["t_linearise_ms"] + inf["t_update_ms"] + inf["t_solve_ms"] for inf in done])
+        phases["t_other_ms"] = _stats(other)  # neighbour estimates, tracker hand-over, message
+        out["phases"] = phases
+        out["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in done])),
+                             "p99": float(np.percentile([inf["iters"] for inf in done], 99))}
+    return out
+
+
+def speed_section(ctrls, quick, out):
+    """Both controllers, the same missions, serial and interleaved (n by n, obstacle off then on)
+    so they meet the same machine load. The reach-set MPC runs with ``local_updates=False`` here:
+    with an obstacle in view its step is the obstacle-rejecting step it takes while a local value
+    update is pending (issue 10 item 3); the update itself is timed by the missions section."""
+
+    rs_noupd = factory("reachset", table=ctrls["reachset"].table, local_updates=False)
+    makers = {"lqmpc": ctrls["lqmpc"], "reachset": rs_noupd}
+    ns = SPEED_NS_QUICK if quick else SPEED_NS
+    dur = 15.0 if quick else 40.0
+    warm = {}
+    for name, make in makers.items():  # compile / load before any timing (numba, JAX, tables)
+        t0 = time.perf_counter()
+        step_times(make, 2, 2 * 0.5, obstacle=True)
+        warm[name] = time.perf_counter() - t0
+    out["speed_warmup_s"] = warm
+    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions, warm "
+          f"(compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s)")
+    print(f"{'n':>4}{'obst':>5}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'OSQP med':>10}{'RS med':>9}{'RS p99':>9}"
+          f"{'RS max':>9}{'RS/LQ':>8}")
+    obst_runs = {}
+    for n in ns:
+        for obstacle in (False, True):
+            a = step_times(makers["lqmpc"], n, dur, obstacle=obstacle)
+            b = step_times(makers["reachset"], n, dur, obstacle=obstacle)
+            ratio = b["median_ms"] / a["median_ms"]
+            row = {"lqmpc": a, "reachset": b, "ratio_median": ratio}
+            if obstacle:
+                obst_runs[n] = row
+            else:
+                out["speed"][n] = row
+            osqp = a["phases"]["t_osqp_ms"]["median_ms"]
+            print(f"{n:>4}{'yes' if obstacle else 'no':>5}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
+                  f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
+    out["speed_obstacle"] = obst_runs
+    ph = out["speed"][ns[0]]["lqmpc"]["phases"]
+    print(f"LQ MPC phases at n = {ns[0]} (median ms): " + ", ".join(
+        f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in ph.items()))
+
+
+def speed_goals(out, T, wall_s, quick):
+    """Issue 10's speed goals, each with its figure (``met`` False where missed)."""
+    sp, so = out["speed"], out["speed_obstacle"]
+    ns = sorted(sp)
+    lq = sp[2]["lqmpc"]
+    rows = [(n, o, r) for n in ns for o, r in ((False, sp[n]), (True, so[n]))]
+    rs_med = max(r["reachset"]["median_ms"] for _, _, r in rows)
+    rs_p99 = max(r["reachset"]["p99_ms"] for _, _, r in rows)
+    ratio = max(r["ratio_median"] for _, _, r in rows)
+    steps = [r[c]["max_ms"] for _, _, r in rows for c in ("lqmpc", "reachset")]
+    steps += [r[c]["max_ms"] for m in out["missions"].values() for c, r in m.items() if r and "max_ms" in r]
+    covered = "speed runs" + (" + missions" if any("max_ms" in r for m in out["missions"].values()
+                                                   for r in m.values() if r) else " (missions report no max)")
+    flat = sp[ns[-1]]["reachset"]["median_ms"] / sp[ns[0]]["reachset"]["median_ms"]
+    goals = [
+        ("LQ MPC pair, N_p = 20: median step <= 1.0 ms", lq["median_ms"] <= 1.0, f"{lq['median_ms']:.3f} ms"),
+        ("LQ MPC pair, N_p = 20: p99 step <= 2 ms", lq["p99_ms"] <= 2.0, f"{lq['p99_ms']:.3f} ms"),
+        ("reach-set median <= 0.1 ms per vehicle, with and without obstacle", rs_med <= 0.1,
+         f"worst {rs_med:.3f} ms over n = {ns}"),
+        ("reach-set p99 <= 0.3 ms per vehicle, with and without obstacle", rs_p99 <= 0.3,
+         f"worst {rs_p99:.3f} ms over n = {ns}"),
+        ("ratio of medians reach-set / LQ MPC <= 0.1 for every n", ratio <= 0.1, f"worst {ratio:.3f}"),
+        (f"max controller step time below T = {T:g} s", max(steps) < 1e3 * T,
+         f"{max(steps):.1f} ms ({covered})"),
+        (f"reach-set per-vehicle time flat in n (n = {ns[-1]} within 1.5x of n = {ns[0]})", flat <= 1.5,
+         f"{flat:.2f}x"),
+    ]
+    if not quick:
+        goals.append(("full run >= 4x faster than 334 s", wall_s <= 334.0 / 4, f"{wall_s:.0f} s"))
+    return goals
 
 
 def main(argv=None):
@@ -119,15 +229,7 @@ def main(argv=None):
                   f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
 
     # --- step time and scaling (serial, so the two controllers meet the same machine load) ------
-    ns = (2, 5) if args.quick else (2, 5, 10, 20)
-    dur = 15.0 if args.quick else 40.0
-    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions")
-    print(f"{'n':>4}{'LQ med':>10}{'LQ p99':>10}{'RS med':>10}{'RS p99':>10}{'RS/LQ':>9}")
-    for n in ns:
-        a, b = step_times(ctrls["lqmpc"], n, dur), step_times(ctrls["reachset"], n, dur)
-        ratio = b["median_ms"] / a["median_ms"]
-        out["speed"][n] = {"lqmpc": a, "reachset": b, "ratio_median": ratio}
-        print(f"{n:>4}{a['median_ms']:>10.3f}{a['p99_ms']:>10.3f}{b['median_ms']:>10.3f}{b['p99_ms']:>10.3f}{ratio:>9.3f}")
+    speed_section(ctrls, args.quick, out)
 
     # --- goals -----------------------------------------------------------------------------------
     sp = out["speed"][2]
@@ -140,6 +242,7 @@ def main(argv=None):
          f"{sp['reachset']['p99_ms']:.3f} ms (n=2)"),
         ("zero collisions (reach-set)", rs_coll == 0, f"{rs_coll} reach-set, {coll} both"),
     ]
+    goals += speed_goals(out, load_scenario(scenario_path("side_by_side")).mpc.T, time.perf_counter() - t0, args.quick)
     out["goals"] = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]
     print("\ngoals")
     for g, ok, d in goals:

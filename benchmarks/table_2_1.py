@@ -4,7 +4,8 @@ The pair side by side on the sine wave at 1 m/s (``reachmpc/data/side_by_side.to
 communication modes (none; ideal; 0.1 s delay = 150 m, with prediction) x three noise levels,
 10 seeds each, the no-noise no-delay case, and the delay rows without prediction to test the
 third conclusion. Prints our mean (std) beside the seed's numbers, checks the seed's three
-conclusions, and times the LQ MPC step for N_p in {10, 20, 40}.
+conclusions, and times the LQ MPC step for N_p in {10, 20, 40} (warm, after one compiling run;
+per vehicle median / p99 / max, the phases of the step and OSQP's own solve time).
 
     python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--json out.json]
 """
@@ -18,9 +19,44 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from reachmpc.control.registry import factory
-from reachmpc.sim.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, check_conclusions,
-                                      find_cell, run_cells, step_time_benchmark, table_cells)
+from reachmpc.mission.scenario import MPCSection, load_scenario, scenario_path
+from reachmpc.sim.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, check_conclusions,
+                                      find_cell, run_cells, table_cells)
+from reachmpc.sim.simulate import simulate
+
+#: Phases of the LQ MPC step (reachmpc.lqmpc.controller.LQMPC._solve info), ms.
+PHASES = ("t_linearise_ms", "t_update_ms", "t_solve_ms", "t_osqp_ms", "t_osqp_update_ms")
+
+
+def _stats(v):
+    v = np.asarray(v, float)
+    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(np.max(v))}
+
+
+def step_times(make, horizons=(10, 20, 40), duration=60.0, seed=0) -> dict:
+    """Upper-layer step time (the whole :meth:`step`) of the pair, ideal channel, noise (0, 0.1),
+    per prediction horizon: per vehicle median / p99 / max (ms), the step's phases and OSQP's
+    iterations. Warm: one short run per horizon first (numba compilation, OSQP set-up), and the
+    first step of the timed run (controller set-up) is reported apart as ``first_step_ms``."""
+    base = load_scenario(scenario_path("side_by_side"))
+    out = {}
+    for N in horizons:
+        sc = Cell("ideal", NOISES[0]).scenario(base, duration)
+        sc = sc.with_(mpc=MPCSection(horizon=int(N), control_horizon=1, T=sc.mpc.T))
+        simulate(sc.with_(duration=2.0), make(sc), seed=seed)
+        res = simulate(sc, make(sc), seed=seed)
+        st = res.step_times[1:] * 1e3
+        per = {f"vehicle_{i}": _stats(st[:, i]) for i in range(st.shape[1])}
+        infos = [inf for row in res.infos[1:] for inf in row if "t_solve_ms" in inf]
+        per["phases"] = {k: _stats([inf[k] for inf in infos]) for k in PHASES}
+        per["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in infos])),
+                             "p99": float(np.percentile([inf["iters"] for inf in infos], 99))}
+        per["first_step_ms"] = float(res.step_times[0].max() * 1e3)
+        out[int(N)] = per
+    return out
 
 
 def format_table(results) -> str:
@@ -75,11 +111,19 @@ def main(argv=None) -> int:
         print(f"  [{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['id']} {c['text']} ({c['detail']})")
     speed = None
     if not args.no_speed:
-        speed = step_time_benchmark(lqmpc, duration=15.0 if args.quick else 60.0)
-        print("LQ MPC step time (whole step: estimates, linearisation, QP update, solve), ms:")
+        speed = step_times(lqmpc, duration=15.0 if args.quick else 60.0)
+        print("LQ MPC step time, warm (whole step: estimates, linearisation, QP update, solve), ms:")
         for N, per in speed.items():
-            print(f"  N_p = {N:>2}: " + "; ".join(f"{v}: median {s['median_ms']:.2f}, p99 {s['p99_ms']:.2f}"
-                                                 for v, s in per.items()))
+            veh = [k for k in per if k.startswith("vehicle_")]
+            print(f"  N_p = {N:>2}: " + "; ".join(
+                f"{v}: median {per[v]['median_ms']:.2f}, p99 {per[v]['p99_ms']:.2f}, max {per[v]['max_ms']:.2f}"
+                for v in veh))
+            ph = per["phases"]
+            print(f"           phases (median): rollout+ZOH {ph['t_linearise_ms']['median_ms']:.3f}, QP update "
+                  f"{ph['t_update_ms']['median_ms']:.3f}, solve call {ph['t_solve_ms']['median_ms']:.3f} "
+                  f"(OSQP alone {ph['t_osqp_ms']['median_ms']:.3f}, its matrix update "
+                  f"{ph['t_osqp_update_ms']['median_ms']:.3f}); OSQP iterations median "
+                  f"{per['osqp_iters']['median']:.0f}, p99 {per['osqp_iters']['p99']:.0f}")
     print(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:
         out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": {k: v.to_json() for k, v in results.items()},

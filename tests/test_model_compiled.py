@@ -41,3 +41,14 @@ def test_jacobians_bit_identical(p):
         jacobians_into(x[i], packed_params(p), A, B)
         np.testing.assert_array_equal(A, A_ref[i])
         np.testing.assert_array_equal(B, B_ref[i])
+
+
+def test_single_vehicle_wrapper_bit_identical():
+    from reachmpc.vehicle.model import rk4_step_compiled
+
+    rng = np.random.default_rng(13)
+    x, tau = states(rng, 50)
+    for i in range(50):
+        for acc in (None, rng.normal(size=6)):
+            np.testing.assert_array_equal(rk4_step_compiled(x[i], tau[i], 0.05, LAUV, (0.1, 0.0), acc),
+                                          rk4_step(x[i], tau[i], 0.05, LAUV, (0.1, 0.0), acc))

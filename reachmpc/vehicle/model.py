@@ -371,3 +371,17 @@ def jacobians_into(x, prm, A, B):
     A[5, 5] = (prm[7] + 2.0 * prm[8] * abs(r)) / m33
     B[3, 0] = 1.0 / m11
     B[5, 1] = 1.0 / m33
+
+
+_NO_ACCEL = np.zeros((1, NX))
+
+
+def rk4_step_compiled(x, tau, dt: float, p: VehicleParams, current=(0.0, 0.0), accel=None):
+    """:func:`rk4_step` of one vehicle (``x`` (6,), ``tau`` (2,)) through :func:`rk4_into`:
+    same signature and bit-identical result, without NumPy's per-call dispatch (for callers that
+    integrate one vehicle in a Python loop, e.g. a neighbour model)."""
+    out = np.empty((1, NX))
+    acc = _NO_ACCEL if accel is None else np.asarray(accel, float).reshape(1, NX)
+    rk4_into(np.asarray(x, float).reshape(1, NX), np.asarray(tau, float).reshape(1, NU), float(dt),
+             packed_params(p), float(current[0]), float(current[1]), acc, out)
+    return out[0]
