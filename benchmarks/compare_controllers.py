@@ -80,54 +80,71 @@ def speed_scenario(n, duration, obstacle=False):
                       obstacles=obs)
 
 
+def _timed_run(make, n, duration, seed=0, obstacle=False):
+    """One speed mission: step times (M, n) in ms and the per-step infos."""
+    sc = speed_scenario(n, duration, obstacle)
+    res = simulate(sc, make(sc), seed=seed)
+    return res.step_times * 1e3, res.infos, res.collisions
+
+
+def _summary(runs):
+    """Pool :func:`_timed_run` results (repeats) into the JSON record of :func:`step_times`."""
+    st = np.concatenate([r[0][1:].ravel() for r in runs])
+    infos = [inf for r in runs for row in r[1][1:] for inf in row]
+    out = {**_stats(st), "first_step_ms": float(max(r[0][0].max() for r in runs)), "steps": int(st.size),
+           "repeats": len(runs), "collisions": int(sum(r[2] for r in runs))}
+    solved = [(t, inf) for t, inf in zip(st, infos) if "t_solve_ms" in inf]
+    if solved:
+        out["phases"] = {k: _stats([inf[k] for _, inf in solved]) for k in LQ_PHASES}
+        # the rest of the step: neighbour estimates (NeighbourModel), tracker hand-over, message
+        out["phases"]["t_other_ms"] = _stats([t - inf["t_linearise_ms"] - inf["t_update_ms"] - inf["t_solve_ms"]
+                                              for t, inf in solved])
+        it = [inf["iters"] for _, inf in solved]
+        out["osqp_iters"] = {"median": float(np.median(it)), "p99": float(np.percentile(it, 99))}
+    return out
+
+
 def step_times(make, n, duration, seed=0, obstacle=False):
     """Per-vehicle upper-layer step time (wall, ms) on :func:`speed_scenario`: median / p99 / max
     over every vehicle and step but the first (``first_step_ms``: one-off set-up, reported apart),
     and for the LQ MPC its phases (``phases``: rollout + ZOH, QP update, solve call, OSQP's own
-    solve and matrix-update times) and OSQP iterations."""
-    sc = speed_scenario(n, duration, obstacle)
-    res = simulate(sc, make(sc), seed=seed)
-    st = res.step_times * 1e3
-    out = {**_stats(st[1:].ravel()), "first_step_ms": float(st[0].max()), "steps": int(st[1:].size),
-           "collisions": res.collisions}
-    infos = [inf for row in res.infos[1:] for inf in row]
-    phases = {k: _stats([inf[k] for inf in infos if k in inf]) for k in LQ_PHASES if any(k in inf for inf in infos)}
-    if phases:
-        done = [inf for inf in infos if "t_solve_ms" in inf]
-        steps = st[1:].ravel()[[k for k, inf in enumerate(infos) if "t_solve_ms" in inf]]
-        other = steps - np.array([inf["t_linearise_ms"] + inf["t_update_ms"] + inf["t_solve_ms"] for inf in done])
-        phases["t_other_ms"] = _stats(other)  # neighbour estimates, tracker hand-over, message
-        out["phases"] = phases
-        out["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in done])),
-                             "p99": float(np.percentile([inf["iters"] for inf in done], 99))}
-    return out
+    solve and matrix-update times, the rest) and OSQP iterations."""
+    return _summary([_timed_run(make, n, duration, seed, obstacle)])
 
 
-def speed_section(ctrls, quick, out):
-    """Both controllers, the same missions, serial and interleaved (n by n, obstacle off then on)
-    so they meet the same machine load. The reach-set MPC runs with ``local_updates=False`` here:
-    with an obstacle in view its step is the obstacle-rejecting step it takes while a local value
-    update is pending (issue 10 item 3); the update itself is timed by the missions section."""
+def speed_section(ctrls, quick, out, repeats=None):
+    """Both controllers, the same missions, serial and interleaved (per n and obstacle setting,
+    ``repeats`` rounds of LQ MPC then reach-set, times pooled) so they meet the same machine load.
+    The reach-set MPC runs with ``local_updates=False`` here: with an obstacle in view its step is
+    the obstacle-rejecting step it takes while a local value update is pending (issue 10 item 3);
+    the update itself is timed by the missions section."""
+    import os
 
     rs_noupd = factory("reachset", table=ctrls["reachset"].table, local_updates=False)
     makers = {"lqmpc": ctrls["lqmpc"], "reachset": rs_noupd}
     ns = SPEED_NS_QUICK if quick else SPEED_NS
     dur = 15.0 if quick else 40.0
+    repeats = repeats or (1 if quick else 2)
+    load0 = os.getloadavg()
     warm = {}
     for name, make in makers.items():  # compile / load before any timing (numba, JAX, tables)
         t0 = time.perf_counter()
         step_times(make, 2, 2 * 0.5, obstacle=True)
         warm[name] = time.perf_counter() - t0
     out["speed_warmup_s"] = warm
-    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions, warm "
-          f"(compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s)")
+    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions x {repeats}, "
+          f"warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
+          f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'n':>4}{'obst':>5}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'OSQP med':>10}{'RS med':>9}{'RS p99':>9}"
           f"{'RS max':>9}{'RS/LQ':>8}")
     obst_runs = {}
     for n in ns:
         for obstacle in (False, True):
-            a = step_times(makers["lqmpc"], n, dur, obstacle=obstacle)
-            b = step_times(makers["reachset"], n, dur, obstacle=obstacle)
+            runs = {"lqmpc": [], "reachset": []}
+            for _ in range(repeats):
+                for name, make in makers.items():
+                    runs[name].append(_timed_run(make, n, dur, obstacle=obstacle))
+            a, b = _summary(runs["lqmpc"]), _summary(runs["reachset"])
             ratio = b["median_ms"] / a["median_ms"]
             row = {"lqmpc": a, "reachset": b, "ratio_median": ratio}
             if obstacle:
@@ -138,9 +155,13 @@ def speed_section(ctrls, quick, out):
             print(f"{n:>4}{'yes' if obstacle else 'no':>5}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
                   f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
     out["speed_obstacle"] = obst_runs
-    ph = out["speed"][ns[0]]["lqmpc"]["phases"]
-    print(f"LQ MPC phases at n = {ns[0]} (median ms): " + ", ".join(
-        f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in ph.items()))
+    out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                            "repeats": repeats, "duration_s": dur}
+    for n in (ns[0], ns[-1]):
+        ph = out["speed"][n]["lqmpc"]["phases"]
+        print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
+            f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in ph.items())
+              + f"; OSQP iterations median {out['speed'][n]['lqmpc']['osqp_iters']['median']:.0f}")
 
 
 def speed_goals(out, T, wall_s, quick):
