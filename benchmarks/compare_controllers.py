@@ -2,10 +2,11 @@
 
 Same scenarios, seeds, noise realisations and channel for both controllers: every Table 2.1 cell,
 the triangle meeting an obstacle (Fig. 2.3 left), the pair with dropouts (Fig. 2.3 right); then the
-per-vehicle step time of each (median, p99, ratio) and its scaling with the formation size
-(n = 2, 5, 10, 20, two neighbours each). Prints TM, FM, CM, C of both beside the seed's numbers,
-and the goals: reach-set C lower than LQ MPC in every cell, step median <= 0.1 x LQ MPC,
-p99 <= 1 ms per vehicle, zero collisions.
+per-vehicle step time of each, warm (median, p99, max, ratio; the LQ MPC's phases and OSQP's own
+solve time) for n = 2, 5, 10, 20, 50 (two neighbours each), with and without an obstacle in view.
+Prints TM, FM, CM, C of both beside the seed's numbers, and the goals: reach-set C lower than LQ
+MPC in every cell, step median <= 0.1 x LQ MPC, p99 <= 1 ms per vehicle, zero collisions, and the
+speed goals of issue 10 (:func:`speed_goals`).
 
     python benchmarks/compare_controllers.py --quick --json out.json
 """
@@ -174,9 +175,14 @@ def speed_goals(out, T, wall_s, quick):
     rs_p99 = max(r["reachset"]["p99_ms"] for _, _, r in rows)
     ratio = max(r["ratio_median"] for _, _, r in rows)
     steps = [r[c]["max_ms"] for _, _, r in rows for c in ("lqmpc", "reachset")]
-    steps += [r[c]["max_ms"] for m in out["missions"].values() for c, r in m.items() if r and "max_ms" in r]
-    covered = "speed runs" + (" + missions" if any("max_ms" in r for m in out["missions"].values()
-                                                   for r in m.values() if r) else " (missions report no max)")
+    # the obstacle and dropout missions (with the reach-set MPC's local value updates) count only
+    # if they report their largest step; without it the goal cannot be shown, so it is not met
+    mis = [r for m in out["missions"].values() for r in m.values() if r is not None]
+    shown = bool(mis) and all("max_ms" in r for r in mis)
+    steps_all = steps + [r["max_ms"] for r in mis if "max_ms" in r]
+    worst = max(steps_all)
+    covered = ("speed runs and missions" if shown else
+               f"speed runs only: {max(steps):.1f} ms; the missions report no largest step (max_ms)")
     flat = sp[ns[-1]]["reachset"]["median_ms"] / sp[ns[0]]["reachset"]["median_ms"]
     goals = [
         ("LQ MPC pair, N_p = 20: median step <= 1.0 ms", lq["median_ms"] <= 1.0, f"{lq['median_ms']:.3f} ms"),
@@ -186,8 +192,8 @@ def speed_goals(out, T, wall_s, quick):
         ("reach-set p99 <= 0.3 ms per vehicle, with and without obstacle", rs_p99 <= 0.3,
          f"worst {rs_p99:.3f} ms over n = {ns}"),
         ("ratio of medians reach-set / LQ MPC <= 0.1 for every n", ratio <= 0.1, f"worst {ratio:.3f}"),
-        (f"max controller step time below T = {T:g} s", max(steps) < 1e3 * T,
-         f"{max(steps):.1f} ms ({covered})"),
+        (f"max controller step time below T = {T:g} s, every mission", shown and worst < 1e3 * T,
+         f"{worst:.1f} ms ({covered})"),
         (f"reach-set per-vehicle time flat in n (n = {ns[-1]} within 1.5x of n = {ns[0]})", flat <= 1.5,
          f"{flat:.2f}x"),
     ]

@@ -72,16 +72,8 @@ from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
 from reachmpc.vehicle.model import NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
-from reachmpc.lqmpc.qp import SparseQP
+from reachmpc.lqmpc.qp import OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, SparseQP  # noqa: F401 (re-export)
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
-
-#: OSQP settings of the LQ MPC (justified in docs/lqmpc.md, "Solver settings").
-OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False, warm_starting=True,
-                     verbose=False, adaptive_rho=True, check_termination=5, adaptive_rho_interval=25, scaling=3)
-#: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
-#: wall-clock rule): the reference path of the tests.
-OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
-                            warm_starting=True, verbose=False, adaptive_rho=True)
 
 
 class LQMPC(Controller):

@@ -19,6 +19,14 @@ from reachmpc.vehicle.model import NU, NX
 
 NB = 3  # bounded states per step: u, v, r
 
+#: OSQP settings of the LQ MPC (justified in docs/lqmpc.md, "Solver settings").
+OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False, warm_starting=True,
+                     verbose=False, adaptive_rho=True, check_termination=5, adaptive_rho_interval=25, scaling=3)
+#: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
+#: wall-clock rule): the reference path of the tests.
+OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
+                            warm_starting=True, verbose=False, adaptive_rho=True)
+
 
 class SparseQP:
     """Layout, fixed pattern and OSQP solver of the LQ MPC's QP (see the module docstring).
