@@ -71,14 +71,17 @@ def _stats(v):
 
 def speed_scenario(n, duration, obstacle=False):
     """The side-by-side mission widened to a line abreast of ``n`` (10 m apart, two neighbours
-    each), optionally with :data:`SPEED_OBSTACLE` visible from ``t = 0``."""
-    from reachmpc.mission.scenario import ObstacleSection
+    each) on a straight line at 1 m/s, optionally with :data:`SPEED_OBSTACLE` visible from
+    ``t = 0``. Straight, because on the seed's sine (radius of curvature down to 51 m) a slot more
+    than about 50 m off the path has a reference the vehicle cannot fly (it stops or reverses on
+    the inside of each turn): from n = 10 on the step time would then measure that, not n."""
+    from reachmpc.mission.scenario import ObstacleSection, ReferenceSection
 
     base = load_scenario(scenario_path("side_by_side"))
     f = Formation.line_abreast(n, spacing=10.0, neighbours=2)
     obs = (ObstacleSection(polygon=SPEED_OBSTACLE, appear_time=0.0, safety_radius=2.0),) if obstacle else ()
     return base.with_(formation=FormationSection(offsets=f.offsets, edges=f.edges), duration=float(duration),
-                      obstacles=obs)
+                      obstacles=obs, reference=ReferenceSection(kind="line", speed=base.reference.speed))
 
 
 def _timed_run(make, n, duration, seed=0, obstacle=False):
