@@ -129,7 +129,7 @@ def speed_section(ctrls, quick, out, repeats=None):
     ns = SPEED_NS_QUICK if quick else SPEED_NS
     dur = 15.0 if quick else 40.0
     repeats = repeats or (1 if quick else 2)
-    load0 = os.getloadavg()
+    load0, t_start = os.getloadavg(), time.perf_counter()
     warm = {}
     for name, make in makers.items():  # compile / load before any timing (numba, JAX, tables)
         t0 = time.perf_counter()
@@ -160,7 +160,7 @@ def speed_section(ctrls, quick, out, repeats=None):
                   f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
     out["speed_obstacle"] = obst_runs
     out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-                            "repeats": repeats, "duration_s": dur}
+                            "repeats": repeats, "duration_s": dur, "wall_s": time.perf_counter() - t_start}
     for n in (ns[0], ns[-1]):
         ph = out["speed"][n]["lqmpc"]["phases"]
         print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
@@ -201,7 +201,10 @@ def speed_goals(out, T, wall_s, quick):
          f"{flat:.2f}x"),
     ]
     if not quick:
-        goals.append(("full run >= 4x faster than 334 s", wall_s <= 334.0 / 4, f"{wall_s:.0f} s"))
+        sw = out["speed_machine"]["wall_s"]
+        goals.append(("full run >= 4x faster than 334 s", wall_s <= 334.0 / 4,
+                      f"{wall_s:.0f} s, of which the speed section {sw:.0f} s, load average "
+                      f"{out['speed_machine']['loadavg_start'][0]:.1f}-{out['speed_machine']['loadavg_end'][0]:.1f}"))
     return goals
 
 
