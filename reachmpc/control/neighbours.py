@@ -9,7 +9,8 @@ import math
 import numpy as np
 
 from reachmpc.control.messages import Message, decode_state
-from reachmpc.vehicle.model import NU, NX, VehicleParams, rk4_step
+from reachmpc.vehicle.model import NU, NX, VehicleParams
+from reachmpc.vehicle.model import rk4_step_compiled as rk4_step  # bit-identical to model.rk4_step
 
 _TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
 
