@@ -1,12 +1,18 @@
-"""Reproduce the seed's Table 2.1 with the decentralised LQ MPC (section 2.3).
+"""Reproduce the seed's Table 2.1 under each interpretation of its experiment (issue 11).
 
 The pair side by side on the sine wave at 1 m/s (``reachmpc/data/side_by_side.toml``); three
 communication modes (none; ideal; 0.1 s delay = 150 m, with prediction) x three noise levels,
 10 seeds each, the no-noise no-delay case, and the delay rows without prediction to test the
-third conclusion. Prints our mean (std) beside the seed's numbers, checks the seed's three
-conclusions, and times the LQ MPC step for N_p in {10, 20, 40}.
+third conclusion; all of it once per :class:`~reachmpc.sim.experiments.Interpretation`
+(navigation: true-state ``fix`` or dead reckoning reset by ``acoustic_fix`` position fixes over
+the channel; noise entering the body accelerations or the velocities as a random current; one
+draw per period or per simulation step). Prints our mean beside the seed's numbers, checks the
+seed's five conclusions (1a, 1b, 2, 3a, 3b) and compares its ratios C(no comm) / C(comm) and
+C(mean 0.1) / C(var 0.25) with ours, ranks the interpretations, runs the reach-set MPC under the
+embedded scenarios' (default) interpretation, and times the LQ MPC step for N_p in {10, 20, 40}.
 
     python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--json out.json]
+        [--interpretations acoustic_fix/velocity/step ...] [--controllers lqmpc reachset]
 """
 
 from __future__ import annotations
@@ -18,9 +24,16 @@ import sys
 import time
 from pathlib import Path
 
-from reachmpc.control.registry import factory
-from reachmpc.sim.experiments import (METRICS, NOISES, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, check_conclusions,
-                                      find_cell, run_cells, step_time_benchmark, table_cells)
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from reachmpc.control.registry import factory  # noqa: E402
+from reachmpc.mission.config import ConfigError  # noqa: E402
+from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
+from reachmpc.sim.experiments import (INTERPRETATIONS, METRICS, NOISES, ROW_TITLES, SEED_NOMINAL,  # noqa: E402
+                                      SEED_TABLE, Cell, Interpretation, check_conclusions, find_cell,
+                                      rank_interpretations, ratio_comparison, run_cells, step_time_benchmark,
+                                      table_cells)
 
 
 def format_table(results) -> str:
@@ -47,32 +60,98 @@ def format_table(results) -> str:
     return "\n".join(lines)
 
 
+def run_interpretation(make, ip, seeds, args, duration, progress):
+    """Every cell of the table under ``ip`` for one controller: results, conclusions, ratios."""
+    res = run_cells(make, table_cells(interpretation=ip), seeds, jobs=args.jobs, duration=duration,
+                    progress=progress)
+    return res, check_conclusions(res), ratio_comparison(res)
+
+
+def print_block(title, res, concl, ratios):
+    print(f"\n== {title}")
+    print(format_table(res))
+    bad = [k for k, v in res.items() if not v.finite]
+    print(f"non-finite runs: {len(bad)}; solver fallbacks (all runs): {sum(v.fallbacks for v in res.values())}")
+    for c in concl:
+        print(f"  [{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['id']} {c['text']} ({c['detail']})")
+    print("  C(no comm)/C(comm): " + ", ".join(f"({k}) {v['ours']:.1f} (seed {v['seed']:.1f})"
+                                              for k, v in ratios["comm"].items()))
+    print("  C(0.1,0.02)/C(0,0.25): " + ", ".join(f"{k} {v['ours']:.2f} (seed {v['seed']:.2f})"
+                                                 for k, v in ratios["mean_vs_var"].items()))
+    print(f"  ratio score (mean |log10 ours/seed|, 0 = the seed's): {ratios['score']:.2f}")
+
+
+def reachset_factory(table):
+    from reachmpc.reachset.precompute import ensure_table, load_config
+
+    folder, _ = ensure_table(load_config(None), table, progress=False, log=lambda *a: None)
+    return factory("reachset", table=str(folder))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 seeds, 60 s missions, short timing (< 1 min)")
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 60 s missions, short timing")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 2)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
     ap.add_argument("--json", default=None, help="write every cell (mean, std, values) here")
     ap.add_argument("--no-speed", action="store_true", help="skip the step-time section")
+    ap.add_argument("--interpretations", nargs="+", default=None, metavar="NAV/ENTRY/HOLD",
+                    help="interpretations to run with the LQ MPC (default: "
+                         + " ".join(i.label for i in INTERPRETATIONS) + ")")
+    ap.add_argument("--controllers", nargs="+", choices=("lqmpc", "reachset"), default=["lqmpc", "reachset"],
+                    help="the reach-set MPC runs under the default interpretation only")
+    ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="reach-set table folder")
     args = ap.parse_args(argv)
     if args.jobs < 1 or (args.seeds is not None and args.seeds < 1):
         ap.error("--jobs and --seeds must be >= 1")
+    try:
+        ips = [Interpretation.parse(t) for t in args.interpretations] if args.interpretations else list(INTERPRETATIONS)
+        for ip in ips:
+            Cell("ideal", interpretation=ip).scenario(load_scenario(scenario_path("side_by_side")))
+    except (ValueError, ConfigError) as exc:
+        ap.error(str(exc))
+    default = Interpretation.of(load_scenario(scenario_path("side_by_side")))
+    if default not in ips:
+        ips.append(default)
     n_seeds = args.seeds or (2 if args.quick else 10)
+    seeds = range(n_seeds)
     duration = 60.0 if args.quick else None
+    progress = sys.stderr.isatty() or bool(os.environ.get("TQDM"))
     t0 = time.perf_counter()
     lqmpc = factory("lqmpc")
-    results = run_cells(lqmpc, table_cells(), range(n_seeds), jobs=args.jobs,
-                        duration=duration, progress=sys.stderr.isatty() or bool(os.environ.get("TQDM")))
-    print(f"Table 2.1 (LQ MPC, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; "
-          "seed's values in parentheses; units of reachmpc.sim.metrics)")
-    print(format_table(results))
-    bad = [k for k, v in results.items() if not v.finite]
-    fb = sum(v.fallbacks for v in results.values())
-    print(f"non-finite runs: {len(bad)}; solver fallbacks (all runs): {fb}")
-    concl = check_conclusions(results)
-    print("Seed's conclusions in our numbers:")
-    for c in concl:
-        print(f"  [{'holds' if c['holds'] else 'DOES NOT HOLD'}] {c['id']} {c['text']} ({c['detail']})")
+    print(f"Table 2.1, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; seed's values in "
+          f"parentheses; units of reachmpc.sim.metrics. Default (embedded scenarios): {default.label}")
+    per, blocks = {}, {}
+    for ip in ips:
+        res, concl, ratios = run_interpretation(lqmpc, ip, seeds, args, duration, progress)
+        per[ip.label] = res
+        blocks[f"lqmpc {ip.label}"] = {"controller": "lqmpc", "interpretation": ip, "results": res,
+                                       "conclusions": concl, "ratios": ratios}
+        print_block(f"LQ MPC, {ip.label}{' (default)' if ip == default else ''}", res, concl, ratios)
+    if "reachset" in args.controllers:
+        res, concl, ratios = run_interpretation(reachset_factory(args.table), default, seeds, args, duration,
+                                                progress)
+        blocks[f"reachset {default.label}"] = {"controller": "reachset", "interpretation": default,
+                                              "results": res, "conclusions": concl, "ratios": ratios}
+        print_block(f"reach-set MPC, {default.label} (default)", res, concl, ratios)
+        failed = [c["id"] for c in concl if not c["holds"]]
+        print(f"  reach-set MPC fails: {', '.join(failed) or 'none'} (the comparisons above; the reasons "
+              "are discussed in docs/design.md section 4)")
+    ranking = rank_interpretations(per)
+    print("\nInterpretations, best first (conclusions held, then ratio score):")
+    for lab in ranking:
+        b = blocks[f"lqmpc {lab}"]
+        held = [c["id"] for c in b["conclusions"] if c["holds"]]
+        print(f"  {lab:34} holds {len(held)}/5 ({' '.join(held) or '-'}), ratio score {b['ratios']['score']:.2f}"
+              f"{'  <- default' if lab == default.label else ''}")
+    dflt = blocks[f"lqmpc {default.label}"]
+    goals = {"all_five_hold_lqmpc": all(c["holds"] for c in dflt["conclusions"]) and len(dflt["conclusions"]) == 5,
+             "comm_ratio_at_least_5": all(v["ours"] >= 5 for v in dflt["ratios"]["comm"].values()),
+             "default_is_best": ranking[0] == default.label}
+    if "reachset" in args.controllers:
+        goals["all_five_hold_reachset"] = all(c["holds"] for c in blocks[f"reachset {default.label}"]["conclusions"])
+    print("Goals under the default interpretation: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}"
+                                                                  for k, v in goals.items()))
     speed = None
     if not args.no_speed:
         speed = step_time_benchmark(lqmpc, duration=15.0 if args.quick else 60.0)
@@ -82,9 +161,16 @@ def main(argv=None) -> int:
                                                  for v, s in per.items()))
     print(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:
-        out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": {k: v.to_json() for k, v in results.items()},
+        cells = {f"{b['controller']} {k}": {**v.to_json(), "controller": b["controller"]}
+                 for b in blocks.values() for k, v in b["results"].items()}
+        out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": cells,
                "seed_table": {r: {f"{m:g},{v:g}": s for (m, v), s in d.items()} for r, d in SEED_TABLE.items()},
-               "seed_nominal": SEED_NOMINAL, "conclusions": concl, "step_time": speed}
+               "seed_nominal": SEED_NOMINAL, "default_interpretation": default.label,
+               "conclusions": dflt["conclusions"],
+               "by_interpretation": {k: {"controller": b["controller"], "interpretation": b["interpretation"].label,
+                                         "conclusions": b["conclusions"], "ratios": b["ratios"]}
+                                     for k, b in blocks.items()},
+               "ratios": dflt["ratios"], "ranking": ranking, "goals": goals, "step_time": speed}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}")

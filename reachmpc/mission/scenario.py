@@ -105,17 +105,57 @@ class MPCSection:
 
 @dataclass(frozen=True)
 class NoiseSection:
-    """Process noise of Table 2.1: Gaussian ``N(mean, variance)`` on the body accelerations.
+    """Process noise of Table 2.1: Gaussian ``N(mean, variance)``, held over each period ``T``.
 
-    Drawn independently for surge, sway (m/s^2) and yaw (rad/s^2) for each vehicle, held constant
-    over each sampling period ``T`` and added to (udot, vdot, rdot) of (2.1).
+    ``entry = "acceleration"``: drawn independently for surge, sway (m/s^2) and yaw (rad/s^2) of
+    each vehicle and added to (udot, vdot, rdot) of (2.1). ``entry = "velocity"``: a random water
+    current, drawn independently for north and east (m/s) and added to (xdot, ydot) of (2.1)
+    (reachmpc/sim/noise.py). ``hold``: one draw per period ``T`` (``"period"``) or per
+    simulation step ``dt`` (``"step"``).
     """
 
     mean: float = 0.0
     variance: float = 0.0
+    # -- where the noise enters (issue 11; reachmpc/sim/noise.py, docs/design.md section 4) ----
+    entry: str = "acceleration"  # acceleration: (udot, vdot, rdot) | velocity: (xdot, ydot), m/s
+    hold: str = "period"  # one draw held over the sampling period T | "step": a fresh draw every dt
 
     def __post_init__(self):
         check(self.variance >= 0, "variance", "must be >= 0")
+        check(self.entry in NOISE_ENTRIES, "entry", f"must be one of {', '.join(NOISE_ENTRIES)}, got {self.entry!r}")
+        check(self.hold in ("period", "step"), "hold", f"must be 'period' or 'step', got {self.hold!r}")
+
+
+#: Where the process noise enters (2.1): body accelerations or a random current on the kinematics.
+NOISE_ENTRIES = ("acceleration", "velocity")
+#: What a vehicle knows of its own state (reachmpc/sim/navigation.py).
+NAVIGATION_KINDS = ("fix", "dead_reckoning", "acoustic_fix")
+
+
+@dataclass(frozen=True)
+class NavigationSection:
+    """What the controller is told about its own vehicle (issue 11; reachmpc/sim/navigation.py).
+
+    ``kind``: ``fix`` (the true state at every step), ``dead_reckoning`` (heading and
+    water-relative velocities measured, position integrated on board from them plus the known
+    ``current``; never corrected), ``acoustic_fix`` (dead reckoning reset by position fixes of a
+    navigation station at ``beacon`` (NED m), taken every ``fix_period`` s with Gaussian error
+    ``fix_std`` m and telemetered over the scenario's acoustic channel: its delay and losses apply,
+    and ``channel.mode = "none"`` means no fixes either). ``predict``: carry a delayed fix forward
+    by the dead-reckoned displacement since it was taken (else the stale fix is taken as now).
+    """
+
+    kind: str = "fix"
+    fix_period: float = 0.5
+    fix_std: float = 0.0
+    beacon: tuple[float, float] = (0.0, 0.0)
+    predict: bool = True
+
+    def __post_init__(self):
+        check(self.kind in NAVIGATION_KINDS, "kind",
+              f"must be one of {', '.join(NAVIGATION_KINDS)}, got {self.kind!r}")
+        check(self.fix_period > 0, "fix_period", "must be > 0 s")
+        check(self.fix_std >= 0, "fix_std", "must be >= 0 m")
 
 
 @dataclass(frozen=True)
@@ -195,6 +235,7 @@ class Scenario:
     mpc: MPCSection = field(default_factory=MPCSection)
     noise: NoiseSection = field(default_factory=NoiseSection)
     channel: ChannelSection = field(default_factory=ChannelSection)
+    navigation: NavigationSection = field(default_factory=NavigationSection)
     current: tuple[float, float] = (0.0, 0.0)
     obstacles: tuple[ObstacleSection, ...] = ()
     initial_error: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (dx, dy, dpsi) added to vehicle 0
@@ -209,6 +250,10 @@ class Scenario:
         check(self.duration >= self.mpc.T, "duration",
               f"must be at least one sampling period mpc.T = {self.mpc.T} s (got {self.duration} s)")
         self.vehicle.params()  # validate overrides now, not at first use
+        # -- navigation (issue 11) --
+        fr = self.navigation.fix_period / self.dt
+        check(abs(fr - round(fr)) < 1e-9 and round(fr) >= 1, "navigation.fix_period",
+              f"must be a whole multiple of dt = {self.dt} s (got {self.navigation.fix_period} s)")
 
     # -- derived objects ----------------------------------------------------------------------
     @cached_property

@@ -6,8 +6,10 @@ runs cells times seeds in parallel (joblib) for any controller factory
 ``reachmpc.control.registry.factory("lqmpc")``), and returns one :class:`CellResult` per cell:
 the :class:`RunResult` of every seed and the mean and standard deviation over seeds of TM, FM,
 CM and C (:mod:`reachmpc.sim.metrics`).
-:func:`check_conclusions` tests the seed's three conclusions on such results, and
-:func:`step_time_benchmark` times the upper-layer step for several horizons.
+:func:`check_conclusions` tests the seed's conclusions on such results, :func:`ratio_comparison`
+compares the seed's ratios with ours, :class:`Interpretation` says how the experiment is read
+(navigation, where the noise enters; issue 11) and :func:`step_time_benchmark` times the
+upper-layer step for several horizons.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from reachmpc.sim.metrics import metrics
-from reachmpc.mission.scenario import MPCSection, NoiseSection, load_scenario, scenario_path
+from reachmpc.mission.scenario import MPCSection, load_scenario, scenario_path
 from reachmpc.sim.simulate import simulate
 
 METRICS = ("TM", "FM", "CM", "C")
@@ -44,13 +46,55 @@ ROW_TITLES = {
 
 
 @dataclass(frozen=True)
+class Interpretation:
+    """How the seed's Table 2.1 experiment is read (issue 11): what a vehicle knows of its own
+    position (``navigation``: fix | dead_reckoning | acoustic_fix, :mod:`reachmpc.sim.navigation`)
+    and where the noise enters (``entry``: acceleration | velocity) and for how long one draw
+    lasts (``hold``: period | step, :mod:`reachmpc.sim.noise`)."""
+
+    navigation: str
+    entry: str
+    hold: str = "period"
+
+    @property
+    def label(self) -> str:
+        return f"{self.navigation}/{self.entry}/{self.hold}"
+
+    @classmethod
+    def of(cls, sc) -> "Interpretation":
+        """The interpretation a scenario uses."""
+        return cls(sc.navigation.kind, sc.noise.entry, sc.noise.hold)
+
+    @classmethod
+    def parse(cls, text: str) -> "Interpretation":
+        """``"navigation/entry[/hold]"``, e.g. ``"acoustic_fix/velocity/step"``."""
+        parts = text.split("/")
+        if len(parts) not in (2, 3):
+            raise ValueError(f"interpretation {text!r}: write navigation/entry[/hold], "
+                             "e.g. acoustic_fix/velocity/step")
+        return cls(*parts)
+
+
+#: The interpretations benchmarks/table_2_1.py compares. Left out: pure dead reckoning (never
+#: reset, it drifts with communication too, so communication cannot help) and ``fix`` with
+#: ``hold = "step"`` (with the true state always known, communication only adds the neighbour's
+#: data, as with ``fix``/period).
+INTERPRETATIONS = tuple(Interpretation(*t) for t in (
+    ("fix", "acceleration", "period"), ("fix", "velocity", "period"),
+    ("acoustic_fix", "acceleration", "period"), ("acoustic_fix", "velocity", "period"),
+    ("acoustic_fix", "acceleration", "step"), ("acoustic_fix", "velocity", "step")))
+
+
+@dataclass(frozen=True)
 class Cell:
     """One table cell: channel ``mode`` (none | ideal | delay), ``noise`` (mean, variance),
-    ``predict`` (propagate neighbour data through the delay)."""
+    ``predict`` (propagate neighbour data and delayed position fixes through the delay) and
+    optionally an :class:`Interpretation` (None: the base scenario's)."""
 
     mode: str
     noise: tuple = (0.0, 0.0)
     predict: bool = True
+    interpretation: Interpretation | None = None
 
     @property
     def row(self) -> str:
@@ -58,22 +102,30 @@ class Cell:
 
     @property
     def label(self) -> str:
-        return f"{self.row} mean={self.noise[0]:g} var={self.noise[1]:g}"
+        pre = f"{self.interpretation.label} " if self.interpretation else ""
+        return f"{pre}{self.row} mean={self.noise[0]:g} var={self.noise[1]:g}"
 
     def scenario(self, base, duration: float | None = None):
-        """``base`` with this cell's channel and noise (and optionally a shorter mission)."""
+        """``base`` with this cell's channel, noise and interpretation (and optionally a shorter
+        mission)."""
         ch = replace(base.channel, mode=self.mode, delay=0.1, predict=self.predict)
-        sc = base.with_(noise=NoiseSection(*self.noise), channel=ch)
+        nz = replace(base.noise, mean=float(self.noise[0]), variance=float(self.noise[1]))
+        nav = replace(base.navigation, predict=self.predict)
+        if self.interpretation is not None:
+            nz = replace(nz, entry=self.interpretation.entry, hold=self.interpretation.hold)
+            nav = replace(nav, kind=self.interpretation.navigation)
+        sc = base.with_(noise=nz, channel=ch, navigation=nav)
         return sc if duration is None else sc.with_(duration=float(duration))
 
 
-def table_cells(no_prediction: bool = True) -> list[Cell]:
+def table_cells(no_prediction: bool = True, interpretation: Interpretation | None = None) -> list[Cell]:
     """The no-noise no-delay cell, 3 modes x 3 noise levels, and the delay rows without
-    prediction (to test the third conclusion)."""
-    cells = [Cell("ideal", (0.0, 0.0))]
-    cells += [Cell(mode, nz) for mode in ("none", "ideal", "delay") for nz in NOISES]
+    prediction (to test the third conclusion), under ``interpretation`` (None: the base's)."""
+    ip = interpretation
+    cells = [Cell("ideal", (0.0, 0.0), interpretation=ip)]
+    cells += [Cell(mode, nz, interpretation=ip) for mode in ("none", "ideal", "delay") for nz in NOISES]
     if no_prediction:
-        cells += [Cell("delay", nz, predict=False) for nz in NOISES]
+        cells += [Cell("delay", nz, predict=False, interpretation=ip) for nz in NOISES]
     return cells
 
 
@@ -131,7 +183,10 @@ class CellResult:
         """The result format of the benchmarks' JSON: ``{"cell", "seeds", "metrics", "fallbacks",
         "finite"}``."""
         c = self.cell
-        return {"cell": {"mode": c.mode, "noise": list(c.noise), "predict": c.predict, "row": c.row},
+        ip = c.interpretation
+        return {"cell": {"mode": c.mode, "noise": list(c.noise), "predict": c.predict, "row": c.row,
+                         "interpretation": None if ip is None else
+                         {"navigation": ip.navigation, "entry": ip.entry, "label": ip.label}},
                 "seeds": list(self.seeds),
                 "metrics": {k: m.to_json() for k, m in self.metrics.items()},
                 "fallbacks": self.fallbacks, "finite": self.finite}
@@ -218,6 +273,40 @@ def check_conclusions(results) -> list[dict]:
         out.append({"id": "3b", "text": "prediction lowers C under delay", "holds": all(d5),
                     "detail": f"{sum(d5)}/{len(d5)} noise levels"})
     return out
+
+
+def _seed_c(row, noise):
+    return SEED_TABLE[row][noise][3]
+
+
+def ratio_comparison(results) -> dict:
+    """The seed's ratios against ours (mean C): ``comm``: C(no comm) / C(comm, no delay) per
+    noise level; ``mean_vs_var``: C(mean 0.1, var 0.02) / C(mean 0, var 0.25) per row. Each entry
+    ``{"ours", "seed", "log10_error"}``; ``score`` is the mean ``|log10(ours / seed)|`` (0: the
+    seed's ratios exactly)."""
+    out = {"comm": {}, "mean_vs_var": {}}
+    for nz in NOISES:
+        ours = _get(results, "none", nz) / _get(results, "ideal", nz)
+        seed = _seed_c("none", nz) / _seed_c("ideal", nz)
+        out["comm"][f"{nz[0]:g},{nz[1]:g}"] = {"ours": ours, "seed": seed,
+                                                "log10_error": float(np.log10(ours / seed))}
+    for row in ("none", "ideal", "delay"):
+        ours = _get(results, row, NOISES[2]) / _get(results, row, NOISES[1])
+        seed = _seed_c(row, NOISES[2]) / _seed_c(row, NOISES[1])
+        out["mean_vs_var"][row] = {"ours": ours, "seed": seed, "log10_error": float(np.log10(ours / seed))}
+    errs = [abs(v["log10_error"]) for d in out.values() for v in d.values()]
+    out["score"] = float(np.mean(errs))
+    return out
+
+
+def rank_interpretations(per_interpretation: dict) -> list:
+    """Labels ordered best first: most of the seed's conclusions held, then the lowest ratio
+    ``score`` (:func:`ratio_comparison`). ``per_interpretation``: ``{label: results}``."""
+    def key(label):
+        res = per_interpretation[label]
+        return (-sum(c["holds"] for c in check_conclusions(res)), ratio_comparison(res)["score"])
+
+    return sorted(per_interpretation, key=key)
 
 
 def step_time_benchmark(make_controllers, horizons=(10, 20, 40), duration: float = 60.0,

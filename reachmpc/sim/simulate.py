@@ -2,16 +2,19 @@
 
 Timeline of one sampling period ``[kT, (k+1)T)`` (seed section 2.3, steps 2-7):
 
-1. every vehicle's controller gets its own state and the messages that have *arrived* by ``kT``;
+1. every vehicle's controller gets its own state *estimate* (:mod:`reachmpc.sim.navigation`:
+   the true state only with ``navigation.kind = "fix"``) and the messages *arrived* by ``kT``;
    its :meth:`~reachmpc.control.interface.Controller.step` returns a command and an optional message,
    which the channel sends to each formation neighbour (distance from the true positions);
 2. one process-noise draw ``w ~ N(mean, variance)`` per vehicle and axis is added to
-   ``(udot, vdot, rdot)`` for the whole period (units m/s^2, m/s^2, rad/s^2);
-3. ``T / dt`` RK4 steps of (2.1), each with the controller's fast :meth:`inner` command.
+   ``(udot, vdot, rdot)`` (m/s^2, m/s^2, rad/s^2) or, with ``noise.entry = "velocity"``, to
+   ``(xdot, ydot)`` (m/s) for the whole period (:mod:`reachmpc.sim.noise`);
+3. ``T / dt`` RK4 steps of (2.1), each with the controller's fast :meth:`inner` command (given
+   the estimate), each followed by the navigation update (dead reckoning, arrived fixes).
 
 Randomness comes from one seed split (``numpy.random.SeedSequence.spawn``) into independent
-streams for the noise and the channel, so the noise realisation is identical for every controller
-and a run is reproducible bit for bit.
+streams for the noise, the channel and the navigation fixes, so the noise realisation is identical
+for every controller and a run is reproducible bit for bit.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ import shapely
 from reachmpc.sim.channel import (AcousticChannel, Bernoulli, ChannelConfig, ChannelStats, DuneRange,
                                   GilbertElliott, LinkStats, NoLoss)
 from reachmpc.control.interface import Controller, Setup
+from reachmpc.sim.navigation import Navigation
+from reachmpc.sim.noise import process_noise
 from reachmpc.vehicle.model import NX, rk4_step
 
 
@@ -71,6 +76,7 @@ class SimResult:
     local_updates: list = field(default_factory=list)  # LocalUpdateRecord, in step order
     min_obstacle_distance: float = float("inf")
     collisions: int = 0
+    navigation: dict = field(default_factory=dict)  # Navigation.summary() (estimate errors, fixes)
 
     @property
     def n(self) -> int:
@@ -140,9 +146,10 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     infos, msg_bytes, fallbacks, local_updates = [], [], [], []
     x = sc.initial_states()
     xs[0] = x
+    # navigation (issue 11): controllers see nav.x_hat, never x (reachmpc/sim/navigation.py)
+    nav = Navigation.for_scenario(sc, x, np.random.default_rng(ss.spawn(1)[0]), channel_config(sc))
     lb, ub = p.tau_lb, p.tau_ub
     tol = 1e-9 * np.maximum(1.0, np.abs(ub))
-    sd = np.sqrt(sc.noise.variance)
     obstacles = sc.obstacle_list
     min_dist, collisions = float("inf"), 0
     iterator = range(M)
@@ -169,7 +176,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         for i, c in enumerate(ctrls):
             inbox = channel.receive(i, t)
             t0 = time.perf_counter()
-            d = c.step(t, x[i].copy(), inbox, visible)
+            d = c.step(t, nav.x_hat[i].copy(), inbox, visible)
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
             step_info.append(d.info)
@@ -183,16 +190,15 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                     channel.send(i, j, t, d.message, d.size_bytes, dist)
         infos.append(step_info)
         fallbacks.append(step_fb)
-        accel = np.zeros((n, NX))
-        if sd > 0 or sc.noise.mean != 0:
-            accel[:, 3:] = rng_noise.normal(sc.noise.mean, sd, size=(n, 3))
+        accel = process_noise(sc.noise, rng_noise, n, S)  # (S, n, 6): sc.noise.entry, .hold
         for s in range(S):
             k = m * S + s
             tk = k * dt
-            tau = np.stack([check(c.inner(tk, x[i].copy(), cmd[i]), i, tk) for i, c in enumerate(ctrls)])
-            x = rk4_step(x, tau, dt, p, sc.current, accel)
+            tau = np.stack([check(c.inner(tk, nav.x_hat[i].copy(), cmd[i]), i, tk) for i, c in enumerate(ctrls)])
+            x = rk4_step(x, tau, dt, p, sc.current, accel[s])
             if not np.all(np.isfinite(x)):
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
+            nav.propagate(k + 1, x)  # navigation: the estimate the controllers see next
             taus[k] = tau
             xs[k + 1] = x
             present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
@@ -220,4 +226,5 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         local_updates=local_updates,
         min_obstacle_distance=min_dist,
         collisions=collisions,
+        navigation=nav.summary(),
     )

@@ -1,0 +1,163 @@
+"""What each vehicle knows of its own state: the estimate its controller is given (issue 11).
+
+The seed's step 2 is "sample the state variable, compute its estimate, and communicate it"
+(section 2.3); its NAUV navigates with an IMU and an ADCP (footnote 1): under water there is no
+GPS, and absolute position comes acoustically. Its Table 2.1 calls the no-communication row "the
+open-loop case". Scenario ``[navigation] kind`` (:class:`~reachmpc.mission.scenario.NavigationSection`):
+
+``fix``
+    the true state at every step (an ideal position sensor: our earlier reading).
+``dead_reckoning``
+    heading ``psi``, water-relative velocities ``(u, v)`` and yaw rate ``r`` are measured
+    exactly; the position is integrated on board from them (trapezoidal rule at the simulation
+    step ``dt``) plus the known mean water ``current`` of the scenario (measured by the ADCP).
+    Anything that moves the vehicle over ground without showing in these sensors (the random
+    current of ``noise.entry = "velocity"``) goes unobserved and the estimate drifts; it is never
+    corrected. With zero noise it equals the true state up to the trapezoidal error (below
+    1e-6 m over the 200 s mission).
+``acoustic_fix``
+    dead reckoning reset by position fixes from a navigation station (USBL/LBL-like) at
+    ``beacon``: every ``fix_period`` s it measures every vehicle's position (Gaussian error
+    ``fix_std`` m per axis) and telemeters it over the scenario's acoustic channel (same delay,
+    loss model and bit rate as the neighbour messages, link ``-1 -> i``, its own random stream;
+    the dropout schedule is for vehicle links and does not apply). ``channel.mode = "none"``
+    switches the modems off: no fixes, the estimate drifts as with ``dead_reckoning``.
+
+The estimator (``acoustic_fix``): the raw dead-reckoned track ``p_DR(t)`` is kept for the whole
+mission, and the estimate is ``p_hat(t) = p_DR(t) + o_i``. When a fix ``p_f`` taken at ``t_f``
+arrives (and is newer than the last one used), ``o_i = p_f - p_DR(t_f)`` with ``predict`` (the fix
+is carried forward by the dead-reckoned displacement since it was taken: exact for what dead
+reckoning does see), else ``o_i = p_f - p_DR(t)`` (the stale fix taken as the position now).
+Fixes are handled when they arrive, at the simulation step. A reset, not a filter: with exact
+velocity sensors the only error is the unobserved drift since the fix, so weighting the fix
+against the prediction (an EKF) would only matter with ``fix_std > 0``.
+
+Heading and velocities in the estimate are the measured (true) ones; only ``(x, y)`` is estimated.
+The simulator calls :meth:`Navigation.propagate` after every RK step; metrics use the true state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from reachmpc.sim.channel import AcousticChannel, ChannelConfig
+
+#: Sender id of the navigation station on the acoustic channel.
+BEACON = -1
+#: A fix on the wire: float64 time stamp + two float32 coordinates.
+FIX_BYTES = 16
+
+
+class Navigation:
+    """On-board position estimates of all ``n`` vehicles over one run.
+
+    Parameters
+    ----------
+    section : NavigationSection
+        The scenario's ``[navigation]``.
+    x0 : ndarray (n, 6)
+        True initial states (known exactly at the start, e.g. a surface GPS fix before diving).
+    dt : float
+        Simulation step, s.
+    steps : int
+        Number of simulation steps of the run (``K``).
+    current : (2,)
+        The known mean water current, m/s (NED), added to the dead-reckoned velocity.
+    channel : ChannelConfig or None
+        The scenario's channel, over which ``acoustic_fix`` fixes travel.
+    rng : numpy.random.Generator
+        Fix errors and the fix channel's losses (independent of the other streams).
+    """
+
+    def __init__(self, section, x0, dt: float, steps: int, current=(0.0, 0.0),
+                 channel: ChannelConfig | None = None, rng: np.random.Generator | None = None):
+        self.kind = section.kind
+        self.section = section
+        x0 = np.asarray(x0, dtype=float)
+        self.n = x0.shape[0]
+        self.dt = float(dt)
+        self._x = x0
+        self.fixes_sent = 0
+        self.fixes_used = 0
+        if self.kind == "fix":
+            self.error = None
+            return
+        rng = np.random.default_rng() if rng is None else rng
+        self.rng = rng
+        self.current = np.asarray(current, dtype=float)
+        self.raw = np.empty((steps + 1, self.n, 2))
+        self.raw[0] = x0[:, :2]
+        self.offset = np.zeros((self.n, 2))
+        self.last_fix = np.full(self.n, -np.inf)
+        self._vel = self._ned_velocity(x0)
+        self.error = np.zeros((steps + 1, self.n))
+        self.channel = None
+        if self.kind == "acoustic_fix" and channel is not None:
+            self.channel = AcousticChannel(channel, rng)
+            self.stride = int(round(section.fix_period / self.dt))
+            self.beacon = np.asarray(section.beacon, dtype=float)
+        self._fixes(0, x0)
+        self._set(0, x0)
+
+    @classmethod
+    def for_scenario(cls, sc, x0, rng, channel: ChannelConfig | None) -> "Navigation":
+        """The navigation of scenario ``sc`` for a run starting at ``x0``."""
+        steps = int(round(sc.duration / sc.mpc.T)) * sc.substeps
+        return cls(sc.navigation, x0, sc.dt, steps, sc.current, channel, rng)
+
+    @property
+    def x_hat(self) -> np.ndarray:
+        """The estimates ``(n, 6)`` now (the true state for ``fix``); do not modify."""
+        return self._x
+
+    def propagate(self, k: int, x) -> None:
+        """Advance to simulation step ``k`` (time ``k dt``) given the true states ``x`` there:
+        integrate the measured velocities, send the fixes due now, use the fixes arrived by now."""
+        if self.kind == "fix":
+            self._x = x
+            return
+        vel = self._ned_velocity(x)
+        self.raw[k] = self.raw[k - 1] + 0.5 * self.dt * (self._vel + vel)
+        self._vel = vel
+        self._fixes(k, x)
+        self._set(k, x)
+
+    def summary(self) -> dict:
+        """``kind``, fixes sent and used, RMS and max position estimate error (m) over the run."""
+        err = self.error if self.error is not None else np.zeros((1, self.n))
+        return {"kind": self.kind, "fixes_sent": self.fixes_sent, "fixes_used": self.fixes_used,
+                "rms_error_m": float(np.sqrt(np.mean(err**2))), "max_error_m": float(err.max())}
+
+    # -- internals ------------------------------------------------------------------------
+    def _ned_velocity(self, x):
+        """Measured heading and water-relative (u, v) rotated to NED, plus the known current."""
+        c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+        u, v = x[:, 3], x[:, 4]
+        return np.stack([u * c - v * s, u * s + v * c], axis=-1) + self.current
+
+    def _fixes(self, k: int, x) -> None:
+        ch = self.channel
+        if ch is None:
+            return
+        t = k * self.dt
+        if k % self.stride == 0 and ch.config.enabled:
+            std = self.section.fix_std
+            for i in range(self.n):
+                p = x[i, :2] + (self.rng.normal(0.0, std, 2) if std > 0 else 0.0)
+                dist = float(np.hypot(*(x[i, :2] - self.beacon)))
+                ch.send(BEACON, i, t, p, FIX_BYTES, dist)  # None when lost
+                self.fixes_sent += 1
+        for i in range(self.n):
+            for msg in ch.receive(i, t):
+                if msg.send_time <= self.last_fix[i]:
+                    continue  # older than the fix in use (reordering, duplicate)
+                self.last_fix[i] = msg.send_time
+                kf = int(round(msg.send_time / self.dt)) if self.section.predict else k
+                self.offset[i] = np.asarray(msg.payload) - self.raw[kf, i]
+                self.fixes_used += 1
+
+    def _set(self, k: int, x) -> None:
+        xh = np.array(x, dtype=float, copy=True)
+        xh[:, :2] = self.raw[k] + self.offset
+        self.error[k] = np.hypot(*(xh[:, :2] - x[:, :2]).T)
+        self._x = xh
