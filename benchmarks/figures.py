@@ -1,10 +1,14 @@
 """Figures 2.2 and 2.3 of the seed, as PNG, for the LQ MPC and the reach-set MPC.
 
-* ``fig_2_2.png``: the pair with communication and noise, (mean 0, variance 0.25) and
-  (mean 0.1, variance 0.02) side by side; lines are trajectories, '+' reference waypoints.
+* ``fig_2_2.png``: two panels, the pair with communication and noise (mean 0, variance 0.25) and
+  (mean 0.1, variance 0.02); solid lines are actual trajectories, '+' reference waypoints.
 * ``fig_2_3.png``: left, the triangle avoiding an obstacle that appears mid-mission (grey, its
-  safety radius dotted); right, the pair with random dropouts of the link 0 -> 1 plus one long
-  outage (dash-dot, lost messages 'o' at the receiver) against the same run without dropouts.
+  safety radius dotted; 'x' where the vehicles were when it appeared, the closest approach drawn
+  and annotated); right, the pair with random dropouts of the red vehicle's (1) reception from
+  the green one (0) plus one long outage (dash-dot, lost messages 'o' at the receiver) against the
+  same run without dropouts (solid).
+
+Both under the embedded scenarios' navigation and noise entry (docs/design.md section 4).
 
     python benchmarks/figures.py [--out figures] [--quick] [--controller lqmpc|reachset|both] [--json PATH]
 
@@ -20,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -29,8 +34,9 @@ sys.path.insert(0, str(ROOT))
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
-from reachmpc.sim.plotting import plot_trajectories  # noqa: E402
-from reachmpc.mission.scenario import ChannelSection, NoiseSection, load_scenario, scenario_path  # noqa: E402
+from reachmpc.sim.experiments import Interpretation  # noqa: E402
+from reachmpc.sim.plotting import COLOURS, legend, mark_obstacle_events, plot_trajectories, vehicle_name  # noqa: E402
+from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 
 
@@ -55,45 +61,71 @@ def _save(fig, path: Path) -> Path:
 
 
 def figure_2_2(out: Path, duration: float | None) -> Path:
-    base = load_scenario(scenario_path("side_by_side")).with_(channel=ChannelSection(mode="ideal"))
+    """Two panels: the pair with communication and noise (0, 0.25) and (0.1, 0.02)."""
+    base = load_scenario(scenario_path("side_by_side"))
+    base = base.with_(channel=replace(base.channel, mode="ideal"))
     if duration:
         base = base.with_(duration=duration)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 6.5), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 8), sharey=True)
     for ax, (mean, var) in zip(axes, ((0.0, 0.25), (0.1, 0.02))):
-        res = run(base.with_(noise=NoiseSection(mean, var)), seed=1, tag=f"fig_2_2 ({mean:g}, {var:g})")
-        plot_trajectories(ax, res)
-        ax.set_title(f"communication, noise mean {mean:g}, variance {var:g}", fontsize=10)
-        ax.legend(fontsize=8, loc="lower right")
-    fig.suptitle(f"Fig. 2.2: side-by-side pair, {CONTROLLER['title']} (lines: actual, +: reference waypoints)",
+        sc = base.with_(noise=replace(base.noise, mean=mean, variance=var))
+        res = run(sc, seed=1, tag=f"fig_2_2 ({mean:g}, {var:g})")
+        handles = plot_trajectories(ax, res)
+        m = metrics(res)
+        ax.set_title(f"communication, noise mean {mean:g}, variance {var:g}\n"
+                     f"TM {m['TM']:.1f}, FM {m['FM']:.1f}, C {m['C']:.0f}", fontsize=10)
+        legend(ax, handles, loc="lower right", title="solid: actual trajectory", title_fontsize=8)
+    fig.suptitle(f"Fig. 2.2: side-by-side pair, {CONTROLLER['title']}; {Interpretation.of(base).label}",
                  fontsize=11)
     return _save(fig, out / f"fig_2_2_{CONTROLLER['name']}.png")
 
 
 def figure_2_3(out: Path, duration: float | None) -> Path:
+    """Left: the triangle and the obstacle; right: the pair with and without dropouts of the red
+    vehicle's (1) reception from the green one (0)."""
     tri = load_scenario(scenario_path("triangle_obstacle"))
     drop = load_scenario(scenario_path("dropouts"))
     if duration:
         drop = drop.with_(duration=duration)
     r_tri = run(tri, tag="triangle_obstacle")
     r_drop = run(drop, tag="dropouts")
-    r_clean = run(drop.with_(channel=replace(drop.channel, dropouts=(), loss=replace(drop.channel.loss, kind="none"))))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 7), gridspec_kw={"width_ratios": [1, 1.15]})
-    ax = axes[0]
-    plot_trajectories(ax, r_tri, waypoint_every=5.0)
+    r_clean = run(drop.with_(channel=replace(drop.channel, dropouts=(), loss=replace(drop.channel.loss, kind="none"))),
+                  tag="dropouts (none)")
+    fig = plt.figure(figsize=(14, 9))
+    gs = fig.add_gridspec(3, 2, width_ratios=[1, 1.1])
+    ax = fig.add_subplot(gs[:, 0])
+    handles = plot_trajectories(ax, r_tri, waypoint_every=5.0)
+    handles += mark_obstacle_events(ax, r_tri)
     ob = tri.obstacles[0]
-    ax.set_title(f"triangle, obstacle appears at t = {ob.appear_time:g} s\n"
-                 f"min distance {r_tri.min_obstacle_distance:.2f} m > safety radius {ob.safety_radius:g} m",
-                 fontsize=10)
-    ax.set_ylim(40, 120)
-    ax.legend(fontsize=8, loc="lower left")
-    ax = axes[1]
-    plot_trajectories(ax, r_clean, lost=False, label_prefix="no dropouts: ")
-    plot_trajectories(ax, r_drop, style="-.", label_prefix="dropouts: ")
-    n_lost = sum(len(v) for v in r_drop.lost_times.values())
+    ax.set_title(f"triangle of three; obstacle appears at t = {ob.appear_time:g} s\n"
+                 f"min distance {r_tri.min_obstacle_distance:.2f} m (safety radius {ob.safety_radius:g} m), "
+                 f"collisions {r_tri.collisions}", fontsize=10)
+    ax.set_ylim(30, 125)
+    legend(ax, handles, loc="upper left", fontsize=7)
+    ax = fig.add_subplot(gs[:2, 1])
     t0, t1, s, r = drop.channel.dropouts[0]
-    ax.set_title(f"pair: random dropouts on both links + outage of link {s} -> {r}, {t0:g}-{t1:g} s\n"
-                 f"({n_lost} messages lost, 'o'); dash-dot: with dropouts", fontsize=10)
-    ax.legend(fontsize=7, loc="lower right")
+    h_clean = plot_trajectories(ax, r_clean, lost=False, label_prefix="no dropouts (solid): ", lw=1.2)
+    h_drop = plot_trajectories(ax, r_drop, style="-.", label_prefix="dropouts (dash-dot): ", lost=[(s, r)],
+                               waypoints=False, lw=1.6)
+    lost = r_drop.lost_times.get((s, r), [])
+    m_c, m_d = metrics(r_clean), metrics(r_drop)
+    ax.set_title(f"dropouts of {vehicle_name(r)}'s reception from {vehicle_name(s)}: random bursts + outage "
+                 f"{t0:g}-{t1:g} s\n({len(lost)} lost, 'o'); FM {m_d['FM']:.1f} with, {m_c['FM']:.1f} without",
+                 fontsize=10)
+    legend(ax, h_clean + h_drop, loc="lower right", fontsize=7)
+    ax = fig.add_subplot(gs[2, 1])  # the transient and the recovery, over time
+    for res, style, lab in ((r_clean, "-", "no dropouts (solid)"), (r_drop, "-.", "dropouts (dash-dot)")):
+        d = drop.form.desired_offset(drop.ref, 0, 1, res.t)
+        e = np.hypot(*((res.x[:, 0, :2] - res.x[:, 1, :2]) - d).T)
+        ax.plot(res.t, e, style, color="0.45" if style == "-" else COLOURS[r], lw=1.2 if style == "-" else 1.6,
+                label=lab)
+    ax.axvspan(t0, t1, color="tab:red", alpha=0.12, label=f"outage of link {s} -> {r}")
+    ax.plot(lost, np.zeros(len(lost)), "o", mfc="none", color=COLOURS[r], ms=5,
+            label=f"message {vehicle_name(s)} -> AUV {r} lost")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("formation error [m]")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=7, loc="upper right", ncol=2)
     fig.suptitle(f"Fig. 2.3: obstacle avoidance (left) and communication dropouts (right), {CONTROLLER['title']}",
                  fontsize=11)
     return _save(fig, out / f"fig_2_3_{CONTROLLER['name']}.png")

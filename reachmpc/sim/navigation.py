@@ -13,8 +13,8 @@ open-loop case". Scenario ``[navigation] kind`` (:class:`~reachmpc.mission.scena
     step ``dt``) plus the known mean water ``current`` of the scenario (measured by the ADCP).
     Anything that moves the vehicle over ground without showing in these sensors (the random
     current of ``noise.entry = "velocity"``) goes unobserved and the estimate drifts; it is never
-    corrected. With zero noise it equals the true state up to the trapezoidal error (below
-    1e-6 m over the 200 s mission).
+    corrected. With zero noise it equals the true state up to the trapezoidal error (9e-6 m
+    after the 3 m initial-error transient of ``side_by_side``, tests/test_navigation.py).
 ``acoustic_fix``
     dead reckoning reset by position fixes from a navigation station (USBL/LBL-like) at
     ``beacon``: every ``fix_period`` s it measures every vehicle's position (Gaussian error
