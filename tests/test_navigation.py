@@ -47,14 +47,14 @@ class Spy(Controller):
 def test_dead_reckoning_without_noise_equals_the_fix():
     a = simulate(scenario("fix"), lambda i: SlotTracker())
     b = simulate(scenario("dead_reckoning"), lambda i: SlotTracker())
-    # the only difference is the trapezoidal rule against RK4 on smooth motion
-    assert b.navigation["max_error_m"] < 1e-4
-    assert np.max(np.abs(a.x - b.x)) < 1e-3
+    # the integral of the measured velocities is the true position up to rounding
+    assert b.navigation["max_error_m"] < 1e-9
+    assert np.max(np.abs(a.x - b.x)) < 1e-8
 
 
 def test_constant_drift_grows_the_dead_reckoning_error_linearly():
     # A constant current the velocity sensors cannot see: x_true - x_DR = drift * t exactly
-    # (whatever the controller does), up to the trapezoidal error.
+    # (whatever the controller does).
     sc = scenario("dead_reckoning", mean=DRIFT, variance=0.0)
     spy = [Spy(), Spy()]
     res = simulate(sc, spy)
@@ -63,8 +63,8 @@ def test_constant_drift_grows_the_dead_reckoning_error_linearly():
         est = np.array([s for _, s in spy[i].seen_step])
         k = np.round(t / sc.dt).astype(int)
         err = res.x[k, i, :2] - est[:, :2]
-        np.testing.assert_allclose(err, DRIFT * t[:, None] * np.ones(2), atol=1e-4)
-    assert res.navigation["max_error_m"] == pytest.approx(DRIFT * np.sqrt(2) * sc.duration, rel=1e-4)
+        np.testing.assert_allclose(err, DRIFT * t[:, None] * np.ones(2), atol=1e-9)
+    assert res.navigation["max_error_m"] == pytest.approx(DRIFT * np.sqrt(2) * sc.duration, rel=1e-9)
 
 
 def test_ideal_fixes_reset_the_estimate_every_fix_period():

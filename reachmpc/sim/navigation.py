@@ -9,12 +9,15 @@ open-loop case". Scenario ``[navigation] kind`` (:class:`~reachmpc.mission.scena
     the true state at every step (an ideal position sensor: our earlier reading).
 ``dead_reckoning``
     heading ``psi``, water-relative velocities ``(u, v)`` and yaw rate ``r`` are measured
-    exactly; the position is integrated on board from them (trapezoidal rule at the simulation
-    step ``dt``) plus the known mean water ``current`` of the scenario (measured by the ADCP).
-    Anything that moves the vehicle over ground without showing in these sensors (the random
-    current of ``noise.entry = "velocity"``) goes unobserved and the estimate drifts; it is never
-    corrected. With zero noise it equals the true state up to the trapezoidal error (9e-6 m
-    after the 3 m initial-error transient of ``side_by_side``, tests/test_navigation.py).
+    exactly; the position is their integral ``R(psi) (u, v) + current`` on board (the known mean
+    water ``current`` of the scenario, measured by the ADCP). Anything that moves the vehicle over
+    ground without showing in these sensors (the random current ``w`` of ``noise.entry =
+    "velocity"``) goes unobserved and the estimate drifts; it is never corrected. The integral
+    is taken as a continuous-rate INS would, exactly: the RK4 step's position increment less
+    ``dt w`` (``w`` enters ``(xdot, ydot)`` additively and constant over the step, so that is
+    exactly its share, and the rest is the integral of what the sensors measure). With zero
+    noise the estimate equals the true state to rounding; with a constant ``w`` its error is
+    ``w t``.
 ``acoustic_fix``
     dead reckoning reset by position fixes from a navigation station (USBL/LBL-like) at
     ``beacon``: every ``fix_period`` s it measures every vehicle's position (Gaussian error
@@ -61,16 +64,14 @@ class Navigation:
         Simulation step, s.
     steps : int
         Number of simulation steps of the run (``K``).
-    current : (2,)
-        The known mean water current, m/s (NED), added to the dead-reckoned velocity.
     channel : ChannelConfig or None
         The scenario's channel, over which ``acoustic_fix`` fixes travel.
     rng : numpy.random.Generator
         Fix errors and the fix channel's losses (independent of the other streams).
     """
 
-    def __init__(self, section, x0, dt: float, steps: int, current=(0.0, 0.0),
-                 channel: ChannelConfig | None = None, rng: np.random.Generator | None = None):
+    def __init__(self, section, x0, dt: float, steps: int, channel: ChannelConfig | None = None,
+                 rng: np.random.Generator | None = None):
         self.kind = section.kind
         self.section = section
         x0 = np.asarray(x0, dtype=float)
@@ -84,12 +85,11 @@ class Navigation:
             return
         rng = np.random.default_rng() if rng is None else rng
         self.rng = rng
-        self.current = np.asarray(current, dtype=float)
         self.raw = np.empty((steps + 1, self.n, 2))
         self.raw[0] = x0[:, :2]
         self.offset = np.zeros((self.n, 2))
         self.last_fix = np.full(self.n, -np.inf)
-        self._vel = self._ned_velocity(x0)
+        self._prev = x0[:, :2].copy()
         self.error = np.zeros((steps + 1, self.n))
         self.channel = None
         if self.kind == "acoustic_fix" and channel is not None:
@@ -103,22 +103,26 @@ class Navigation:
     def for_scenario(cls, sc, x0, rng, channel: ChannelConfig | None) -> "Navigation":
         """The navigation of scenario ``sc`` for a run starting at ``x0``."""
         steps = int(round(sc.duration / sc.mpc.T)) * sc.substeps
-        return cls(sc.navigation, x0, sc.dt, steps, sc.current, channel, rng)
+        return cls(sc.navigation, x0, sc.dt, steps, channel, rng)
 
     @property
     def x_hat(self) -> np.ndarray:
         """The estimates ``(n, 6)`` now (the true state for ``fix``); do not modify."""
         return self._x
 
-    def propagate(self, k: int, x) -> None:
-        """Advance to simulation step ``k`` (time ``k dt``) given the true states ``x`` there:
+    def propagate(self, k: int, x, disturbance=None) -> None:
+        """Advance to simulation step ``k`` (time ``k dt``) given the true states ``x`` there and
+        the step's additive ``xdot`` disturbance ``(n, 6)`` (:func:`reachmpc.sim.noise.process_noise`):
         integrate the measured velocities, send the fixes due now, use the fixes arrived by now."""
         if self.kind == "fix":
             self._x = x
             return
-        vel = self._ned_velocity(x)
-        self.raw[k] = self.raw[k - 1] + 0.5 * self.dt * (self._vel + vel)
-        self._vel = vel
+        pos = x[:, :2]
+        step = pos - self._prev
+        if disturbance is not None:
+            step = step - self.dt * np.asarray(disturbance)[:, :2]  # the unmeasured current's share
+        self.raw[k] = self.raw[k - 1] + step
+        self._prev = pos.copy()
         self._fixes(k, x)
         self._set(k, x)
 
@@ -129,12 +133,6 @@ class Navigation:
                 "rms_error_m": float(np.sqrt(np.mean(err**2))), "max_error_m": float(err.max())}
 
     # -- internals ------------------------------------------------------------------------
-    def _ned_velocity(self, x):
-        """Measured heading and water-relative (u, v) rotated to NED, plus the known current."""
-        c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
-        u, v = x[:, 3], x[:, 4]
-        return np.stack([u * c - v * s, u * s + v * c], axis=-1) + self.current
-
     def _fixes(self, k: int, x) -> None:
         ch = self.channel
         if ch is None:

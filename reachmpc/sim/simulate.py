@@ -198,7 +198,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
             x = rk4_step(x, tau, dt, p, sc.current, accel[s])
             if not np.all(np.isfinite(x)):
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
-            nav.propagate(k + 1, x)  # navigation: the estimate the controllers see next
+            nav.propagate(k + 1, x, accel[s])  # navigation: the estimate the controllers see next
             taus[k] = tau
             xs[k + 1] = x
             present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
