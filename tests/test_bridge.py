@@ -74,16 +74,20 @@ def _mission(duration, **changes):
 
 def _rig(sc, tmp_path, names=None, epoch_delay=0.3, stale_after=1.0):
     from reachmpc.bridge.fake_vehicle import FakeVehicle, Water, displaced_reference
-    from reachmpc.bridge.imc import BridgeConfig, ImcBridge
+    from reachmpc.bridge.imc import BridgeConfig, ImcBridge, warm_up
 
+    ctrls = []
+    for i in range(sc.n):
+        c = LQMPC()
+        warm_up(c, Setup.for_vehicle(sc, i))
+        ctrls.append(c)
     epoch = time.time() + epoch_delay
     water = Water(delay=0.5)
     x0 = sc.initial_states()
     bridges, vehicles = [], []
     for i in range(sc.n):
         setup = Setup.for_vehicle(sc, i)
-        c = LQMPC()
-        c.reset(setup)
+        c = ctrls[i]
         cfg = BridgeConfig(vehicle=("127.0.0.1", 9), origin=ORIGIN, imc_id=0x4100 + i, vehicle_id=0x2000 + i,
                            names=names or {}, log=str(tmp_path / f"bridge{i}.lsf"), stale_after=stale_after)
         b = ImcBridge(c, setup, cfg, MissionClock(sc.mpc.T, epoch=epoch, rate=RATE))

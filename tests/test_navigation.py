@@ -33,6 +33,7 @@ class Spy(Controller):
         self.seen_step, self.seen_inner = [], []
 
     def reset(self, setup):
+        super().reset(setup)
         self.inner_ctrl.reset(setup)
 
     def step(self, t, state, inbox, obstacles=()):

@@ -54,7 +54,7 @@ def add_parser(sub) -> None:
 
 def cmd_bridge_imc(args) -> int:
     from reachmpc.bridge.clock import MissionClock
-    from reachmpc.bridge.imc import BridgeConfig, ImcBridge, require_imcpy
+    from reachmpc.bridge.imc import BridgeConfig, ImcBridge, require_imcpy, warm_up
     from reachmpc.cli import _controllers, _resolve_scenario
     from reachmpc.control.interface import Setup
 
@@ -72,7 +72,7 @@ def cmd_bridge_imc(args) -> int:
     opts = {"table": args.table} if args.controller == "reachset" else {}
     ctrl = _controllers(args.controller, sc, **opts)[args.index]
     setup = Setup.for_vehicle(sc, args.index)
-    ctrl.reset(setup)
+    warm_up(ctrl, setup)  # compile before the clock starts, so the first deadlines are met
     cfg = BridgeConfig(vehicle=_hostport(args.vehicle, "--vehicle"), origin=(lat, lon),
                        listen=_hostport(args.listen, "--listen"), imc_id=args.imc_id, vehicle_id=args.vehicle_id,
                        names=_names(args.name), stale_after=args.stale_after, depth=args.depth, log=args.log)

@@ -105,8 +105,22 @@ class BridgeReport:
     late: list = field(default_factory=list)
 
 
+def warm_up(controller, setup) -> float:
+    """Compile and set up ``controller`` before the mission clock starts: one :meth:`decide` at
+    the slot's reference state at ``t = 0``, then ``reset(setup)`` again. The first step of a
+    controller compiles its numba kernels and builds its QP (seconds); on wall time that would
+    miss the first deadlines. Returns the wall time it took, s."""
+    t0 = time.perf_counter()
+    controller.reset(setup)
+    x_ref, _ = setup.scenario.reference_states(0.0)
+    controller.decide(0.0, x_ref[setup.index].copy(), [], ())
+    controller.reset(setup)
+    return time.perf_counter() - t0
+
+
 class ImcBridge:
-    """Runs ``controller`` (already ``reset`` with ``setup``) on the vehicle of ``config``."""
+    """Runs ``controller`` (already ``reset`` with ``setup``, best after :func:`warm_up`) on the
+    vehicle of ``config``."""
 
     def __init__(self, controller, setup, config: BridgeConfig, clock: MissionClock):
         require_imcpy()
