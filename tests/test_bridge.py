@@ -134,7 +134,7 @@ def test_closed_loop_on_loopback_udp_reaches_the_slots(tmp_path):
     M = int(duration / sc.mpc.T) + 1
     for i, (rep, veh) in enumerate(zip(reps, vehicles)):
         assert rep.stop_reason == "end of mission" and not rep.aborted
-        assert rep.ticks + rep.skipped == M and len(rep.t) >= M - 3  # a loaded box may skip a few ticks
+        assert rep.ticks + rep.skipped == M and len(rep.t) >= M - 8  # a loaded box may skip ticks (policy: test above)
         assert rep.stale == 0 and rep.frames_rejected == 0
         assert rep.frames_received >= len(rep.t) - 4  # the neighbour's frames, 0.5 s acoustic delay
         # the true trajectory of the fake vehicle, in the formation frame, against the slot

@@ -106,14 +106,27 @@ class BridgeReport:
 
 
 def warm_up(controller, setup) -> float:
-    """Compile and set up ``controller`` before the mission clock starts: one :meth:`decide` at
-    the slot's reference state at ``t = 0``, then ``reset(setup)`` again. The first step of a
-    controller compiles its numba kernels and builds its QP (seconds); on wall time that would
-    miss the first deadlines. Returns the wall time it took, s."""
+    """Compile and set up ``controller`` before the mission clock starts, then ``reset`` it.
+
+    The first steps of a controller compile its numba kernels and build its QP (seconds on a cold
+    cache); on wall time that would miss the first deadlines. Two steps are run on the reference:
+    at ``t = 0`` and at ``t = T`` with a message from every neighbour stamped 0, so the neighbour
+    prediction through the delay is compiled too. Returns the wall time it took, s."""
+    from reachmpc.control.messages import encode_state
+
     t0 = time.perf_counter()
+    T = setup.scenario.mpc.T
     controller.reset(setup)
-    x_ref, _ = setup.scenario.reference_states(0.0)
-    controller.decide(0.0, x_ref[setup.index].copy(), [], ())
+    x_ref, _ = setup.scenario.reference_states(np.array([0.0, T]))
+    i = setup.index
+    controller.decide(0.0, x_ref[0, i].copy(), [], ())
+    inbox = []
+    if setup.communicate:
+        for j in setup.neighbours:
+            trim = [[setup.params.trim_thrust(float(x_ref[0, j, 3])), 0.0]]  # straight cruise
+            payload, size = encode_state(0.0, x_ref[0, j], trim, T)
+            inbox.append(Message(j, i, 0.0, payload, size, 0.0))
+    controller.decide(T, x_ref[1, i].copy(), inbox, ())
     controller.reset(setup)
     return time.perf_counter() - t0
 
