@@ -19,14 +19,8 @@ from reachmpc.reachset.precompute import run_precompute
 from reachmpc.sim.metrics import metrics
 from reachmpc.sim.simulate import simulate
 from reachmpc.vehicle.model import rk4_step
+from small_table import SMALL  # the shared small test table (tests/small_table.py)
 
-SMALL = {  # the small table of tests/test_reachset_mpc.py
-    "grid.e_along": [-10.0, 10.0, 21], "grid.e_cross": [-10.0, 10.0, 21], "grid.e_psi": 16,
-    "solver.chunk_time": 2.0, "solver.max_time": 40.0,
-    "reach.u0": [0.4, 1.6, 4], "reach.v0": [-0.2, 0.2, 3], "reach.r0": [-0.4, 0.4, 5],
-    "reach.levelset_cells": [], "reach.fine_tau_u": [-1.2, -0.6, 0.0, 0.6, 1.2],
-    "reach.fine_tau_r": [-0.6, -0.2, 0.0, 0.2, 0.6],
-}
 
 
 @pytest.fixture(scope="module")

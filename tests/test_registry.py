@@ -8,6 +8,7 @@ from reachmpc.control.interface import Controller
 from reachmpc.control.registry import (CONTROLLERS, ControllerFactory, ReachSetFactory, UnknownController,
                                        factory, make_controllers)
 from reachmpc.mission.scenario import load_scenario, scenario_path
+from small_table import SMALL  # the shared small test table (tests/small_table.py)
 
 
 @pytest.fixture(scope="module")
@@ -45,15 +46,6 @@ def test_reachset_factory_pickles_without_loading_a_table(tmp_path):
 def test_unknown_controller():
     with pytest.raises(UnknownController, match="choose one of"):
         factory("pid")
-
-
-SMALL = {
-    "grid.e_along": [-10.0, 10.0, 21], "grid.e_cross": [-10.0, 10.0, 21], "grid.e_psi": 16,
-    "solver.chunk_time": 2.0, "solver.max_time": 40.0,
-    "reach.u0": [0.4, 1.6, 4], "reach.v0": [-0.2, 0.2, 3], "reach.r0": [-0.4, 0.4, 5],
-    "reach.levelset_cells": [], "reach.fine_tau_u": [-1.2, -0.6, 0.0, 0.6, 1.2],
-    "reach.fine_tau_r": [-0.6, -0.2, 0.0, 0.2, 0.6],
-}
 
 
 def test_reachset_factory_builds_per_vehicle_on_one_cached_table(tmp_path, triangle):
