@@ -104,6 +104,7 @@ def run_missions(ctrls_of, names, seeds, jobs, quick):
             d = {k: float(np.mean([r[k] for r in rs])) for k in ("TM", "FM", "CM", "C", "C_track", "C_effort",
                                                                 "C_form", "median_ms")}
             d.update(C_values=[r["C"] for r in rs], collisions=int(sum(r["collisions"] for r in rs)),
+                     max_ms=float(max(r["max_ms"] for r in rs)),
                      finite=all(r["finite"] for r in rs))
             summary[name][cname] = d
     return summary
@@ -140,6 +141,7 @@ def mission(make, sc, seed=0):
     st = res.step_times[1:].ravel() * 1e3
     return {**m, "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance,
             "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
+            "max_ms": float(np.max(res.step_times) * 1e3),
             "message_bytes": res.max_message_bytes, "fallbacks": res.fallback_count,
             "local_updates": [r.stats for r in res.local_updates]}
 
