@@ -25,50 +25,16 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.mission.config import ConfigError  # noqa: E402
-from reachmpc.mission.scenario import MPCSection, load_scenario, scenario_path  # noqa: E402
+from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.experiments import (INTERPRETATIONS, METRICS, NOISES, ROW_TITLES, SEED_NOMINAL,  # noqa: E402
                                       SEED_TABLE, Cell, Interpretation, check_conclusions, find_cell,
-                                      rank_interpretations, ratio_comparison, run_cells, table_cells)
-from reachmpc.sim.simulate import simulate  # noqa: E402
-
-#: Phases of the LQ MPC step (reachmpc.lqmpc.controller.LQMPC._solve info), ms.
-PHASES = ("t_linearise_ms", "t_update_ms", "t_solve_ms", "t_osqp_ms", "t_osqp_update_ms")
-
-
-def _stats(v):
-    v = np.asarray(v, float)
-    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(np.max(v))}
-
-
-def step_times(make, horizons=(10, 20, 40), duration=60.0, seed=0) -> dict:
-    """Upper-layer step time (the whole :meth:`step`) of the pair, ideal channel, noise (0, 0.1),
-    per prediction horizon: per vehicle median / p99 / max (ms), the step's phases and OSQP's
-    iterations. Warm: one short run per horizon first (numba compilation, OSQP set-up), and the
-    first step of the timed run (controller set-up) is reported apart as ``first_step_ms``."""
-    base = load_scenario(scenario_path("side_by_side"))
-    out = {}
-    for N in horizons:
-        sc = Cell("ideal", NOISES[0]).scenario(base, duration)
-        sc = sc.with_(mpc=MPCSection(horizon=int(N), control_horizon=1, T=sc.mpc.T))
-        simulate(sc.with_(duration=2.0), make(sc), seed=seed)
-        res = simulate(sc, make(sc), seed=seed)
-        st = res.step_times[1:] * 1e3
-        per = {f"vehicle_{i}": _stats(st[:, i]) for i in range(st.shape[1])}
-        infos = [inf for row in res.infos[1:] for inf in row if "t_solve_ms" in inf]
-        per["phases"] = {k: _stats([inf[k] for inf in infos]) for k in PHASES}
-        per["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in infos])),
-                             "p99": float(np.percentile([inf["iters"] for inf in infos], 99))}
-        per["first_step_ms"] = float(res.step_times[0].max() * 1e3)
-        out[int(N)] = per
-    return out
-
+                                      rank_interpretations, ratio_comparison, run_cells, step_time_benchmark,
+                                      table_cells)
 
 def format_table(results) -> str:
     """The seed's layout: one line per row and noise level block, ours then (seed)."""
@@ -188,7 +154,7 @@ def main(argv=None) -> int:
                                                                   for k, v in goals.items()))
     speed = None
     if not args.no_speed:
-        speed = step_times(lqmpc, duration=15.0 if args.quick else 60.0)
+        speed = step_time_benchmark(lqmpc, duration=15.0 if args.quick else 60.0)
         print("LQ MPC step time, warm (whole step: estimates, linearisation, QP update, solve), ms:")
         for N, per in speed.items():
             veh = [k for k in per if k.startswith("vehicle_")]

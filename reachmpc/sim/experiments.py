@@ -309,18 +309,33 @@ def rank_interpretations(per_interpretation: dict) -> list:
     return sorted(per_interpretation, key=key)
 
 
-def step_time_benchmark(make_controllers, horizons=(10, 20, 40), duration: float = 60.0,
-                        base=None, seed: int = 0) -> dict:
-    """Upper-layer step time (whole :meth:`step`), median and p99 in ms per vehicle, for each
-    prediction horizon, on the side-by-side pair with ideal communication and noise (0, 0.1)."""
-    base = load_scenario(scenario_path("side_by_side")) if base is None else base
+#: Phases of the LQ MPC step (reachmpc.lqmpc.controller.LQMPC._solve info), ms.
+PHASES = ("t_linearise_ms", "t_update_ms", "t_solve_ms", "t_osqp_ms", "t_osqp_update_ms")
+
+
+def _stats(v):
+    v = np.asarray(v, float)
+    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(np.max(v))}
+
+
+def step_time_benchmark(make, horizons=(10, 20, 40), duration: float = 60.0, seed: int = 0) -> dict:
+    """Upper-layer step time (the whole :meth:`step`) of the pair, ideal channel, noise (0, 0.1),
+    per prediction horizon: per vehicle median / p99 / max (ms), the step's phases and OSQP's
+    iterations. Warm: one short run per horizon first (numba compilation, OSQP set-up), and the
+    first step of the timed run (controller set-up) is reported apart as ``first_step_ms``."""
+    base = load_scenario(scenario_path("side_by_side"))
     out = {}
     for N in horizons:
         sc = Cell("ideal", NOISES[0]).scenario(base, duration)
         sc = sc.with_(mpc=MPCSection(horizon=int(N), control_horizon=1, T=sc.mpc.T))
-        res = simulate(sc, make_controllers(sc), seed=seed)
-        st = res.step_times[1:] * 1e3  # the first step includes one-off warm-up
-        out[int(N)] = {f"vehicle_{i}": {"median_ms": float(np.median(st[:, i])),
-                                        "p99_ms": float(np.percentile(st[:, i], 99))}
-                       for i in range(st.shape[1])}
+        simulate(sc.with_(duration=2.0), make(sc), seed=seed)
+        res = simulate(sc, make(sc), seed=seed)
+        st = res.step_times[1:] * 1e3
+        per = {f"vehicle_{i}": _stats(st[:, i]) for i in range(st.shape[1])}
+        infos = [inf for row in res.infos[1:] for inf in row if "t_solve_ms" in inf]
+        per["phases"] = {k: _stats([inf[k] for inf in infos]) for k in PHASES}
+        per["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in infos])),
+                             "p99": float(np.percentile([inf["iters"] for inf in infos], 99))}
+        per["first_step_ms"] = float(res.step_times[0].max() * 1e3)
+        out[int(N)] = per
     return out
