@@ -74,8 +74,9 @@ def cmd_simulate(args) -> int:
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
     if args.controller == "reachset":
-        _check_table_for(args.table, sc)
-    res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
+        prepare_table(args.table, sc, rebuild=args.rebuild, quiet=args.quiet, use_any_valid=True)
+    res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed,
+                   progress=False if args.quiet else f"simulate {sc.name} / {args.controller}")
     out = Path(args.out)
     written = write_results(out, sc.name, {args.controller: res})  # issue 14 item 2: shared writer
     fig = save_figure([res], out / "trajectories.png", titles=[f"{sc.name}: {args.controller}"])
@@ -105,20 +106,17 @@ def cmd_run(args) -> int:
     controller on the seed's side-by-side scenario, print the comparison, write the figures."""
     from reachmpc.sim.plotting import save_figure
     from reachmpc.sim.results import write_results, write_text_atomic
-    from reachmpc.reachset.job_config import load_config
-    from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
 
     out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     if "reachset" in args.controllers:
-        folder, reused = ensure_table(load_config(None), args.table, progress=not args.quiet,
-                                      rebuild=args.rebuild, scenario=sc)
-        print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
+        prepare_table(args.table, sc, rebuild=args.rebuild, quiet=args.quiet)
     results = {}
-    for name in args.controllers:
+    for k, name in enumerate(args.controllers, 1):
         opts = {"table": args.table} if name == "reachset" else {}
-        results[name] = simulate(sc, _controllers(name, sc, **opts), progress=not args.quiet)
+        results[name] = simulate(sc, _controllers(name, sc, **opts), progress=False if args.quiet else
+                                 f"[{k}/{len(args.controllers)}] simulate {sc.name} / {name}")
     written = write_results(out, sc.name, results)  # issue 14 item 2: the writer simulate uses
     blocks = written["data"]["controllers"]
     fig = save_figure(list(results.values()), out / f"{sc.name}.png",
@@ -147,12 +145,37 @@ def format_run_facts(blocks: dict) -> str:
 
 def _check_table_for(folder, sc):
     """Load (verify) the table ``folder`` and refuse a scenario it was not built for."""
-    from reachmpc.reachset.tables import load_table
+    from reachmpc.reachset.tables import load_table, rebuild_command
 
     t = load_table(folder)
     if t.spec is None:
-        raise TableError(f"{folder}: manifest has no spec (an older table); rebuild it")
+        raise TableError(f"{folder}: manifest has no spec (an older table); rebuild it: "
+                         f"{rebuild_command(folder, t.manifest)}")
     t.spec.check_scenario(sc, folder)
+
+
+def prepare_table(folder, sc, *, rebuild=False, quiet=False, use_any_valid=False):
+    """The reach-set table for ``run`` and ``simulate`` (one code path, issue 14 item 4): reuse
+    ``folder`` if it holds the default table (``precompute/default.toml``'s job) valid for ``sc``,
+    build it if the folder is missing or empty or holds an outdated table ``run`` built, and refuse
+    (never replace) a folder ``run`` did not build unless ``rebuild``
+    (:func:`reachmpc.reachset.precompute.ensure_table`). With ``use_any_valid`` (``simulate``) a
+    verified table of any config that fits ``sc`` is used as it is."""
+    from reachmpc.reachset.job_config import load_config
+    from reachmpc.reachset.precompute import _built_by_run, ensure_table
+
+    folder = Path(folder)
+    if use_any_valid and not rebuild and folder.is_dir() and any(folder.iterdir()):
+        try:
+            _check_table_for(folder, sc)
+            print(f"using value and reach-set table {folder}")
+            return folder
+        except TableError:
+            if not _built_by_run(folder):
+                raise
+    folder, reused = ensure_table(load_config(None), folder, progress=not quiet, rebuild=rebuild, scenario=sc)
+    print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
+    return folder
 
 
 def format_comparison(rows: dict) -> str:
@@ -185,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--controllers", nargs="+", default=["lqmpc", "reachset"], choices=list(CONTROLLERS),
                    help="controllers to compare (default: lqmpc reachset)")
     r.add_argument("--table", default=DEFAULT_TABLE,
-                   help=f"table folder, reused if valid for the default config, else precomputed (default: {DEFAULT_TABLE})")
+                   help=f"table folder, reused if valid for the default config (precompute/default.toml), "
+                        f"built if missing (default: {DEFAULT_TABLE})")
     r.add_argument("--rebuild", action="store_true",
                    help="replace the --table folder even if run did not build it (default: refuse)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -194,9 +218,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="simulate one scenario with one controller")
     s.add_argument("scenario", help="scenario TOML path or embedded name (side_by_side, triangle_obstacle, dropouts)")
     s.add_argument("--controller", default="lqmpc", help=f"one of {list(CONTROLLERS)} (default: lqmpc)")
-    s.add_argument("--table", default=DEFAULT_TABLE, help=f"table folder for reachset (default: {DEFAULT_TABLE})")
+    s.add_argument("--table", default=DEFAULT_TABLE,
+                   help=f"table folder for reachset: used if it verifies and fits the scenario, built (the default "
+                        f"table, as run does) if missing (default: {DEFAULT_TABLE})")
     s.add_argument("--out", required=True, help="output folder for metrics.json and trajectories.png")
     s.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
+    s.add_argument("--rebuild", action="store_true",
+                   help="reachset: rebuild the default table into --table even if run did not build it")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 
@@ -209,9 +237,33 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def configure_logging(quiet=False):
+    """Show ``reachmpc.*`` INFO lines on stderr (WARNING only with ``--quiet``), through tqdm so
+    progress bars are not broken; installed once."""
+    import logging
+
+    from tqdm import tqdm
+
+    class Handler(logging.Handler):
+        def emit(self, record):
+            try:
+                tqdm.write(self.format(record), file=sys.stderr)
+            except Exception:  # noqa: BLE001 - logging must never break a run
+                self.handleError(record)
+
+    log = logging.getLogger("reachmpc")
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    if not any(getattr(h, "_reachmpc_cli", False) for h in log.handlers):
+        h = Handler()
+        h._reachmpc_cli = True
+        h.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        log.addHandler(h)
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    configure_logging(quiet=getattr(args, "quiet", False))
     from reachmpc.control.interface import ControllerInputError, ControllerOutputError
     from reachmpc.sim.simulate import ControllerError
 

@@ -211,7 +211,7 @@ def test_bad_manifests_are_one_line_table_errors(small, tmp_path, capsys, edit, 
         load_table(t)
     msg = str(e.value)
     assert field in msg and "\n" not in msg
-    assert f"reachmpc precompute precompute/default.toml --out {t}" in msg and "rm -rf" not in msg
+    assert f"reachmpc precompute default --out {t}" in msg and "rm -rf" not in msg
     rc = main(["simulate", "side_by_side", "--controller", "reachset", "--table", str(t),
                "--out", str(tmp_path / "r"), "--quiet"])
     assert rc == 2 and field in _one_line_error(capsys)

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from reachmpc.reachset.tables import Axis, Labeled, TableError, load_table, save_table, sha256_file
+from reachmpc.reachset.tables import SCHEMA_VERSION, Axis, Labeled, TableError, load_table, save_table, sha256_file
 
 
 def _write(folder, V=None):
@@ -25,7 +25,7 @@ def test_roundtrip_and_h5py_alone(tmp_path):
     t = load_table(f)
     np.testing.assert_array_equal(t.V, np.arange(20.0).reshape(5, 4))
     assert t.axis_names == ("e_along", "e_psi") and t.axes[1].periodic
-    assert t.config == {"name": "t"} and t.manifest["schema_version"] == 1
+    assert t.config == {"name": "t"} and t.manifest["schema_version"] == SCHEMA_VERSION == 2
     v, out = t.value(np.array([[0.0, np.pi], [0.25, -np.pi]]))  # periodic heading wraps
     np.testing.assert_allclose(v, [8.0, 10.0])  # V = 4 i + j; e_psi = pi is node 0
     with h5py.File(f / "value.h5", "r") as h:  # no reachmpc needed to read

@@ -163,7 +163,7 @@ class ReachSetController(Controller):
         for mu, Pii, c in modes(sc.form, setup.index):
             want = mode_weights(sc.cost.Q, l, mu)
             m = f"{mu:g}"
-            rebuild = f"reachmpc precompute precompute/formation_n{m}.toml --out tables/formation_n{m}"
+            rebuild = f"reachmpc precompute formation_n{m} --out tables/formation_n{m}"
             hit = [t for t in cands if t.spec is not None and np.allclose(list(t.spec.Q), want)]
             if not hit:
                 raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {m} needs a value table with "

@@ -217,8 +217,34 @@ def parse_override(text: str):
     return key.strip(), value
 
 
+def shipped_configs() -> dict:
+    """``{name: path}`` of the precompute configs shipped as package data
+    (``reachmpc/precompute_configs/*.toml``; the top-level ``precompute/`` of a clone is a link to
+    that folder), so ``reachmpc precompute default`` works from a pip install."""
+    from importlib import resources
+
+    folder = Path(str(resources.files("reachmpc").joinpath("precompute_configs")))
+    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+
+
+def resolve_config(arg) -> Path:
+    """A precompute config argument: an existing path, a ``.toml`` path, or the name of a shipped
+    config (``default``, ``full6``, ...; :func:`shipped_configs`)."""
+    p = Path(arg)
+    if p.exists() or p.suffix == ".toml" or len(p.parts) > 1:
+        return p
+    shipped = shipped_configs()
+    if str(arg) in shipped:
+        return shipped[str(arg)]
+    raise ConfigError(f"config '{arg}': no such file and not a shipped config name; pass a TOML path or "
+                      f"one of {sorted(shipped)}")
+
+
 def load_config(path=None, overrides=None) -> PrecomputeConfig:
-    """Read a precompute TOML (``None``: the built-in defaults) with dotted ``overrides``."""
+    """Read a precompute TOML (``None``: the built-in defaults; a bare name: a shipped config,
+    :func:`resolve_config`) with dotted ``overrides``."""
+    if path is not None:
+        path = resolve_config(path)
     data = {} if path is None else read_toml(path)
     for key, value in (overrides.items() if isinstance(overrides, dict) else (overrides or [])):
         _set_dotted(data, key, value)

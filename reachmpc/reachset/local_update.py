@@ -31,6 +31,7 @@ region does not fit the window).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,9 @@ from reachmpc.reachset.geometry import (check_obstacle, layer_mask, sample_poses
                                        swept_footprint, update_window)
 from reachmpc.reachset.kernels import interp_table
 from reachmpc.vehicle.frames import angle_difference, points_to_slot, points_to_world
+
+#: start / end of each local value update at INFO (the CLI shows them between progress bars)
+_log = logging.getLogger("reachmpc.local_update")
 
 __all__ = ["LocalUpdater", "LocalValue", "RegionError"]
 
@@ -382,6 +386,16 @@ class LocalUpdater:
         return obstacle, e0, H, report
 
     def update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+        """:meth:`_update`, with a log line (logger ``reachmpc.local_update``, INFO) when it starts and ends."""
+        _log.info("local value update at t = %.2f s: started (window %s, %d nodes)", float(t0),
+                  "x".join(map(str, self.sub_shape)), self.sub_grid.size)
+        lv = self._update(obstacle, slot_pose, t0, e0)
+        _log.info("local value update at t = %.2f s: done in %.2f s (grid %s, %d chunks, horizon %.1f s)",
+                  float(t0), lv.stats.get("wall_s", float("nan")), lv.stats.get("grid"), lv.stats.get("chunks", 0),
+                  lv.stats.get("horizon_s", float("nan")))
+        return lv
+
+    def _update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
         """Re-solve ``V`` on the window for ``[t0, t0 + H]`` with ``obstacle`` (world frame, grown
         by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error.
 

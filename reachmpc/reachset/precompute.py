@@ -212,7 +212,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     converged = bool(residuals) and residuals[-1] < s.converge_tol
     est = estimate or estimate_cost(setup)
     bar = tqdm(total=max_total, initial=chunks, disable=not progress, unit="chunk",
-               desc=f"HJB solve (<= {est['max_steps']:,} steps, est. <= {_fmt_s(est['max_wall_s'])})",
+               desc=f"value function: HJB solve (<= {est['max_steps']:,} steps, est. <= {_fmt_s(est['max_wall_s'])})",
                file=sys.stderr, dynamic_ncols=True)
     t_wall = last_ck = time.perf_counter()
     since_ck, this_call, dt = 0, 0, float("nan")
@@ -228,12 +228,16 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             residuals.append(res)
             converged = res < s.converge_tol
             this_call, since_ck = this_call + 1, since_ck + 1
+            post = {"residual": f"{res:.3g}"}
             if len(residuals) >= 3 and residuals[-1] > 0 and residuals[-3] > residuals[-1]:
                 rate = math.log(residuals[-3] / residuals[-1]) / 2.0  # per chunk
-                est = chunks + math.ceil(math.log(max(res / s.converge_tol, 1.0)) / rate)
-                bar.total = max(chunks, min(max_total, est))
-            bar.set_postfix(residual=f"{res:.3g}", refresh=False)
+                post["converged at"] = f"~{min(max_total, chunks + math.ceil(math.log(max(res / s.converge_tol, 1.0)) / rate))}"
+            # the total stays max_total (a stable bar, issue 14 item 6); the convergence estimate is shown
+            bar.set_postfix(post, refresh=False)
             bar.update(1)
+            if converged:  # finished early: the bar ends full at the chunk count reached
+                bar.total = chunks
+                bar.refresh()
             now = time.perf_counter()
             stop = max_chunks is not None and this_call >= max_chunks
             if (since_ck >= setup.cfg.job.checkpoint_chunks or now - last_ck >= setup.cfg.job.checkpoint_seconds
@@ -271,7 +275,7 @@ def reach_tables(setup: Setup, progress=True):
     sub = r.substeps or max(1, int(round(Delta / r.segments / sc.dt)))
     axes = tuple(np.linspace(*getattr(r, n)) for n in ("u0", "v0", "r0"))
     n = int(np.prod([len(a) for a in axes]))
-    with tqdm(total=n, disable=not progress, desc="reach hulls", unit="cell", file=sys.stderr) as bar:
+    with tqdm(total=n, disable=not progress, desc="reach sets: hulls", unit="cell", file=sys.stderr) as bar:
         rs = compute_reach_sets(sc.params, axes, setup.problem.tau_trim, sc.cost.R, Delta, sub,
                                 r.segments, r.levels, progress=bar.update,
                                 fine_u=r.fine_tau_u, fine_r=r.fine_tau_r)
@@ -359,30 +363,39 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
     for n, (c, u) in ls_axes.items():
         axes[n] = Axis(n, u, c)
     cell = ("u0", "v0", "r0")
+    # CF units (issue 14 item 3): V is a weighted cost, dimensionless ("1"); mixed-unit components
+    # get one unit each (tables.Labeled)
+    inv = tuple(f"1/({u})" if "/" in u else f"1/{u}" for u in units)
+    ctl = tuple(pr.control_names)
     arrays = {
-        "value/V": Labeled(V, names, "cost", "discounted cost-to-go V(e) of (2.8), slot frame"),
-        "value/grad_V": Labeled(grad, names + ("component",), "cost per axis unit",
-                                "central-difference gradient of V; last axis follows the grid axes"),
-        "value/u_opt": Labeled(u_opt, names + ("control",), ",".join(pr.control_units),
-                               "pointwise argmin_w [grad V . f + l]: " + ", ".join(pr.control_names)),
-        "reach/endpoints": Labeled(rs.endpoints, cell + ("candidate", "state"), "m,m,rad,m/s,m/s,rad/s",
-                                   "state at Delta of each candidate from pose (0,0,0), body frame at t"),
-        "reach/controls": Labeled(rs.controls, ("candidate", "segment", "input"), "N,N m",
-                                  "piecewise-constant tau of each candidate, equal segments over Delta"),
-        "reach/effort": Labeled(rs.effort, ("candidate",), "cost",
-                                "int (tau - tau_trim)' R (tau - tau_trim) dt over Delta (same for all cells)"),
-        "reach/vel_lo": Labeled(rs.vel_lo, cell + ("velocity",), "m/s,m/s,rad/s", "min (u,v,r) along candidates"),
-        "reach/vel_hi": Labeled(rs.vel_hi, cell + ("velocity",), "m/s,m/s,rad/s", "max (u,v,r) along candidates"),
+        "value/V": Labeled(V, names, "1", "discounted cost-to-go V(e) of (2.8), slot frame (weighted cost)"),
+        "value/grad_V": Labeled(grad, names + ("component",), inv,
+                                "central-difference gradient of V along each grid axis", names),
+        "value/u_opt": Labeled(u_opt, names + ("control",), tuple(pr.control_units),
+                               "pointwise argmin_w [grad V . f + l]", ctl),
+        "reach/endpoints": Labeled(rs.endpoints, cell + ("candidate", "state"), ("m", "m", "rad", "m/s", "m/s", "rad/s"),
+                                   "state at Delta of each candidate from pose (0,0,0), body frame at t",
+                                   ("x", "y", "psi", "u", "v", "r")),
+        "reach/controls": Labeled(rs.controls, ("candidate", "segment", "input"), ("N", "N m"),
+                                  "piecewise-constant tau of each candidate, equal segments over Delta",
+                                  ("tau_u", "tau_r")),
+        "reach/effort": Labeled(rs.effort, ("candidate",), "1",
+                                "int (tau - tau_trim)' R (tau - tau_trim) dt over Delta (weighted cost, same for all cells)"),
+        "reach/vel_lo": Labeled(rs.vel_lo, cell + ("velocity",), ("m/s", "m/s", "rad/s"),
+                                "min (u,v,r) along candidates", ("u", "v", "r")),
+        "reach/vel_hi": Labeled(rs.vel_hi, cell + ("velocity",), ("m/s", "m/s", "rad/s"),
+                                "max (u,v,r) along candidates", ("u", "v", "r")),
         "reach/hull_A": Labeled(rs.hull_A, cell + ("facet", "xyz"), "1",
-                                "unit facet normals in (x, y, psi); padding rows are 0"),
-        "reach/hull_b": Labeled(rs.hull_b, cell + ("facet",), "m or rad", "A z <= b; padding 0"),
+                                "unit facet normals in (x, y, psi); padding rows are 0", ("x", "y", "psi")),
+        "reach/hull_b": Labeled(rs.hull_b, cell + ("facet",), "1",
+                                "offsets of A z <= b, z = (x [m], y [m], psi [rad]) as plain numbers; padding 0"),
         "reach/hull_nfacets": Labeled(rs.hull_nfacets, cell, "1", "valid facet rows per cell"),
         "reach/hull_vertices": Labeled(rs.hull_vertices, cell + ("vertex",), "1",
                                        "candidate indices of hull vertices; padding -1"),
         "reach/hull_nvertices": Labeled(rs.hull_nvertices, cell, "1", "valid vertex entries per cell"),
     }
     for key, (phi, dims) in ls_arrays.items():
-        arrays[key] = Labeled(phi, dims, "m (approx.)", "level set: {phi <= 0} is the reach set at Delta")
+        arrays[key] = Labeled(phi, dims, "m", "level set (approx. signed distance): {phi <= 0} is the reach set at Delta")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     summary = {
         "grid_shape": list(g.shape), "grid_points": g.size, "chunks": info["chunks"], "steps": info["steps"],

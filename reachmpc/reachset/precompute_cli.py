@@ -48,7 +48,8 @@ def add_parser(sub):
         description="Solve the slot-frame HJB value function and the one-step reach sets of the NAUV "
                     "(seed sec. 2.4) and write a verified table folder (tables/README.md).",
     )
-    p.add_argument("config", help="precompute TOML, e.g. precompute/default.toml")
+    p.add_argument("config", help="precompute TOML path, or the name of a shipped config: default, fine, full6, "
+                                  "yaw4, formation_n2, ... (reachmpc/precompute_configs/, precompute/ in a clone)")
     p.add_argument("--out", required=True, help="table folder to write, e.g. tables/default (replaced atomically)")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT.checkpoint.npz of an interrupted run (bit-identical result)")

@@ -9,9 +9,14 @@ Layout (``tables/README.md`` documents it for readers without reachmpc)::
     NAME/reach.h5        one-step reach sets on the velocity grid (seed eq. 2.7)
     NAME/levelset.h5     level-set reach sets of a few cells, compared with the polytopes
 
-Every array is a plain HDF5 dataset (C-contiguous float64 / int32) whose dimensions carry HDF5
-dimension scales (the 1-D axis coordinates) and whose ``units``/``description`` attributes name
-what it holds, so ``h5py`` or ``xarray`` read it without reachmpc.
+Every file is netCDF4-compatible HDF5 (schema version 2, issue 14 item 3): every array is a plain
+dataset (C-contiguous float64 / float32 / int32), every one of its dimensions has a coordinate
+variable attached as an HDF5 dimension scale (a grid axis: its node coordinates; a component
+dimension such as ``state``: the component names; any other, e.g. ``candidate``: the index
+``0..n-1``), and every variable has CF-style ``units`` and ``long_name`` attributes. An array whose
+components have different units (``endpoints``: m, m, rad, m/s, ...) instead carries the
+auxiliary coordinate ``<dim>_units`` (one unit string per component; named in its ``coordinates``
+attribute). So ``h5py`` or ``xarray.open_dataset(..., engine="h5netcdf")`` read it without reachmpc.
 
 :func:`save_table` builds the folder under a temporary name next to the target and renames it into
 place, so a reader never sees half a table. :func:`load_table` verifies the schema version and
@@ -32,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 SCHEMA = "reachmpc-table"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: netCDF4 layout (coordinates for every dimension, one unit per variable)
 MANIFEST = "manifest.json"
 
 
@@ -53,12 +58,18 @@ class Axis:
 
 @dataclass(frozen=True)
 class Labeled:
-    """An array with its dimension names (axis names or free labels), units and description."""
+    """An array with its dimension names (axis names or free labels), units and description.
+
+    ``components`` names the entries of the last dimension (e.g. ``("x", "y", "psi")``; written as
+    that dimension's string coordinate). ``units`` is one CF unit string, or a tuple of one per
+    component when they differ (written as the ``<dim>_units`` auxiliary coordinate).
+    """
 
     data: np.ndarray
     dims: tuple
-    units: str = ""
+    units: str | tuple = "1"
     description: str = ""
+    components: tuple = ()
 
 
 def sha256_file(path) -> str:
@@ -77,19 +88,33 @@ def sha256_array(a) -> str:
     return h.hexdigest()
 
 
-#: shipped precompute configs by their ``name`` (the rebuild command is generated from these)
-SHIPPED_CONFIGS = {"nauv3": "precompute/default.toml", "nauv3_fine": "precompute/fine.toml",
-                   "nauv6": "precompute/full6.toml", "nauv4": "precompute/yaw4.toml"}
+def shipped_config_names() -> dict:
+    """``{config name: shipped file name}``, e.g. ``{"nauv3": "default"}``, read from the package's
+    precompute configs (:func:`reachmpc.reachset.job_config.shipped_configs`)."""
+    import tomllib
+
+    from reachmpc.reachset.job_config import shipped_configs
+
+    names = {}
+    for stem, path in shipped_configs().items():
+        try:
+            name = tomllib.loads(path.read_text()).get("name")
+        except (OSError, tomllib.TOMLDecodeError):
+            continue
+        if isinstance(name, str):
+            names.setdefault(name, stem)
+    return names
 
 
 def rebuild_command(folder, manifest=None) -> str:
     """The command that rebuilds ``folder``, generated (never copied from the manifest): the
-    shipped config of the table's config name, else ``CONFIG.toml`` for the user's own."""
+    shipped config of the table's config name (``reachmpc precompute default ...``, which works
+    from a pip install too), else ``CONFIG.toml`` for the user's own."""
     import shlex
 
     cfg = (manifest or {}).get("config") if isinstance(manifest, dict) else None
     name = cfg.get("name") if isinstance(cfg, dict) else None
-    config = SHIPPED_CONFIGS.get(name, "CONFIG.toml") if isinstance(name, str) else "CONFIG.toml"
+    config = shipped_config_names().get(name, "CONFIG.toml") if isinstance(name, str) else "CONFIG.toml"
     return f"reachmpc precompute {config} --out {shlex.quote(str(folder))}"
 
 
@@ -124,33 +149,79 @@ def clean_stale(folder) -> list:
 
 
 # ------------------------------------------------------------------------------------ write
+def _coords_of_file(arrays: dict, axes: dict) -> dict:
+    """``{dim: (values, units, long_name)}`` for every dimension used in one file: grid axes,
+    component names (strings) and plain indices; a dimension used with two sizes or two sets of
+    component names is refused."""
+    coords: dict = {}
+    for name, lab in arrays.items():
+        shape = np.shape(lab.data)
+        if len(shape) != len(lab.dims):
+            raise ValueError(f"array '{name}': {len(shape)} dimensions but {len(lab.dims)} dims labels")
+        if lab.components and len(lab.components) != shape[-1]:
+            raise ValueError(f"array '{name}': {len(lab.components)} component names for {shape[-1]} entries")
+        if isinstance(lab.units, tuple) and len(lab.units) != shape[-1]:
+            raise ValueError(f"array '{name}': {len(lab.units)} units for {shape[-1]} components")
+        for i, d in enumerate(lab.dims):
+            if d in axes:
+                ax = axes[d]
+                if len(ax.coords) != shape[i]:
+                    raise ValueError(f"array '{name}': dim {d} has {shape[i]} entries, axis has {len(ax.coords)}")
+                c = (np.asarray(ax.coords, dtype=np.float64), ax.units, f"grid axis {d}")
+            elif i == len(lab.dims) - 1 and lab.components:
+                c = (np.array(lab.components, dtype=object), None, f"name of each {d} entry")
+            else:
+                c = (np.arange(shape[i], dtype=np.int32), "1", f"{d} index")
+            if d in coords:
+                have = coords[d][0]
+                if len(have) != len(c[0]) or (have.dtype == object) != (c[0].dtype == object) or (
+                        have.dtype == object and list(have) != list(c[0])):
+                    raise ValueError(f"array '{name}': dim {d} disagrees with another array of the file")
+            else:
+                coords[d] = c
+    return coords
+
+
 def _write_h5(path: Path, arrays: dict, axes: dict):
+    """One netCDF4-compatible HDF5 file: coordinate variables (dimension scales) first, then the
+    arrays with ``units`` / ``long_name`` and, for mixed units, the ``<dim>_units`` coordinate."""
     import h5py
 
+    coords = _coords_of_file(arrays, axes)
     with h5py.File(path, "w", track_order=True) as f:
-        used = sorted({d for lab in arrays.values() for d in lab.dims if d in axes})
-        for name in used:
-            ax = axes[name]
-            ds = f.create_dataset(name, data=np.asarray(ax.coords, dtype=np.float64), track_times=False)
-            ds.attrs["units"] = ax.units
-            ds.attrs["periodic"] = bool(ax.periodic)
-            ds.attrs["period"] = float(ax.period)
-            ds.make_scale(name)
+        for d, (values, units, long_name) in coords.items():
+            if values.dtype == object:
+                ds = f.create_dataset(d, data=values.astype(str).tolist(), dtype=h5py.string_dtype(),
+                                      track_times=False)
+            else:
+                ds = f.create_dataset(d, data=values, track_times=False)
+            if units is not None:
+                ds.attrs["units"] = units
+            ds.attrs["long_name"] = long_name
+            if d in axes:
+                ds.attrs["periodic"] = np.int8(axes[d].periodic)
+                ds.attrs["period"] = float(axes[d].period)
+            ds.make_scale(d)
         for name, lab in arrays.items():
+            if isinstance(lab.units, tuple):
+                d = lab.dims[-1]
+                aux = f"{d}_units"
+                if aux not in f:
+                    f.create_dataset(aux, data=list(lab.units), dtype=h5py.string_dtype(), track_times=False)
+                    f[aux].attrs["long_name"] = f"units of each {d} entry"
+                    f[aux].dims[0].attach_scale(f[d])
+                elif [u.decode() if isinstance(u, bytes) else u for u in f[aux][()]] != list(lab.units):
+                    raise ValueError(f"array '{name}': units per {d} disagree with another array of the file")
             data = np.ascontiguousarray(lab.data)
-            if data.ndim != len(lab.dims):
-                raise ValueError(f"array '{name}': {data.ndim} dimensions but {len(lab.dims)} dims labels")
             ds = f.create_dataset(name, data=data, track_times=False)
-            ds.attrs["units"] = lab.units
-            ds.attrs["description"] = lab.description
-            ds.attrs["dims"] = ",".join(lab.dims)
+            if isinstance(lab.units, tuple):
+                ds.attrs["coordinates"] = f"{lab.dims[-1]}_units"
+            else:
+                ds.attrs["units"] = lab.units
+            ds.attrs["long_name"] = lab.description or name
             for i, d in enumerate(lab.dims):
-                ds.dims[i].label = d
-                if d in axes:
-                    if len(axes[d].coords) != data.shape[i]:
-                        raise ValueError(f"array '{name}': dim {d} has {data.shape[i]} entries, axis has "
-                                         f"{len(axes[d].coords)}")
-                    ds.dims[i].attach_scale(f[d])
+                ds.dims[i].label = d  # h5py readers: f["V"].dims[i].label
+                ds.dims[i].attach_scale(f[d])
 
 
 def save_table(folder, manifest: dict, arrays: dict, axes: dict) -> Path:
@@ -181,7 +252,8 @@ def save_table(folder, manifest: dict, arrays: dict, axes: dict) -> Path:
             for name, lab in group.items():
                 a = np.ascontiguousarray(lab.data)
                 arr_meta[f"{fname}/{name}"] = {"file": path.name, "dataset": name, "dims": list(lab.dims),
-                                               "shape": list(a.shape), "dtype": a.dtype.str, "units": lab.units,
+                                               "shape": list(a.shape), "dtype": a.dtype.str,
+                                               "units": list(lab.units) if isinstance(lab.units, tuple) else lab.units,
                                                "sha256": sha256_array(a)}
         full = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, **manifest,
                 "axes": {n: {"units": a.units, "n": len(a.coords), "lo": float(a.coords[0]),

@@ -128,7 +128,7 @@ def channel_config(sc) -> ChannelConfig:
     )
 
 
-def simulate(scenario, controllers, seed: int | None = None, progress: bool = False) -> SimResult:
+def simulate(scenario, controllers, seed: int | None = None, progress: bool | str = False) -> SimResult:
     """Run ``scenario`` closed loop with one :class:`Controller` per vehicle.
 
     ``controllers`` is a list of ``n`` controllers or a callable ``i -> Controller``. ``seed``
@@ -171,7 +171,9 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(iterator, desc=f"simulate {sc.name}", leave=False)
+        # a str progress names the bar (the CLI: "simulate side_by_side / lqmpc"); total M steps, fixed
+        iterator = tqdm(iterator, total=M, desc=progress if isinstance(progress, str) else f"simulate {sc.name}",
+                        unit="step", leave=False)
 
     def check(tau, i, t):
         tau = np.asarray(tau, dtype=float)
