@@ -79,6 +79,72 @@ class Setup:
         return cls(scenario.with_(obstacles=()), index, communicate=scenario.channel.mode != "none",
                    predict=bool(scenario.channel.predict), max_obstacles=len(scenario.obstacles))
 
+    @classmethod
+    def for_path(cls, path, *, params: VehicleParams | None = None, T: float | None = None,
+                 N_p: int | None = None, Q=None, R=None, speed: float | None = None,
+                 turn_radius: float | None = None, current=(0.0, 0.0), span: float | None = None) -> "Setup":
+        """The setup of one vehicle following ``path`` alone, without a scenario file (issue 14 item 8).
+
+        ``path`` is any of: an object with ``path(t) -> (p, pdot, pddot)``
+        (:class:`reachmpc.mission.paths.WaypointReference`, :func:`~reachmpc.mission.paths.lawnmower`,
+        ...); ``"sine"`` or ``"line"`` (the embedded references of the seed, sec. 2.3); an array-like
+        of ``(north, east)`` waypoints in metres (legs joined by arcs of ``turn_radius``, default
+        20 m, at ``speed``, default 1 m/s); or a callable ``position(t) -> (..., 2)``
+        (:class:`~reachmpc.mission.paths.CallableReference`). Anything else is a ``ValueError``.
+
+        Defaults are those of the embedded ``side_by_side`` scenario (so the default reach-set
+        table fits): LAUV ``params``, ``T = 0.5`` s, ``N_p = 20``, ``Q = (1, 1, 2)``, ``R = (0.02,
+        0.2)``, no current, no communication. The path has no end: ``span`` (default ``10 N_p T``)
+        only sizes the cached sampled reference, steps past it evaluate the path directly.
+        """
+        from reachmpc.mission.paths import CallableReference, WaypointReference, with_path
+        from reachmpc.mission.scenario import (ChannelSection, CostSection, FormationSection, MPCSection,
+                                               ReferenceSection, Scenario, VehicleSection)
+        from reachmpc.vehicle.model import LAUV, PARAMETER_SETS
+
+        base = Scenario()
+        ref = base.reference if speed is None else ReferenceSection(speed=float(speed))
+        if isinstance(path, str):
+            if path not in ("sine", "line"):
+                raise ValueError(f"path '{path}': the embedded references are 'sine' and 'line'; pass waypoints, "
+                                 "a callable position(t) or an object with path(t) otherwise")
+            ref, path = ReferenceSection(kind=path, speed=ref.speed), None
+        elif hasattr(path, "path") and callable(path.path):
+            pass
+        elif callable(path):
+            path = CallableReference(path)
+        else:
+            try:
+                w = np.asarray(path, dtype=float)
+            except (TypeError, ValueError):
+                w = None
+            if w is None or w.ndim != 2 or w.shape[1] != 2:
+                raise ValueError(f"path: expected 'sine', 'line', (north, east) waypoints, a callable position(t) "
+                                 f"or an object with path(t), got {type(path).__name__}")
+            path = WaypointReference(tuple(map(tuple, w)), speed=ref.speed,
+                                     turn_radius=20.0 if turn_radius is None else float(turn_radius))
+        if params is None:
+            vehicle = base.vehicle
+        elif isinstance(params, VehicleParams):
+            known = PARAMETER_SETS.get(params.name, LAUV)
+            vehicle = VehicleSection(known.name, {k: v for k, v in params.as_dict().items()
+                                                  if getattr(known, k) != v})
+        else:
+            raise ValueError(f"params: expected a reachmpc.vehicle.model.VehicleParams, got {type(params).__name__}")
+        mpc = MPCSection(horizon=base.mpc.horizon if N_p is None else int(N_p), T=base.mpc.T if T is None else float(T))
+        cost = CostSection(Q=tuple(base.cost.Q if Q is None else map(float, Q)),
+                           R=tuple(base.cost.R if R is None else map(float, R)))
+        dt = mpc.T / max(1, round(mpc.T / base.dt))  # the simulation step nearest 0.05 s dividing T
+        sc = Scenario(name="path", duration=float(span) if span is not None else 10.0 * mpc.horizon * mpc.T,
+                      dt=dt, vehicle=vehicle, reference=ref, mpc=mpc, cost=cost,
+                      formation=FormationSection(offsets=((0.0, 0.0),), edges=()),
+                      channel=ChannelSection(mode="none"), current=tuple(map(float, current)),
+                      navigation=dataclasses.replace(  # position fixes on the new dt grid (simulate() only)
+                          base.navigation, fix_period=mpc.T * max(1, round(base.navigation.fix_period / mpc.T))))
+        if path is not None:
+            sc = with_path(sc, path)
+        return cls(sc, 0, communicate=False, predict=False, max_obstacles=0)
+
     @property
     def params(self) -> VehicleParams:
         return self.scenario.params
