@@ -160,9 +160,10 @@ def prepare_table(folder, sc, *, rebuild=False, quiet=False, use_any_valid=False
     build it if the folder is missing or empty or holds an outdated table ``run`` built, and refuse
     (never replace) a folder ``run`` did not build unless ``rebuild``
     (:func:`reachmpc.reachset.precompute.ensure_table`). With ``use_any_valid`` (``simulate``) a
-    verified table of any config that fits ``sc`` is used as it is."""
+    verified table of any config that fits ``sc`` is used as it is (one that does not fit is a
+    one-line error naming the field, from :meth:`TableSpec.check_scenario`)."""
     from reachmpc.reachset.job_config import load_config
-    from reachmpc.reachset.precompute import _built_by_run, ensure_table
+    from reachmpc.reachset.precompute import ensure_table
 
     folder = Path(folder)
     if use_any_valid and not rebuild and folder.is_dir() and any(folder.iterdir()):
@@ -171,8 +172,7 @@ def prepare_table(folder, sc, *, rebuild=False, quiet=False, use_any_valid=False
             print(f"using value and reach-set table {folder}")
             return folder
         except TableError:
-            if not _built_by_run(folder):
-                raise
+            pass  # not a valid table: ensure_table rebuilds it if run built it, else refuses (left as it is)
     folder, reused = ensure_table(load_config(None), folder, progress=not quiet, rebuild=rebuild, scenario=sc)
     print(f"{'reusing' if reused else 'built'} value and reach-set table {folder}")
     return folder
