@@ -150,7 +150,7 @@ def test_run_names_its_progress_bars_and_their_totals_stay(tmp_path, capsys):
 
 
 def test_the_hjb_bar_keeps_its_total_until_it_finishes(tmp_path, capsys):
-    few_cells = {"reach.u0": [0.8, 1.2, 2], "reach.v0": [-0.1, 0.1, 2], "reach.r0": [-0.1, 0.1, 2]}
+    few_cells = {"reach.u0": [0.8, 1.2, 3], "reach.v0": [-0.1, 0.1, 3], "reach.r0": [-0.1, 0.1, 3]}
     pc.run_precompute(jc.load_config(ROOT / "precompute/default.toml", {**SMALL, **few_cells}), tmp_path / "t",
                       progress=True, log=lambda *a: None)
     counts = _bar_counts(capsys.readouterr().err, "value function: HJB solve")
