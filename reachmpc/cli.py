@@ -133,7 +133,8 @@ def cmd_run(args) -> int:
 def format_run_facts(blocks: dict) -> str:
     """Channel counts, collisions, minimum obstacle distance and fallbacks per controller, with units."""
     lines = [f"{'controller':<12}{'sent':>7}{'lost':>7}{'delivered':>11}{'collisions':>12}"
-             f"{'min obst [m]':>14}{'fallbacks':>11}{'max msg [B]':>13}"]
+             f"{'min obst [m]':>14}{'fallbacks':>11}{'max msg [B]':>13}",
+             f"{'':<12}{'[msg]':>7}{'[msg]':>7}{'[msg]':>11}{'[1]':>12}{'':>14}{'[1]':>11}{'':>13}"]
     for name, b in blocks.items():
         tot = b["channel"]["total"]
         d = b["min_obstacle_distance"]
@@ -181,11 +182,11 @@ def prepare_table(folder, sc, *, rebuild=False, quiet=False, use_any_valid=False
 def format_comparison(rows: dict) -> str:
     """``{controller: {TM, FM, CM, C, median_ms, p99_ms}}`` as a table; step-time ratio to lqmpc."""
     base = rows.get("lqmpc", {}).get("median_ms")
-    lines = [f"{'controller':<12}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'step med':>13}{'p99':>9}{'vs lqmpc':>10}",
-             f"{'':<12}{'[m s^.5]':>8}{'[m s^.5]':>8}{'[s]':>8}{'[1]':>10}{'[ms]':>13}{'[ms]':>9}{'[x]':>10}"]
+    lines = [f"{'controller':<12}{'TM':>10}{'FM':>10}{'CM':>8}{'C':>10}{'step med':>13}{'p99':>9}{'vs lqmpc':>10}",
+             f"{'':<12}{'[m s^.5]':>10}{'[m s^.5]':>10}{'[s]':>8}{'[1]':>10}{'[ms]':>13}{'[ms]':>9}{'[x]':>10}"]
     for name, r in rows.items():
         ratio = f"{r['median_ms'] / base:>10.3f}" if base else f"{'-':>10}"
-        lines.append(f"{name:<12}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
+        lines.append(f"{name:<12}{r['TM']:>10.2f}{r['FM']:>10.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                      f"{r['median_ms']:>13.3f}{r['p99_ms']:>9.3f}{ratio}")
     return "\n".join(lines)
 
@@ -276,6 +277,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("reachmpc: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `reachmpc scenarios | head`: the reader left, not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

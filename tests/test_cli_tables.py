@@ -197,3 +197,25 @@ def test_local_update_logs_start_and_end_between_the_bars(capsys):
         assert "reachmpc.local_update" not in capsys.readouterr().err
     finally:
         logging.getLogger("reachmpc").setLevel(logging.NOTSET)
+
+
+def _columns(line):
+    """``{end column: text}`` of the space-separated cells of a fixed-width line."""
+    return {m.end(): m.group(0) for m in re.finditer(r"\S+(?: \S+)*", line)}
+
+
+def test_every_printed_number_has_its_unit(tmp_path, capsys):
+    """In the tables run prints, each numeric column has a unit: in its header (``min obst [m]``)
+    or right under it in the units row, right-aligned with it."""
+    assert main(["run", str(_short_scenario(tmp_path)), "--controllers", "lqmpc", "los", "--quiet",
+                 "--out", str(tmp_path / "r")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    heads = [i for i, ln in enumerate(lines) if ln.startswith("controller")]
+    assert len(heads) == 2
+    for i in heads:
+        head, units = _columns(lines[i]), _columns(lines[i + 1])
+        assert all(u.startswith("[") and u.endswith("]") for u in units.values()), lines[i + 1]
+        for end, text in head.items():
+            if text != "controller":
+                assert "[" in text or end in units, f"column '{text}' has no unit"
+        assert set(units) <= set(head)  # every unit sits under a column
