@@ -231,7 +231,8 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             post = {"residual": f"{res:.3g}"}
             if len(residuals) >= 3 and residuals[-1] > 0 and residuals[-3] > residuals[-1]:
                 rate = math.log(residuals[-3] / residuals[-1]) / 2.0  # per chunk
-                post["converged at"] = f"~{min(max_total, chunks + math.ceil(math.log(max(res / s.converge_tol, 1.0)) / rate))}"
+                est_chunks = chunks + math.ceil(math.log(max(res / s.converge_tol, 1.0)) / rate)
+                post["converged at"] = f"~{min(max_total, est_chunks)}"
             # the total stays max_total (a stable bar, issue 14 item 6); the convergence estimate is shown
             bar.set_postfix(post, refresh=False)
             bar.update(1)
