@@ -219,3 +219,38 @@ def test_every_printed_number_has_its_unit(tmp_path, capsys):
             if text != "controller":
                 assert "[" in text or end in units, f"column '{text}' has no unit"
         assert set(units) <= set(head)  # every unit sits under a column
+
+
+@pytest.mark.slow
+def test_precompute_default_from_a_built_wheel(tmp_path):
+    """A non-editable install: build the wheel (pip, build isolation), unpack it away from the
+    clone and run ``reachmpc precompute default`` from it (the configs come from the wheel)."""
+    import subprocess
+    import sys
+    import zipfile
+
+    src = tmp_path / "src"
+    shutil.copytree(ROOT / "reachmpc", src / "reachmpc", ignore=shutil.ignore_patterns("__pycache__", "*.nb[ic]"))
+    for f in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / f, src / f)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "w"), str(src)],
+                       capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        pytest.skip(f"pip could not build the wheel here (no index for the build requirements?): "
+                    f"{r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+    (wheel,) = (tmp_path / "w").glob("reachmpc-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        z.extractall(tmp_path / "site")
+    assert {f"reachmpc/precompute_configs/{p.name}" for p in PKG_CONFIGS.glob("*.toml")} <= names
+    away = tmp_path / "away"
+    away.mkdir()
+    sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+    code = ("import sys, reachmpc; from reachmpc.cli import main; print(reachmpc.__file__); "
+            f"sys.exit(main(['precompute', 'default', '--out', 'tab', '--quiet', *{sets!r}]))")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=away, env={**env, "PYTHONPATH": str(tmp_path / "site")},
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[0].startswith(str(tmp_path / "site"))  # the wheel's copy, not the clone
+    assert json.loads((away / "tab/manifest.json").read_text())["config"]["name"] == "nauv3"
