@@ -7,6 +7,7 @@ import json
 import logging
 import re
 import shutil
+import sys
 import tomllib
 
 import numpy as np
@@ -14,11 +15,11 @@ import pytest
 import shapely
 from small_table import ROOT, SMALL, build_small_table
 
-import reachmpc
 import reachmpc.reachset.job_config as jc
 import reachmpc.reachset.precompute as pc
 from reachmpc.cli import configure_logging, main
 from reachmpc.mission.config import ConfigError, as_dict
+from reachmpc.mission.scenario import scenario_path
 from reachmpc.reachset.tables import rebuild_command, sha256_file, shipped_config_names
 
 PKG_CONFIGS = ROOT / "reachmpc" / "precompute_configs"
@@ -91,10 +92,11 @@ def small_default(monkeypatch):
 
 
 def _short_scenario(tmp_path):
-    text = (reachmpc.__path__[0] + "/data/side_by_side.toml")
-    body = open(text).read().replace("duration = 200.0", "duration = 3.0")
+    """The embedded side_by_side mission cut to 3 s (6 MPC steps); the default table fits it."""
+    body = scenario_path("side_by_side").read_text()
+    assert "duration = 200.0" in body
     p = tmp_path / "short.toml"
-    p.write_text(body)
+    p.write_text(body.replace("duration = 200.0", "duration = 3.0"))
     return p
 
 
@@ -168,7 +170,7 @@ def test_local_update_logs_start_and_end_between_the_bars(capsys):
     from tqdm import tqdm
 
     from reachmpc import hjb
-    from reachmpc.mission.scenario import load_scenario, scenario_path
+    from reachmpc.mission.scenario import load_scenario
     from reachmpc.reachset.local_update import LocalUpdater
     from reachmpc.reachset.problems import make_problem
 
@@ -185,7 +187,7 @@ def test_local_update_logs_start_and_end_between_the_bars(capsys):
     far = shapely.box(500, 500, 504, 504)  # never near the slot: the update ends at once
     configure_logging(quiet=False)
     try:
-        with tqdm(total=3, desc="simulate", file=__import__("sys").stderr) as bar:
+        with tqdm(total=3, desc="simulate", file=sys.stderr) as bar:
             bar.update(1)
             lv = up.update(far, pose, 2.5, np.zeros(3))
         err = capsys.readouterr().err
@@ -225,8 +227,8 @@ def test_every_printed_number_has_its_unit(tmp_path, capsys):
 def test_precompute_default_from_a_built_wheel(tmp_path):
     """A non-editable install: build the wheel (pip, build isolation), unpack it away from the
     clone and run ``reachmpc precompute default`` from it (the configs come from the wheel)."""
+    import os
     import subprocess
-    import sys
     import zipfile
 
     src = tmp_path / "src"
@@ -248,7 +250,7 @@ def test_precompute_default_from_a_built_wheel(tmp_path):
     sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
     code = ("import sys, reachmpc; from reachmpc.cli import main; print(reachmpc.__file__); "
             f"sys.exit(main(['precompute', 'default', '--out', 'tab', '--quiet', *{sets!r}]))")
-    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "-c", code], cwd=away, env={**env, "PYTHONPATH": str(tmp_path / "site")},
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
