@@ -112,7 +112,7 @@ def test_formation_shift_kernel_equals_reference(tables):
     c.models[1].reset(3.0, np.array([3.0, 6.5, 0.1, 1.0, 0.0, 0.02]))
     for x in ([4.0, -3.0, 0.2, 1.1, 0.05, -0.1], [2.0, -6.0, -0.3, 0.9, 0.0, 0.1]):
         x = np.array(x)
-        J1, ex1, w1, _ = c.fused_costs(3.0, x)
+        J1, ex1, w1, _, _ = c.fused_costs(3.0, x)
         world, _, _ = c.endpoints(x)
         J0, ex0 = c.candidate_costs(3.0, x, world)
         assert np.abs(c._mode_shifts(c.x_ref[7, 0], *c._neighbour_data(6, 3.0))).max() > 0.5

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass, field
@@ -133,12 +134,21 @@ def _valid_command(tau, p) -> np.ndarray | None:
         tau = np.asarray(tau, dtype=float)
     except (TypeError, ValueError):
         return None
-    if tau.shape != (2,) or not np.all(np.isfinite(tau)):
+    if tau.shape != (2,):
         return None
-    tol = _box_tol(p)
-    if np.any(tau < p.tau_lb - tol) or np.any(tau > p.tau_ub + tol):
+    a, b = tau.tolist()  # scalar fast path: called at every simulation step
+    (lo0, lo1), (hi0, hi1), (t0, t1) = _box(p)
+    if not (math.isfinite(a) and math.isfinite(b)):
         return None
-    return np.clip(tau, p.tau_lb, p.tau_ub)
+    if a < lo0 - t0 or b < lo1 - t1 or a > hi0 + t0 or b > hi1 + t1:
+        return None
+    return np.array([min(max(a, lo0), hi0), min(max(b, lo1), hi1)])
+
+
+@functools.lru_cache(maxsize=64)
+def _box(p):
+    """``(tau_lb, tau_ub, tolerance)`` of ``p`` as float pairs."""
+    return tuple(p.tau_lb.tolist()), tuple(p.tau_ub.tolist()), tuple(_box_tol(p).tolist())
 
 
 def _guard_inner(fn):
@@ -258,7 +268,7 @@ class Controller(ABC):
         if msg is not None:
             try:
                 arr = np.asarray(msg, dtype=float)
-                ok = arr.ndim == 1 and arr.size > 0 and bool(np.all(np.isfinite(arr)))
+                ok = arr.ndim == 1 and arr.size > 0 and math.isfinite(float(arr.sum()))
             except (TypeError, ValueError):
                 ok = False
             if not ok or not isinstance(size, (int, np.integer)) or size < 0:
@@ -268,8 +278,10 @@ class Controller(ABC):
                 self.message_drops["outgoing_invalid"] += 1
                 msg, size = None, 0
         self._safe_hold = None
-        return dataclasses.replace(d, tau=tau, message=msg, size_bytes=int(size) if msg is not None else 0,
-                                   dropped_messages=d.dropped_messages + dropped)
+        # the step's own Decision, completed in place (dataclasses.replace costs ~10 us a step)
+        d.tau, d.message, d.size_bytes = tau, msg, int(size) if msg is not None else 0
+        d.dropped_messages += dropped
+        return d
 
     def _safe(self, reason: str, detail: str, dropped: int = 0) -> Decision:
         tau = safe_command(self.setup)

@@ -11,6 +11,7 @@ Every refusal is a :class:`ControllerInputError` of one line with a machine-read
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 
@@ -89,8 +90,18 @@ def check_time(t, T: float, last_t: float | None) -> float:
     return tk
 
 
+@functools.lru_cache(maxsize=64)
+def _limits(p) -> tuple[float, float]:
+    return velocity_limits(p)
+
+
 def _plausible(x, p, what: str, reason: str):
-    u_lim, r_lim = velocity_limits(p)
+    # scalar fast path (a valid state costs ~2 us, not ~15 us of NumPy reductions on 6 numbers)
+    x0, x1, x2, x3, x4, x5 = x.tolist()
+    u_lim, r_lim = _limits(p)
+    if (math.isfinite(x0 + x1 + x2 + x3 + x4 + x5) and abs(x0) <= MAX_POSITION and abs(x1) <= MAX_POSITION
+            and abs(x2) <= MAX_HEADING and abs(x3) <= u_lim and abs(x4) <= u_lim and abs(x5) <= r_lim):
+        return
     if not np.all(np.isfinite(x)):
         raise ControllerInputError(f"{what}: not finite ({np.array2string(x, precision=3)})", reason)
     if np.any(np.abs(x[:2]) > MAX_POSITION):

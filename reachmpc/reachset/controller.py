@@ -30,7 +30,8 @@ from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
-from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table
+from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table, local_increment, workspace
+from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, no_obstacles, pack_obstacles
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -115,6 +116,18 @@ class ReachSetController(Controller):
                                                        for t in self.mode_tables])) for c in (0, 1)]
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
+        # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
+        self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
+        self._Vbase = np.ascontiguousarray(tb.V.ravel())
+        self._VU3 = (np.ascontiguousarray(np.stack([self._Vstack, self._Ustack[0], self._Ustack[1]], -1))
+                     if tb.V.ndim == 3 else np.zeros((0, 0, 3)))
+        self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
+        self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
+        self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
+                                              np.empty((tb.controls.shape[0], 6)))
+        self._nbr_buf = np.empty(6)
+        self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
+        self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
         self.n_fallback = 0
         self.local_values = []  # LocalValue of each obstacle seen so far
         self._seen_obstacles = set()
@@ -195,19 +208,13 @@ class ReachSetController(Controller):
         nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
         return nbr_pos, nbr_d
 
-    # ------------------------------------------------------------------ model flow via the table
-    def _flow(self, x, k):
-        """State after one step ``Delta`` of candidate ``k`` from full state ``x`` (table lookup)."""
-        corners, w, _ = cell_weights(self.table.vel_axes, x[3:6])
-        body = sum(wc * self.table.endpoints[c + (k,)] for c, wc in zip(corners, w))
-        return body_to_world(x, body[None, :])[0]
-
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
 
         With data: the neighbour's last state, run forward by its shared plan for one step and by
         trim afterwards, through the same reach-table flow map the controller uses (exact for the
-        table's candidates). Without prediction: the stale position. Without any data: its slot.
+        table's candidates; :func:`reachmpc.reachset.step_kernels.flow_steps`, compiled). Without
+        prediction: the stale position. Without any data: its slot.
         """
         m = self.models[j]
         if not (self.comm and m.stamp is not None):
@@ -217,13 +224,9 @@ class ReachSetController(Controller):
         n = int(round((t_target - m.stamp) / self.T))
         if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
             return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
-        x = m.state
-        for step in range(n):
-            k = self.k_trim
-            if step == 0 and m.plan is not None and len(m.plan) >= self.S:
-                k = int(np.argmin(((self.table.controls - m.plan[: self.S]) ** 2).sum((1, 2))))
-            x = self._flow(x, k)
-        return self._relax(x[:2], k_ref, j, t_target - m.stamp)
+        k0 = self._nbr_k.get(j, self.k_trim)
+        x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._nbr_buf)
+        return self._relax(x[:2].copy(), k_ref, j, t_target - m.stamp)
 
     def _relax(self, pos, k_ref, j, age):
         """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
@@ -239,8 +242,13 @@ class ReachSetController(Controller):
 
     def _read_inbox(self, inbox):
         for msg in inbox:
-            if msg.sender in self.models:
-                self.models[msg.sender].reset_from_message(msg)
+            j = msg.sender
+            if j in self.models and self.models[j].reset_from_message(msg):
+                m = self.models[j]
+                if m.plan is not None and len(m.plan) >= self.S:
+                    self._nbr_k[j] = nearest_control(self.table.controls, m.plan)
+                else:
+                    self._nbr_k.pop(j, None)
 
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
@@ -250,7 +258,7 @@ class ReachSetController(Controller):
         t = k_ref * self.T
         self._cover_reference(k_ref)
         self._read_inbox(inbox)
-        e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
+        e0 = self._error0(state, self.x_ref[k_ref, i])
         info = {"outside": False}
         self._fallback, self._local_update = None, None
         if not tb.inside(e0[list(tb.state_cols)]):
@@ -262,15 +270,15 @@ class ReachSetController(Controller):
             info["outside"] = True
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-        if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
-            world, ends, clamped = self.endpoints(state)
-            J, excess = self.candidate_costs(t, state, world)
-        else:  # the hot path: one numba pass (same arithmetic, tested against candidate_costs)
-            J, excess, world, clamped = self.fused_costs(t, state)
-            ends = None
+        # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
+        J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                self._add_local(lv, t + self.T, J)
         if obstacles:
-            J, nrej = self._reject(J, state, world, ends, obstacles)
             info["rejected"] = nrej
+            if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out
+                J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
         k = int(np.argmin(J))
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
@@ -341,23 +349,47 @@ class ReachSetController(Controller):
             J += self._form_T * ((world[:, :2] - pj - dj) ** 2 @ self.L)
         return J, excess
 
-    def fused_costs(self, t, state):
-        """:meth:`candidate_costs` of the table's own endpoints in one numba kernel."""
+    def fused_costs(self, t, state, obstacles=()):
+        """:meth:`candidate_costs` and :meth:`_reject` of the table's own endpoints in one compiled
+        pass (:func:`reachmpc.reachset.kernels.fused_costs`) over the workspace bound in
+        :meth:`reset`. Returns ``(J, excess, world, velocity_clamped, n_rejected)``; the arrays are
+        the workspace's (valid until the next call)."""
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
-        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
-        cells = np.ravel_multi_index(tuple(np.array(corners).T), tb.endpoints.shape[:3]).astype(np.int64)
+        state = np.asarray(state, float)
+        cnt, clamped = cell3(*self._vax, state[3], state[4], state[5], self._cidx, self._cw)
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
-        K = tb.controls.shape[0]
-        J, excess, world = np.empty(K), np.empty(K), np.empty((K, 6))
         Pu, Pr = self.velocity_weights
-        fused_costs(self._ends_flat, cells, np.asarray(w, float), np.asarray(state, float),
-                    self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
-                    self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
-                    tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T,
-                    J, excess, world, self._zcols, shifts, self.mode_scale)
-        return J, excess, world, clamped
+        J, excess, world = self._J, self._excess, self._world
+        nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
+                           self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
+                           self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+                           tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
+                           self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
+                           self._obstacle_rings(obstacles), self._VU3)
+        return J, excess, world, bool(clamped), int(nrej)
+
+    def _obstacle_rings(self, obstacles):
+        """The visible obstacles' grown polygons packed for the kernel (re-packed only when the
+        set of visible obstacles changes)."""
+        key = tuple(id(ob) for ob in obstacles)
+        if key != self._packed[0]:
+            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]) if obstacles else no_obstacles())
+        return self._packed[1]
+
+    def _add_local(self, lv, t, J):
+        """Add the active local value ``lv``'s increment over the table at time ``t`` to ``J``
+        (compiled: :func:`reachmpc.reachset.kernels.local_increment`)."""
+        tb = self.table
+        tt = min(max(float(t), lv.t0), lv.t_end)
+        k = int(np.clip(np.searchsorted(lv.times, tt, side="right") - 1, 0, len(lv.times) - 2))
+        span = lv.times[k + 1] - lv.times[k]
+        w = (tt - lv.times[k]) / span if span > 0 else 0.0
+        g = lv.grid
+        local_increment(self._ws[0], self._Vbase, lv.values[k].ravel(), lv.values[k + 1].ravel(), w, self._shape,
+                        tb.lo, tb.dx, tb.periodic, np.asarray(g.shape, np.int64), lv._lo, lv._dx, lv._per,
+                        lv._ilo, lv._ihi, self.beta, J, self._ws)
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
         """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``)."""
@@ -392,6 +424,15 @@ class ReachSetController(Controller):
             d = shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
             J = -d
         return J, nrej
+
+    @staticmethod
+    def _error0(x, slot):
+        """:meth:`_error` of one state, in scalar arithmetic (``(6,)``)."""
+        x0, x1, x2, x3, x4, x5 = x.tolist()
+        s0, s1, s2 = float(slot[0]), float(slot[1]), float(slot[2])
+        c, s = math.cos(s2), math.sin(s2)
+        dx, dy = x0 - s0, x1 - s1
+        return np.array([c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5])
 
     def _error(self, X, slot):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from reachmpc.reachset.step_kernels import reject_inside
+
 
 @numba.njit(cache=True)
 def _interp(Vflat, shape, lo, dx, periodic, pts, out, excess):
@@ -65,6 +67,119 @@ def _interp(Vflat, shape, lo, dx, periodic, pts, out, excess):
         out[p] = acc
         excess[p] = ex
     return out
+
+
+@numba.njit(cache=True)
+def _axis(x, lo, dx, n, per):
+    """One axis of :func:`_interp`: ``(k0, k1, weight, squared excess)`` of coordinate ``x``."""
+    x = (x - lo) / dx
+    if per:
+        x = x - n * np.floor(x / n)
+        k = int(np.floor(x))
+        if k >= n:
+            k = n - 1
+        return k, (0 if k + 1 >= n else k + 1), x - k, 0.0
+    ex = 0.0
+    if x < 0.0:
+        ex = (x * dx) ** 2
+        x = 0.0
+    elif x > n - 1:
+        ex = ((x - (n - 1)) * dx) ** 2
+        x = n - 1.0
+    k = int(np.floor(x))
+    if k > n - 2:
+        k = n - 2
+    return k, k + 1, x - k, ex
+
+
+@numba.njit(cache=True)
+def _interp3(Vflat, shape, lo, dx, periodic, pts, out, excess):
+    """:func:`_interp` for three axes, no allocation (the kinematic table's hot path); the same
+    arithmetic in the same order, so the same values bit for bit."""
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    st0, st1 = n1 * n2, n2
+    for p in range(pts.shape[0]):
+        a0, b0, w0, e0 = _axis(pts[p, 0], lo[0], dx[0], n0, periodic[0])
+        a1, b1, w1, e1 = _axis(pts[p, 1], lo[1], dx[1], n1, periodic[1])
+        a2, b2, w2, e2 = _axis(pts[p, 2], lo[2], dx[2], n2, periodic[2])
+        acc = 0.0
+        for c in range(8):
+            wt = 1.0
+            idx = 0
+            if c & 1:
+                wt *= w0
+                idx += b0 * st0
+            else:
+                wt *= 1.0 - w0
+                idx += a0 * st0
+            if (c >> 1) & 1:
+                wt *= w1
+                idx += b1 * st1
+            else:
+                wt *= 1.0 - w1
+                idx += a1 * st1
+            if (c >> 2) & 1:
+                wt *= w2
+                idx += b2
+            else:
+                wt *= 1.0 - w2
+                idx += a2
+            acc += wt * Vflat[idx]
+        out[p] = acc
+        excess[p] = (0.0 + e0) + e1 + e2
+    return out
+
+
+@numba.njit(cache=True)
+def _interp3_multi(VU, shape, lo, dx, periodic, pts, out, tmp, excess, acc_u, acc_r, vel):
+    """:func:`_interp3` of the interleaved ``(N, 3)`` table ``VU`` at ``pts``: column 0 to ``out``
+    and, when ``vel``, columns 1 and 2 *added* to ``acc_u`` / ``acc_r`` (bit for bit the values of
+    three separate :func:`_interp3` calls); ``tmp`` unused scratch kept for the signature."""
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    st0, st1 = n1 * n2, n2
+    for p in range(pts.shape[0]):
+        a0, b0, w0, e0 = _axis(pts[p, 0], lo[0], dx[0], n0, periodic[0])
+        a1, b1, w1, e1 = _axis(pts[p, 1], lo[1], dx[1], n1, periodic[1])
+        a2, b2, w2, e2 = _axis(pts[p, 2], lo[2], dx[2], n2, periodic[2])
+        s0 = s1 = s2 = 0.0
+        for c in range(8):
+            wt = 1.0
+            idx = 0
+            if c & 1:
+                wt *= w0
+                idx += b0 * st0
+            else:
+                wt *= 1.0 - w0
+                idx += a0 * st0
+            if (c >> 1) & 1:
+                wt *= w1
+                idx += b1 * st1
+            else:
+                wt *= 1.0 - w1
+                idx += a1 * st1
+            if (c >> 2) & 1:
+                wt *= w2
+                idx += b2
+            else:
+                wt *= 1.0 - w2
+                idx += a2
+            s0 += wt * VU[idx, 0]
+            if vel:
+                s1 += wt * VU[idx, 1]
+                s2 += wt * VU[idx, 2]
+        out[p] = s0
+        excess[p] = (0.0 + e0) + e1 + e2
+        if vel:
+            acc_u[p] += s1
+            acc_r[p] += s2
+    return out
+
+
+@numba.njit(cache=True)
+def _interp_any(Vflat, shape, lo, dx, periodic, pts, out, excess):
+    if shape.shape[0] == 3:
+        return _interp3(Vflat, shape, lo, dx, periodic, pts, out, excess)
+    return _interp(Vflat, shape, lo, dx, periodic, pts, out, excess)
 
 
 def interp_table(V, lo, dx, periodic, pts):
@@ -135,7 +250,7 @@ def _wrap_pi(a):
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale):
+                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -152,6 +267,13 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     weighted ``1 / mscale[m]``; one mode with scale 1 and no shift is the plain table; the
     tracking term at ``z``; ``Tf`` weighs the endpoint formation term (``T``, or ``T / 2`` when
     the value carries the formation term: the trapezoid, like the tracking term).
+
+    ``ws``: the workspace of :func:`workspace` (bound once per mission: no allocation per step).
+    ``VU3`` ``(M, N, 3)``: ``Vstack``, ``uopt_u`` and ``uopt_r`` interleaved (three-axis tables;
+    read with one set of weights, the same values as three reads); ``(0, 0, 3)`` to read them apart.
+    ``obstacles``: the packed grown obstacles of :func:`reachmpc.reachset.step_kernels.pack_obstacles`;
+    a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
+    number of candidates so rejected.
     """
     K = ends_flat.shape[1]
     S = controls.shape[1]
@@ -164,9 +286,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ec0 = -s0_ * dx0 + c0 * dy0
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
-    z = np.empty((K, d))
-    q1s = np.empty(K)
-    E = np.zeros((K, 6))
+    z, q1s, E, vsum, wu, wr, zm, val, ex, tmp = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8], ws[9]
+    E[:] = 0.0
     for ci in range(cells.shape[0]):  # cell-major: contiguous reads of each cell's endpoints
         src = ends_flat[cells[ci]]
         wgt = cw[ci]
@@ -196,14 +317,10 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             z[k, a] = e[zcols[a]]
     M = Vstack.shape[0]
     vel = Pu + Pr > 0.0
-    vsum = np.zeros(K)
-    wu = np.zeros(K)
-    wr = np.zeros(K)
+    vsum[:] = 0.0
+    wu[:] = 0.0
+    wr[:] = 0.0
     excess[:] = 0.0
-    zm = np.empty((K, d))
-    val = np.empty(K)
-    ex = np.empty(K)
-    tmp = np.empty(K)
     for m in range(M):
         a = mscale[m]
         for k in range(K):
@@ -212,15 +329,21 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             zm[k, 2] = a * z[k, 2]
             for b in range(3, d):
                 zm[k, b] = z[k, b]
-        _interp(Vstack[m], shape, lo, dx, periodic, zm, val, ex)
+        if VU3.shape[0] == M and d == 3:  # V, u*_u, u*_r interleaved: one weight set, one gather
+            _interp3_multi(VU3[m], shape, lo, dx, periodic, zm, val, tmp, ex, wu, wr, vel)
+            for k in range(K):
+                vsum[k] += (val[k] + outside_weight * ex[k]) / a
+                excess[k] += ex[k]
+            continue
+        _interp_any(Vstack[m], shape, lo, dx, periodic, zm, val, ex)
         for k in range(K):
             vsum[k] += (val[k] + outside_weight * ex[k]) / a
             excess[k] += ex[k]
         if vel:
-            _interp(uopt_u[m], shape, lo, dx, periodic, zm, tmp, ex)
+            _interp_any(uopt_u[m], shape, lo, dx, periodic, zm, tmp, ex)
             for k in range(K):
                 wu[k] += tmp[k]
-            _interp(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
+            _interp_any(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
             for k in range(K):
                 wr[k] += tmp[k]
     for k in range(K):
@@ -243,3 +366,52 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             fy = wy - nbr_pos[j, 1] - nbr_d[j, 1]
             form += L[0] * fx * fx + L[1] * fy * fy
         J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + Tf * form
+    return reject_inside(obstacles, state, world, J)
+
+
+def workspace(K: int, d: int) -> tuple:
+    """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
+    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel``."""
+    return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
+            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64))
+
+
+@numba.njit(cache=True)
+def local_increment(z, Vbase, Va, Vb, wt, shape_t, lo_t, dx_t, per_t, shape, lo, dx, periodic, ilo, ihi,
+                    beta, J, ws):
+    """``J += beta * max(V_local(z) - V(z), 0)`` at the endpoints ``z`` (K, d) that lie in the local
+    update's region ``[ilo, ihi]``: the arithmetic of
+    :meth:`reachmpc.reachset.local_update.LocalValue.evaluate` minus the table value in
+    :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`. ``V_local`` is
+    multilinear on the region's grid (``shape, lo, dx, periodic``), linear in time between the chunk
+    values ``Va`` and ``Vb`` (weight ``wt``; ``Vb`` unread when ``wt = 0``); ``V`` is the table
+    ``Vbase`` on its own grid (``shape_t, lo_t, dx_t, per_t``). ``ws``: :func:`workspace`. Returns
+    the number of endpoints in the region."""
+    zin, va, vb, v0, ex, sel = ws[6], ws[7], ws[8], ws[9], ws[3], ws[10]
+    K, d = z.shape
+    m = 0
+    for k in range(K):
+        ok = True
+        for a in range(d):
+            if z[k, a] < ilo[a] or z[k, a] > ihi[a]:
+                ok = False
+                break
+        if ok:
+            sel[m] = k
+            for a in range(d):
+                zin[m, a] = z[k, a]
+            m += 1
+    if m == 0:
+        return 0
+    pts = zin[:m]
+    _interp_any(Va, shape, lo, dx, periodic, pts, va[:m], ex[:m])
+    if wt > 0:
+        _interp_any(Vb, shape, lo, dx, periodic, pts, vb[:m], ex[:m])
+        for i in range(m):
+            va[i] = (1.0 - wt) * va[i] + wt * vb[i]
+    _interp_any(Vbase, shape_t, lo_t, dx_t, per_t, pts, v0[:m], ex[:m])
+    for i in range(m):
+        inc = va[i] - v0[i]
+        if inc > 0.0:
+            J[sel[i]] += beta * inc
+    return m

@@ -1,0 +1,153 @@
+"""The compiled reach-set step (issue 10 item 2) against its reference implementations:
+cell weights, the neighbour flow map, obstacle rejection (shapely), the local value increment
+(LocalValue.evaluate) and the whole step with an obstacle in view."""
+
+import numpy as np
+import pytest
+import shapely
+
+from reachmpc import hjb
+from reachmpc.control.interface import Setup
+from reachmpc.mission.scenario import load_scenario, scenario_path
+from reachmpc.reachset.controller import ReachSetController
+from reachmpc.reachset.kernels import blend_cells, cell_weights
+from reachmpc.reachset.local_update import LocalValue
+from reachmpc.reachset.online_table import OnlineTable
+from reachmpc.reachset.step_kernels import (cell3, flow_steps, nearest_control, pack_obstacles,
+                                            reject_inside)
+from reachmpc.vehicle.frames import body_to_world
+from small_table import build_small_table
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    return OnlineTable.from_tables(build_small_table(tmp_path_factory.mktemp("tables") / "small"))
+
+
+def pair_controller(table, index=1, **kw):
+    sc = load_scenario(scenario_path("side_by_side"))
+    c = ReachSetController(table, **kw)
+    c.reset(Setup.for_vehicle(sc, index))
+    return sc, c
+
+
+def test_cell3_equals_cell_weights(table):
+    rng = np.random.default_rng(0)
+    ax = [np.asarray(a, float) for a in table.vel_axes]
+    lo = np.array([a[0] for a in ax]) - 0.3
+    hi = np.array([a[-1] for a in ax]) + 0.3
+    idx, w = np.empty(8, np.int64), np.empty(8)
+    shape = table.endpoints.shape[:3]
+    for q in rng.uniform(lo, hi, size=(300, 3)):
+        corners, wr, clamped = cell_weights(table.vel_axes, q)
+        n, cl = cell3(*ax, *q, idx, w)
+        assert n == len(corners) and bool(cl) == clamped
+        np.testing.assert_array_equal(idx[:n], np.ravel_multi_index(tuple(np.array(corners).T), shape))
+        np.testing.assert_array_equal(w[:n], wr)
+
+
+def test_flow_steps_equals_table_lookup_and_pose_transform(table):
+    """n steps of the compiled flow = n times (blend the cells' endpoints, body -> world)."""
+    rng = np.random.default_rng(1)
+    ends = np.ascontiguousarray(table.endpoints.reshape((-1,) + table.endpoints.shape[3:]))
+    ax = [np.asarray(a, float) for a in table.vel_axes]
+    K = table.controls.shape[0]
+    out = np.empty(6)
+    for _ in range(40):
+        x = np.array([*rng.normal(scale=50.0, size=2), rng.uniform(-7, 7), rng.uniform(0.2, 1.8),
+                      rng.normal(scale=0.1), rng.normal(scale=0.3)])
+        k0, k1, n = int(rng.integers(K)), int(rng.integers(K)), int(rng.integers(0, 4))
+        ref = x.copy()
+        for s in range(n):
+            corners, w, _ = cell_weights(table.vel_axes, ref[3:6])
+            body = blend_cells(table.endpoints[..., k0 if s == 0 else k1, :], corners, w)
+            ref = body_to_world(ref, body[None, :])[0]
+        np.testing.assert_allclose(flow_steps(ends, *ax, x, k0, k1, n, out), ref, rtol=0, atol=1e-12)
+
+
+def test_nearest_control_is_the_argmin(table):
+    rng = np.random.default_rng(2)
+    C = table.controls
+    for _ in range(20):
+        plan = C[rng.integers(len(C))] + rng.normal(scale=0.05, size=C.shape[1:])
+        plan = np.vstack([plan, rng.normal(size=(3, 2))])  # a longer plan: its first S entries count
+        assert nearest_control(C, plan) == int(np.argmin(((C - plan[: C.shape[1]]) ** 2).sum((1, 2))))
+
+
+def test_reject_inside_agrees_with_shapely():
+    """Even-odd point-in-polygon on the packed rings = shapely.contains_xy (endpoint or midpoint),
+    for a grown box, a concave polygon with a hole and a multipolygon."""
+    ring = shapely.Polygon([(0, 0), (10, 0), (10, 10), (5, 4), (0, 10)], holes=[[(3, 1), (6, 1), (6, 2.5), (3, 2.5)]])
+    polys = [shapely.box(20, -4, 28, 4).buffer(2.0), ring,
+             shapely.MultiPolygon([shapely.box(-20, -20, -15, -15), shapely.box(-12, -20, -10, -15)])]
+    packed = pack_obstacles(polys)
+    rng = np.random.default_rng(3)
+    state = np.array([2.0, -3.0, 0, 1, 0, 0])
+    world = np.zeros((4000, 6))
+    world[:, :2] = rng.uniform([-25, -25], [35, 15], size=(4000, 2))
+    J = np.zeros(4000)
+    n = reject_inside(packed, state, world, J)
+    mid = 0.5 * (state[:2] + world[:, :2])
+    want = np.zeros(4000, bool)
+    for g in polys:
+        want |= shapely.contains_xy(g, world[:, 0], world[:, 1]) | shapely.contains_xy(g, mid[:, 0], mid[:, 1])
+    assert want.sum() > 300 and n == want.sum()
+    np.testing.assert_array_equal(np.isinf(J), want)
+
+
+def test_step_with_obstacle_equals_the_reference_path(table):
+    """With an obstacle in view the compiled step gives the costs of candidate_costs + _reject
+    (the NumPy/shapely reference): same rejected set, same finite costs to 1e-9."""
+    from reachmpc.mission.scenario import Obstacle
+
+    sc, c = pair_controller(table)
+    rng = np.random.default_rng(4)
+    for k in range(4):
+        t = 0.5 * (10 + 7 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[0.5, 0.5, 0.1, 0.05, 0.02, 0.02])
+        w2, ends, _ = c.endpoints(x)
+        ym = float(np.median(w2[:, 1]))  # an obstacle edge through the middle of the reach set
+        ob = Obstacle(polygon=shapely.box(x[0] - 3.0, ym + 0.0037, x[0] + 3.0, ym + 3.0), appear_time=0.0,
+                      safety_radius=0.0011)
+        J1, _, world, _, nrej = c.fused_costs(t, x, (ob,))
+        J1 = J1.copy()
+        J2, _ = c.candidate_costs(t, x, w2)
+        J2, nrej2 = c._reject(J2, x, w2, ends, (ob,))
+        assert nrej == nrej2 and 0 < nrej < len(J1)
+        np.testing.assert_array_equal(np.isinf(J1), np.isinf(J2))
+        fin = np.isfinite(J2)
+        assert np.max(np.abs(J1[fin] - J2[fin])) < 1e-9 * max(1.0, np.abs(J2[fin]).max())
+
+
+def test_local_increment_equals_local_value_evaluate(table):
+    """The compiled local value increment = LocalValue.evaluate minus the table value, clipped at
+    zero, as candidate_costs adds it (a synthetic update: a bump on a sub-box of the table)."""
+    sc, c = pair_controller(table)
+    tb = c.table
+    cv = [tb.lo[a] + tb.dx[a] * np.arange(tb.V.shape[a]) for a in range(3)]
+    win = (slice(4, 15), slice(3, 16), slice(None))
+    sub = [v[s] for v, s in zip(cv, win)]
+    g = hjb.Grid.from_bounds([s[0] for s in sub[:2]] + [tb.lo[2]], [s[-1] for s in sub[:2]] + [tb.lo[2] + tb.dx[2] * tb.V.shape[2]],
+                             [len(s) for s in sub], periodic=[2])
+    base = tb.V[win]
+    Z = np.stack(np.meshgrid(*[np.asarray(s) for s in sub], indexing="ij"), -1)
+    bump = 40.0 * np.exp(-((Z[..., 0] - 0.5) ** 2 + (Z[..., 1] + 0.5) ** 2) / 4.0)
+    times = np.array([2.0, 6.0, 12.0])
+    values = np.stack([base + bump, base + 0.5 * bump - 1.0, base])
+    lv = LocalValue(times=times, values=values, grid=g, window=win, layer=1)
+    c.local_values = [lv]
+    rng = np.random.default_rng(5)
+    hits = 0
+    for t in (2.5, 4.0, 8.5):
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[0.5, 0.5, 0.1, 0.05, 0.02, 0.02])
+        J1, _, world, _, _ = c.fused_costs(t, x)
+        J1 = J1.copy()
+        c._add_local(lv, t + c.T, J1)
+        w2, _, _ = c.endpoints(x)
+        J2, _ = c.candidate_costs(t, x, w2)
+        J0, _, _, _, _ = c.fused_costs(t, x)
+        hits += int(np.sum(J1 != J0))
+        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
+    assert hits > 50  # the bump was actually met
