@@ -70,7 +70,7 @@ def test_local_matches_full_resolve(setup, pair):
     A, B = lv.values, up.window_of(fv)
     Vw = V[up.window]
     rng = float(Vw.max() - Vw.min())
-    C = up._constraints(up.sub_grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    C, _ = up._constraints(up.sub_grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
     band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
     inner = np.zeros(A.shape[1:], bool)
     inner[lv.interior] = True

@@ -296,6 +296,11 @@ class Controller(ABC):
         the last step and the obstacles visible now (:class:`reachmpc.mission.scenario.Obstacle`).
         Called by :meth:`decide` with checked inputs."""
 
+    def wait_background(self, t: float) -> None:
+        """Simulated time only: block until background work a real vehicle would have finished by
+        time ``t`` has finished (a controller without background work: nothing to do). The
+        simulator calls it before each :meth:`decide`, outside the timed step."""
+
     def inner(self, t: float, state: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Lower layer at every simulation step; default: hold the upper layer's ``tau``."""
         hold = getattr(self, "_safe_hold", None)

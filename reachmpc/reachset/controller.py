@@ -22,7 +22,11 @@ back and still rejects obstacle-crossing candidates); the diagnostics say so.
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import time
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 
@@ -58,6 +62,29 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+@dataclass(eq=False)
+class BackgroundUpdate:
+    """A local value update started at simulated time ``t_start`` (wall clock ``wall_start``):
+    ``future`` while it runs in the worker (None when run inline), then ``value`` (the
+    :class:`reachmpc.reachset.local_update.LocalValue`) or ``error``, and ``wall_s`` from start to
+    finish (queueing behind another update of the same vehicle included)."""
+
+    t_start: float
+    wall_start: float
+    future: object = None
+    value: object = None
+    error: BaseException | None = None
+    wall_s: float = math.nan
+
+    def run(self, updater, args):
+        try:
+            self.value = updater.update(*args)
+        except Exception as exc:  # reported by the step that would have swapped it in
+            self.error = exc
+        self.wall_s = time.perf_counter() - self.wall_start
+        return self.value
+
+
 class ReachSetController(Controller):
     """Reach-set MPC (2.7) for one vehicle; build it with :meth:`from_tables`."""
 
@@ -65,9 +92,18 @@ class ReachSetController(Controller):
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
-                 relax_stale: bool = True):
+                 relax_stale: bool = True, background_updates: bool = True, update_latency="measured"):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
+        if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
+                                                 and not isinstance(update_latency, bool)
+                                                 and math.isfinite(update_latency) and update_latency >= 0)):
+            raise ValueError(f"update_latency: 'measured' or a number of seconds >= 0, got {update_latency!r}")
+        # issue 10 item 3: the local value update runs beside the control loop (a worker thread;
+        # JAX releases the GIL) and is swapped in at a step boundary once usable
+        self.background_updates = bool(background_updates)
+        self.update_latency = update_latency
+        self._worker = None
         self.base_table = self.table = table
         # formation-in-value tables (docs/design.md sec. 7.1): folders or OnlineTables, one per
         # weight Q + n L needed; vehicle i picks the one for its neighbour count n_i in reset
@@ -129,8 +165,12 @@ class ReachSetController(Controller):
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
         self.n_fallback = 0
-        self.local_values = []  # LocalValue of each obstacle seen so far
+        self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
+        self._drop_worker()
+        self._pending = []  # background updates not yet swapped in (BackgroundUpdate)
+        self.updates_skipped = 0  # obstacles whose swept region cannot touch this vehicle's table
+        self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
@@ -392,7 +432,15 @@ class ReachSetController(Controller):
                         lv._ilo, lv._ihi, self.beta, J, self._ws)
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
-        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``)."""
+        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``).
+
+        The update is skipped when the obstacle stays farther from this vehicle's slot path, over
+        the updater's longest horizon, than the table's position box reaches (it cannot change
+        ``V`` anywhere in the table). Otherwise it runs in a worker thread (``background_updates``)
+        while the step goes on with the old ``V`` and obstacle rejection; :meth:`_swap_ready` makes
+        it usable at the first step at or after ``t_start + latency`` (``update_latency``: the
+        measured wall time of the update, or a fixed budget in seconds).
+        """
         from reachmpc.reachset.geometry import scenario_slot_pose
 
         for ob in obstacles:
@@ -400,11 +448,84 @@ class ReachSetController(Controller):
             if key in self._seen_obstacles:
                 continue
             self._seen_obstacles.add(key)
-            lv = self.table.local_updater().update(
-                ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3])
+            if not self._may_touch(ob, t):
+                self.updates_skipped += 1
+                info["local_update_skipped"] = info.get("local_update_skipped", 0) + 1
+                continue
+            args = (ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3].copy())
+            job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
+            if self.background_updates:
+                job.future = self._pool().submit(job.run, self.table.local_updater(), args)
+            else:  # inline (the step that sees the obstacle takes the update's wall time)
+                job.run(self.table.local_updater(), args)
+            self._pending.append(job)
+            info["local_update_started"] = True
+        self._swap_ready(t)
+
+    def _may_touch(self, ob, t) -> bool:
+        """Whether the grown obstacle comes within the table's position box (its half-diagonal
+        plus 1 m for the sampled path) of this vehicle's slot over the updater's longest horizon."""
+        import shapely
+
+        up, tb = self.table.local_updater(), self.table
+        taus = t + np.arange(0.0, up.horizon_max + 1.0, 1.0)
+        xs, _ = self.setup.scenario.reference_states(taus)
+        path = shapely.LineString(xs[:, self.setup.index, :2])
+        reach = math.hypot(*(max(abs(tb.lo[a]), abs(tb.lo[a] + tb.dx[a] * (tb.V.shape[a] - 1))) for a in (0, 1)))
+        return bool(ob.grown.distance(path) <= reach + 1.0)
+
+    def _latency(self, job) -> float:
+        if job.future is None:  # inline: usable at the step that ran it
+            return 0.0
+        return job.wall_s if self.update_latency == "measured" else float(self.update_latency)
+
+    def _swap_ready(self, t):
+        """Swap finished background updates in (step boundary) once usable at ``t``."""
+        for job in list(self._pending):
+            if job.future is not None and not job.future.done():
+                continue
+            if job.error is not None:
+                self._pending.remove(job)
+                self.updates_failed += 1
+                self._fallback = "local_update_failed"
+                continue
+            if t + 1e-9 < job.t_start + self._latency(job):
+                continue
+            self._pending.remove(job)
+            lv = job.value
             self.local_values.append(lv)
             self._local_update = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
-                                                               "chunks", "steps", "horizon_s")}
+                                                               "chunks", "steps", "horizon_s", "grid")}
+            self._local_update.update(t_start=job.t_start, t_usable=t, latency_s=t - job.t_start, worker_wall_s=job.wall_s,
+                                      latency_mode=str(self.update_latency), background=job.future is not None)
+
+    def wait_background(self, t):
+        """Simulated time only (:func:`reachmpc.sim.simulate` calls it before each step, outside the
+        timed region): block until every background update that a real vehicle would have finished
+        by time ``t`` has finished, so a simulation running faster than real time sees it when the
+        vehicle would. ``update_latency = "measured"``: wait at most the wall time the vehicle would
+        have had, ``t - t_start``, minus what has passed; a fixed budget: wait for completion once
+        ``t >= t_start + budget``."""
+        for job in self._pending:
+            f = job.future
+            if f is None or f.done():
+                continue
+            if self.update_latency == "measured":
+                left = (t - job.t_start) - (time.perf_counter() - job.wall_start)
+                if left > 0:
+                    concurrent.futures.wait([f], timeout=left)
+            elif t + 1e-9 >= job.t_start + float(self.update_latency):
+                concurrent.futures.wait([f])
+
+    def _pool(self):
+        if self._worker is None:
+            self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"local-update-{self.setup.index}")
+        return self._worker
+
+    def _drop_worker(self):
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+            self._worker = None
 
     def _reject(self, J, state, world, ends, obstacles):
         J = J.copy()

@@ -324,8 +324,7 @@ class LocalUpdater:
         depth = (-signed_distance(obstacle, W)).reshape(n_chunks, ns, -1).max(axis=1)
         shp2 = g.shape[:2]
         c = depth.reshape((n_chunks,) + shp2 + (1,) * (g.ndim - 2))
-        self._last_samples = ns
-        return np.ascontiguousarray(np.broadcast_to(c, (n_chunks,) + g.shape), dtype=dtype)
+        return np.ascontiguousarray(np.broadcast_to(c, (n_chunks,) + g.shape), dtype=dtype), ns
 
     def _march(self, which, obstacle, slot_pose, t0, H, report, wall0) -> LocalValue:
         g, V0, mask = self._target(which)
@@ -333,7 +332,7 @@ class LocalUpdater:
             self.warmup(full=(which == "full"))
         n_chunks = int(round(H / self.chunk))
         tc = time.perf_counter()
-        C = self._constraints(g, obstacle, slot_pose, t0, H, n_chunks, V0.dtype)
+        C, ns = self._constraints(g, obstacle, slot_pose, t0, H, n_chunks, V0.dtype)  # ns: no shared state (threads)
         t_constraint = time.perf_counter() - tc
         values = np.empty((n_chunks + 1,) + g.shape, V0.dtype)
         values[n_chunks] = V0
@@ -354,7 +353,7 @@ class LocalUpdater:
         stats = {
             "grid": which, "wall_s": time.perf_counter() - wall0, "solve_s": t_solve,
             "constraint_s": t_constraint, "horizon_s": H, "chunks": n_chunks, "steps": steps,
-            "samples_per_chunk": self._last_samples, "region_shape": list(g.shape),
+            "samples_per_chunk": ns, "region_shape": list(g.shape),
             "region_nodes": g.size, "region_fraction": g.size / self.grid.size,
             "constraint_scale": self.constraint_scale,
         }

@@ -190,6 +190,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         visible = sc.visible_obstacles(t)
         for i, c in enumerate(ctrls):
             inbox = channel.receive(i, t)
+            c.wait_background(t)  # simulated time: background work done by t on a real vehicle
             t0 = time.perf_counter()
             d = c.decide(t, nav.x_hat[i].copy(), inbox, visible)
             step_times[m, i] = time.perf_counter() - t0
