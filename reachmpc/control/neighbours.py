@@ -81,7 +81,7 @@ class NeighbourModel:
         if self.stamp is not None and msg_time < self.stamp:
             return False
         state = np.array(state, dtype=float)
-        if state.shape != (NX,) or not np.all(np.isfinite(state)):
+        if state.shape != (NX,) or not math.isfinite(sum(state.tolist())) and not np.all(np.isfinite(state)):
             raise ValueError(f"state must be a finite array of shape ({NX},), got {state!r}")
         if plan is not None:
             plan = np.array(plan, dtype=float).reshape(-1, NU)

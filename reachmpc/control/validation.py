@@ -162,7 +162,8 @@ def check_message(msg, setup, t: float):
         raise ControllerInputError("message payload is not numeric", "bad_payload") from None
     if payload.ndim != 1:
         raise ControllerInputError(f"message payload has shape {payload.shape}, expected 1-D", "bad_length")
-    if not np.all(np.isfinite(payload)):
+    # fast path: a finite sum means finite entries; only an overflowing sum needs the exact check
+    if not math.isfinite(float(payload.sum())) and not np.all(np.isfinite(payload)):
         raise ControllerInputError("message payload is not finite", "non_finite")
     try:
         d = decode_state(payload)
