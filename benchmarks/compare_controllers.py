@@ -298,6 +298,28 @@ def speed_goals(out, T, wall_s, quick):
     return goals
 
 
+def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out, iters=2):
+    """The reach-set MPC with its argmin over the finite reach set, and with ``iters`` projected
+    coordinate-Newton steps on the chosen input (:mod:`reachmpc.reachset.refine`): mean C over the
+    same cells and seeds, and the median step time of both on one 60 s mission of the first cell
+    (``out["refinement"]``)."""
+    make = factory("reachset", table=table, value_tables=vtabs, refine_iters=iters)
+    ref = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
+    ms = {k: mission(m, sc)["median_ms"] for k, m in
+          (("finite", factory("reachset", table=table, value_tables=vtabs)), ("refined", make))}
+    print(f"\nfinite reach set vs continuous refinement ({iters} iterations), mean C over seeds; median step "
+          f"{ms['finite']:.3f} ms finite, {ms['refined']:.3f} ms refined ({cells[0].mode}, 60 s)")
+    print(f"{'cell':<34}{'C finite':>10}{'C refined':>11}{'gain %':>8}")
+    rows = {}
+    for label, r in ref.items():
+        cf, cr = finite_runs[label].mean("C"), r.mean("C")
+        rows[label] = {"C_finite": cf, "C_refined": cr, "gain_pct": 100.0 * (1.0 - cr / cf)}
+        print(f"{label:<34}{cf:>10.2f}{cr:>11.2f}{rows[label]['gain_pct']:>8.2f}")
+    out["refinement"] = {"iterations": iters, "cells": rows, "median_ms_finite": ms["finite"],
+                         "median_ms_refined": ms["refined"]}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
@@ -342,6 +364,10 @@ def main(argv=None):
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
         wins.append((title, b.mean("C") <= a.mean("C"), b.mean("C"), a.mean("C"), se))
         out["cells"][label] = {"lqmpc": a.to_json(), "reachset": b.to_json(), "seed": seed_vals}
+
+    # --- the finite candidate set vs a continuous refinement (issue 9 item 3) ------------------
+    refine_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
+                   seeds, args.jobs, duration, res["reachset"], out)
 
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"

@@ -92,7 +92,8 @@ class ReachSetController(Controller):
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
-                 relax_stale: bool = True, background_updates: bool = True, update_latency="measured"):
+                 relax_stale: bool = True, background_updates: bool = True, update_latency="measured",
+                 refine_iters: int = 0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -101,6 +102,9 @@ class ReachSetController(Controller):
             raise ValueError(f"update_latency: 'measured' or a number of seconds >= 0, got {update_latency!r}")
         # issue 10 item 3: the local value update runs beside the control loop (a worker thread;
         # JAX releases the GIL) and is swapped in at a step boundary once usable
+        if not (isinstance(refine_iters, int) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 20):
+            raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
+        self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
         self.background_updates = bool(background_updates)
         self.update_latency = update_latency
         self._worker = None
@@ -164,6 +168,14 @@ class ReachSetController(Controller):
         self._nbr_buf = np.empty(6)
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
+        if self.refine_iters:
+            from reachmpc.vehicle.model import packed_params
+
+            S = tb.controls.shape[1]
+            self._prm = packed_params(p)
+            self._nsub = max(1, int(round(self.T / S / sc.dt)))
+            self._h = self.T / S / self._nsub
+            self._ws_ref = workspace(1 + 4 * S, tb.V.ndim)
         self.n_fallback = 0
         self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
@@ -323,8 +335,11 @@ class ReachSetController(Controller):
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
+        planned = world[k]
+        if self.refine_iters and np.isfinite(J[k]):
+            self.plan, planned = self._refine(t, state, k, obstacles, info)
         d = self._decision(t, state, self.plan[0], info)
-        d.planned_state = np.array(world[k], dtype=float)  # the chosen endpoint at t + T
+        d.planned_state = np.array(planned, dtype=float)  # the chosen endpoint at t + T
         return d
 
     def endpoints(self, state):
@@ -400,6 +415,7 @@ class ReachSetController(Controller):
         cnt, clamped = cell3(*self._vax, state[3], state[4], state[5], self._cidx, self._cw)
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
+        self._step_data = (nbr_pos, nbr_d, shifts)
         Pu, Pr = self.velocity_weights
         J, excess, world = self._J, self._excess, self._world
         nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
@@ -410,6 +426,45 @@ class ReachSetController(Controller):
                            self._obstacle_rings(obstacles), self._VU3)
         return J, excess, world, bool(clamped), int(nrej)
 
+    def batch_costs(self, t, state, plans, obstacles=()):
+        """Cost (2.7) of arbitrary input sequences ``plans`` (B, S, 2) from ``state``, endpoints
+        integrated with the model (:func:`reachmpc.reachset.refine.rollout_body`) instead of read
+        from the reach table; everything else as :meth:`fused_costs` at the same step (call that
+        first: the neighbours' predictions are reused). Returns ``(J (B,), world (B, 6))``."""
+        from reachmpc.reachset.refine import rollout_body
+
+        tb, i = self.table, self.setup.index
+        k_ref = int(round(t / self.T))
+        plans = np.ascontiguousarray(plans, dtype=float)
+        B = plans.shape[0]
+        cur = self.setup.scenario.current
+        body = rollout_body(state, plans, self._h, self._nsub, self._prm, float(cur[0]), float(cur[1]),
+                            np.empty((B, 6)))
+        nbr_pos, nbr_d, shifts = self._step_data
+        Pu, Pr = self.velocity_weights
+        J, excess, world = np.empty(B), np.empty(B), np.empty((B, 6))
+        fused_costs(body[None], np.zeros(1, np.int64), np.ones(1), state,
+                    self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], plans,
+                    self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+                    tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
+                    self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
+                    self._obstacle_rings(obstacles), self._VU3)
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                self._add_local(lv, t + self.T, J, self._ws_ref)
+        return J, world
+
+    def _refine(self, t, state, k, obstacles, info):
+        """Issue 9 item 3: refine candidate ``k`` continuously (:func:`reachmpc.reachset.refine.refine`);
+        the plan and its world endpoint, kept only where cheaper than candidate ``k`` itself."""
+        from reachmpc.reachset.refine import refine
+
+        p = self.params
+        u, J_u, world_u, J_k, n = refine(lambda plans: self.batch_costs(t, state, plans, obstacles),
+                                          self.table.controls[k], p.tau_lb, p.tau_ub, iters=self.refine_iters)
+        info.update(refined_gain=J_k - J_u, refine_evaluations=n)
+        return u, world_u
+
     def _obstacle_rings(self, obstacles):
         """The visible obstacles' grown polygons packed for the kernel (re-packed only when the
         set of visible obstacles changes)."""
@@ -418,7 +473,7 @@ class ReachSetController(Controller):
             self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]) if obstacles else no_obstacles())
         return self._packed[1]
 
-    def _add_local(self, lv, t, J):
+    def _add_local(self, lv, t, J, ws=None):
         """Add the active local value ``lv``'s increment over the table at time ``t`` to ``J``
         (compiled: :func:`reachmpc.reachset.kernels.local_increment`)."""
         tb = self.table
@@ -427,9 +482,9 @@ class ReachSetController(Controller):
         span = lv.times[k + 1] - lv.times[k]
         w = (tt - lv.times[k]) / span if span > 0 else 0.0
         g = lv.grid
-        local_increment(self._ws[0], self._Vbase, lv.values[k].ravel(), lv.values[k + 1].ravel(), w, self._shape,
+        local_increment((self._ws if ws is None else ws)[0], self._Vbase, lv.values[k].ravel(), lv.values[k + 1].ravel(), w, self._shape,
                         tb.lo, tb.dx, tb.periodic, np.asarray(g.shape, np.int64), lv._lo, lv._dx, lv._per,
-                        lv._ilo, lv._ihi, self.beta, J, self._ws)
+                        lv._ilo, lv._ihi, self.beta, J, self._ws if ws is None else ws)
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
         """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``).
