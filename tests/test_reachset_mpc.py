@@ -57,12 +57,14 @@ def test_rotated_translated_pose_gives_the_same_control(table, heading, origin):
     assert d0.info["predicted_cost"] == pytest.approx(d1.info["predicted_cost"], rel=1e-9)
 
 
-def test_table_candidates_agree_with_solving_in_that_pose(table):
+@pytest.mark.parametrize("current", [(0.0, 0.0), (0.25, -0.15)])
+def test_table_candidates_agree_with_solving_in_that_pose(table, current):
     # "Solving in that pose": simulate every candidate with the full model (2.1) from the actual
     # world state and rank the same cost (2.7). The table's rotated/translated, velocity-blended
     # endpoints must give the same choice, or one whose direct cost is within interpolation
-    # tolerance of the direct optimum.
-    sc = line_scenario(0.9, (5.0, 7.0))
+    # tolerance of the direct optimum. With a water current the table (built without one) is
+    # displaced by current x Delta (issue 9 item 5): the same agreement must hold.
+    sc = line_scenario(0.9, (5.0, 7.0), current=list(current))
     t = 4.0
     for e in ([2.0, 1.0, -0.4, 0.9, 0.0, 0.05], [-1.0, -3.0, 0.8, 1.3, -0.1, -0.2],
               [0.5, 0.2, 0.1, 1.0, 0.0, 0.0]):
@@ -74,7 +76,7 @@ def test_table_candidates_agree_with_solving_in_that_pose(table):
         S = ctr.shape[1]
         for s in range(S):
             for _ in range(5):
-                xs = rk4_step(xs, ctr[:, s], c.T / S / 5, sc.params)
+                xs = rk4_step(xs, ctr[:, s], c.T / S / 5, sc.params, current)
         assert np.max(np.hypot(*(world[:, :2] - xs[:, :2]).T)) < 0.02  # m after one 0.5 s step
         J_tab, _ = c.candidate_costs(t, x, world)
         J_dir, _ = c.candidate_costs(t, x, xs)
@@ -230,3 +232,29 @@ def test_yaw4_table_fused_equals_reference_and_closes_the_loop(yaw4_table):
     res = simulate(line_scenario(initial_error=[0.0, 2.0, 0.0], duration=15.0), lambda i: ReachSetController(tb))
     assert res.fallback_count == 0
     assert np.all(np.isfinite(res.x))
+
+
+def test_water_current_is_held_without_a_standing_offset(table):
+    """Issue 9 item 5: a 0.25 m/s cross current the table was not built for. The step displaces
+    every endpoint by current x Delta and reads V at the crab angle that holds the slot; without
+    that the vehicle settles about 0.9 m off its track (default table), with it within 0.15 m, as
+    the LQ MPC (whose model carries the current) does."""
+    from reachmpc.vehicle.frames import to_slot
+
+    sc = line_scenario(current=[0.0, 0.25], duration=60.0)
+    res = simulate(sc, lambda i: ReachSetController(table))
+    e = to_slot(res.x[:, 0], res.x_ref[:, 0])
+    half = e[len(e) // 2:]
+    assert abs(half[:, 1].mean()) < 0.15 and abs(half[:, 0].mean()) < 0.15
+    c = ReachSetController(table)
+    c.reset(Setup.for_vehicle(sc, 0))
+    rng = np.random.default_rng(2)
+    for k in range(3):  # the compiled step and the NumPy reference agree with a current
+        t = 0.5 * (6 + 9 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[0] + rng.normal(scale=[0.5, 0.5, 0.1, 0.05, 0.02, 0.02])
+        J1, _, w1, _, _ = c.fused_costs(t, x)
+        world, _, _ = c.endpoints(x)
+        J2, _ = c.candidate_costs(t, x, world)
+        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
+        np.testing.assert_allclose(w1, world, atol=1e-12)

@@ -62,7 +62,11 @@ def test_flow_steps_equals_table_lookup_and_pose_transform(table):
             corners, w, _ = cell_weights(table.vel_axes, ref[3:6])
             body = blend_cells(table.endpoints[..., k0 if s == 0 else k1, :], corners, w)
             ref = body_to_world(ref, body[None, :])[0]
-        np.testing.assert_allclose(flow_steps(ends, *ax, x, k0, k1, n, out), ref, rtol=0, atol=1e-12)
+        drift = rng.normal(scale=0.1, size=2)
+        np.testing.assert_allclose(flow_steps(ends, *ax, x, k0, k1, n, np.zeros(2), out), ref, rtol=0, atol=1e-12)
+        got = flow_steps(ends, *ax, x, k0, k1, n, drift, out)  # a current: the same path, displaced
+        np.testing.assert_allclose(got[:2], ref[:2] + n * drift, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got[2:], ref[2:], rtol=0, atol=1e-12)
 
 
 def test_nearest_control_is_the_argmin(table):

@@ -26,7 +26,6 @@ def small(tmp_path_factory):
     ({"mpc": {"horizon": 40}}, "mpc.horizon"),
     ({"cost": {"Q": [2.0, 1.0, 2.0]}}, "cost.Q"),
     ({"cost": {"R": [0.02, 0.4]}}, "cost.R"),
-    ({"current": [0.1, 0.0]}, "current"),
     ({"reference": {"kind": "sine", "wavelength": 100.0}}, "reference"),  # turns faster than omega_max
 ])
 def test_a_table_refuses_a_scenario_it_was_not_built_for(small, change, field):

@@ -166,6 +166,11 @@ class ReachSetController(Controller):
         self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
                                               np.empty((tb.controls.shape[0], 6)))
         self._nbr_buf = np.empty(6)
+        # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
+        # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
+        c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
+        self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._zero2 = np.zeros(2)
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
         if self.refine_iters:
@@ -277,7 +282,7 @@ class ReachSetController(Controller):
         if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
             return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
         k0 = self._nbr_k.get(j, self.k_trim)
-        x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._nbr_buf)
+        x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
         return self._relax(x[:2].copy(), k_ref, j, t_target - m.stamp)
 
     def _relax(self, pos, k_ref, j, age):
@@ -352,7 +357,9 @@ class ReachSetController(Controller):
         tb = self.table
         corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
         ends = blend_cells(tb.endpoints, corners, w)
-        return body_to_world(state, ends), ends, clamped
+        world = body_to_world(state, ends)
+        world[:, :2] += self._drift  # the water current over the step (reset)
+        return world, ends, clamped
 
     def candidate_costs(self, t, state, world):
         """Cost (2.7) of every candidate with world endpoints ``world`` (K, 6) at ``t + Delta``.
@@ -372,11 +379,13 @@ class ReachSetController(Controller):
         z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        cshift = self._current_shift(s1)
         Vk, excess = np.zeros(len(z)), np.zeros(len(z))
         wu, wr = np.zeros(len(z)), np.zeros(len(z))
         for m, (tm, a) in enumerate(zip(self.mode_tables, self.mode_scale)):
             zl = z.copy()  # where mode m's value is read: P_ii (e - c_mu) (design sec. 7.1)
             zl[:, :2] -= shifts[m]
+            zl[:, 2] -= cshift[0]  # the current's crab angle (_current_shift)
             zl[:, :3] *= a
             v, ex = tm.value(zl)
             Vk += v / a
@@ -399,7 +408,7 @@ class ReachSetController(Controller):
             Pu, Pr = self.velocity_weights
             # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
             # moves at s1's speed and turn rate, so they are fed forward
-            J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
+            J += self.beta * (Pu * (e1[:, 3] - s1[3] - cshift[1] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
         for pj, dj in zip(nbr_pos, nbr_d):
             J += self._form_T * ((world[:, :2] - pj - dj) ** 2 @ self.L)
         return J, excess
@@ -423,7 +432,8 @@ class ReachSetController(Controller):
                            self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
                            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                            self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
-                           self._obstacle_rings(obstacles), self._VU3)
+                           self._obstacle_rings(obstacles), self._VU3, self._drift,
+                           self._current_shift(self.x_ref[k_ref + 1, i]))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -448,7 +458,7 @@ class ReachSetController(Controller):
                     self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
-                    self._obstacle_rings(obstacles), self._VU3)
+                    self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]))
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)
@@ -464,6 +474,20 @@ class ReachSetController(Controller):
                                           self.table.controls[k], p.tau_lb, p.tau_ub, iters=self.refine_iters)
         info.update(refined_gain=J_k - J_u, refine_evaluations=n)
         return u, world_u
+
+    def _current_shift(self, s1):
+        """``(psi_c, du_c)``: heading offset and surge change that hold the slot against the water
+        current the table was not built for (design sec. 9). In the slot frame at ``s1`` the current
+        is ``d = R(-psi_s) (c - c_table)``; holding ``e = 0`` at speed ``u`` needs
+        ``u sin(psi_c) = -d_cross`` and ``u cos(psi_c) = U - d_along`` (``U`` the slot speed)."""
+        if not self._drift.any():
+            return self._zero2
+        d = self._drift / self.T
+        c, s = math.cos(s1[2]), math.sin(s1[2])
+        da, dc = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        U = float(s1[3])
+        psi = math.atan2(-dc, U - da)
+        return np.array([psi, math.hypot(U - da, dc) - U])
 
     def _obstacle_rings(self, obstacles):
         """The visible obstacles' grown polygons packed for the kernel (re-packed only when the

@@ -250,7 +250,7 @@ def _wrap_pi(a):
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3):
+                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -271,6 +271,10 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ``ws``: the workspace of :func:`workspace` (bound once per mission: no allocation per step).
     ``VU3`` ``(M, N, 3)``: ``Vstack``, ``uopt_u`` and ``uopt_r`` interleaved (three-axis tables;
     read with one set of weights, the same values as three reads); ``(0, 0, 3)`` to read them apart.
+    ``drift`` (2,): the water current's displacement over the step, ``(c - c_table) Delta``, added
+    to every endpoint (exact: the current enters (2.1) only through the kinematics). ``cshift``
+    (2,): the current's stationary crab angle and surge change, ``(psi_c, du_c)``: the value is read
+    at ``e_psi - psi_c`` and the velocity term's surge reference moved by ``du_c`` (design sec. 9).
     ``obstacles``: the packed grown obstacles of :func:`reachmpc.reachset.step_kernels.pack_obstacles`;
     a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
     number of candidates so rejected.
@@ -296,8 +300,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 E[k, m] += wgt * src[k, m]
     for k in range(K):
         e = E[k]
-        wx = state[0] + c * e[0] - s * e[1]
-        wy = state[1] + s * e[0] + c * e[1]
+        wx = state[0] + c * e[0] - s * e[1] + drift[0]
+        wy = state[1] + s * e[0] + c * e[1] + drift[1]
         wp = state[2] + e[2]
         world[k, 0] = wx
         world[k, 1] = wy
@@ -326,7 +330,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         for k in range(K):
             zm[k, 0] = a * (z[k, 0] - mshift[m, 0])
             zm[k, 1] = a * (z[k, 1] - mshift[m, 1])
-            zm[k, 2] = a * z[k, 2]
+            zm[k, 2] = a * (z[k, 2] - cshift[0])
             for b in range(3, d):
                 zm[k, b] = z[k, b]
         if VU3.shape[0] == M and d == 3:  # V, u*_u, u*_r interleaved: one weight set, one gather
@@ -350,7 +354,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         wx, wy = world[k, 0], world[k, 1]
         v = vsum[k]
         if vel:
-            du = world[k, 3] - s1[3] - wu[k]
+            du = world[k, 3] - s1[3] - cshift[1] - wu[k]
             dr = world[k, 5] - s1[5] - wr[k]
             v += Pu * du * du + Pr * dr * dr
         eff = 0.0

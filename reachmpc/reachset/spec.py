@@ -189,11 +189,13 @@ class TableSpec:
 
         Compared: every vehicle parameter (``vehicle.*``), ``mpc.T`` (= the reach step ``Delta``),
         ``mpc.horizon`` (``N_p``, which sets the default discount ``1 / (N_p T)``), ``cost.Q``,
-        ``cost.R``, ``current``, ``reference.speed`` (the slot speed ``U_s``) and the turn-rate
+        ``cost.R``, ``reference.speed`` (the slot speed ``U_s``) and the turn-rate
         bound: the scenario's largest slot turn rate must not exceed the table's ``omega_max``
         (the disturbance bound of (2.8)). ``value_Q``: the state weights the value must carry when
         they are not the scenario's ``cost.Q`` (formation-in-value tables carry ``Q + mu L``,
-        docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound.
+        docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound. A water current that
+        differs from the table's is not refused: the online step adds its displacement over the
+        step to every endpoint, exactly (docs/design.md sec. 9).
         """
         import numpy as np
 
@@ -225,7 +227,6 @@ class TableSpec:
                   ("mpc.horizon", self.N_p, scenario.mpc.horizon),
                   ("cost.Q", list(self.Q), list(scenario.cost.Q) if value_Q is None else [float(q) for q in value_Q]),
                   ("cost.R", list(self.R), list(scenario.cost.R)),
-                  ("current", list(self.current), list(scenario.current)),
                   ("reference.speed", self.U_s, scenario.reference.speed)]
         for field, have, want in checks:
             if not same(have, want):

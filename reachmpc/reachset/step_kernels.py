@@ -70,10 +70,11 @@ def cell3(ax0, ax1, ax2, q0, q1, q2, idx, w):
 
 
 @numba.njit(cache=True)
-def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, out):
+def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
     """``n`` steps ``Delta`` of the reach-table flow map from the full state ``x`` (6,): candidate
-    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints. Writes the
-    final state to ``out`` (6,) (``x`` itself when ``n = 0``)."""
+    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints; ``drift``
+    (2,): the current's displacement per step. Writes the final state to ``out`` (6,) (``x``
+    itself when ``n = 0``)."""
     idx = np.empty(8, np.int64)
     w = np.empty(8)
     for m in range(6):
@@ -93,8 +94,8 @@ def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, out):
             b5 += wc * e[5]
         cs, sn = np.cos(out[2]), np.sin(out[2])
         px, py, pp = out[0], out[1], out[2]
-        out[0] = px + cs * b0 - sn * b1
-        out[1] = py + sn * b0 + cs * b1
+        out[0] = px + cs * b0 - sn * b1 + drift[0]
+        out[1] = py + sn * b0 + cs * b1 + drift[1]
         out[2] = pp + b2
         out[3] = b3
         out[4] = b4
