@@ -92,7 +92,7 @@ class ReachSetController(Controller):
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
-                 relax_stale: bool = True, background_updates: bool = True, update_latency="measured",
+                 relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -576,7 +576,9 @@ class ReachSetController(Controller):
             self._local_update = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
                                                                "chunks", "steps", "horizon_s", "grid")}
             self._local_update.update(t_start=job.t_start, t_usable=t, latency_s=t - job.t_start, worker_wall_s=job.wall_s,
-                                      latency_mode=str(self.update_latency), background=job.future is not None)
+                                      latency_mode=str(self.update_latency), background=job.future is not None,
+                                      within_budget=bool(job.future is None or self.update_latency == "measured"
+                                                         or job.wall_s <= float(self.update_latency)))
 
     def wait_background(self, t):
         """Simulated time only (:func:`reachmpc.sim.simulate` calls it before each step, outside the
