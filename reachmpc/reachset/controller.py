@@ -22,7 +22,11 @@ back and still rejects obstacle-crossing candidates); the diagnostics say so.
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import time
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 
@@ -30,7 +34,8 @@ from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
-from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table
+from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table, local_increment, workspace
+from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, no_obstacles, pack_obstacles
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -57,6 +62,29 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+@dataclass(eq=False)
+class BackgroundUpdate:
+    """A local value update started at simulated time ``t_start`` (wall clock ``wall_start``):
+    ``future`` while it runs in the worker (None when run inline), then ``value`` (the
+    :class:`reachmpc.reachset.local_update.LocalValue`) or ``error``, and ``wall_s`` from start to
+    finish (queueing behind another update of the same vehicle included)."""
+
+    t_start: float
+    wall_start: float
+    future: object = None
+    value: object = None
+    error: BaseException | None = None
+    wall_s: float = math.nan
+
+    def run(self, updater, args):
+        try:
+            self.value = updater.update(*args)
+        except Exception as exc:  # reported by the step that would have swapped it in
+            self.error = exc
+        self.wall_s = time.perf_counter() - self.wall_start
+        return self.value
+
+
 class ReachSetController(Controller):
     """Reach-set MPC (2.7) for one vehicle; build it with :meth:`from_tables`."""
 
@@ -64,9 +92,22 @@ class ReachSetController(Controller):
 
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
-                 relax_stale: bool = True):
+                 relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
+                 refine_iters: int = 0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
+        if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
+                                                 and not isinstance(update_latency, bool)
+                                                 and math.isfinite(update_latency) and update_latency >= 0)):
+            raise ValueError(f"update_latency: 'measured' or a number of seconds >= 0, got {update_latency!r}")
+        # issue 10 item 3: the local value update runs beside the control loop (a worker thread;
+        # JAX releases the GIL) and is swapped in at a step boundary once usable
+        if not (isinstance(refine_iters, int) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 20):
+            raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
+        self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
+        self.background_updates = bool(background_updates)
+        self.update_latency = update_latency
+        self._worker = None
         self.base_table = self.table = table
         # formation-in-value tables (docs/design.md sec. 7.1): folders or OnlineTables, one per
         # weight Q + n L needed; vehicle i picks the one for its neighbour count n_i in reset
@@ -115,9 +156,38 @@ class ReachSetController(Controller):
                                                        for t in self.mode_tables])) for c in (0, 1)]
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
+        # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
+        self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
+        self._Vbase = np.ascontiguousarray(tb.V.ravel())
+        self._VU3 = (np.ascontiguousarray(np.stack([self._Vstack, self._Ustack[0], self._Ustack[1]], -1))
+                     if tb.V.ndim == 3 else np.zeros((0, 0, 3)))
+        self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
+        self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
+        self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
+                                              np.empty((tb.controls.shape[0], 6)))
+        self._nbr_buf = np.empty(6)
+        # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
+        # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
+        c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
+        self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._zero2 = np.zeros(2)
+        self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
+        self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
+        if self.refine_iters:
+            from reachmpc.vehicle.model import packed_params
+
+            S = tb.controls.shape[1]
+            self._prm = packed_params(p)
+            self._nsub = max(1, int(round(self.T / S / sc.dt)))
+            self._h = self.T / S / self._nsub
+            self._ws_ref = workspace(1 + 4 * S, tb.V.ndim)
         self.n_fallback = 0
-        self.local_values = []  # LocalValue of each obstacle seen so far
+        self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
+        self._drop_worker()
+        self._pending = []  # background updates not yet swapped in (BackgroundUpdate)
+        self.updates_skipped = 0  # obstacles whose swept region cannot touch this vehicle's table
+        self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
@@ -195,19 +265,13 @@ class ReachSetController(Controller):
         nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
         return nbr_pos, nbr_d
 
-    # ------------------------------------------------------------------ model flow via the table
-    def _flow(self, x, k):
-        """State after one step ``Delta`` of candidate ``k`` from full state ``x`` (table lookup)."""
-        corners, w, _ = cell_weights(self.table.vel_axes, x[3:6])
-        body = sum(wc * self.table.endpoints[c + (k,)] for c, wc in zip(corners, w))
-        return body_to_world(x, body[None, :])[0]
-
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
 
         With data: the neighbour's last state, run forward by its shared plan for one step and by
         trim afterwards, through the same reach-table flow map the controller uses (exact for the
-        table's candidates). Without prediction: the stale position. Without any data: its slot.
+        table's candidates; :func:`reachmpc.reachset.step_kernels.flow_steps`, compiled). Without
+        prediction: the stale position. Without any data: its slot.
         """
         m = self.models[j]
         if not (self.comm and m.stamp is not None):
@@ -217,13 +281,9 @@ class ReachSetController(Controller):
         n = int(round((t_target - m.stamp) / self.T))
         if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
             return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
-        x = m.state
-        for step in range(n):
-            k = self.k_trim
-            if step == 0 and m.plan is not None and len(m.plan) >= self.S:
-                k = int(np.argmin(((self.table.controls - m.plan[: self.S]) ** 2).sum((1, 2))))
-            x = self._flow(x, k)
-        return self._relax(x[:2], k_ref, j, t_target - m.stamp)
+        k0 = self._nbr_k.get(j, self.k_trim)
+        x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
+        return self._relax(x[:2].copy(), k_ref, j, t_target - m.stamp)
 
     def _relax(self, pos, k_ref, j, age):
         """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
@@ -239,8 +299,13 @@ class ReachSetController(Controller):
 
     def _read_inbox(self, inbox):
         for msg in inbox:
-            if msg.sender in self.models:
-                self.models[msg.sender].reset_from_message(msg)
+            j = msg.sender
+            if j in self.models and self.models[j].reset_from_message(msg):
+                m = self.models[j]
+                if m.plan is not None and len(m.plan) >= self.S:
+                    self._nbr_k[j] = nearest_control(self.table.controls, m.plan)
+                else:
+                    self._nbr_k.pop(j, None)
 
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
@@ -250,7 +315,7 @@ class ReachSetController(Controller):
         t = k_ref * self.T
         self._cover_reference(k_ref)
         self._read_inbox(inbox)
-        e0 = self._error(state[None, :], self.x_ref[k_ref, i])[0]
+        e0 = self._error0(state, self.x_ref[k_ref, i])
         info = {"outside": False}
         self._fallback, self._local_update = None, None
         if not tb.inside(e0[list(tb.state_cols)]):
@@ -262,21 +327,24 @@ class ReachSetController(Controller):
             info["outside"] = True
         if self.local_updates:
             self._update_for_obstacles(t, obstacles, e0, info)
-        if obstacles or any(lv.active(t + self.T) for lv in self.local_values):
-            world, ends, clamped = self.endpoints(state)
-            J, excess = self.candidate_costs(t, state, world)
-        else:  # the hot path: one numba pass (same arithmetic, tested against candidate_costs)
-            J, excess, world, clamped = self.fused_costs(t, state)
-            ends = None
+        # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
+        J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                self._add_local(lv, t + self.T, J)
         if obstacles:
-            J, nrej = self._reject(J, state, world, ends, obstacles)
             info["rejected"] = nrej
+            if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out
+                J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
         k = int(np.argmin(J))
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
+        planned = world[k]
+        if self.refine_iters and np.isfinite(J[k]):
+            self.plan, planned = self._refine(t, state, k, obstacles, info)
         d = self._decision(t, state, self.plan[0], info)
-        d.planned_state = np.array(world[k], dtype=float)  # the chosen endpoint at t + T
+        d.planned_state = np.array(planned, dtype=float)  # the chosen endpoint at t + T
         return d
 
     def endpoints(self, state):
@@ -289,7 +357,9 @@ class ReachSetController(Controller):
         tb = self.table
         corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
         ends = blend_cells(tb.endpoints, corners, w)
-        return body_to_world(state, ends), ends, clamped
+        world = body_to_world(state, ends)
+        world[:, :2] += self._drift  # the water current over the step (reset)
+        return world, ends, clamped
 
     def candidate_costs(self, t, state, world):
         """Cost (2.7) of every candidate with world endpoints ``world`` (K, 6) at ``t + Delta``.
@@ -309,11 +379,13 @@ class ReachSetController(Controller):
         z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        cshift = self._current_shift(s1)
         Vk, excess = np.zeros(len(z)), np.zeros(len(z))
         wu, wr = np.zeros(len(z)), np.zeros(len(z))
         for m, (tm, a) in enumerate(zip(self.mode_tables, self.mode_scale)):
             zl = z.copy()  # where mode m's value is read: P_ii (e - c_mu) (design sec. 7.1)
             zl[:, :2] -= shifts[m]
+            zl[:, 2] -= cshift[0]  # the current's crab angle (_current_shift)
             zl[:, :3] *= a
             v, ex = tm.value(zl)
             Vk += v / a
@@ -336,31 +408,118 @@ class ReachSetController(Controller):
             Pu, Pr = self.velocity_weights
             # the table's command is relative to its nominal slot (U_s, no turn); the actual slot
             # moves at s1's speed and turn rate, so they are fed forward
-            J += self.beta * (Pu * (e1[:, 3] - s1[3] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
+            J += self.beta * (Pu * (e1[:, 3] - s1[3] - cshift[1] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
         for pj, dj in zip(nbr_pos, nbr_d):
             J += self._form_T * ((world[:, :2] - pj - dj) ** 2 @ self.L)
         return J, excess
 
-    def fused_costs(self, t, state):
-        """:meth:`candidate_costs` of the table's own endpoints in one numba kernel."""
+    def fused_costs(self, t, state, obstacles=()):
+        """:meth:`candidate_costs` and :meth:`_reject` of the table's own endpoints in one compiled
+        pass (:func:`reachmpc.reachset.kernels.fused_costs`) over the workspace bound in
+        :meth:`reset`. Returns ``(J, excess, world, velocity_clamped, n_rejected)``; the arrays are
+        the workspace's (valid until the next call)."""
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
-        corners, w, clamped = cell_weights(tb.vel_axes, state[3:6])
-        cells = np.ravel_multi_index(tuple(np.array(corners).T), tb.endpoints.shape[:3]).astype(np.int64)
+        state = np.asarray(state, float)
+        cnt, clamped = cell3(*self._vax, state[3], state[4], state[5], self._cidx, self._cw)
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
-        K = tb.controls.shape[0]
-        J, excess, world = np.empty(K), np.empty(K), np.empty((K, 6))
+        self._step_data = (nbr_pos, nbr_d, shifts)
         Pu, Pr = self.velocity_weights
-        fused_costs(self._ends_flat, cells, np.asarray(w, float), np.asarray(state, float),
-                    self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
+        J, excess, world = self._J, self._excess, self._world
+        nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
+                           self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
+                           self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+                           tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
+                           self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
+                           self._obstacle_rings(obstacles), self._VU3, self._drift,
+                           self._current_shift(self.x_ref[k_ref + 1, i]))
+        return J, excess, world, bool(clamped), int(nrej)
+
+    def batch_costs(self, t, state, plans, obstacles=()):
+        """Cost (2.7) of arbitrary input sequences ``plans`` (B, S, 2) from ``state``, endpoints
+        integrated with the model (:func:`reachmpc.reachset.refine.rollout_body`) instead of read
+        from the reach table; everything else as :meth:`fused_costs` at the same step (call that
+        first: the neighbours' predictions are reused). Returns ``(J (B,), world (B, 6))``."""
+        from reachmpc.reachset.refine import rollout_body
+
+        tb, i = self.table, self.setup.index
+        k_ref = int(round(t / self.T))
+        plans = np.ascontiguousarray(plans, dtype=float)
+        B = plans.shape[0]
+        cur = self.setup.scenario.current
+        body = rollout_body(state, plans, self._h, self._nsub, self._prm, float(cur[0]), float(cur[1]),
+                            np.empty((B, 6)))
+        nbr_pos, nbr_d, shifts = self._step_data
+        Pu, Pr = self.velocity_weights
+        J, excess, world = np.empty(B), np.empty(B), np.empty((B, 6))
+        fused_costs(body[None], np.zeros(1, np.int64), np.ones(1), state,
+                    self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], plans,
                     self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
-                    tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T,
-                    J, excess, world, self._zcols, shifts, self.mode_scale)
-        return J, excess, world, clamped
+                    tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
+                    self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
+                    self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]))
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                self._add_local(lv, t + self.T, J, self._ws_ref)
+        return J, world
+
+    def _refine(self, t, state, k, obstacles, info):
+        """Issue 9 item 3: refine candidate ``k`` continuously (:func:`reachmpc.reachset.refine.refine`);
+        the plan and its world endpoint, kept only where cheaper than candidate ``k`` itself."""
+        from reachmpc.reachset.refine import refine
+
+        p = self.params
+        u, J_u, world_u, J_k, n = refine(lambda plans: self.batch_costs(t, state, plans, obstacles),
+                                          self.table.controls[k], p.tau_lb, p.tau_ub, iters=self.refine_iters)
+        info.update(refined_gain=J_k - J_u, refine_evaluations=n)
+        return u, world_u
+
+    def _current_shift(self, s1):
+        """``(psi_c, du_c)``: heading offset and surge change that hold the slot against the water
+        current the table was not built for (design sec. 9). In the slot frame at ``s1`` the current
+        is ``d = R(-psi_s) (c - c_table)``; holding ``e = 0`` at speed ``u`` needs
+        ``u sin(psi_c) = -d_cross`` and ``u cos(psi_c) = U - d_along`` (``U`` the slot speed)."""
+        if not self._drift.any():
+            return self._zero2
+        d = self._drift / self.T
+        c, s = math.cos(s1[2]), math.sin(s1[2])
+        da, dc = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        U = float(s1[3])
+        psi = math.atan2(-dc, U - da)
+        return np.array([psi, math.hypot(U - da, dc) - U])
+
+    def _obstacle_rings(self, obstacles):
+        """The visible obstacles' grown polygons packed for the kernel (re-packed only when the
+        set of visible obstacles changes)."""
+        key = tuple(id(ob) for ob in obstacles)
+        if key != self._packed[0]:
+            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]) if obstacles else no_obstacles())
+        return self._packed[1]
+
+    def _add_local(self, lv, t, J, ws=None):
+        """Add the active local value ``lv``'s increment over the table at time ``t`` to ``J``
+        (compiled: :func:`reachmpc.reachset.kernels.local_increment`)."""
+        tb = self.table
+        tt = min(max(float(t), lv.t0), lv.t_end)
+        k = int(np.clip(np.searchsorted(lv.times, tt, side="right") - 1, 0, len(lv.times) - 2))
+        span = lv.times[k + 1] - lv.times[k]
+        w = (tt - lv.times[k]) / span if span > 0 else 0.0
+        g = lv.grid
+        local_increment((self._ws if ws is None else ws)[0], self._Vbase, lv.values[k].ravel(), lv.values[k + 1].ravel(), w, self._shape,
+                        tb.lo, tb.dx, tb.periodic, np.asarray(g.shape, np.int64), lv._lo, lv._dx, lv._per,
+                        lv._ilo, lv._ihi, self.beta, J, self._ws if ws is None else ws)
 
     def _update_for_obstacles(self, t, obstacles, e0, info):
-        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``)."""
+        """Seed sec. 2.4: when an obstacle appears, update V locally (``reachmpc.reachset.local_update``).
+
+        The update is skipped when the obstacle stays farther from this vehicle's slot path, over
+        the updater's longest horizon, than the table's position box reaches (it cannot change
+        ``V`` anywhere in the table). Otherwise it runs in a worker thread (``background_updates``)
+        while the step goes on with the old ``V`` and obstacle rejection; :meth:`_swap_ready` makes
+        it usable at the first step at or after ``t_start + latency`` (``update_latency``: the
+        measured wall time of the update, or a fixed budget in seconds).
+        """
         from reachmpc.reachset.geometry import scenario_slot_pose
 
         for ob in obstacles:
@@ -368,11 +527,86 @@ class ReachSetController(Controller):
             if key in self._seen_obstacles:
                 continue
             self._seen_obstacles.add(key)
-            lv = self.table.local_updater().update(
-                ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3])
+            if not self._may_touch(ob, t):
+                self.updates_skipped += 1
+                info["local_update_skipped"] = info.get("local_update_skipped", 0) + 1
+                continue
+            args = (ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3].copy())
+            job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
+            if self.background_updates:
+                job.future = self._pool().submit(job.run, self.table.local_updater(), args)
+            else:  # inline (the step that sees the obstacle takes the update's wall time)
+                job.run(self.table.local_updater(), args)
+            self._pending.append(job)
+            info["local_update_started"] = True
+        self._swap_ready(t)
+
+    def _may_touch(self, ob, t) -> bool:
+        """Whether the grown obstacle comes within the table's position box (its half-diagonal
+        plus 1 m for the sampled path) of this vehicle's slot over the updater's longest horizon."""
+        import shapely
+
+        up, tb = self.table.local_updater(), self.table
+        taus = t + np.arange(0.0, up.horizon_max + 1.0, 1.0)
+        xs, _ = self.setup.scenario.reference_states(taus)
+        path = shapely.LineString(xs[:, self.setup.index, :2])
+        reach = math.hypot(*(max(abs(tb.lo[a]), abs(tb.lo[a] + tb.dx[a] * (tb.V.shape[a] - 1))) for a in (0, 1)))
+        return bool(ob.grown.distance(path) <= reach + 1.0)
+
+    def _latency(self, job) -> float:
+        if job.future is None:  # inline: usable at the step that ran it
+            return 0.0
+        return job.wall_s if self.update_latency == "measured" else float(self.update_latency)
+
+    def _swap_ready(self, t):
+        """Swap finished background updates in (step boundary) once usable at ``t``."""
+        for job in list(self._pending):
+            if job.future is not None and not job.future.done():
+                continue
+            if job.error is not None:
+                self._pending.remove(job)
+                self.updates_failed += 1
+                self._fallback = "local_update_failed"
+                continue
+            if t + 1e-9 < job.t_start + self._latency(job):
+                continue
+            self._pending.remove(job)
+            lv = job.value
             self.local_values.append(lv)
             self._local_update = {k: lv.stats.get(k) for k in ("wall_s", "region_nodes", "region_fraction",
-                                                               "chunks", "steps", "horizon_s")}
+                                                               "chunks", "steps", "horizon_s", "grid")}
+            self._local_update.update(t_start=job.t_start, t_usable=t, latency_s=t - job.t_start, worker_wall_s=job.wall_s,
+                                      latency_mode=str(self.update_latency), background=job.future is not None,
+                                      within_budget=bool(job.future is None or self.update_latency == "measured"
+                                                         or job.wall_s <= float(self.update_latency)))
+
+    def wait_background(self, t):
+        """Simulated time only (:func:`reachmpc.sim.simulate` calls it before each step, outside the
+        timed region): block until every background update that a real vehicle would have finished
+        by time ``t`` has finished, so a simulation running faster than real time sees it when the
+        vehicle would. ``update_latency = "measured"``: wait at most the wall time the vehicle would
+        have had, ``t - t_start``, minus what has passed; a fixed budget: wait for completion once
+        ``t >= t_start + budget``."""
+        for job in self._pending:
+            f = job.future
+            if f is None or f.done():
+                continue
+            if self.update_latency == "measured":
+                left = (t - job.t_start) - (time.perf_counter() - job.wall_start)
+                if left > 0:
+                    concurrent.futures.wait([f], timeout=left)
+            elif t + 1e-9 >= job.t_start + float(self.update_latency):
+                concurrent.futures.wait([f])
+
+    def _pool(self):
+        if self._worker is None:
+            self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"local-update-{self.setup.index}")
+        return self._worker
+
+    def _drop_worker(self):
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+            self._worker = None
 
     def _reject(self, J, state, world, ends, obstacles):
         J = J.copy()
@@ -392,6 +626,15 @@ class ReachSetController(Controller):
             d = shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
             J = -d
         return J, nrej
+
+    @staticmethod
+    def _error0(x, slot):
+        """:meth:`_error` of one state, in scalar arithmetic (``(6,)``)."""
+        x0, x1, x2, x3, x4, x5 = x.tolist()
+        s0, s1, s2 = float(slot[0]), float(slot[1]), float(slot[2])
+        c, s = math.cos(s2), math.sin(s2)
+        dx, dy = x0 - s0, x1 - s1
+        return np.array([c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5])
 
     def _error(self, X, slot):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""
