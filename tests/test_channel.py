@@ -68,7 +68,8 @@ def test_nothing_received_before_arrival_with_jitter_and_duplicates():
         s, r = (int(k) for k in rng.integers(3, size=2))
         ch.send(s, r, 0.1 * i, PAYLOAD, 32, rng.uniform(0, 500))
     got = []
-    for t in np.arange(0.0, 100.0, 0.05):
+    # half-duplex modems: 100 frames of 2.56 s per sender take 256 s on the air
+    for t in np.concatenate([np.arange(0.0, 100.0, 0.05), np.arange(100.0, 400.0, 1.0)]):
         for r in range(3):
             msgs = ch.receive(r, t)
             assert all(m.arrival_time <= t and m.receiver == r for m in msgs)
@@ -365,9 +366,139 @@ def test_channel_stats_typed_and_json_keys():
     js = st.to_json()
     assert set(js) == {"total", "links"}
     assert list(js["links"]) == ["0->1", "1->0", "2->0"]
-    keys = ["sent", "lost", "delivered", "duplicated", "in_flight", "loss_rate"]
+    keys = ["sent", "lost", "delivered", "duplicated", "in_flight", "queued", "dropped", "waiting", "loss_rate"]
     assert list(js["total"]) == keys and all(list(v) == keys for v in js["links"].values())
     assert js["links"]["1->0"]["loss_rate"] == ls.loss_rate == ls.lost / 40
     import json
 
     json.dumps(js)  # plain JSON, no tuple keys
+
+
+# ------------------------------------------------------------------------------ half-duplex modem, TDMA
+
+AIR40 = 40 * 8 / 100.0  # 3.2 s: a 40-byte frame at DUNE's 100 bit/s
+
+
+def _eight_frames(**kw):
+    """Issue 14's case: eight 40-byte frames 0.5 s apart at 100 bit/s, 150 m (0.1 s)."""
+    ch = AcousticChannel(ChannelConfig(bit_rate=100.0, **kw), np.random.default_rng(0))
+    for k in range(8):
+        ch.send(0, 1, 0.5 * k, PAYLOAD, 40, 150.0)
+    return ch, ch.receive(1, 1e6)
+
+
+def test_overlapping_airtime_is_queued_not_delivered_on_time():
+    ch, got = _eight_frames()
+    # one modem: frame k goes on the air when frame k-1 ends, at 3.2 k s (hand-computed)
+    assert [m.seq for m in got] == list(range(8))
+    np.testing.assert_allclose([m.arrival_time for m in got], [AIR40 * k + AIR40 + 0.1 for k in range(8)],
+                               rtol=0, atol=1e-12)
+    on_time = [m for m in got if m.arrival_time <= m.send_time + AIR40 + 0.1 + 1e-9]
+    assert len(on_time) == 1  # only the first; the old channel delivered all eight on time
+    st = ch.stats().links[(0, 1)]
+    assert (st.sent, st.queued, st.dropped, st.delivered, st.waiting) == (8, 7, 0, 8, 0)
+
+
+@pytest.mark.parametrize("policy,kept,dropped", [("oldest", [0, 5, 6, 7], [1, 2, 3, 4]),
+                                                  ("newest", [0, 1, 2, 7], [3, 4, 5, 6])])
+def test_bounded_queue_drops_oldest_or_newest(policy, kept, dropped):
+    # two frames may wait: at 1.5 s three wait, one is dropped per later hand-over until the
+    # modem frees at 3.2 s (hand-computed in docs/design.md section 5)
+    ch, got = _eight_frames(queue_limit=2, queue_drop=policy)
+    assert [m.seq for m in got] == kept
+    np.testing.assert_allclose(ch.queue_dropped_times(0, 1), [0.5 * k for k in dropped])
+    st = ch.stats()
+    tot = st.total
+    assert (tot.dropped, tot.queued, tot.delivered) == (4, 3, 4)
+    assert tot.sent - tot.lost - tot.dropped + tot.duplicated == tot.delivered + tot.in_flight + tot.waiting
+    np.testing.assert_allclose([m.arrival_time for m in got], [AIR40 * k + AIR40 + 0.1 for k in range(4)],
+                               rtol=0, atol=1e-12)
+
+
+def test_queue_limit_zero_drops_what_cannot_go_at_once():
+    for policy in ("oldest", "newest"):
+        ch, got = _eight_frames(queue_limit=0, queue_drop=policy)
+        # on the air at 0 and at 3.5 (the first hand-over after 3.2 s)
+        assert [m.seq for m in got] == [0, 7]
+        assert ch.stats().total.dropped == 6
+
+
+@settings(max_examples=30, deadline=None)
+@given(gaps=st.lists(st.floats(0.0, 5.0), min_size=1, max_size=30),
+       sizes=st.lists(st.integers(1, 64), min_size=30, max_size=30),
+       rate=st.sampled_from([80.0, 100.0, 5300.0]))
+def test_modem_is_a_fifo_single_server(gaps, sizes, rate):
+    """Unbounded queue: start_k = max(handover_k, start_{k-1} + airtime_{k-1}) (Lindley's
+    recursion), so no two frames of one sender overlap on the air and none is lost."""
+    ch = AcousticChannel(ChannelConfig(bit_rate=rate), np.random.default_rng(0))
+    times = np.cumsum(gaps)
+    for t, s in zip(times, sizes):
+        ch.send(0, 1, float(t), PAYLOAD, s, 0.0)
+        ch.send(2, 1, float(t), PAYLOAD, 8, 0.0)  # another modem, independent
+    got = [m for m in ch.receive(1, 1e9) if m.sender == 0]
+    start, prev_end = [], -math.inf
+    for t, s in zip(times, sizes):
+        start.append(max(t, prev_end))
+        prev_end = start[-1] + 8 * s / rate
+    air = 8 * np.array(sizes[:len(times)]) / rate
+    np.testing.assert_allclose([m.arrival_time for m in got], np.array(start) + air, rtol=1e-12, atol=1e-9)
+    assert [m.seq for m in got] == list(range(len(times)))
+
+
+def test_tdma_frames_leave_only_in_their_slot():
+    # 3 slots of 1 s: node i owns [3k + i, 3k + i + 1); 8-byte frames take 0.64 s at 100 bit/s
+    cfg = ChannelConfig(bit_rate=100.0, tdma_slot=1.0, tdma_slots=3)
+    ch = AcousticChannel(cfg, np.random.default_rng(0))
+    assert ch.send(0, 1, 0.2, PAYLOAD, 8, 0.0).arrival_time == pytest.approx(0.84)  # in its slot: at once
+    assert ch.send(1, 0, 0.2, PAYLOAD, 8, 0.0) is None  # waits for 1.0
+    ch.send(2, 0, 2.5, PAYLOAD, 8, 0.0)  # 2.5 + 0.64 > 3: does not fit, waits for 5.0
+    ch.send(0, 2, 0.5, PAYLOAD, 8, 0.0)  # modem busy until 0.84, then 0.84 + 0.64 > 1: at 3.0
+    arr = {(m.sender, m.receiver): m.arrival_time for r in range(3) for m in ch.receive(r, 100.0)}
+    assert arr == pytest.approx({(0, 1): 0.84, (1, 0): 1.64, (2, 0): 5.64, (0, 2): 3.64})
+    assert ch.stats().total.queued == 3
+    rng = np.random.default_rng(5)
+    ch = AcousticChannel(cfg, np.random.default_rng(0))
+    for t in np.sort(rng.uniform(0, 200, 300)):
+        s = int(rng.integers(3))
+        ch.send(s, (s + 1) % 3, float(t), PAYLOAD, int(rng.integers(1, 13)), 0.0)
+    got = [m for r in range(3) for m in ch.receive(r, 1e6)]
+    assert len(got) == 300
+    for m in got:
+        air = 8 * m.size_bytes / 100.0
+        t_tx = m.arrival_time - air
+        slot_start = 3.0 * math.floor((t_tx - m.sender) / 3.0 + 1e-9) + m.sender
+        assert t_tx >= m.send_time - 1e-9 and t_tx + air <= slot_start + 1.0 + 1e-9, (m, slot_start)
+
+
+def test_tdma_slot_shorter_than_airtime_is_a_config_error():
+    from reachmpc.mission.config import ConfigError
+
+    ch = AcousticChannel(ChannelConfig(bit_rate=100.0, tdma_slot=1.0, tdma_slots=2), np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="tdma_slot"):
+        ch.send(0, 1, 0.0, PAYLOAD, 40, 10.0)
+    for bad in ({"queue_limit": -1}, {"queue_drop": "random"}, {"tdma_slot": 0.0}, {"tdma_slots": 0}):
+        with pytest.raises(ValueError):
+            ChannelConfig(**bad)
+
+
+def test_scenario_channel_section_parses_modem_and_tdma():
+    from reachmpc.mission.config import ConfigError
+    from reachmpc.mission.scenario import default_scenario_dict, load_scenario
+    from reachmpc.sim.simulate import channel_config
+
+    base = default_scenario_dict()
+
+    def with_channel(**kw):
+        d = {**base, "channel": {**base.get("channel", {}), "mode": "acoustic", "bit_rate": 100.0, **kw}}
+        return load_scenario(d)
+
+    cfg = channel_config(with_channel(queue_limit=3, queue_drop="newest", tdma_slot=4.0))
+    assert (cfg.queue_limit, cfg.queue_drop, cfg.tdma_slot, cfg.tdma_slots) == (3, "newest", 4.0, 2)
+    cfg = channel_config(with_channel())
+    assert (cfg.queue_limit, cfg.tdma_slot) == (None, None)
+    for kw, field_name in (({"queue_drop": "x"}, "channel.queue_drop"), ({"tdma_slots": 2}, "channel.tdma_slots"),
+                           ({"queue_limit": -2}, "channel.queue_limit"),
+                           ({"tdma_slot": 1.0, "tdma_slots": 1}, "channel.tdma_slots")):
+        with pytest.raises(ConfigError, match=field_name) as exc:
+            with_channel(**kw)
+        assert "\n" not in str(exc.value)

@@ -201,6 +201,12 @@ class ChannelSection:
     predict: bool = True  # run neighbour models through the delay (seed: "prediction")
     jitter_std: float = 0.0  # s: Gaussian extra delay, clipped at 0 (> 0 reorders messages)
     duplicate_prob: float = 0.0  # probability that a delivered message arrives a second time
+    # half-duplex modems (reachmpc.sim.channel): frames waiting per modem (-1 = unbounded) and which
+    # one a full queue drops; TDMA slot length s (0 = no TDMA) and slots per frame (0 = one per vehicle)
+    queue_limit: int = -1
+    queue_drop: str = "oldest"
+    tdma_slot: float = 0.0
+    tdma_slots: int = 0
 
     def __post_init__(self):
         check(self.mode in ("none", "ideal", "delay", "acoustic"), "mode",
@@ -209,6 +215,11 @@ class ChannelSection:
         check(self.bit_rate >= 0, "bit_rate", "must be >= 0 bit/s (0 = infinite)")
         check(0.0 <= self.jitter_std <= 60.0, "jitter_std", "must be in [0, 60] s")
         check(0.0 <= self.duplicate_prob <= 1.0, "duplicate_prob", "must be a probability in [0, 1]")
+        check(self.queue_limit >= -1, "queue_limit", "must be >= 0 frames (or -1: unbounded)")
+        check(self.queue_drop in ("oldest", "newest"), "queue_drop", "must be oldest or newest")
+        check(self.tdma_slot >= 0, "tdma_slot", "must be >= 0 s (0 = no TDMA)")
+        check(self.tdma_slots >= 0, "tdma_slots", "must be >= 0 (0 = one slot per vehicle)")
+        check(self.tdma_slots == 0 or self.tdma_slot > 0, "tdma_slots", "needs tdma_slot > 0 s (the slot length)")
         for k, (t0, t1, s, r) in enumerate(self.dropouts):
             check(0.0 <= t0 <= t1, f"dropouts[{k}]", f"window [{t0:g}, {t1:g}] s must have 0 <= start <= end")
 
@@ -294,6 +305,8 @@ class Scenario:
 
         n = self.n
         edges = {(min(i, j), max(i, j)) for i, j in self.formation.edges}
+        check(self.channel.tdma_slots == 0 or self.channel.tdma_slots >= n, "channel.tdma_slots",
+              f"{self.channel.tdma_slots} slots for {n} vehicles; give each its own (>= {n}) or 0 for one per vehicle")
         for k, (t0, t1, s, r) in enumerate(self.channel.dropouts):
             check(0 <= s < n and 0 <= r < n and s != r, f"channel.dropouts[{k}]",
                   f"sender {s} / receiver {r} must be two different vehicles in 0..{n - 1}")

@@ -84,6 +84,7 @@ class SimResult:
     channel_stats: ChannelStats = field(default_factory=_empty_stats)
     lost_times: dict = field(default_factory=dict)  # (sender, receiver) -> send times lost
     message_bytes: list = field(default_factory=list)  # int, one per message sent
+    message_times: list = field(default_factory=list)  # (t, sender), one per message sent (plots)
     fallbacks: list = field(default_factory=list)  # per MPC step, list of n (str | None)
     local_updates: list = field(default_factory=list)  # LocalUpdateRecord, in step order
     min_obstacle_distance: float = float("inf")
@@ -125,6 +126,10 @@ def channel_config(sc) -> ChannelConfig:
         loss=loss,
         enabled=ch.mode != "none",
         dropout_schedule=schedule,
+        queue_limit=None if ch.queue_limit < 0 else ch.queue_limit,
+        queue_drop=ch.queue_drop,
+        tdma_slot=ch.tdma_slot or None,
+        tdma_slots=ch.tdma_slots or sc.n,
     )
 
 
@@ -155,7 +160,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     xs = np.empty((K + 1, n, NX))
     taus = np.empty((K, n, 2))
     step_times = np.empty((M, n))
-    infos, msg_bytes, fallbacks, local_updates = [], [], [], []
+    infos, msg_bytes, fallbacks, local_updates, msg_times = [], [], [], [], []
     x = sc.initial_states()
     xs[0] = x
     # navigation (issue 11): controllers see nav.x_hat, never x (reachmpc/sim/navigation.py)
@@ -200,6 +205,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                 local_updates.append(LocalUpdateRecord(t, i, d.local_update))
             if d.message is not None:
                 msg_bytes.append(d.size_bytes)
+                msg_times.append((t, i))
                 for j in neighbours[i]:
                     dist = float(np.hypot(*(x[i, :2] - x[j, :2])))
                     channel.send(i, j, t, d.message, d.size_bytes, dist)
@@ -237,6 +243,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         channel_stats=stats,
         lost_times=lost,
         message_bytes=msg_bytes,
+        message_times=msg_times,
         fallbacks=fallbacks,
         local_updates=local_updates,
         min_obstacle_distance=min_dist,
