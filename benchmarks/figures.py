@@ -1,4 +1,4 @@
-"""Figures 2.2 and 2.3 of the seed, as PNG, for the LQ MPC and the reach-set MPC.
+"""Figures 2.2 and 2.3 of the seed, as PNG, PDF or SVG, for the LQ MPC and the reach-set MPC.
 
 * ``fig_2_2.png``: two panels, the pair with communication and noise (mean 0, variance 0.25) and
   (mean 0.1, variance 0.02); solid lines are actual trajectories, '+' reference waypoints.
@@ -10,9 +10,11 @@
 
 Both under the embedded scenarios' navigation and noise entry (docs/design.md section 4).
 
-    python benchmarks/figures.py [--out figures] [--quick] [--controller lqmpc|reachset|both] [--json PATH]
+    python benchmarks/figures.py [--out figures] [--quick] [--controller lqmpc|reachset|both]
+        [--format png|pdf|svg] [--json PATH]
 
 With ``both`` (default) each figure is written once per controller (``fig_2_2_lqmpc.png``, ...).
+Every panel is drawn by :mod:`reachmpc.sim.plotting` (the functions the CLI's figures use).
 """
 
 from __future__ import annotations
@@ -23,11 +25,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import matplotlib
-import numpy as np
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -35,12 +33,14 @@ sys.path.insert(0, str(ROOT))
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.experiments import Interpretation  # noqa: E402
-from reachmpc.sim.plotting import COLOURS, legend, mark_obstacle_events, plot_trajectories, vehicle_name  # noqa: E402
+from reachmpc.sim.plotting import (COLOURS, FORMATS, legend, mark_obstacle_events, plot_formation_error,  # noqa: E402
+                                   plot_trajectories, save, shade_outages_t, vehicle_name)
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 
 
 CONTROLLER = {"name": "lqmpc", "make": factory("lqmpc"), "title": "LQ MPC"}
+FORMAT = {"fmt": "png"}
 RUNS: dict = {}
 
 
@@ -54,10 +54,7 @@ def run(sc, seed=None, tag=None):
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, FORMAT["fmt"], dpi=120)
 
 
 def figure_2_2(out: Path, duration: float | None) -> Path:
@@ -66,7 +63,8 @@ def figure_2_2(out: Path, duration: float | None) -> Path:
     base = base.with_(channel=replace(base.channel, mode="ideal"))
     if duration:
         base = base.with_(duration=duration)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 8), sharey=True)
+    fig = Figure(figsize=(11, 8))
+    axes = fig.subplots(1, 2, sharey=True)
     for ax, (mean, var) in zip(axes, ((0.0, 0.25), (0.1, 0.02))):
         sc = base.with_(noise=replace(base.noise, mean=mean, variance=var))
         res = run(sc, seed=1, tag=f"fig_2_2 ({mean:g}, {var:g})")
@@ -91,7 +89,7 @@ def figure_2_3(out: Path, duration: float | None) -> Path:
     r_drop = run(drop, tag="dropouts")
     r_clean = run(drop.with_(channel=replace(drop.channel, dropouts=(), loss=replace(drop.channel.loss, kind="none"))),
                   tag="dropouts (none)")
-    fig = plt.figure(figsize=(14, 9))
+    fig = Figure(figsize=(14, 9))
     gs = fig.add_gridspec(3, 2, width_ratios=[1, 1.1])
     ax = fig.add_subplot(gs[:, 0])
     handles = plot_trajectories(ax, r_tri, waypoint_every=5.0)
@@ -104,7 +102,8 @@ def figure_2_3(out: Path, duration: float | None) -> Path:
     legend(ax, handles, loc="upper left", fontsize=7)
     ax = fig.add_subplot(gs[:2, 1])
     t0, t1, s, r = drop.channel.dropouts[0]
-    h_clean = plot_trajectories(ax, r_clean, lost=False, label_prefix="no dropouts (solid): ", lw=1.2)
+    h_clean = plot_trajectories(ax, r_clean, lost=False, label_prefix="no dropouts (solid): ", lw=1.2,
+                                outage=False)
     h_drop = plot_trajectories(ax, r_drop, style="-.", label_prefix="dropouts (dash-dot): ", lost=[(s, r)],
                                waypoints=False, lw=1.6)
     lost = r_drop.lost_times.get((s, r), [])
@@ -114,18 +113,16 @@ def figure_2_3(out: Path, duration: float | None) -> Path:
                  fontsize=10)
     legend(ax, h_clean + h_drop, loc="lower right", fontsize=7)
     ax = fig.add_subplot(gs[2, 1])  # the transient and the recovery, over time
-    for res, style, lab in ((r_clean, "-", "no dropouts (solid)"), (r_drop, "-.", "dropouts (dash-dot)")):
-        d = drop.form.desired_offset(drop.ref, 0, 1, res.t)
-        e = np.hypot(*((res.x[:, 0, :2] - res.x[:, 1, :2]) - d).T)
-        ax.plot(res.t, e, style, color="0.45" if style == "-" else COLOURS[r], lw=1.2 if style == "-" else 1.6,
-                label=lab)
-    ax.axvspan(t0, t1, color="tab:red", alpha=0.12, label=f"outage of link {s} -> {r}")
-    ax.plot(lost, np.zeros(len(lost)), "o", mfc="none", color=COLOURS[r], ms=5,
-            label=f"message {vehicle_name(s)} -> AUV {r} lost")
+    edge = [(min(s, r), max(s, r))]
+    hs = plot_formation_error(ax, r_clean, label_prefix="no dropouts (solid): ", colour="0.45", edges=edge)
+    hs += plot_formation_error(ax, r_drop, "-.", label_prefix="dropouts (dash-dot): ", colour=COLOURS[r], lw=1.6,
+                               edges=edge)
+    hs += shade_outages_t(ax, drop)
+    (h,) = ax.plot(lost, [0.0] * len(lost), "o", mfc="none", color=COLOURS[r], ms=5,
+                   label=f"message {vehicle_name(s)} -> AUV {r} lost")
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("formation error [m]")
     ax.grid(True, lw=0.3)
-    ax.legend(fontsize=7, loc="upper right", ncol=2)
+    legend(ax, hs + [h], fontsize=7, loc="upper right", ncol=2)
     fig.suptitle(f"Fig. 2.3: obstacle avoidance (left) and communication dropouts (right), {CONTROLLER['title']}",
                  fontsize=11)
     return _save(fig, out / f"fig_2_3_{CONTROLLER['name']}.png")
@@ -138,8 +135,10 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", choices=("lqmpc", "reachset", "both"), default="both")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
                     help="reach-set table (reused if valid, else built with the default config)")
+    ap.add_argument("--format", choices=FORMATS, default="png", help="figure file format (default: png)")
     ap.add_argument("--json", default=None, help="write the figures' paths and each run's metrics here")
     args = ap.parse_args(argv)
+    FORMAT["fmt"] = args.format
     out = Path(args.out)
     duration = 100.0 if args.quick else None
     names = ("lqmpc", "reachset") if args.controller == "both" else (args.controller,)

@@ -63,13 +63,32 @@ def format_table(rows: dict) -> str:
     return "\n".join(lines)
 
 
+def _figures(args, results, out, stem, titles):
+    """``--format`` / ``--animate``: the trajectory figure, the time series and the animation
+    (:func:`reachmpc.sim.plotting.write_mission_figures`; formats checked by :func:`_check_animate`)."""
+    from reachmpc.sim.plotting import write_mission_figures
+
+    return write_mission_figures(results, out, stem, args.format, args.animate, titles)
+
+
+def _check_animate(args):
+    """``--animate mp4`` without ffmpeg is refused before any simulation runs."""
+    from reachmpc.sim.plotting import check_animation_path
+
+    if args.animate:
+        try:
+            check_animation_path("animation", args.animate)
+        except ValueError as exc:
+            raise ConfigError(f"--animate: {exc}") from None
+
+
 def cmd_simulate(args) -> int:
-    from reachmpc.sim.plotting import save_figure
     from reachmpc.sim.results import write_results
     from reachmpc.sim.simulate import simulate
 
     if args.seed is not None and args.seed < 0:
         raise ConfigError(f"--seed: must be an integer >= 0, got {args.seed}")
+    _check_animate(args)
     out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     opts = {"table": args.table} if args.controller == "reachset" else {}
@@ -78,10 +97,11 @@ def cmd_simulate(args) -> int:
     res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed, progress=not args.quiet)
     out = Path(args.out)
     written = write_results(out, sc.name, {args.controller: res})  # issue 14 item 2: shared writer
-    fig = save_figure([res], out / "trajectories.png", titles=[f"{sc.name}: {args.controller}"])
+    figs = _figures(args, {args.controller: res}, out, "trajectories", [f"{sc.name}: {args.controller}"])
     print(format_table({f"{sc.name} / {args.controller}": written["data"]["metrics"]}))
     print(format_run_facts(written["data"]["controllers"]))
-    print(f"wrote {written['metrics']}, {written['trajectories'][args.controller]} and {fig}")
+    print(f"wrote {written['metrics']}, {written['trajectories'][args.controller]} and "
+          f"{', '.join(str(f) for f in figs)}")
     return 0
 
 
@@ -103,12 +123,12 @@ def cmd_scenarios(args) -> int:
 def cmd_run(args) -> int:
     """The main job on embedded defaults: precompute (or reuse) the default table, run every
     controller on the seed's side-by-side scenario, print the comparison, write the figures."""
-    from reachmpc.sim.plotting import save_figure
     from reachmpc.sim.results import write_results, write_text_atomic
     from reachmpc.reachset.job_config import load_config
     from reachmpc.reachset.precompute import ensure_table
     from reachmpc.sim.simulate import simulate
 
+    _check_animate(args)
     out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     if "reachset" in args.controllers:
@@ -121,14 +141,13 @@ def cmd_run(args) -> int:
         results[name] = simulate(sc, _controllers(name, sc, **opts), progress=not args.quiet)
     written = write_results(out, sc.name, results)  # issue 14 item 2: the writer simulate uses
     blocks = written["data"]["controllers"]
-    fig = save_figure(list(results.values()), out / f"{sc.name}.png",
-                      titles=[f"{sc.name}: {c}" for c in args.controllers])
+    figs = _figures(args, results, out, sc.name, [f"{sc.name}: {c}" for c in args.controllers])
     table = format_comparison({name: {**b["metrics"], **b["step_time"]} for name, b in blocks.items()})
     table += "\n" + format_run_facts(blocks)
     write_text_atomic(out / "metrics.txt", table + "\n")
     print(table)
     print(f"wrote {written['metrics']}, {out / 'metrics.txt'}, "
-          f"{', '.join(str(p) for p in written['trajectories'].values())} and {fig}")
+          f"{', '.join(str(p) for p in written['trajectories'].values())} and {', '.join(str(f) for f in figs)}")
     return 0
 
 
@@ -167,6 +186,15 @@ def format_comparison(rows: dict) -> str:
     return "\n".join(lines)
 
 
+def _figure_args(p):
+    from reachmpc.sim.plotting import ANIMATION_FORMATS, FORMATS
+
+    p.add_argument("--format", choices=FORMATS, default="png",
+                   help="file format of the trajectory and time-series figures (default: png)")
+    p.add_argument("--animate", nargs="?", const="gif", default=None, choices=ANIMATION_FORMATS,
+                   help="also write an animation of each run (gif, the default, or mp4 with ffmpeg)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="reachmpc",
@@ -189,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rebuild", action="store_true",
                    help="replace the --table folder even if run did not build it (default: refuse)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    _figure_args(r)
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("simulate", help="simulate one scenario with one controller")
@@ -198,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output folder for metrics.json and trajectories.png")
     s.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    _figure_args(s)
     s.set_defaults(func=cmd_simulate)
 
     from reachmpc.reachset.precompute_cli import add_parser as add_precompute_parser

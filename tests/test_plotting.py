@@ -113,3 +113,25 @@ def test_animation_gif_has_the_frames_asked_for(tmp_path, run):
     assert list(plotting.frame_indices(run, 6)) == [0, 80, 160, 240, 320, 400]
     with pytest.raises(ValueError, match="gif, mp4"):
         plotting.animate(run, tmp_path / "m.avi", frames=2)
+
+
+def test_cli_format_and_animate(tmp_path):
+    """``reachmpc simulate --format svg --animate``: the figures in SVG and a GIF of the run;
+    ``--animate mp4`` without ffmpeg is refused in one line before anything runs."""
+    from matplotlib import animation
+
+    from reachmpc.cli import main
+
+    sc = tmp_path / "short.toml"
+    sc.write_text('duration = 1.0\n[channel]\nmode = "delay"\ndropouts = [[0.5, 1.0, 0, 1]]\n')
+    out = tmp_path / "o"
+    assert main(["simulate", str(sc), "--out", str(out), "--quiet", "--format", "svg", "--animate"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"trajectories.svg", "timeseries_lqmpc.svg", "animation_lqmpc.gif"} <= names
+    assert not any(n.endswith(".png") for n in names)
+    with Image.open(out / "animation_lqmpc.gif") as im:
+        assert sum(1 for _ in ImageSequence.Iterator(im)) == 21  # 120 asked, 21 steps of 0.05 s
+    if not animation.writers.is_available("ffmpeg"):
+        out2 = tmp_path / "o2"
+        assert main(["simulate", str(sc), "--out", str(out2), "--quiet", "--animate", "mp4"]) == 2
+        assert not out2.exists()

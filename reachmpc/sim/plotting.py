@@ -340,6 +340,16 @@ def animation_path(path, fmt: str | None = None) -> Path:
     return path.with_suffix("." + fmt)
 
 
+def check_animation_path(path, fmt: str | None = None) -> Path:
+    """:func:`animation_path`, refusing mp4 when ffmpeg is not installed (before any work)."""
+    from matplotlib import animation
+
+    out = animation_path(path, fmt)
+    if out.suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
+        raise ValueError("mp4 animation needs ffmpeg on the PATH; install it or write a gif")
+    return out
+
+
 def frame_indices(res, frames: int) -> np.ndarray:
     """``frames`` simulation steps, evenly spaced from the first to the last (at most all)."""
     K = len(res.t)
@@ -357,9 +367,7 @@ def animate(res, path, frames: int = 120, fps: int = 12, fmt: str | None = None,
     (a clear error if it is not installed). Returns the path written."""
     from matplotlib import animation
 
-    out = animation_path(path, fmt)
-    if out.suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
-        raise ValueError("mp4 animation needs ffmpeg on the PATH; install it or write a .gif")
+    out = check_animation_path(path, fmt)
     sc = res.scenario
     idx = frame_indices(res, frames)
     fig = Figure(figsize=(6.4, 6.4))
@@ -431,3 +439,23 @@ def animate(res, path, frames: int = 120, fps: int = 12, fmt: str | None = None,
     anim.save(str(tmp), writer=writer, dpi=80)
     os.replace(tmp, out)
     return out
+
+
+# ---------------------------------------------------------------------------- the CLI's figures
+
+
+def write_mission_figures(results: dict, out, stem: str, fmt: str = "png", animation: str | None = None,
+                          titles=None) -> list[Path]:
+    """What ``reachmpc run`` / ``simulate`` write for ``results = {controller: SimResult}``:
+    ``out/STEM.FMT`` (one trajectory panel per controller), ``out/timeseries_CONTROLLER.FMT`` and,
+    with ``animation`` (gif | mp4), ``out/animation_CONTROLLER.EXT``. Returns the paths written."""
+    out = Path(out)
+    if animation is not None:
+        check_animation_path(out / "a", animation)  # refuse a bad format before drawing anything
+    written = [save_figure(list(results.values()), out / stem, titles=titles, fmt=fmt)]
+    for name, res in results.items():
+        written.append(save_time_series(res, out / f"timeseries_{name}", fmt))
+    for name, res in results.items():
+        if animation is not None:
+            written.append(animate(res, out / f"animation_{name}", fmt=animation))
+    return written
