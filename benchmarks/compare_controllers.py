@@ -12,6 +12,10 @@ mission, step median <= 0.1 x LQ MPC, p99 <= 1 ms per vehicle, zero collisions, 
 goals of issue 10 (:func:`speed_goals`).
 
     python benchmarks/compare_controllers.py --quick --json out.json
+        [--runs runs.jsonl [--resume]] [--backend loky|dask [--scheduler ADDRESS]]
+
+``--runs`` / ``--resume`` / ``--backend``: the Table 2.1 cells and the nonlinear missions are
+Monte Carlo sweeps (:func:`reachmpc.sim.experiments.run_tasks`, docs/design.md "Sweeps").
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.experiments import (  # noqa: E402
-    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, run_cells, table_cells)
+    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, add_sweep_arguments, controller_id, run_cells, run_key,
+    run_tasks, sweep_options, table_cells)
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
 from reachmpc.mission.reference import Formation  # noqa: E402
@@ -81,11 +86,10 @@ def _mission_run(make, sc, seed):
             "finite": bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau)))}
 
 
-def run_missions(ctrls_of, names, seeds, jobs, quick):
+def run_missions(ctrls_of, names, seeds, jobs, quick, sweep=None):
     """Every nonlinear mission, every controller, the same seeds (so the same noise realisations
-    and channel): ``{mission: {controller: {metric: mean, "C_values": [...], ...}}}``."""
-    from joblib import Parallel, delayed
-
+    and channel): ``{mission: {controller: {metric: mean, "C_values": [...], ...}}}``; ``sweep``:
+    :func:`reachmpc.sim.experiments.run_tasks`' log / backend options."""
     tasks = []
     for name in names:
         sc = load_scenario(scenario_path(name))
@@ -93,7 +97,8 @@ def run_missions(ctrls_of, names, seeds, jobs, quick):
             sc = sc.with_(duration=min(sc.duration, 60.0))
         for cname, make in ctrls_of(name).items():
             tasks += [(name, cname, s, make, sc) for s in seeds]
-    runs = Parallel(n_jobs=jobs)(delayed(_mission_run)(make, sc, s) for _, _, s, make, sc in tasks)
+    runs = run_tasks(_mission_run, [(run_key(name, controller_id(make), s, sc), (make, sc, s))
+                                    for name, _, s, make, sc in tasks], jobs, **(sweep or {}))
     out = {}
     for (name, cname, s, _, _), r in zip(tasks, runs):
         out.setdefault(name, {}).setdefault(cname, []).append(r)
@@ -307,7 +312,12 @@ def main(argv=None):
                     help="table folder, reused if valid, else built from the built-in default config "
                          "(default: tables/default)")
     ap.add_argument("--json", default=None, help="write every number here")
+    add_sweep_arguments(ap)
     args = ap.parse_args(argv)
+    try:
+        sweep = sweep_options(args)
+    except ValueError as exc:
+        ap.error(str(exc))
     seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 10)))
     duration = 60.0 if args.quick else None
     cells = table_cells(no_prediction=False)
@@ -324,7 +334,7 @@ def main(argv=None):
     out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {}}
 
     # --- Table 2.1 cells, both controllers, same seeds ---------------------------------------
-    res = {name: run_cells(make, cells, seeds, jobs=args.jobs, duration=duration, progress=False)
+    res = {name: run_cells(make, cells, seeds, jobs=args.jobs, duration=duration, progress=False, **sweep)
            for name, make in ctrls_fv.items()}
     print("\nTable 2.1 cells: mean over seeds (seed's numbers from the chapter's Table 2.1)")
     head = "cell".ljust(44) + "".join(f"{c + ' ' + k:>11}" for c in ("LQ", "RS") for k in METRICS) + f"{'seed C':>9}"
@@ -360,7 +370,7 @@ def main(argv=None):
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
     nl = run_missions(lambda n: controllers(*mission_tables[n], los=True), list(NONLINEAR_MISSIONS), seeds,
-                      args.jobs, args.quick)
+                      args.jobs, args.quick, sweep)
     print(f"\nnonlinear missions, mean over seeds {seeds[0]}..{seeds[-1]}; C = tracking + effort + formation")
     print(f"{'mission':<15}{'ctrl':>9}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'C trk':>9}{'C eff':>8}{'C frm':>9}"
           f"{'med ms':>8}")

@@ -14,6 +14,11 @@ per vehicle median / p99 / max, the phases of the step and OSQP's own solve time
 
     python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--json out.json]
         [--interpretations acoustic_fix/velocity/step ...] [--controllers lqmpc reachset]
+        [--runs runs.jsonl [--resume]] [--backend loky|dask [--scheduler ADDRESS]]
+
+``--runs`` streams one JSON line per finished run (cell, controller, seed, metrics); ``--resume``
+continues a killed sweep from it; ``--backend dask`` runs on dask.distributed (docs/design.md,
+"Sweeps"); the results are identical either way.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.experiments import (INTERPRETATIONS, METRICS, NOISES, ROW_TITLES, SEED_NOMINAL,  # noqa: E402
                                       SEED_TABLE, Cell, Interpretation, check_conclusions, find_cell,
                                       rank_interpretations, ratio_comparison, run_cells, step_time_benchmark,
-                                      table_cells)
+                                      table_cells, add_sweep_arguments, sweep_options)
 
 def format_table(results) -> str:
     """The seed's layout: one line per row and noise level block, ours then (seed)."""
@@ -60,10 +65,10 @@ def format_table(results) -> str:
     return "\n".join(lines)
 
 
-def run_interpretation(make, ip, seeds, args, duration, progress):
+def run_interpretation(make, ip, seeds, args, duration, progress, sweep=None):
     """Every cell of the table under ``ip`` for one controller: results, conclusions, ratios."""
     res = run_cells(make, table_cells(interpretation=ip), seeds, jobs=args.jobs, duration=duration,
-                    progress=progress)
+                    progress=progress, **(sweep or {}))
     return res, check_conclusions(res), ratio_comparison(res)
 
 
@@ -101,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--controllers", nargs="+", choices=("lqmpc", "reachset"), default=["lqmpc", "reachset"],
                     help="the reach-set MPC runs under the default interpretation only")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="reach-set table folder")
+    add_sweep_arguments(ap)
     args = ap.parse_args(argv)
     if args.jobs < 1 or (args.seeds is not None and args.seeds < 1):
         ap.error("--jobs and --seeds must be >= 1")
@@ -108,6 +114,7 @@ def main(argv=None) -> int:
         ips = [Interpretation.parse(t) for t in args.interpretations] if args.interpretations else list(INTERPRETATIONS)
         for ip in ips:
             Cell("ideal", interpretation=ip).scenario(load_scenario(scenario_path("side_by_side")))
+        sweep = sweep_options(args)
     except (ValueError, ConfigError) as exc:
         ap.error(str(exc))
     default = Interpretation.of(load_scenario(scenario_path("side_by_side")))
@@ -123,14 +130,14 @@ def main(argv=None) -> int:
           f"parentheses; units of reachmpc.sim.metrics. Default (embedded scenarios): {default.label}")
     per, blocks = {}, {}
     for ip in ips:
-        res, concl, ratios = run_interpretation(lqmpc, ip, seeds, args, duration, progress)
+        res, concl, ratios = run_interpretation(lqmpc, ip, seeds, args, duration, progress, sweep)
         per[ip.label] = res
         blocks[f"lqmpc {ip.label}"] = {"controller": "lqmpc", "interpretation": ip, "results": res,
                                        "conclusions": concl, "ratios": ratios}
         print_block(f"LQ MPC, {ip.label}{' (default)' if ip == default else ''}", res, concl, ratios)
     if "reachset" in args.controllers:
         res, concl, ratios = run_interpretation(reachset_factory(args.table), default, seeds, args, duration,
-                                                progress)
+                                                progress, sweep)
         blocks[f"reachset {default.label}"] = {"controller": "reachset", "interpretation": default,
                                               "results": res, "conclusions": concl, "ratios": ratios}
         print_block(f"reach-set MPC, {default.label} (default)", res, concl, ratios)

@@ -10,12 +10,25 @@ CM and C (:mod:`reachmpc.sim.metrics`).
 compares the seed's ratios with ours, :class:`Interpretation` says how the experiment is read
 (navigation, where the noise enters; issue 11) and :func:`step_time_benchmark` times the
 upper-layer step for several horizons.
+
+Monte Carlo sweeps (issue 15 item 4): :func:`run_tasks` runs any list of keyed tasks on joblib,
+streams one JSON line per finished run to a :class:`RunLog` (flushed and fsync'ed, so a killed
+sweep keeps every finished run), with ``resume`` skips the runs already in the log, and runs on
+joblib's default (loky) backend or on Dask (``backend="dask"``: a ``dask.distributed``
+``LocalCluster`` of ``jobs`` single-threaded worker processes, or the scheduler at ``scheduler``).
+Records are plain JSON (floats written with ``repr``, so read back bit for bit): a resumed or
+Dask sweep gives the same results as one uninterrupted loky sweep.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
 import math
-from dataclasses import dataclass, field, replace
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -199,25 +212,222 @@ def run_one(make_controllers, scenario, seed: int) -> RunResult:
                      bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau))))
 
 
-def run_cells(make_controllers, cells, seeds, jobs: int = 2, base=None, duration=None,
-              progress: bool = True) -> dict:
-    """Run every cell for every seed: ``{cell label: CellResult}`` in the order of ``cells``.
-    ``base`` defaults to the embedded ``side_by_side`` scenario."""
+def _run_record(make_controllers, scenario, seed: int) -> dict:
+    return asdict(run_one(make_controllers, scenario, seed))
+
+
+# --------------------------------------------------------------------------------------------
+# Sweeps: streamed records, resume, backends (issue 15 item 4)
+# --------------------------------------------------------------------------------------------
+
+#: joblib backends :func:`run_tasks` accepts (``loky``: joblib's default process pool).
+BACKENDS = ("loky", "dask")
+
+
+def scenario_hash(sc) -> str:
+    """A short fingerprint of everything a run's scenario says (its TOML-able content)."""
+    from reachmpc.mission.config import as_dict
+
+    text = json.dumps(as_dict(sc), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def controller_id(make) -> str:
+    """``name`` of a controller factory, with its options (e.g. the table) if any."""
+    opts = getattr(make, "options", ())
+    name = getattr(make, "name", type(make).__name__)
+    return name if not opts else f"{name}(" + ", ".join(f"{k}={v}" for k, v in opts) + ")"
+
+
+def run_key(mission: str, controller: str, seed: int, scenario=None) -> dict:
+    """The identity of one run in a :class:`RunLog`: mission, controller, seed and the hash of
+    the scenario actually run (so a record of another duration or channel is never reused)."""
+    key = {"mission": str(mission), "controller": str(controller), "seed": int(seed)}
+    if scenario is not None:
+        key["scenario"] = scenario_hash(scenario)
+    return key
+
+
+def _key_text(key: dict) -> str:
+    return json.dumps(key, sort_keys=True)
+
+
+class RunLog:
+    """A JSONL file of finished runs, one line ``{"key": {...}, "record": {...}}`` per run.
+
+    Opened with ``resume=False`` it refuses an existing non-empty file (nothing is overwritten:
+    resume it or choose another path); with ``resume=True`` it loads the records already there
+    (a last line cut short by a kill is ignored and later overwritten) and appends. Each
+    :meth:`append` is flushed and fsync'ed before it returns.
+    """
+
+    def __init__(self, path, resume: bool = False):
+        from reachmpc.mission.config import ConfigError
+
+        self.path = Path(path)
+        self.records: dict[str, dict] = {}
+        good = 0
+        if self.path.exists() and self.path.stat().st_size > 0:
+            if not resume:
+                raise ConfigError(f"run log {self.path} already exists; pass --resume to continue that sweep "
+                                  "or choose another path (the file is left untouched)")
+            with open(self.path, "rb") as f:
+                for line in f:
+                    try:
+                        item = json.loads(line)
+                        self.records[_key_text(item["key"])] = item["record"]
+                    except (ValueError, KeyError, TypeError):
+                        break  # a line cut short by a kill: drop it and everything after
+                    good += len(line)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "r+b" if self.path.exists() else "wb")
+        self._f.truncate(good)
+        self._f.seek(good)
+
+    def get(self, key: dict):
+        """The record of ``key`` (None if that run is not in the log)."""
+        return self.records.get(_key_text(key))
+
+    def append(self, key: dict, record: dict) -> None:
+        """Write one finished run (durably) and remember it."""
+        line = json.dumps({"key": key, "record": record}, allow_nan=True) + "\n"
+        self._f.write(line.encode())
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self.records[_key_text(key)] = record
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@contextlib.contextmanager
+def parallel_backend(backend: str = "loky", jobs: int = 2, scheduler: str | None = None):
+    """joblib's backend for the sweeps: ``loky`` (default) or ``dask`` on a ``LocalCluster`` of
+    ``jobs`` single-threaded worker processes, or on the scheduler at ``scheduler`` (e.g. one
+    started by ``dask-jobqueue``, docs/design.md). Yields the ``n_jobs`` to pass to joblib."""
+    from reachmpc.mission.config import ConfigError
+
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown backend {backend!r}, choose one of {', '.join(BACKENDS)}")
+    if backend == "loky":
+        if scheduler:
+            raise ConfigError("--scheduler: only with --backend dask")
+        yield jobs
+        return
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise ConfigError("--backend dask: dask.distributed is not installed; "
+                          "pip install 'reachmpc[cluster]' (or \"dask[distributed]\")") from None
+    from joblib import parallel_config
+
+    with contextlib.ExitStack() as stack:
+        if scheduler:
+            stack.enter_context(Client(scheduler))
+        else:
+            cluster = stack.enter_context(LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
+                                                       dashboard_address=None))
+            stack.enter_context(Client(cluster))
+        with parallel_config(backend="dask", wait_for_workers_timeout=60):
+            yield -1  # as many tasks at once as the cluster has worker threads
+
+
+def add_sweep_arguments(ap) -> None:
+    """The benchmarks' sweep options: ``--runs PATH.jsonl``, ``--resume``, ``--backend``,
+    ``--scheduler`` (:func:`sweep_options` turns them into :func:`run_tasks` keywords)."""
+    ap.add_argument("--runs", default=None, metavar="PATH.jsonl",
+                    help="stream one JSON line per finished run (mission, controller, seed, metrics) here")
+    ap.add_argument("--resume", action="store_true", help="with --runs: skip the runs already in that file")
+    ap.add_argument("--backend", choices=BACKENDS, default="loky",
+                    help="joblib backend: loky (default) or dask (dask.distributed, extra 'cluster')")
+    ap.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="with --backend dask: a running scheduler (default: a LocalCluster of --jobs workers)")
+
+
+def sweep_options(args) -> dict:
+    """``{"log", "backend", "scheduler"}`` from :func:`add_sweep_arguments`' options (the log
+    opened, or None without ``--runs``)."""
+    from reachmpc.mission.config import ConfigError
+
+    if args.resume and not args.runs:
+        raise ConfigError("--resume: needs --runs PATH.jsonl (the log of the sweep to continue)")
+    if args.scheduler and args.backend != "dask":
+        raise ConfigError("--scheduler: only with --backend dask")
+    log = RunLog(args.runs, resume=args.resume) if args.runs else None
+    return {"log": log, "backend": args.backend, "scheduler": args.scheduler}
+
+
+def _call(i, fn, args):
+    return i, fn(*args)
+
+
+def run_tasks(fn, tasks, jobs: int = 2, log: RunLog | None = None, backend: str = "loky",
+              scheduler: str | None = None, progress: str | None = None) -> list:
+    """``[fn(*args) for key, args in tasks]`` in parallel, in the order of ``tasks``.
+
+    ``fn`` returns a JSON-able record (a dict). With ``log`` each finished run is appended to it
+    as soon as it finishes and runs already in it are not run again (their logged record is
+    returned). ``backend`` / ``scheduler``: :func:`parallel_backend`. ``progress``: a tqdm bar
+    of that name (None: none)."""
     from joblib import Parallel, delayed
 
+    tasks = list(tasks)
+    out: list = [None] * len(tasks)
+    todo = []
+    for i, (key, args) in enumerate(tasks):
+        rec = log.get(key) if log is not None else None
+        if rec is None:
+            todo.append(i)
+        else:
+            out[i] = rec
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc=progress)
+    try:
+        if todo:
+            with parallel_backend(backend, jobs, scheduler) as n_jobs:
+                gen = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
+                    delayed(_call)(i, fn, tasks[i][1]) for i in todo)
+                for i, rec in gen:
+                    out[i] = rec
+                    if log is not None:
+                        log.append(tasks[i][0], rec)
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+def run_cells(make_controllers, cells, seeds, jobs: int = 2, base=None, duration=None,
+              progress: bool = True, log: RunLog | None = None, backend: str = "loky",
+              scheduler: str | None = None) -> dict:
+    """Run every cell for every seed: ``{cell label: CellResult}`` in the order of ``cells``.
+    ``base`` defaults to the embedded ``side_by_side`` scenario; ``log``, ``backend`` and
+    ``scheduler``: :func:`run_tasks` (records keyed by cell label, controller, seed and scenario)."""
     base = load_scenario(scenario_path("side_by_side")) if base is None else base
     cells, seeds = list(cells), [int(s) for s in seeds]
     if not cells or not seeds:
         raise ValueError("run_cells needs at least one cell and one seed")
-    tasks = [(c, s) for c in cells for s in seeds]
-    gen = Parallel(n_jobs=jobs, return_as="generator")(
-        delayed(run_one)(make_controllers, c.scenario(base, duration), s) for c, s in tasks)
-    if progress:
-        from tqdm import tqdm
-
-        gen = tqdm(gen, total=len(tasks), desc="Table 2.1 runs")
-    runs = list(gen)
-    return {c.label: CellResult.from_runs(c, seeds, [r for (cc, _), r in zip(tasks, runs) if cc == c])
+    ctrl = controller_id(make_controllers)
+    pairs = [(c, s) for c in cells for s in seeds]
+    tasks = []
+    for c, s in pairs:
+        sc = c.scenario(base, duration)
+        tasks.append((run_key(c.label, ctrl, s, sc), (make_controllers, sc, s)))
+    recs = run_tasks(_run_record, tasks, jobs, log, backend, scheduler,
+                     progress="Table 2.1 runs" if progress else None)
+    runs = [RunResult(int(r["seed"]), dict(r["metrics"]), int(r["fallbacks"]), bool(r["finite"])) for r in recs]
+    return {c.label: CellResult.from_runs(c, seeds, [r for (cc, _), r in zip(pairs, runs) if cc == c])
             for c in cells}
 
 
