@@ -502,3 +502,31 @@ def test_scenario_channel_section_parses_modem_and_tdma():
         with pytest.raises(ConfigError, match=field_name) as exc:
             with_channel(**kw)
         assert "\n" not in str(exc.value)
+
+
+def test_simulated_tdma_pair_waits_for_its_slot_and_low_rate_queue_drops():
+    """Closed loop, acoustic channel at 5300 bit/s (WHOI PSK, reference file): the pair decides at
+    every kT = 0.5 s; with TDMA slots of 0.25 s vehicle 0 sends at once and vehicle 1 waits a
+    quarter period, so exactly its frames are queued (none dropped). At DUNE's
+    100 bit/s (a 64-byte frame is 5.12 s) a one-frame queue must drop most frames."""
+    from reachmpc.control.registry import make_controllers
+    from reachmpc.mission.scenario import load_scenario
+    from reachmpc.sim import plotting
+    from reachmpc.sim.simulate import simulate
+
+    ch = {"mode": "acoustic", "bit_rate": 5300.0, "tdma_slot": 0.25}
+    sc = load_scenario({"duration": 5.0, "channel": ch})
+    res = simulate(sc, make_controllers("lqmpc", sc), seed=0)
+    st = res.channel_stats.links
+    sent = {i: sum(1 for _, s in res.message_times if s == i) for i in (0, 1)}
+    assert st[(0, 1)].sent == sent[0] > 0 and st[(1, 0)].sent == sent[1] > 0
+    assert st[(0, 1)].queued == 0 and st[(1, 0)].queued == st[(1, 0)].sent - st[(1, 0)].waiting
+    assert res.channel_stats.total.dropped == 0
+    sc = load_scenario({"duration": 20.0, "channel": {"mode": "acoustic", "bit_rate": 100.0, "queue_limit": 1}})
+    res = simulate(sc, make_controllers("lqmpc", sc), seed=0)
+    tot = res.channel_stats.total
+    assert tot.sent == len(res.message_bytes) == 80 and tot.dropped > 0.8 * tot.sent
+    assert tot.sent - tot.lost - tot.dropped + tot.duplicated == tot.delivered + tot.in_flight + tot.waiting
+    assert sum(len(v) for v in res.queue_dropped_times.values()) == tot.dropped
+    fig = plotting.plot_time_series(res)
+    assert f"dropped by a full modem queue ({tot.dropped}; row: sender)" in plotting.legend_labels(fig.axes[4])

@@ -262,7 +262,8 @@ def plot_formation_error(ax, res, style="-", label_prefix="", colour=None, lw=1.
 
 def plot_messages(ax, res):
     """Messages on a timeline, one row per vehicle: each message sent a '|' tick, each lost one
-    an 'o' on the receiver's row at its send time. Returns the legend handles."""
+    an 'o' on the receiver's row at its send time, each frame a full modem queue dropped an 'x'
+    on the sender's row (:attr:`ChannelConfig.queue_limit`). Returns the legend handles."""
     handles = []
     times = np.asarray(res.message_times, dtype=float).reshape(-1, 2) if getattr(res, "message_times", None) \
         else np.empty((0, 2))
@@ -280,6 +281,16 @@ def plot_messages(ax, res):
         ax.plot(ts, np.full(len(ts), r) + 0.25, "o", mfc="none", color=COLOURS[r % len(COLOURS)], ms=5)
     handles.append(Line2D([], [], ls="none", marker="o", mfc="none", color="k", ms=5,
                           label=f"message lost ({n_lost}; row: receiver)"))
+    n_drop = 0
+    for (s, r), ts in sorted(getattr(res, "queue_dropped_times", {}).items()):
+        ts = np.asarray(ts, dtype=float)
+        if s < 0 or len(ts) == 0:
+            continue
+        n_drop += len(ts)
+        ax.plot(ts, np.full(len(ts), s) - 0.25, "x", color=COLOURS[s % len(COLOURS)], ms=5)
+    if n_drop:
+        handles.append(Line2D([], [], ls="none", marker="x", color="k", ms=5,
+                              label=f"dropped by a full modem queue ({n_drop}; row: sender)"))
     ax.set_yticks(range(res.n))
     ax.set_yticklabels([f"AUV {i}" for i in range(res.n)])
     ax.set_ylim(-0.6, res.n - 0.4)

@@ -83,6 +83,7 @@ class SimResult:
     infos: list = field(default_factory=list)  # per MPC step, list of n info dicts
     channel_stats: ChannelStats = field(default_factory=_empty_stats)
     lost_times: dict = field(default_factory=dict)  # (sender, receiver) -> send times lost
+    queue_dropped_times: dict = field(default_factory=dict)  # (sender, receiver) -> times a full modem queue dropped
     message_bytes: list = field(default_factory=list)  # int, one per message sent
     message_times: list = field(default_factory=list)  # (t, sender), one per message sent (plots)
     fallbacks: list = field(default_factory=list)  # per MPC step, list of n (str | None)
@@ -230,6 +231,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
                 collisions += int(np.sum(dists <= 0.0))
     stats = channel.stats()
     lost = {link: np.asarray(channel.dropped_times(*link)) for link in stats.links}
+    qdrop = {link: channel.queue_dropped_times(*link) for link in stats.links}
     return SimResult(
         scenario=sc,
         controller=getattr(ctrls[0], "name", type(ctrls[0]).__name__),
@@ -242,6 +244,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         infos=infos,
         channel_stats=stats,
         lost_times=lost,
+        queue_dropped_times=qdrop,
         message_bytes=msg_bytes,
         message_times=msg_times,
         fallbacks=fallbacks,
