@@ -206,13 +206,10 @@ class ChannelConfig:
         frame = L * self.tdma_slots
         first = (int(node) % self.tdma_slots) * L
         eps = 1e-9 * max(1.0, abs(t))
-        k = math.floor((t - first) / frame + 1e-12)
-        for kk in (k, k + 1):
-            ws = first + kk * frame
-            s = max(t, ws)
-            if s + airtime <= ws + L + eps:
-                return s
-        return first + (k + 2) * frame  # unreachable: window k + 1 starts after t and fits
+        ws = first + math.floor((t - first) / frame + 1e-12) * frame  # this frame's slot, <= t
+        s = max(t, ws)
+        # the rest of this slot is too short: the next frame's slot (starts after t; fits)
+        return s if s + airtime <= ws + L + eps else ws + frame
 
     def nominal_delay(self, distance: float, size_bytes: int) -> float:
         """Delay without jitter: ``fixed_delay``, or ``distance / c + 8 size / bit_rate``."""
