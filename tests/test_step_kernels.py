@@ -10,11 +10,10 @@ from reachmpc import hjb
 from reachmpc.control.interface import Setup
 from reachmpc.mission.scenario import load_scenario, scenario_path
 from reachmpc.reachset.controller import ReachSetController
-from reachmpc.reachset.kernels import blend_cells, cell_weights
+from reachmpc.reachset.kernels import blend_cells, cell_weights, reject_inside
 from reachmpc.reachset.local_update import LocalValue
 from reachmpc.reachset.online_table import OnlineTable
-from reachmpc.reachset.step_kernels import (cell3, flow_steps, nearest_control, pack_obstacles,
-                                            reject_inside)
+from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, pack_obstacles
 from reachmpc.vehicle.frames import body_to_world
 from small_table import build_small_table
 

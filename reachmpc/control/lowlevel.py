@@ -108,6 +108,7 @@ class PlanTracker:
         self.t0 = 0.0
         self.taus = np.zeros((self.n, 2))
         self._stale = False
+        self._index = {}
 
     def plan(self, t: float, state, taus):
         """New plan from ``state`` at ``t``: ``taus`` (S, 2) held for ``T / S`` each.
@@ -116,8 +117,10 @@ class PlanTracker:
         is the lower layer's work, not the upper layer's.
         """
         taus = np.asarray(taus, float)
-        per = max(1, self.n // len(taus))
-        idx = np.minimum(np.arange(self.n) // per, len(taus) - 1)
+        idx = self._index.get(len(taus))
+        if idx is None:  # which plan entry holds at each dt of the period (cached per plan length)
+            per = max(1, self.n // len(taus))
+            idx = self._index[len(taus)] = np.minimum(np.arange(self.n) // per, len(taus) - 1)
         self.t0 = t
         self.taus = taus[idx]
         self._state0 = np.asarray(state, float).copy()

@@ -89,19 +89,19 @@ def encode_state(t: float, x, plan=None, plan_dt: float | None = None) -> tuple[
     if x.shape != (NX,):
         raise ValueError(f"state must have shape ({NX},), got {x.shape}")
     stamp = round(float(t) * 1000.0) / 1000.0
-    head = [stamp, 0.0]
-    parts = [None, x.astype(np.float32).astype(float)]
-    size = _HEADER_BYTES + _STATE_BYTES
+    n_plan = 0
     if plan is not None:
         plan = np.asarray(plan, dtype=float).reshape(-1, NU)
-        if plan.shape[0]:
-            if plan_dt is None or not plan_dt > 0:
-                raise ValueError("a plan needs its period plan_dt > 0 s")
-            head[1] = round(float(plan_dt) * 1000.0) / 1000.0
-        parts.append(plan.astype(np.float16).astype(float).ravel())
-        size += _PLAN_STEP_BYTES * plan.shape[0]
-    parts[0] = np.array(head)
-    return np.concatenate(parts), size
+        n_plan = plan.shape[0]
+        if n_plan and (plan_dt is None or not plan_dt > 0):
+            raise ValueError("a plan needs its period plan_dt > 0 s")
+    out = np.empty(_HEAD + NX + NU * n_plan)  # one buffer, filled in place
+    out[0] = stamp
+    out[1] = round(float(plan_dt) * 1000.0) / 1000.0 if n_plan else 0.0
+    out[_HEAD:_HEAD + NX] = x.astype(np.float32)
+    if n_plan:
+        out[_HEAD + NX:] = plan.astype(np.float16).ravel()
+    return out, _HEADER_BYTES + _STATE_BYTES + _PLAN_STEP_BYTES * n_plan
 
 
 def decode_state(payload) -> StateMessage:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from reachmpc.reachset.step_kernels import reject_inside
 
 
 @numba.njit(cache=True)
@@ -419,3 +418,48 @@ def local_increment(z, Vbase, Va, Vb, wt, shape_t, lo_t, dx_t, per_t, shape, lo,
         if inc > 0.0:
             J[sel[i]] += beta * inc
     return m
+
+
+# numba's cache does not follow calls into other modules: the kernels fused_costs calls live here,
+# so editing one recompiles its callers. Packed obstacles: reachmpc.reachset.step_kernels.pack_obstacles.
+@numba.njit(cache=True, inline="always")
+def _inside(xy, ptr, owner, p, x, y):
+    """Even-odd test of ``(x, y)`` against every ring of packed polygon ``p``."""
+    inside = False
+    for r in range(owner.shape[0]):
+        if owner[r] != p:
+            continue
+        for i in range(ptr[r], ptr[r + 1] - 1):
+            x0, y0, x1, y1 = xy[i, 0], xy[i, 1], xy[i + 1, 0], xy[i + 1, 1]
+            if (y0 > y) != (y1 > y):
+                if x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+                    inside = not inside
+    return inside
+
+
+@numba.njit(cache=True)
+def reject_inside(obstacles, state, world, J):
+    """``J[k] = inf`` for every candidate whose endpoint ``world[k, :2]`` or path midpoint (halfway
+    from ``state``) lies inside a packed obstacle (even-odd rule over every ring: what
+    ``shapely.contains_xy`` decides, boundary points aside); returns how many. Bounding boxes
+    first."""
+    xy, ptr, owner, box = obstacles
+    n = 0
+    P = box.shape[0]
+    if P == 0:
+        return 0
+    for k in range(world.shape[0]):
+        ex, ey = world[k, 0], world[k, 1]
+        mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
+        for p in range(P):
+            b0, b1, b2, b3 = box[p, 0], box[p, 1], box[p, 2], box[p, 3]
+            hit = False
+            if b0 <= ex <= b2 and b1 <= ey <= b3:
+                hit = _inside(xy, ptr, owner, p, ex, ey)
+            if not hit and b0 <= mx <= b2 and b1 <= my <= b3:
+                hit = _inside(xy, ptr, owner, p, mx, my)
+            if hit:
+                J[k] = np.inf
+                n += 1
+                break
+    return n

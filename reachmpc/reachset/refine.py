@@ -21,7 +21,8 @@ import numpy as np
 from reachmpc.vehicle.model import dynamics_into
 
 
-@numba.njit(cache=True, nogil=True)
+# not cached: numba's cache would not see a change of dynamics_into (reachmpc/vehicle/model.py)
+@numba.njit(cache=False, nogil=True)
 def rollout_body(x0, plans, h, nsub, prm, cx, cy, out):
     """Endpoints of the input sequences ``plans`` (B, S, 2) from the full state ``x0`` (6,): each
     segment held for ``nsub`` RK4 substeps of ``h`` (the model (2.1), current ``(cx, cy)``),

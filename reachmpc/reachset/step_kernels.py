@@ -6,9 +6,8 @@
   for a neighbour's prediction; the same arithmetic as
   :func:`reachmpc.reachset.kernels.cell_weights` + :func:`reachmpc.reachset.kernels.blend_cells` +
   :func:`reachmpc.vehicle.frames.body_to_world`.
-* :func:`pack_obstacles` / :func:`reject_inside`: grown obstacles as flat vertex rings and the
-  even-odd point-in-polygon test of every candidate's endpoint and path midpoint (what
-  ``shapely.contains_xy`` decides, boundary points aside).
+* :func:`pack_obstacles`: grown obstacles as flat vertex rings for
+  :func:`reachmpc.reachset.kernels.reject_inside`.
 """
 
 from __future__ import annotations
@@ -143,39 +142,3 @@ def pack_obstacles(polygons) -> tuple:
         return no_obstacles()
     return (np.ascontiguousarray(np.concatenate(xy)), np.asarray(ptr, np.int64), np.asarray(owner, np.int64),
             np.asarray(boxes, float).reshape(-1, 4))
-
-
-@numba.njit(cache=True)
-def _inside(obstacles, p, x, y):
-    xy, ptr, owner, box = obstacles
-    if x < box[p, 0] or x > box[p, 2] or y < box[p, 1] or y > box[p, 3]:
-        return False
-    inside = False
-    for r in range(owner.shape[0]):
-        if owner[r] != p:
-            continue
-        for i in range(ptr[r], ptr[r + 1] - 1):
-            x0, y0, x1, y1 = xy[i, 0], xy[i, 1], xy[i + 1, 0], xy[i + 1, 1]
-            if (y0 > y) != (y1 > y):
-                if x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
-                    inside = not inside
-    return inside
-
-
-@numba.njit(cache=True)
-def reject_inside(obstacles, state, world, J):
-    """``J[k] = inf`` for every candidate whose endpoint ``world[k, :2]`` or path midpoint (halfway
-    from ``state``) lies inside a packed obstacle; returns how many."""
-    n = 0
-    P = obstacles[3].shape[0]
-    if P == 0:
-        return 0
-    for k in range(world.shape[0]):
-        ex, ey = world[k, 0], world[k, 1]
-        mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
-        for p in range(P):
-            if _inside(obstacles, p, ex, ey) or _inside(obstacles, p, mx, my):
-                J[k] = np.inf
-                n += 1
-                break
-    return n
