@@ -32,7 +32,7 @@ def _nb_files(root):
 def test_numba_cache_goes_to_the_user_cache(tmp_path):
     before = _nb_files(PKG)
     cache = _run({"XDG_CACHE_HOME": str(tmp_path / "xdg")})
-    assert Path(cache) == tmp_path / "xdg" / "reachmpc" / "numba"
+    assert Path(cache).parent == tmp_path / "xdg" / "reachmpc" / "numba"  # .../<source digest>
     assert _nb_files(cache), "the cached kernels are in the user cache"
     assert _nb_files(PKG) == before, "nothing new next to the package"
 
