@@ -13,7 +13,7 @@ Per controller run (:class:`reachmpc.sim.simulate.SimResult`):
   the slot references ``x_ref ... r_ref``; inputs ``tau_u`` (N), ``tau_r`` (N m) and the feed-forward
   ``tau_u_ref, tau_r_ref`` over ``(time_input, vehicle)``; per upper-layer step ``step_time`` (s)
   and ``fallback`` (0/1) over ``(step, vehicle)``; the channel's ``sent, lost, delivered,
-  duplicated`` counts (``link_sent`` ...) over ``link`` (``link_sender, link_receiver``), the send
+  duplicated, queued, dropped, waiting`` counts (``link_sent`` ...; half-duplex modems) over ``link`` (``link_sender, link_receiver``), the send
   time of every lost message (``lost_time, lost_sender, lost_receiver`` over ``lost_message``) and every message's size
   (``message_bytes``, bytes). The simulator hands each controller its true state, so the states
   the controllers were given are ``x``; the attribute ``controller_state`` says so;
@@ -108,7 +108,7 @@ def trajectory_arrays(res) -> tuple[dict, dict, dict]:
     links = sorted(res.channel_stats.links)
     v["link_sender"] = (("link",), np.array([a for a, _ in links], dtype=np.int32))
     v["link_receiver"] = (("link",), np.array([b for _, b in links], dtype=np.int32))
-    for c in ("sent", "lost", "delivered", "duplicated"):
+    for c in ("sent", "lost", "delivered", "duplicated", "queued", "dropped", "waiting"):  # half duplex: queued
         v["link_" + c] = (("link",), np.array([getattr(res.channel_stats.links[ln], c) for ln in links],
                                               dtype=np.int64))
         u["link_" + c] = "1"
