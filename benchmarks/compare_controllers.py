@@ -295,10 +295,18 @@ def speed_goals(out, T, wall_s, quick):
         (f"reach-set per-vehicle time flat in n (n = {ns[-1]} within 1.5x of n = {ns[0]})", flat <= 1.5,
          f"{flat:.2f}x"),
     ]
+    ups = [u for m in out["missions"].values() for r in m.values() if r is not None for u in r.get("local_updates", [])]
+    late = [u for u in ups if not u.get("within_budget", True)]
+    goals.append(("local value updates finish within their latency budget (the simulation assumes it)", not late,
+                  f"{len(ups) - len(late)}/{len(ups)} within; worker wall time max "
+                  f"{max((u.get('worker_wall_s') or 0.0 for u in ups), default=0.0):.1f} s against "
+                  f"{', '.join(sorted({str(u.get('latency_mode')) for u in ups})) or '-'} s"))
     if not quick:
         sw = out["speed_machine"]["wall_s"]
-        goals.append(("full run >= 4x faster than 334 s", wall_s <= 334.0 / 4,
-                      f"{wall_s:.0f} s, of which the speed section {sw:.0f} s, load average "
+        rw = out.get("refinement", {}).get("wall_s", 0.0)  # the refinement section is new work: not in 334 s
+        goals.append(("full run >= 4x faster than 334 s", wall_s - rw <= 334.0 / 4,
+                      f"{wall_s - rw:.0f} s without the refinement section ({rw:.0f} s), of which the speed section "
+                      f"{sw:.0f} s, load average "
                       f"{out['speed_machine']['loadavg_start'][0]:.1f}-{out['speed_machine']['loadavg_end'][0]:.1f}"))
     return goals
 
@@ -308,6 +316,7 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
     coordinate-Newton steps on the chosen input (:mod:`reachmpc.reachset.refine`): mean C over the
     same cells and seeds, and the median step time of both on one 60 s mission of the first cell
     (``out["refinement"]``)."""
+    t0 = time.perf_counter()
     make = factory("reachset", table=table, value_tables=vtabs, refine_iters=iters)
     ref = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
     sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
@@ -322,7 +331,7 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
         rows[label] = {"C_finite": cf, "C_refined": cr, "gain_pct": 100.0 * (1.0 - cr / cf)}
         print(f"{label:<34}{cf:>10.2f}{cr:>11.2f}{rows[label]['gain_pct']:>8.2f}")
     out["refinement"] = {"iterations": iters, "cells": rows, "median_ms_finite": ms["finite"],
-                         "median_ms_refined": ms["refined"]}
+                         "median_ms_refined": ms["refined"], "wall_s": time.perf_counter() - t0}
 
 
 def main(argv=None):
