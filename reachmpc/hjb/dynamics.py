@@ -56,6 +56,11 @@ class Dynamics(abc.ABC):
         """Pointwise worst-case disturbance (``None`` if the problem has none)."""
         return None
 
+    def dissipation_range(self, coef, p_lo, p_hi) -> tuple:
+        """Bounds ``alpha_i(x) >= |dH/dp_i(x, p)|`` for ``p`` in the box ``[p_lo, p_hi]`` only
+        (the local-local Lax-Friedrichs coefficients). Default: the bound over all ``p``."""
+        return self.dissipation(coef)
+
 
 def _as_vector(v, name: str, m: Optional[int] = None) -> np.ndarray:
     arr = np.asarray(v, dtype=np.float64).reshape(-1)
@@ -280,6 +285,64 @@ class ControlAffineDynamics(Dynamics):
                     else:
                         a, b = gij * float(lb[j]), gij * float(ub[j])
                         lo, hi = lo + xp.minimum(a, b), hi + xp.maximum(a, b)
+            out.append(xp.maximum(xp.abs(lo), xp.abs(hi)))
+        return tuple(out)
+
+    def dissipation_range(self, coef, p_lo, p_hi, xp=jnp):
+        """``alpha_i(x) = max |f_i(x, u*(p), d*(p))|`` over ``p`` in the box ``[p_lo, p_hi]``
+        (Osher & Shu 1991's local Lax-Friedrichs, with the neighbourhood in ``p`` between the two
+        one-sided derivatives; ToolboxLS ``artificialDissipationLLLF``).
+
+        By interval arithmetic: ``s_j = (G'p)_j`` lies in an interval; the optimiser ``u_j*(s_j)``
+        (clipped linear for ``R_j > 0``, bang-bang for ``R_j = 0``) is monotone in ``s_j``, so its
+        range is the image of the interval's ends (bang-bang: one end of the box unless ``s_j``
+        can change sign); ``f_i`` is affine in ``(u, d)``, which gives the range of ``f_i`` as in
+        :meth:`dissipation`. Never larger than :meth:`dissipation`, so the CFL step of the box
+        bound stays valid.
+        """
+        def s_range(entries, cols):
+            out = []
+            for j in range(cols):
+                lo, hi, const = 0, 0, True
+                for i in range(self.state_dim):
+                    m = entries[i][j]
+                    if isinstance(m, float) and m == 0.0:
+                        continue
+                    a, b = m * p_lo[i], m * p_hi[i]
+                    lo, hi, const = lo + xp.minimum(a, b), hi + xp.maximum(a, b), False
+                out.append(None if const else (lo, hi))
+            return out
+
+        def input_range(rng, lb, ub, r, mode):
+            if rng is None:
+                u = min(max(0.0, lb), ub)
+                return u, u
+            s_lo, s_hi = rng
+            if r > 0:  # u = clip(-s / 2R), decreasing in s
+                return xp.clip(-s_hi / (2 * r), lb, ub), xp.clip(-s_lo / (2 * r), lb, ub)
+            take_lo = lb if mode == "min" else ub  # optimiser where s > 0
+            take_hi = ub if mode == "min" else lb  # where s <= 0
+            a = xp.where(s_lo > 0, take_lo, xp.where(s_hi <= 0, take_hi, lb))
+            b = xp.where(s_lo > 0, take_lo, xp.where(s_hi <= 0, take_hi, ub))
+            return a, b
+
+        blocks = [(coef["G"], [input_range(rg, float(self._lb[j]), float(self._ub[j]), float(self._R[j]),
+                                           self.control_mode)
+                               for j, rg in enumerate(s_range(coef["G"], self.control_dim))])]
+        if coef["dG"] is not None:
+            blocks.append((coef["dG"], [input_range(rg, float(self._dlb[j]), float(self._dub[j]), 0.0,
+                                                    self.disturbance_mode)
+                                        for j, rg in enumerate(s_range(coef["dG"], self._dlb.size))]))
+        out = []
+        for i, fi in enumerate(coef["f0"]):
+            lo, hi = fi, fi
+            for entries, ranges in blocks:
+                for j, (ua, ub_) in enumerate(ranges):
+                    g = entries[i][j]
+                    if isinstance(g, float) and g == 0.0:
+                        continue
+                    a, b = g * ua, g * ub_
+                    lo, hi = lo + xp.minimum(a, b), hi + xp.maximum(a, b)
             out.append(xp.maximum(xp.abs(lo), xp.abs(hi)))
         return tuple(out)
 

@@ -11,7 +11,13 @@ monotone Lax-Friedrichs rate is
 * ``GLOBAL_LF``: ``alpha_i = max_x alpha_i(x)`` over the grid (most dissipative);
 * ``LOCAL_LF``: ``alpha_i(x)`` at each node, the tight box bound of
   :meth:`ControlAffineDynamics.dissipation` (Osher & Fedkiw's local LF with the neighbourhood
-  reduced to the node, which for dynamics that depend on ``x`` smoothly is their "stencil LF").
+  reduced to the node, which for dynamics that depend on ``x`` smoothly is their "stencil LF");
+* ``LOCAL_LOCAL_LF``: ``alpha_i(x, p)`` bounds ``|dH/dp_i|`` only for ``p`` between the two
+  one-sided derivatives at the node (:meth:`Dynamics.dissipation_range`; ToolboxLS's LLLF):
+  with a running cost on the control the optimal input is nearly fixed by ``p``, so the
+  dissipation drops from the whole actuator range to the local spread, which is what cuts the
+  error of a 4-state LQR (docs/design.md 8.4). Recomputed at every stage; the CFL step keeps the
+  ``LOCAL_LF`` bound, which is never smaller.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from .options import parse_option
 class Dissipation(enum.Enum):
     GLOBAL_LF = "global_lf"
     LOCAL_LF = "local_lf"
+    LOCAL_LOCAL_LF = "local_local_lf"
 
     @classmethod
     def parse(cls, value) -> "Dissipation":
@@ -34,7 +41,17 @@ def lax_friedrichs_rate(dynamics, coef, alphas, lefts, rights, reverse: bool = F
     """LF rate from per-axis left/right derivatives (tuples) and dissipation ``alphas``.
 
     ``reverse=True`` evaluates ``H(x, -p)`` (forward-in-time reach sets, see :mod:`.solver`).
+    ``alphas=None``: the local-local coefficients ``dynamics.dissipation_range`` of the box
+    spanned by the two derivatives.
     """
+    if alphas is None:
+        import jax.numpy as jnp
+
+        lo_b = [jnp.minimum(lo, hi) for lo, hi in zip(lefts, rights)]
+        hi_b = [jnp.maximum(lo, hi) for lo, hi in zip(lefts, rights)]
+        if reverse:
+            lo_b, hi_b = [-h for h in hi_b], [-l for l in lo_b]
+        alphas = dynamics.dissipation_range(coef, tuple(lo_b), tuple(hi_b))
     pbar, diss = [], 0
     for a, lo, hi in zip(alphas, lefts, rights):
         m = 0.5 * (lo + hi)

@@ -54,12 +54,13 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from .dynamics import Dynamics
+from .boundary import pad_axis
 from .grid import Grid
 from .hamiltonian import Dissipation, lax_friedrichs_rate
-from .schemes import Scheme, one_sided_derivatives
-from .time_integration import tvd_rk_step
+from .schemes import Scheme, derivatives_from_differences, differences, one_sided_derivatives
 
 _TUBES = ("none", "min_hamiltonian", "min_target")
 
@@ -74,6 +75,9 @@ class SolverSettings:
     cfl : CFL number in (0, 1].
     dtype : ``"float32"`` (default) or ``"float64"`` (enables JAX x64 for this solve only).
     max_steps : safety cap on the total number of time steps.
+    devices : number of JAX devices to split the solve over (``jax.sharding.Mesh`` of the first
+        ``devices`` of ``jax.devices()``, V split along axis 0, which must not be periodic; see
+        :mod:`.sharding`). 1 (default): one device, no mesh.
     """
 
     scheme: Scheme | str = Scheme.WENO5
@@ -82,6 +86,7 @@ class SolverSettings:
     cfl: float = 0.75
     dtype: str = "float32"
     max_steps: int = 10_000_000
+    devices: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "scheme", Scheme.parse(self.scheme))
@@ -96,6 +101,8 @@ class SolverSettings:
         object.__setattr__(self, "dtype", dt)
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise ValueError(f"max_steps: must be a positive integer, got {self.max_steps!r}")
+        if not isinstance(self.devices, int) or isinstance(self.devices, bool) or self.devices < 1:
+            raise ValueError(f"devices: must be a positive integer (devices to shard over), got {self.devices!r}")
 
     @classmethod
     def with_accuracy(cls, accuracy: str, **kw) -> "SolverSettings":
@@ -193,15 +200,27 @@ def solve(
     if tube == "min_target" and target is None:
         target = values
 
+    if settings.devices > 1:
+        from .sharding import check_sharding
+
+        check_sharding(grid, settings)
     x64 = settings.dtype == "float64"
     with jax.enable_x64(x64):
         dt_ = jnp.float64 if x64 else jnp.float32
+        rows, pad = _rows(grid, settings.devices)
+
+        def flat(a, dtype, fill=0):
+            a = jnp.asarray(a, dtype).reshape(grid.shape[0], -1)
+            if pad:
+                a = jnp.concatenate([a, jnp.full((pad, a.shape[1]), fill, dtype)], axis=0)
+            return a.reshape(-1)
+
         args = (
-            jnp.asarray(values, dt_),
+            flat(values, dt_),
             jnp.asarray(t, dt_),
-            None if target is None else jnp.asarray(target, dt_),
-            None if constraint is None else jnp.asarray(constraint, dt_),
-            None if fixed_mask is None else jnp.asarray(fixed_mask, bool),
+            None if target is None else flat(target, dt_),
+            None if constraint is None else flat(constraint, dt_),
+            None if fixed_mask is None else flat(fixed_mask, bool, True),
             jnp.asarray(constraint_scale, dt_),
             jnp.asarray(converge_tol if converge_tol is not None else 0.0, dt_),
         )
@@ -215,7 +234,16 @@ def solve(
             discount=float(discount),
             check_convergence=converge_tol is not None,
         )
+        out = out.reshape((len(t), rows * settings.devices) + grid.shape[1:])
+        if pad:
+            out = out[:, : grid.shape[0]]
         return Solution(t, out, int(steps), bool(conv), float(stop), float(dt))
+
+
+def _rows(grid: Grid, devices: int):
+    """Rows of axis 0 per device and the padding rows added at the end (0 on one device)."""
+    rows = -(-grid.shape[0] // devices)
+    return rows, rows * devices - grid.shape[0]
 
 
 def compiled_count() -> int:
@@ -225,7 +253,8 @@ def compiled_count() -> int:
 
 
 def make_rate(grid: Grid, dynamics: Dynamics, settings: SolverSettings, coef, alphas, forward=False):
-    """The spatial operator ``W -> LF rate`` (exposed for tests and custom integrators)."""
+    """The spatial operator ``W -> LF rate`` on full tables of ``grid.shape`` (exposed for tests and
+    custom integrators; ``alphas=None`` for the local-local LF)."""
 
     def rate(w):
         lefts, rights = [], []
@@ -241,7 +270,8 @@ def make_rate(grid: Grid, dynamics: Dynamics, settings: SolverSettings, coef, al
 
 
 def tabulate(grid: Grid, dynamics: Dynamics, settings: SolverSettings, dtype):
-    """Dynamics coefficients and LF dissipation on the grid, and the CFL rate bound."""
+    """Dynamics coefficients and LF dissipation on the grid, and the CFL rate bound
+    (``alphas`` is None for the local-local LF: computed per stage; the bound is the local LF one)."""
     states = grid.states(jnp, dtype)
     coef = dynamics.coefficients(states)
     alphas = tuple(jnp.broadcast_to(jnp.asarray(a, dtype), grid.shape) for a in dynamics.dissipation(coef))
@@ -251,27 +281,104 @@ def tabulate(grid: Grid, dynamics: Dynamics, settings: SolverSettings, dtype):
         bound = sum(a * k for a, k in zip(alphas, inv))
     else:
         bound = jnp.max(sum(a * k for a, k in zip(alphas, inv)))
+        if settings.hamiltonian is Dissipation.LOCAL_LOCAL_LF:
+            alphas = None
     return coef, alphas, bound
 
 
-@partial(
-    jax.jit,
-    static_argnames=("grid", "dynamics", "settings", "forward", "tube", "discount", "check_convergence"),
-)
-def _solve_jit(
-    v0, times, target, constraint, fixed_mask, cscale, tol, *,
-    grid, dynamics, settings, forward, tube, discount, check_convergence,
-):
+class _Block:
+    """The part of the grid one program works on: rows ``offset .. offset + rows`` of axis 0 (all
+    of it on one device), flattened row-major, with ``halo`` rows of the neighbouring blocks
+    around it while derivatives are taken (:mod:`.sharding`)."""
+
+    def __init__(self, grid: Grid, rows: int, offset, halo: int, exchange, reduce_max):
+        self.grid, self.rows, self.offset, self.halo = grid, rows, offset, halo
+        self.exchange, self.reduce_max = exchange, reduce_max
+        self.row_size = math.prod(grid.shape[1:])
+        self.size = rows * self.row_size
+        self.padded = rows != grid.shape[0]
+        self.sharded = rows != grid.shape[0] or not isinstance(offset, int)
+
+    def states(self, dtype):
+        g = self.grid
+        vecs = [g.lo[0] + g.spacings[0] * (self.offset + jnp.arange(self.rows, dtype=jnp.int32)).astype(dtype)]
+        vecs += [a + d * jnp.arange(n, dtype=dtype) for a, d, n in zip(g.lo[1:], g.spacings[1:], g.shape[1:])]
+        return jnp.stack(jnp.meshgrid(*vecs, indexing="ij"), axis=-1)
+
+    def valid(self):
+        """True on the rows of the grid (False on the padding rows of the last block)."""
+        return (self.offset + lax.iota(jnp.int32, self.size) // self.row_size) < self.grid.shape[0]
+
+    def indices(self):
+        """Axis index of every entry of the block, per axis (global on axis 0)."""
+        g = self.grid
+        k = lax.iota(jnp.int32, self.size)
+        out = [self.offset + k // self.row_size]
+        for ax in range(1, g.ndim):
+            out.append((k // math.prod(g.shape[ax + 1:])) % g.shape[ax])
+        return out
+
+
+def _flat_leaves(tree, shape):
+    def f(a):
+        if hasattr(a, "ndim") and getattr(a, "ndim", 0) > 0:
+            return jnp.broadcast_to(a, shape).reshape(-1)
+        return a
+
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _program(v0, times, target, constraint, fixed_mask, cscale, tol, block: _Block, *,
+             grid, dynamics, settings, forward, tube, discount, check_convergence):
+    """The whole solve on one block (flat arrays of ``block.size``)."""
     dtype = v0.dtype
-    coef, alphas, bound = tabulate(grid, dynamics, settings, dtype)
+    shape = (block.rows,) + grid.shape[1:]
+    coef = dynamics.coefficients(block.states(dtype))
+    box = [jnp.broadcast_to(jnp.asarray(a, dtype), shape).reshape(-1) for a in dynamics.dissipation(coef)]
+    coef = _flat_leaves(coef, shape)
+    valid = block.valid() if block.padded else None
+    inv = [1.0 / d for d in grid.spacings]
+    lf = settings.hamiltonian
+    if lf is Dissipation.GLOBAL_LF:
+        alphas = tuple(block.reduce_max(jnp.max(a if valid is None else jnp.where(valid, a, 0))) for a in box)
+        bound = sum(a * k for a, k in zip(alphas, inv))
+    else:
+        total = sum(a * k for a, k in zip(box, inv))
+        bound = block.reduce_max(jnp.max(total if valid is None else jnp.where(valid, total, 0)))
+        alphas = None if lf is Dissipation.LOCAL_LOCAL_LF else tuple(box)
+    # The coefficient tables are computed once, outside the time loop: without the barrier XLA
+    # fuses their (cheap) formulas into every stage and recomputes them (2x in 6-D, measured).
+    coef, alphas = jax.lax.optimization_barrier((coef, alphas))
     bound = bound + discount
     dt_max = jnp.where(bound > 0, settings.cfl / jnp.maximum(bound, 1e-300 if dtype == jnp.float64 else 1e-30), jnp.inf)
-    spatial = make_rate(grid, dynamics, settings, coef, alphas, forward)
+    w_half = settings.scheme.half_width
+    floor = 1e-99 if dtype == jnp.float64 else 1e-18
+    # Axis indices as tables, computed once (integer division inside every stage costs more).
+    idx = jax.lax.optimization_barrier(tuple(i.astype(jnp.int16 if max(grid.shape) < 2**15 else jnp.int32)
+                                             for i in block.indices()))
+    strides = [math.prod(grid.shape[ax + 1:]) for ax in range(grid.ndim)]
+    base = block.halo * block.row_size
+    wrapped0 = grid.periodic[0] or not block.sharded  # axis 0's extra rows hold its neighbours
 
-    def rate(w):
-        r = spatial(w)
+    def spatial(ext):
+        # One buffer: the block with `halo` rows before and after it (the neighbouring blocks'
+        # rows, the periodic wrap, or zeros where the ghost selects take over).
+        lefts, rights = [], []
+        for ax in range(grid.ndim):
+            D = differences(ext, base, block.size, strides[ax], grid.shape[ax], idx[ax], grid.boundary[ax],
+                            w_half, wrapped=wrapped0 and ax == 0)
+            lo, hi = derivatives_from_differences(D, grid.spacings[ax], settings.scheme, floor)
+            lefts.append(lo)
+            rights.append(hi)
+        return lax_friedrichs_rate(dynamics, coef, alphas, lefts, rights, reverse=forward)
+
+    def center(ext):
+        return lax.slice_in_dim(ext, base, base + block.size)
+
+    def rate(ext):
+        r = spatial(ext)
         if discount:
-            r = r - discount * w
+            r = r - discount * center(ext)
         if tube == "min_hamiltonian":
             r = jnp.minimum(r, 0)
         return r
@@ -283,27 +390,45 @@ def _solve_jit(
             w = jnp.maximum(w, cscale * constraint)
         if fixed_mask is not None:
             w = jnp.where(fixed_mask, v0, w)
+        if valid is not None:  # padding rows stay at their (zero) start values
+            w = jnp.where(valid, w, v0)
         return w
+
+    # TVD-RK as convex combinations a_j w^n + b_j (u + dt rate(u)), u the previous stage (Shu &
+    # Osher 1988), one stage per iteration of the loop: the loop boundary makes every stage one
+    # pass over the buffer that writes its result once (fused into one loop, XLA computed the
+    # first stage twice inside the second).
+    order = settings.rk_order
+    coef_a, coef_b = {1: ((0.0,), (1.0,)), 2: ((0.0, 0.5), (1.0, 0.5)),
+                      3: ((0.0, 0.75, 1.0 / 3.0), (1.0, 0.25, 2.0 / 3.0))}[order]
+    coef_a, coef_b = jnp.asarray(coef_a, dtype), jnp.asarray(coef_b, dtype)
 
     def interval(carry, pair):
         w, steps, conv0, reached0 = carry
-        conv = conv0
         length = jnp.abs(pair[1] - pair[0])
         n = jnp.maximum(jnp.ceil(length / dt_max), 1).astype(jnp.int32)
         n = jnp.where(jnp.isfinite(dt_max), n, 1)
         dt = length / n
 
         def cond(c):
-            k, _, s, cv = c
-            return (k < n) & ~cv & (s < settings.max_steps)
+            k, _, _, s, cv = c
+            return (k < n * order) & ~cv & (s < settings.max_steps)
 
         def body(c):
-            k, w, s, _ = c
-            wn = tvd_rk_step(w, dt, rate, project, settings.rk_order)
-            cv = jnp.max(jnp.abs(wn - w)) <= tol * dt if check_convergence else jnp.bool_(False)
-            return k + 1, wn, s + 1, cv
+            k, w0, u, s, _ = c
+            j = k % order
+            x = block.exchange(u)
+            un = project(coef_a[j] * w0 + coef_b[j] * (center(x) + dt * rate(x)))
+            last = j == order - 1
+            if check_convergence:
+                cv = last & (block.reduce_max(jnp.max(jnp.abs(un - w0))) <= tol * dt)
+            else:
+                cv = jnp.bool_(False)
+            w0 = jnp.where(last, un, w0) if order > 1 else un
+            return k + 1, w0, un, s + last.astype(jnp.int32), cv
 
-        k, w, steps, conv = jax.lax.while_loop(cond, body, (jnp.int32(0), w, steps, conv))
+        k, w, _, steps, conv = jax.lax.while_loop(cond, body, (jnp.int32(0), w, w, steps, conv0))
+        k = k // order
         this = jnp.where(k == n, pair[1], pair[0] + jnp.sign(pair[1] - pair[0]) * k * dt)
         reached = jnp.where(conv0, reached0, this)
         return (w, steps, conv, reached), w
@@ -313,3 +438,35 @@ def _solve_jit(
     (w, steps, conv, reached), hist = jax.lax.scan(interval, init, pairs)
     out = jnp.concatenate([v0[None], hist], axis=0)
     return out, steps, conv, reached, dt_max
+
+
+@partial(
+    jax.jit,
+    static_argnames=("grid", "dynamics", "settings", "forward", "tube", "discount", "check_convergence"),
+)
+def _solve_jit(
+    v0, times, target, constraint, fixed_mask, cscale, tol, *,
+    grid, dynamics, settings, forward, tube, discount, check_convergence,
+):
+    static = dict(grid=grid, dynamics=dynamics, settings=settings, forward=forward, tube=tube,
+                  discount=discount, check_convergence=check_convergence)
+    if settings.devices == 1:
+        halo, n0, row = settings.scheme.half_width, grid.shape[0], math.prod(grid.shape[1:])
+        if grid.periodic[0]:
+            rows = jnp.arange(-halo, n0 + halo) % n0
+
+            def exchange(w):
+                return jnp.take(w.reshape(n0, row), rows, axis=0).reshape(-1)
+        else:
+            bc0 = grid.boundary[0]
+
+            def exchange(w):  # ghost rows of axis 0 in the buffer itself (pad_axis' formulas)
+                return pad_axis(w.reshape(n0, row), 0, halo, bc0).reshape(-1)
+
+        block = _Block(grid, n0, 0, halo, exchange, lambda x: x)
+        return _program(v0, times, target, constraint, fixed_mask, cscale, tol, block, **static)
+    from .sharding import sharded_program
+
+    rows, _ = _rows(grid, settings.devices)
+    return sharded_program(_program, _Block, rows, v0, times, target, constraint, fixed_mask, cscale, tol,
+                           **static)
