@@ -1,10 +1,15 @@
-"""Precompute cost against grid size and dimension (issue 5): time, peak memory, point updates/s.
+"""Precompute cost against grid size and dimension (issues 5, 15): time, peak memory, point updates/s.
 
 Cases: the two NAUV value problems of reachmpc.reachset.problems (kinematic3: 3 axes, full6: 6 axes, at
 several grid sizes) and, for 3 to 6 axes, a chain-of-integrators value problem with the same
-scheme (ENO2 + TVD-RK2, local LF), which isolates the dimension. Each case runs in its own
-subprocess (so ru_maxrss is that case's peak) for a fixed amount of solver time, after one
-warm-up call that compiles.
+scheme (ENO2 + TVD-RK2, local LF), which isolates the dimension (>= 1 M points per case in the full
+run). Each case runs in its own subprocess (so ru_maxrss is that case's peak) for a fixed amount
+of solver time, after one warm-up call that compiles. Last, the sharded solve: one subprocess with
+XLA_FLAGS=--xla_force_host_platform_device_count=2 solves the same problem on 1 and on 2 devices
+(``SolverSettings(devices=...)``) and reports both wall times and their largest difference.
+
+JSON: ``cases`` (one row per case), ``throughput_ratio_6_to_3`` (6-axis over 3-axis chain
+point-updates/s, largest grid of each), ``sharded`` and ``goals``.
 
     python benchmarks/precompute_scaling.py --quick --json /tmp/scaling.json
 """
@@ -70,12 +75,54 @@ def cases(quick: bool):
     for s in ([[7, 7, 6, 3, 3, 3]] if quick else [[7, 7, 6, 3, 3, 3], [11, 11, 8, 5, 5, 5], [15, 15, 12, 7, 5, 7]]):
         out.append({"label": "nauv full6 " + "x".join(map(str, s)), "kind": "nauv", "dims": 6,
                     "config": "precompute/full6.toml", "shape": s, "time": 0.1 if quick else 0.3})
-    per_axis = {3: [41, 81], 4: [15, 25], 5: [9, 13], 6: [7, 9]}
+    # full run: the largest grid of each dimension has >= 1 M points (101^3, 32^4, 16^5, 10^6)
+    per_axis = {3: [41, 81, 101], 4: [15, 25, 32], 5: [9, 13, 16], 6: [7, 9, 10]}
     for d, sizes in per_axis.items():
-        for n in sizes[:1] if quick else sizes:
+        for n in sizes[:1] if quick else sizes[1:]:
             out.append({"label": f"chain {d}-D {n}^{d}", "kind": "chain", "dims": d, "shape": [n] * d,
                         "time": 0.2 if quick else 1.0})
     return out
+
+
+SHARDED = r"""
+import json, os, sys, time
+import numpy as np
+import jax, jax.numpy as jnp
+from reachmpc import hjb
+case = json.loads(sys.argv[1])
+n = len(case["shape"])
+grid = hjb.Grid.from_bounds([-2.0] * n, [2.0] * n, case["shape"])
+A = np.diag(np.ones(n - 1), 1)
+B = np.zeros((n, 1)); B[-1, 0] = 1.0
+dyn = hjb.ControlAffineDynamics(lambda x: x @ jnp.asarray(A.T, x.dtype), B, [-1.0], [1.0], R=[0.1],
+                                running_cost=lambda x: (x ** 2).sum(-1))
+out = {"devices_seen": len(jax.devices()), "points": grid.size}
+vals = {}
+for d in (1, 2):
+    s = hjb.SolverSettings(scheme="eno2", rk_order=2, devices=d)
+    V = np.zeros(grid.shape, np.float32)
+    sol = hjb.solve(grid, dyn, V, [0.0, -case["time"]], settings=s, discount=0.1)  # compile + warm
+    np.asarray(sol.final)
+    t0 = time.perf_counter()
+    sol = hjb.solve(grid, dyn, V, [0.0, -case["time"]], settings=s, discount=0.1)
+    vals[d] = np.asarray(sol.final)
+    out[f"wall_s_{d}"] = time.perf_counter() - t0
+    out[f"steps_{d}"] = sol.steps
+out["max_abs_diff_rel"] = float(np.max(np.abs(vals[1] - vals[2])) / np.max(np.abs(vals[1])))
+print(json.dumps(out))
+"""
+
+
+def sharded_case(quick: bool) -> dict:
+    """Run :data:`SHARDED` with two forced host devices (the flag must precede ``import jax``)."""
+    import os
+
+    case = {"shape": [41, 41, 41] if quick else [101, 101, 101], "time": 0.2 if quick else 1.0}
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    res = subprocess.run([sys.executable, "-c", SHARDED, json.dumps(case)], capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        raise RuntimeError(f"sharded case failed:\n{res.stderr[-2000:]}")
+    return {**case, **json.loads(res.stdout.strip().splitlines()[-1])}
 
 
 def main(argv=None) -> int:
@@ -94,10 +141,29 @@ def main(argv=None) -> int:
         rows.append(r)
         print(f"{c['label']:<34}{c['dims']:>5}{r['points']:>11,}{r['steps']:>7}{r['s_per_step']:>10.4f}"
               f"{r['updates_per_s'] / 1e6:>9.2f}{r['peak_rss_mb']:>9.0f}", flush=True)
+    chain = {r["dims"]: r for r in rows if r["kind"] == "chain"}  # last (largest) grid per dimension
+    ratio = chain[6]["updates_per_s"] / chain[3]["updates_per_s"]
+    print(f"throughput 6-axis / 3-axis (chain, per point): {ratio:.2f}")
+    sh = sharded_case(args.quick)
+    print(f"sharded chain 3-D {sh['points']:,} points: 1 device {sh['wall_s_1']:.2f} s, 2 devices "
+          f"{sh['wall_s_2']:.2f} s ({sh['steps_1']} steps), max |dV| / max |V| = {sh['max_abs_diff_rel']:.1e}")
+    big = min(chain[3]["points"], chain[6]["points"]) >= 1_000_000
+    goals = [
+        {"goal": "6-axis point-updates/s within 2x of 3-axis (ENO2 + RK2, >= 1 M points each)",
+         "met": bool(ratio >= 0.5 and big),
+         "detail": f"ratio {ratio:.2f} at {chain[6]['points']:,} / {chain[3]['points']:,} points"
+                   + ("" if big else " (--quick: grids under 1 M points, goal not assessed)")},
+        {"goal": "2-device sharded solve equals the 1-device solve (max |dV| <= 1e-5 max |V|), wall time beside it",
+         "met": bool(sh["max_abs_diff_rel"] <= 1e-5 and sh["steps_1"] == sh["steps_2"]),
+         "detail": f"{sh['max_abs_diff_rel']:.1e}; {sh['wall_s_1']:.2f} s on 1, {sh['wall_s_2']:.2f} s on 2 devices"},
+    ]
+    for g in goals:
+        print(f"[{'met' if g['met'] else 'NOT met'}] {g['goal']}: {g['detail']}")
     if args.json:
         from reachmpc.cli import write_json_atomic
 
-        write_json_atomic(args.json, {"quick": args.quick, "cases": rows})
+        write_json_atomic(args.json, {"quick": args.quick, "cases": rows, "throughput_ratio_6_to_3": ratio,
+                                      "sharded": sh, "goals": goals})
         print(f"wrote {args.json}")
     return 0
 

@@ -161,3 +161,59 @@ def test_convection_nonperiodic_linear_boundary():
     v = np.asarray(hjb.solve(grid, dyn, v0, [0.0, -0.6], settings=hjb.SolverSettings(dtype="float64")).final)
     exact = 2 * (X[..., 0] + 0.6 * a[0]) - 3 * (X[..., 1] + 0.6 * a[1]) + 0.5
     np.testing.assert_allclose(v, exact, atol=1e-9)
+
+
+def coupled_lqr(d, lam, ubound):
+    """``d``-state LQR: d // 2 damped oscillators (position, velocity) coupled to the next one
+    (an odd last state is a stable first-order lag driven by the first position), one input per
+    oscillator on its velocity, ``l = x'Qx + u'Ru``, discount ``lam``. The discounted stationary
+    value is ``x'Px`` with ``P`` from the algebraic Riccati equation of ``A - lam/2 I``
+    (``lam V = H`` is ``(A - lam/2)'P + P(A - lam/2) - P B R^-1 B'P + Q = 0``)."""
+    A = np.zeros((d, d))
+    B = np.zeros((d, d // 2))
+    for k in range(d // 2):
+        A[2 * k, 2 * k + 1], A[2 * k + 1, 2 * k], A[2 * k + 1, 2 * k + 1] = 1.0, -0.5, -0.2
+        B[2 * k + 1, k] = 1.0
+    for k in range(d // 2 - 1):
+        A[2 * k + 1, 2 * k + 2], A[2 * k + 3, 2 * k] = 0.3, 0.2
+    if d % 2:
+        A[d - 1, d - 1], A[d - 1, 0] = -0.5, 0.3
+    q = np.linspace(1.0, 0.5, d)
+    R = np.full(d // 2, 0.8)
+    P = scipy.linalg.solve_continuous_are(A - 0.5 * lam * np.eye(d), B, np.diag(q), np.diag(R))
+    m = d // 2
+    dyn = hjb.ControlAffineDynamics(lambda x: x @ jnp.asarray(A.T, x.dtype), B, [-ubound] * m, [ubound] * m,
+                                    R=list(R), running_cost=lambda x: (x * x * jnp.asarray(q, x.dtype)).sum(-1))
+    return dyn, P, B, R
+
+
+def lqr_errors(d, n, lam, ubound, hamiltonian, tol=1e-2):
+    """Mean and max of |V - x'Px| / x'Px on the inner half-box [-0.5, 0.5]^d of [-1, 1]^d (nodes
+    where x'Px is at least 5 % of its largest value there: at the origin both vanish)."""
+    dyn, P, B, R = coupled_lqr(d, lam, ubound)
+    grid = hjb.Grid.from_bounds([-1.0] * d, [1.0] * d, [n] * d)
+    X = grid.states()
+    exact = np.einsum("...i,ij,...j->...", X, P, X)
+    inner = np.all(np.abs(X) <= 0.5, axis=-1)
+    # the unconstrained LQR input never reaches the bound on the box (the exact solution holds)
+    assert np.max(np.abs(X.reshape(-1, d) @ (B.T @ P).T / R)) < ubound
+    s = hjb.SolverSettings(scheme="eno2", rk_order=2, hamiltonian=hamiltonian)
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -60.0], settings=s, discount=lam, converge_tol=tol)
+    assert sol.converged
+    sel = inner & (exact >= 0.05 * np.max(exact[inner]))
+    rel = np.abs(np.asarray(sol.final) - exact)[sel] / exact[sel]
+    return float(rel.mean()), float(rel.max())
+
+
+def test_lqr_4_state_local_local_lf_small_grid():
+    # Default-run check of the 4-state path on 11^4; the 21^4 goal is the slow test below.
+    mean, mx = lqr_errors(4, 11, lam=0.5, ubound=8.0, hamiltonian="local_local_lf")
+    assert mean < 0.01 and mx < 0.01, (mean, mx)  # measured 8e-4, 2.3e-3 (local_lf: 0.90, 2.8)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("d,n,lam,ubound,bound", [(4, 21, 0.1, 8.0, 0.01), (5, 11, 0.5, 8.0, 0.02)])
+def test_lqr_4_and_5_state_riccati(d, n, lam, ubound, bound):
+    # Issue 15 goal: 4-state LQR at 21^4, mean relative error <= 1 % on the inner half-box.
+    mean, mx = lqr_errors(d, n, lam, ubound, "local_local_lf")
+    assert mean <= bound, (mean, mx)

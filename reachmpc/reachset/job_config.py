@@ -120,10 +120,13 @@ class ReachSection:
 class JobSection:
     checkpoint_chunks: int = 25  # checkpoint after this many chunks ...
     checkpoint_seconds: float = 30.0  # ... or this many wall-clock seconds, whichever first
+    devices: int = 1  # JAX devices the solve is split over (hjb.SolverSettings.devices; same table)
 
     def __post_init__(self):
         check(self.checkpoint_chunks >= 1, "checkpoint_chunks", "must be >= 1")
         check(self.checkpoint_seconds > 0, "checkpoint_seconds", "must be > 0 s")
+        check(isinstance(self.devices, int) and not isinstance(self.devices, bool) and self.devices >= 1,
+              "devices", "must be an integer >= 1 (JAX devices to split the solve over)")
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,16 @@ class PrecomputeConfig:
         return out
 
     def settings(self):
-        return self.solver.settings()
+        from dataclasses import replace
+
+        if self.job.devices > 1:
+            import jax
+
+            have = len(jax.devices())
+            check(self.job.devices <= have, "job.devices",
+                  f"{self.job.devices} requested but JAX sees {have}; use <= {have} (CPU: set "
+                  "XLA_FLAGS=--xla_force_host_platform_device_count=N before starting)")
+        return replace(self.solver.settings(), devices=self.job.devices)
 
     def scenario_path(self) -> Path | None:
         """The scenario TOML (relative paths resolved against the config's folder), or ``None``

@@ -27,7 +27,8 @@ def format_summary(s: dict, out) -> str:
 
 def cmd_precompute(args) -> int:
     """CLI entry (``reachmpc precompute``)."""
-    overrides = [parse_override(t) for t in (args.set or [])]
+    sets = list(args.set or []) + ([f"job.devices={args.devices}"] if args.devices else [])
+    overrides = [parse_override(t) for t in sets]
     cfg = load_config(args.config, overrides)
     cmd = f"reachmpc precompute {args.config} --out {args.out}" + "".join(f" --set {t}" for t in (args.set or []))
     try:
@@ -60,5 +61,7 @@ def add_parser(sub):
     p.add_argument("--force", action="store_true",
                    help="run even if the estimated step count or wall time is beyond the limit")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="split the HJB solve over N JAX devices (same as --set job.devices=N; docs/design.md 8.6)")
     p.set_defaults(func=cmd_precompute)
     return p
