@@ -212,7 +212,7 @@ def test_lqr_4_state_local_local_lf_small_grid():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("d,n,lam,ubound,bound", [(4, 21, 0.1, 8.0, 0.01), (5, 11, 0.5, 8.0, 0.02)])
+@pytest.mark.parametrize("d,n,lam,ubound,bound", [(4, 21, 0.1, 8.0, 0.01), (5, 11, 0.5, 8.0, 0.01)])
 def test_lqr_4_and_5_state_riccati(d, n, lam, ubound, bound):
     # Issue 15 goal: 4-state LQR at 21^4, mean relative error <= 1 % on the inner half-box.
     mean, mx = lqr_errors(d, n, lam, ubound, "local_local_lf")
