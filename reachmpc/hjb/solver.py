@@ -57,7 +57,6 @@ import numpy as np
 from jax import lax
 
 from .dynamics import Dynamics
-from .boundary import pad_axis
 from .grid import Grid
 from .hamiltonian import Dissipation, lax_friedrichs_rate
 from .schemes import Scheme, derivatives_from_differences, differences, one_sided_derivatives
@@ -297,7 +296,6 @@ class _Block:
         self.row_size = math.prod(grid.shape[1:])
         self.size = rows * self.row_size
         self.padded = rows != grid.shape[0]
-        self.sharded = rows != grid.shape[0] or not isinstance(offset, int)
 
     def states(self, dtype):
         g = self.grid
@@ -358,7 +356,7 @@ def _program(v0, times, target, constraint, fixed_mask, cscale, tol, block: _Blo
                                              for i in block.indices()))
     strides = [math.prod(grid.shape[ax + 1:]) for ax in range(grid.ndim)]
     base = block.halo * block.row_size
-    wrapped0 = grid.periodic[0] or not block.sharded  # axis 0's extra rows hold its neighbours
+    wrapped0 = grid.periodic[0]  # axis 0's extra rows hold its neighbours (else ghosts by selects)
 
     def spatial(ext):
         # One buffer: the block with `halo` rows before and after it (the neighbouring blocks'
@@ -458,10 +456,8 @@ def _solve_jit(
             def exchange(w):
                 return jnp.take(w.reshape(n0, row), rows, axis=0).reshape(-1)
         else:
-            bc0 = grid.boundary[0]
-
-            def exchange(w):  # ghost rows of axis 0 in the buffer itself (pad_axis' formulas)
-                return pad_axis(w.reshape(n0, row), 0, halo, bc0).reshape(-1)
+            def exchange(w):  # axis 0's ghosts come from the selects, exactly as on several devices
+                return jnp.pad(w, (halo * row, halo * row))
 
         block = _Block(grid, n0, 0, halo, exchange, lambda x: x)
         return _program(v0, times, target, constraint, fixed_mask, cscale, tol, block, **static)
