@@ -56,13 +56,14 @@ t0 = time.perf_counter()
 sol = hjb.solve(grid, dyn, V, [0.0, -case["time"]], settings=settings, discount=discount)
 np.asarray(sol.final)
 t_first = time.perf_counter() - t0
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 sol = hjb.solve(grid, dyn, np.asarray(sol.final), [0.0, -case["time"]], settings=settings, discount=discount)
 np.asarray(sol.final)
-wall = time.perf_counter() - t0
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 print(json.dumps({"points": grid.size, "steps": sol.steps, "dt": sol.dt, "wall_s": wall,
                   "compile_and_first_s": t_first, "s_per_step": wall / sol.steps,
-                  "updates_per_s": grid.size * sol.steps / wall,
+                  "updates_per_s": grid.size * sol.steps / wall, "cpu_s": cpu,
+                  "updates_per_cpu_s": grid.size * sol.steps / cpu,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -131,7 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     args = ap.parse_args(argv)
     rows = []
-    print(f"{'case':<34}{'dims':>5}{'points':>11}{'steps':>7}{'s/step':>10}{'Mupd/s':>9}{'peak MB':>9}")
+    print(f"{'case':<34}{'dims':>5}{'points':>11}{'steps':>7}{'s/step':>10}{'Mupd/s':>9}{'Mupd/cpu-s':>11}"
+          f"{'peak MB':>9}")
     for c in cases(args.quick):
         res = subprocess.run([sys.executable, "-c", CHILD, json.dumps(c)], capture_output=True, text=True)
         if res.returncode != 0:
@@ -140,10 +142,12 @@ def main(argv=None) -> int:
         r = {**c, **json.loads(res.stdout.strip().splitlines()[-1])}
         rows.append(r)
         print(f"{c['label']:<34}{c['dims']:>5}{r['points']:>11,}{r['steps']:>7}{r['s_per_step']:>10.4f}"
-              f"{r['updates_per_s'] / 1e6:>9.2f}{r['peak_rss_mb']:>9.0f}", flush=True)
+              f"{r['updates_per_s'] / 1e6:>9.2f}{r['updates_per_cpu_s'] / 1e6:>11.2f}{r['peak_rss_mb']:>9.0f}", flush=True)
     chain = {r["dims"]: r for r in rows if r["kind"] == "chain"}  # last (largest) grid per dimension
     ratio = chain[6]["updates_per_s"] / chain[3]["updates_per_s"]
-    print(f"throughput 6-axis / 3-axis (chain, per point): {ratio:.2f}")
+    # per CPU second of the process (all threads): less sensitive to other jobs on a shared box
+    ratio_cpu = chain[6]["updates_per_cpu_s"] / chain[3]["updates_per_cpu_s"]
+    print(f"throughput 6-axis / 3-axis (chain, per point): {ratio:.2f} wall, {ratio_cpu:.2f} per CPU second")
     sh = sharded_case(args.quick)
     print(f"sharded chain 3-D {sh['points']:,} points: 1 device {sh['wall_s_1']:.2f} s, 2 devices "
           f"{sh['wall_s_2']:.2f} s ({sh['steps_1']} steps), max |dV| / max |V| = {sh['max_abs_diff_rel']:.1e}")
@@ -151,7 +155,8 @@ def main(argv=None) -> int:
     goals = [
         {"goal": "6-axis point-updates/s within 2x of 3-axis (ENO2 + RK2, >= 1 M points each)",
          "met": bool(ratio >= 0.5 and big),
-         "detail": f"ratio {ratio:.2f} at {chain[6]['points']:,} / {chain[3]['points']:,} points"
+         "detail": f"ratio {ratio:.2f} (per CPU second {ratio_cpu:.2f}) at {chain[6]['points']:,} / "
+                   f"{chain[3]['points']:,} points"
                    + ("" if big else " (--quick: grids under 1 M points, goal not assessed)")},
         {"goal": "2-device sharded solve equals the 1-device solve (max |dV| <= 1e-5 max |V|), wall time beside it",
          "met": bool(sh["max_abs_diff_rel"] <= 1e-5 and sh["steps_1"] == sh["steps_2"]),
@@ -163,6 +168,7 @@ def main(argv=None) -> int:
         from reachmpc.cli import write_json_atomic
 
         write_json_atomic(args.json, {"quick": args.quick, "cases": rows, "throughput_ratio_6_to_3": ratio,
+                                      "throughput_ratio_6_to_3_cpu": ratio_cpu,
                                       "sharded": sh, "goals": goals})
         print(f"wrote {args.json}")
     return 0
