@@ -82,7 +82,7 @@ def _mission_run(make, sc, seed):
     st = res.step_times[1:].ravel() * 1e3
     return {**metrics(res), **cost_parts(res), "collisions": res.collisions,
             "min_obstacle_distance": res.min_obstacle_distance, "median_ms": float(np.median(st)),
-            "max_ms": float(np.max(res.step_times) * 1e3),
+            "max_ms": float(np.max(st)), "first_step_ms": float(np.max(res.step_times[0]) * 1e3),
             "finite": bool(np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.tau)))}
 
 
@@ -110,6 +110,7 @@ def run_missions(ctrls_of, names, seeds, jobs, quick, sweep=None):
                                                                 "C_form", "median_ms")}
             d.update(C_values=[r["C"] for r in rs], collisions=int(sum(r["collisions"] for r in rs)),
                      max_ms=float(max(r["max_ms"] for r in rs)),
+                     first_step_ms=float(max(r["first_step_ms"] for r in rs)),
                      finite=all(r["finite"] for r in rs))
             summary[name][cname] = d
     return summary
@@ -146,7 +147,7 @@ def mission(make, sc, seed=0):
     st = res.step_times[1:].ravel() * 1e3
     return {**m, "collisions": res.collisions, "min_obstacle_distance": res.min_obstacle_distance,
             "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
-            "max_ms": float(np.max(res.step_times) * 1e3),
+            "max_ms": float(np.max(st)), "first_step_ms": float(np.max(res.step_times[0]) * 1e3),
             "message_bytes": res.max_message_bytes, "fallbacks": res.fallback_count,
             "local_updates": [r.stats for r in res.local_updates]}
 
@@ -279,7 +280,9 @@ def speed_goals(out, T, wall_s, quick):
     shown = bool(mis) and all("max_ms" in r for r in mis)
     steps_all = steps + [r["max_ms"] for r in mis if "max_ms" in r]
     worst = max(steps_all)
-    covered = ("speed runs and missions" if shown else
+    first = max((r.get("first_step_ms", 0.0) for r in mis), default=0.0)
+    covered = (f"speed runs and missions, warm: every step after the first; first steps (set-up, compilation "
+               f"in a fresh process) up to {first:.0f} ms, reported apart" if shown else
                f"speed runs only: {max(steps):.1f} ms; the missions report no largest step (max_ms)")
     flat = sp[ns[-1]]["reachset"]["median_ms"] / sp[ns[0]]["reachset"]["median_ms"]
     goals = [
