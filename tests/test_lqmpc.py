@@ -252,3 +252,58 @@ def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
     for k in mn:
         assert abs(mn[k] - mo[k]) <= 1e-3 * abs(mo[k]) + 1e-9, (k, mn[k], mo[k])
     assert new.collisions == old.collisions
+
+
+# ------------------------------------------------------------------ issue 13: OSQP's C output
+def _lq(sc):
+    c = LQMPC()
+    c.reset(Setup.for_vehicle(sc, 0))
+    return c
+
+
+def test_osqp_kkt_message_never_reaches_the_terminal_and_is_counted(capfd, monkeypatch):
+    """A matrix update OSQP cannot factorise (Phi scaled by 1e200: the KKT pivots overflow) makes
+    its C code print "new KKT matrix is not quasidefinite"; the controller keeps it off fd 1 and 2,
+    counts it, falls back to the shifted plan with a valid command, and the next step solves."""
+    import osqp
+
+    sc = side_by_side(duration=10.0)
+    probe = _lq(sc)
+    bad = probe.qp._Ax.copy()
+    bad[probe.qp._pos_phi] *= 1e200
+    # the unguarded call does print (so the property below is not vacuous) ...
+    flag = probe.qp._ext.update_data_mat(P_x=None, P_i=None, A_x=bad, A_i=None)
+    out = capfd.readouterr()
+    assert flag and "not quasidefinite" in out.out + out.err
+
+    c = _lq(sc)
+    x0 = sc.initial_states()[0]
+    d0 = c.decide(0.0, x0, [])
+    assert d0.fallback is None and c.osqp_statuses == {"solved": 1}
+    real = c.qp.write_A
+    monkeypatch.setattr(c.qp, "write_A", lambda *a: real(*a) * np.where(
+        np.isin(np.arange(c.qp._Ax.size), c.qp._pos_phi), 1e200, 1.0))
+    d1 = c.decide(0.5, x0, [])
+    out = capfd.readouterr()
+    assert out.out == "" and out.err == ""  # ... the guarded one does not
+    assert d1.fallback == "qp_kkt_not_quasidefinite" and c.osqp_statuses["kkt_not_quasidefinite"] == 1
+    assert np.all(np.isfinite(d1.tau)) and np.all(d1.tau >= LAUV.tau_lb) and np.all(d1.tau <= LAUV.tau_ub)
+    assert d1.info["osqp_statuses"]["kkt_not_quasidefinite"] == 1
+    monkeypatch.setattr(c.qp, "write_A", real)
+    d2 = c.decide(1.0, x0, [])
+    assert d2.fallback is None and c.qp.update_ok and c.osqp_statuses["solved"] >= 2
+    assert sum(c.osqp_statuses.values()) == c.n_solves == 3  # 2 solves + 1 refused update (no solve)
+    assert isinstance(osqp.OSQP, type)  # the module-level import is the one the QP uses
+    import sys
+
+    assert sys.stdout is not c.qp._quiet.sink  # restored
+
+
+def test_osqp_statuses_count_every_solve_of_a_mission():
+    sc = side_by_side(duration=10.0)
+    ctrls = [_lq(sc) for _ in range(sc.n)]
+    res = simulate(sc, ctrls)
+    for c in ctrls:
+        assert sum(c.osqp_statuses.values()) == c.n_solves > 0
+    n_fb = sum(bool(f) for step in res.fallbacks for f in step)
+    assert sum(c.osqp_statuses.get("solved", 0) for c in ctrls) == sum(c.n_solves for c in ctrls) - n_fb

@@ -31,8 +31,10 @@ warm-starts. State bounds and obstacle half-planes carry free slacks with a larg
 penalty, so disturbances cannot make the QP infeasible. A step whose status is not ``solved``
 (infeasible, max-iter, ...) falls back to the shifted previous plan, clipped to the bounds, and
 is counted: ``Decision.fallback`` names the failed solve (``"qp_"`` and OSQP's status, e.g.
-``"qp_maximum_iterations_reached"``, or ``"qp_non_finite"``), ``Decision.info["n_fallback"]``
-counts them.
+``"qp_maximum_iterations_reached"``, ``"qp_kkt_not_quasidefinite"`` for a matrix update OSQP
+could not factorise, or ``"qp_non_finite"``), ``Decision.info["n_fallback"]`` counts them and
+``Decision.info["osqp_statuses"]`` (also :attr:`LQMPC.osqp_statuses`) counts every OSQP status so
+far; OSQP's own C-level messages are kept off the terminal (:mod:`reachmpc.lqmpc.qp`).
 
 Neighbour data (steps 2-3). Every step sends the own state and the first ``plan_steps`` planned
 inputs (:func:`reachmpc.control.messages.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
@@ -72,7 +74,7 @@ from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
 from reachmpc.vehicle.model import NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
-from reachmpc.lqmpc.qp import OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, SparseQP  # noqa: F401 (re-export)
+from reachmpc.lqmpc.qp import KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, SparseQP  # noqa: F401 (re-export)
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
 from reachmpc.mission.paths import as_state, sample_index
 
@@ -185,6 +187,11 @@ class LQMPC(Controller):
         self.n_fallback = self.n_solves = 0
         self._z = self._y = None  # last QP solution (deviations) for the shifted warm start
         self._sides = np.zeros((self.nV, self.nO), int)  # passing sides, 0 = not chosen yet
+
+    @property
+    def osqp_statuses(self):
+        """OSQP status -> solves so far (and ``"kkt_not_quasidefinite"`` -> refused matrix updates)."""
+        return self.qp.statuses
 
     def _cover_reference(self, m):
         """Make ``xref, tref, dref`` cover grid steps ``0 .. m + N + 1`` (issue 14 item 8)."""
@@ -347,7 +354,7 @@ class LQMPC(Controller):
         t3 = time.perf_counter()
         self.n_solves += 1
         solved = inf.status_val == osqp.SolverStatus.OSQP_SOLVED
-        ok = solved and np.all(np.isfinite(z))
+        ok = solved and self.qp.update_ok and np.all(np.isfinite(z))
         if ok:
             self.plan_tau = np.clip(tau_nom + z[self.U], self._lb, self._ub)
             self.plan_x = xbar.copy()
@@ -358,11 +365,13 @@ class LQMPC(Controller):
             self.plan_tau, self.plan_x = tau_shift, xbar
             self._z = self._y = None
         self.t_solve = t
-        fallback = None if ok else "qp_" + ("non_finite" if solved else str(inf.status)).replace(" ", "_")
-        return fallback, {"status": inf.status, "iters": int(inf.iter), "t_osqp_ms": 1e3 * inf.solve_time,
+        fallback = None if ok else "qp_" + (KKT_FAILED if not self.qp.update_ok else "non_finite" if solved
+                                            else str(inf.status)).replace(" ", "_")
+        kkt_ok = self.qp.update_ok
+        return fallback, {"status": inf.status if kkt_ok else KKT_FAILED, "iters": int(inf.iter) if kkt_ok else 0, "t_osqp_ms": 1e3 * inf.solve_time,
                           "t_osqp_update_ms": 1e3 * inf.update_time,
                           "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
-                          "t_solve_ms": 1e3 * (t3 - t2)}
+                          "t_solve_ms": 1e3 * (t3 - t2), "osqp_statuses": dict(self.qp.statuses)}
 
     def _vectors(self, t, m, xbar, tau_nom):
         """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory (all blocks,

@@ -7,9 +7,19 @@ mirror the variable layout: dynamics ``Phi_k dx_k + Psi_k dtau_k - dx_{k+1} = 0`
 indices, the input box on ``U``'s, ``dx - s`` within the state box on ``Sb``'s and
 ``n . dp + s >= b`` on ``So``'s. The sparsity pattern and the cost Hessian ``P`` are fixed at
 setup; every step writes the values ``Ax`` of the pattern and ``q, l, u`` and warm-starts.
+
+OSQP's C code prints its errors (e.g. ``new KKT matrix is not quasidefinite`` when a matrix
+update cannot be factorised) through ``PySys_WriteStdout``, i.e. to Python's ``sys.stdout``;
+with ``verbose=False`` nothing else is printed. :func:`quiet_osqp` points ``sys.stdout`` at a sink
+around setup, every matrix update and every solve (two attribute assignments each), so no
+such line reaches the user; a failed update is counted instead (:attr:`SparseQP.statuses`, key
+``"kkt_not_quasidefinite"``) and the step falls back. Every solve's OSQP status is counted there too.
 """
 
 from __future__ import annotations
+
+import sys
+from collections import Counter
 
 import numpy as np
 import osqp
@@ -26,6 +36,43 @@ OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
 #: wall-clock rule): the reference path of the tests.
 OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
                             warm_starting=True, verbose=False, adaptive_rho=True)
+
+
+class _Sink:
+    """A ``sys.stdout`` stand-in that keeps the last text written (OSQP's C messages)."""
+
+    def __init__(self):
+        self.text = ""
+
+    def write(self, text):
+        self.text += text
+        return len(text)
+
+    def flush(self):
+        pass
+
+
+class quiet_osqp:
+    """Context manager: OSQP's C-level messages (written to ``sys.stdout``) go to a sink, kept in
+    :attr:`text` instead of reaching the terminal."""
+
+    __slots__ = ("sink", "saved")
+
+    def __init__(self):
+        self.sink = _Sink()
+
+    def __enter__(self):
+        self.saved = sys.stdout
+        sys.stdout = self.sink
+        return self.sink
+
+    def __exit__(self, *exc):
+        sys.stdout = self.saved
+        return False
+
+
+#: the count key of a matrix update OSQP could not factorise
+KKT_FAILED = "kkt_not_quasidefinite"
 
 
 class SparseQP:
@@ -132,10 +179,17 @@ class SparseQP:
         # initial matrix values (the caller's linearisation, no obstacle normals yet)
         self._Ax = self.A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
         self.solver = osqp.OSQP()
-        self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
-                          -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
+        with quiet_osqp():
+            self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
+                              -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
         self._ext = self.solver._solver  # the compiled solver: skips the wrapper's per-call checks
         self._infty = float(self.solver.constant("OSQP_INFTY"))
+        #: OSQP status of every solve (its status string) and failed matrix updates
+        #: (:data:`KKT_FAILED`), counted over the QP's life
+        self.statuses = Counter()
+        #: False after a matrix update OSQP refused (the next solve is not trusted)
+        self.update_ok = True
+        self._quiet = quiet_osqp()
 
     def _layout(self):
         N, nO, nV = self.N, self.nO, self.nV
@@ -180,7 +234,15 @@ class SparseQP:
         l = np.maximum(l, -inf)
         u = np.minimum(u, inf)
         self._ext.update_data_vec(q=q, l=l, u=u)
-        self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+        saved, sys.stdout = sys.stdout, self._quiet.sink  # OSQP's C errors print here (module doc)
+        try:
+            flag = self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+        finally:
+            sys.stdout = saved
+        self.update_ok = not flag
+        if flag:
+            self.statuses[KKT_FAILED] += 1
+            self._quiet.sink.text = ""
         self._Ax, self._q, self._l, self._u = Ax, q, l, u
 
     def shifted(self, v, s: int):
@@ -191,12 +253,23 @@ class SparseQP:
     def solve(self, x0=None, y0=None):
         """Warm-start and solve: primal at ``x0`` (zeros if None: the nominal), dual at ``y0``
         (None: OSQP keeps its last dual iterate). Returns ``(x, y, info)``, OSQP's solution and
-        info object read from the compiled solver."""
+        info object read from the compiled solver; after a refused matrix update (``update_ok``
+        False) no solve runs and ``x, y`` are None."""
+        if not self.update_ok:  # OSQP refused the matrix (counted in update): nothing to solve;
+            # the next solve starts from zero duals, not from this data's iterates
+            self._ext.warm_start(np.zeros(self.nz), np.zeros(self.nz))
+            return None, None, self._ext.info
         self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
-        self._ext.solve()
+        saved, sys.stdout = sys.stdout, self._quiet.sink
+        try:
+            self._ext.solve()
+        finally:
+            sys.stdout = saved
         sol = self._ext.solution
         self._z, self._y = np.array(sol.x), np.array(sol.y)
-        return self._z, self._y, self._ext.info
+        info = self._ext.info
+        self.statuses[info.status] += 1
+        return self._z, self._y, info
 
     def data(self):
         """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and

@@ -89,6 +89,7 @@ class SimResult:
     min_obstacle_distance: float = float("inf")
     collisions: int = 0
     navigation: dict = field(default_factory=dict)  # Navigation.summary() (estimate errors, fixes)
+    faults: dict = field(default_factory=dict)  # FaultyChannel.fault_counts() when faults were injected
 
     @property
     def n(self) -> int:
@@ -128,12 +129,14 @@ def channel_config(sc) -> ChannelConfig:
     )
 
 
-def simulate(scenario, controllers, seed: int | None = None, progress: bool = False) -> SimResult:
+def simulate(scenario, controllers, seed: int | None = None, progress: bool = False, faults=None) -> SimResult:
     """Run ``scenario`` closed loop with one :class:`Controller` per vehicle.
 
     ``controllers`` is a list of ``n`` controllers or a callable ``i -> Controller``. ``seed``
     overrides the scenario's seed. Raises :class:`ControllerError` on a non-finite or
     out-of-bounds command (naming the vehicle and time) instead of integrating garbage.
+    ``faults`` (a :class:`reachmpc.sim.faults.PayloadFaults`) damages delivered messages, from a
+    random stream of its own (the run's losses, delays and noise are those without it).
     """
     sc = scenario
     n, p = sc.n, sc.params
@@ -160,6 +163,8 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
     xs[0] = x
     # navigation (issue 11): controllers see nav.x_hat, never x (reachmpc/sim/navigation.py)
     nav = Navigation.for_scenario(sc, x, np.random.default_rng(ss.spawn(1)[0]), channel_config(sc))
+    if faults is not None:
+        channel = faults.wrap(channel, np.random.default_rng(ss.spawn(1)[0]))
     lb, ub = p.tau_lb, p.tau_ub
     tol = 1e-9 * np.maximum(1.0, np.abs(ub))
     lo0, lo1 = (float(v) for v in lb - tol)
@@ -242,4 +247,5 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool = Fa
         min_obstacle_distance=min_dist,
         collisions=collisions,
         navigation=nav.summary(),
+        faults=channel.fault_counts() if faults is not None else {},
     )
