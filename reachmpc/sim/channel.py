@@ -26,7 +26,7 @@ import numpy as np
 
 from reachmpc.control.messages import Message
 from reachmpc.sim.losses import (  # noqa: F401 (the loss models are importable from here too)
-    DUNE_MAX_RANGE, Bernoulli, DuneRange, GilbertElliott, LinkState, NoLoss, _check_prob)
+    DUNE_MAX_RANGE, Bernoulli, DuneRange, GilbertElliott, LinkState, NoLoss, _check_number, _check_prob)
 
 #: Speed of sound in sea water, m/s (reference file; DUNE simulated modem).
 SOUND_SPEED = 1500.0
@@ -122,14 +122,10 @@ class ChannelConfig:
     dropout_schedule: object = ()
 
     def __post_init__(self):
-        if not self.sound_speed > 0:
-            raise ValueError(f"sound_speed must be > 0, got {self.sound_speed!r}")
-        if self.bit_rate is not None and not self.bit_rate > 0:
-            raise ValueError(f"bit_rate must be > 0 or None, got {self.bit_rate!r}")
-        if self.fixed_delay is not None and not self.fixed_delay >= 0:
-            raise ValueError(f"fixed_delay must be >= 0 or None, got {self.fixed_delay!r}")
-        if not self.jitter_std >= 0:
-            raise ValueError(f"jitter_std must be >= 0, got {self.jitter_std!r}")
+        _check_number("sound_speed", self.sound_speed, positive=True)
+        _check_number("bit_rate", self.bit_rate, positive=True, none=True)
+        _check_number("fixed_delay", self.fixed_delay, none=True)
+        _check_number("jitter_std", self.jitter_std)
         _check_prob("duplicate_prob", self.duplicate_prob)
         if not hasattr(self.loss, "delivered"):
             raise TypeError(f"loss must be a loss model with .delivered(), got {self.loss!r}")
@@ -140,8 +136,12 @@ class ChannelConfig:
         )
         norm = []
         for link, windows in items:
-            s, r = (int(v) for v in link)
-            ws = tuple(sorted((float(a), float(b)) for a, b in windows))
+            try:
+                s, r = (int(v) for v in link)
+                ws = tuple(sorted((float(a), float(b)) for a, b in windows))
+            except (TypeError, ValueError):
+                raise ValueError(f"dropout_schedule: expected {{(sender, receiver): [(t_start, t_end), ...]}}, "
+                                 f"got {link!r}: {windows!r}") from None
             if any(not a <= b for a, b in ws):
                 raise ValueError(f"dropout window with t_start > t_end on link {(s, r)}: {ws}")
             norm.append(((s, r), ws))

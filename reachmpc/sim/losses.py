@@ -8,6 +8,7 @@ modem (LSTS/dune ``Simulators/AcousticModem``), max range 3000 m, delivery proba
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 #: DUNE simulated modem maximum range, m.
@@ -121,8 +122,7 @@ class DuneRange:
 
     def __post_init__(self):
         for name in ("sigma_d", "sigma_s", "max_range"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"DuneRange.{name} must be > 0, got {getattr(self, name)!r}")
+            _check_number(f"DuneRange.{name}", getattr(self, name), positive=True)
 
     def p_delivery(self, distance: float, size_bytes: int) -> float:
         """Delivery probability for a message of ``size_bytes`` over ``distance`` metres."""
@@ -141,6 +141,21 @@ class DuneRange:
         return bool(rng.random() < self.p_delivery(distance, size_bytes))
 
 
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
 def _check_prob(name, p):
-    if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
+    if not (_is_real(p) and 0.0 <= p <= 1.0):
         raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
+
+
+def _check_number(name, v, *, positive=False, none=False):
+    """One-line ValueError unless ``v`` is a finite real number ``> 0`` (``positive``) or ``>= 0``
+    (None also allowed with ``none``)."""
+    if none and v is None:
+        return
+    ok = _is_real(v) and math.isfinite(v) and (v > 0 if positive else v >= 0)
+    if not ok:
+        rule = "a finite number " + ("> 0" if positive else ">= 0") + (" or None" if none else "")
+        raise ValueError(f"{name} must be {rule}, got {v!r}")
