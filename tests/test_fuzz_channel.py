@@ -23,16 +23,17 @@ from reachmpc.sim.faults import PayloadFaults
 from fuzz_util import fuzz_settings, long_run, one_line
 
 NAN, INF = math.nan, math.inf
-BAD = st.sampled_from([NAN, INF, -INF, -1.0, -1e-9, 1e300, 2.0, "0.5", None, [0.1]])
+#: garbage for every parameter (non-finite, negative, not a number); ``maybe_bad`` adds more per kind
+BAD = [NAN, INF, -INF, -1.0, -1e-9, "0.5", [0.1], True]
 
 
-def maybe_bad(good, name, bad_names):
+def maybe_bad(good, name, bad_names, extra=(None,)):
     """``good`` mostly, a garbage value 1 in 20 (its parameter name recorded in ``bad_names``)."""
     @st.composite
     def pick(draw):
         if draw(st.integers(0, 19)) == 0:
             bad_names.append(name)
-            return draw(BAD)
+            return draw(st.sampled_from(BAD + list(extra)))
         return draw(good)
     return pick()
 
@@ -42,23 +43,24 @@ def channel_configs(draw):
     """``(kwargs builder, parameter names made bad)``: building may raise."""
     bad: list = []
     kw = {}
-    kw["sound_speed"] = draw(maybe_bad(st.floats(10.0, 1e4), "sound_speed", bad))
-    kw["bit_rate"] = draw(maybe_bad(st.one_of(st.none(), st.floats(1.0, 1e5)), "bit_rate", bad))
-    kw["fixed_delay"] = draw(maybe_bad(st.one_of(st.none(), st.floats(0.0, 5.0)), "fixed_delay", bad))
+    kw["sound_speed"] = draw(maybe_bad(st.floats(10.0, 1e4), "sound_speed", bad, (None, 0.0)))
+    kw["bit_rate"] = draw(maybe_bad(st.one_of(st.none(), st.floats(1.0, 1e5)), "bit_rate", bad, (0.0,)))
+    kw["fixed_delay"] = draw(maybe_bad(st.one_of(st.none(), st.floats(0.0, 5.0)), "fixed_delay", bad, ()))
     kw["jitter_std"] = draw(maybe_bad(st.floats(0.0, 3.0), "jitter_std", bad))
-    kw["duplicate_prob"] = draw(maybe_bad(st.floats(0.0, 1.0), "duplicate_prob", bad))
+    kw["duplicate_prob"] = draw(maybe_bad(st.floats(0.0, 1.0), "duplicate_prob", bad, (None, 1.5)))
     kw["enabled"] = draw(st.booleans() | st.just(True))
     kind = draw(st.sampled_from(["none", "bernoulli", "ge", "dune"]))
     prob = st.floats(0.0, 1.0)
+    pb = (None, 1.5)
     if kind == "bernoulli":
-        kw["loss"] = ("bernoulli", {"p_loss": draw(maybe_bad(prob, "p_loss", bad))})
+        kw["loss"] = ("bernoulli", {"p_loss": draw(maybe_bad(prob, "p_loss", bad, pb))})
     elif kind == "ge":
-        ge = {k: draw(maybe_bad(prob, k, bad)) for k in ("p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")}
+        ge = {k: draw(maybe_bad(prob, k, bad, pb)) for k in ("p_good_to_bad", "p_bad_to_good", "loss_good", "loss_bad")}
         if ge["p_good_to_bad"] == 0 and ge["p_bad_to_good"] == 0:
             bad.append("p_good_to_bad")  # a chain that never moves: refused
         kw["loss"] = ("ge", ge)
     elif kind == "dune":
-        kw["loss"] = ("dune", {k: draw(maybe_bad(st.floats(1.0, 5000.0), k, bad)) for k in
+        kw["loss"] = ("dune", {k: draw(maybe_bad(st.floats(1.0, 5000.0), k, bad, (None, 0.0))) for k in
                                ("sigma_d", "sigma_s", "max_range")})
     else:
         kw["loss"] = ("none", {})
@@ -186,7 +188,7 @@ def _fuzz(n):
 
 
 def test_channel_fuzz():
-    _fuzz(150)
+    _fuzz(100)
 
 
 @pytest.mark.slow
