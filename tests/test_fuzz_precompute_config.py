@@ -4,8 +4,8 @@ Properties: every generated config is either refused with one :class:`ConfigErro
 names the edited field (``section.key``, or the scenario it points to), or accepted; an accepted
 config sets up (:func:`make_setup`) or is refused the same way, and a few accepted ones are run
 to the end (:func:`run_precompute`, tiny grids, at most a few chunks, under a watchdog): they
-finish with a table that loads, or are refused by the cost guard, never raise anything else or
-hang.
+finish with a table that loads and nothing else left next to it (no temp file, no checkpoint), or
+are refused by the cost guard, never raise anything else or hang.
 """
 
 import math
@@ -135,6 +135,8 @@ def _fuzz(n, n_run, tmp_path):
         finally:
             signal.alarm(0)
             signal.signal(signal.SIGALRM, old)
+        left = [p.name for p in out.parent.iterdir() if p.name.startswith(".") or "checkpoint" in p.name]
+        assert not left, left  # no temp files or checkpoint left next to a finished table
         t = load_table(out)
         assert t.spec.shape == tuple(cfg.grid[a] if isinstance(cfg.grid[a], int) else cfg.grid[a][2]
                                      for a in t.spec.axis_names)
