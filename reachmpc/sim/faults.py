@@ -102,6 +102,8 @@ class FaultyChannel:
         self.non_finite_sent = 0  # messages handed to send() with a NaN / inf payload (should be 0)
 
     def __getattr__(self, name):  # pending, next_arrival, dropped_times, stats, link, config
+        if name == "inner":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
     def send(self, sender, receiver, t, payload, size_bytes, distance):
