@@ -39,13 +39,13 @@ OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing
 
 
 class _Sink:
-    """A ``sys.stdout`` stand-in that keeps the last text written (OSQP's C messages)."""
+    """A ``sys.stdout`` stand-in that keeps the last 1,000 characters written (OSQP's C messages)."""
 
     def __init__(self):
         self.text = ""
 
     def write(self, text):
-        self.text += text
+        self.text = (self.text + text)[-1000:]
         return len(text)
 
     def flush(self):
