@@ -97,7 +97,7 @@ def obstacle_case(rng, duration: float | None):
     speed, along = d["reference"]["speed"], [o[0] for o in d["formation"]["offsets"]]
     clearance = rng.uniform(15.0, 35.0)
     front = poly[:, 0].min() - ob.get("safety_radius", 0.0)
-    ob["appear_time"] = round(max(0.0, (front - clearance - max(along)) / speed), 2)
+    ob["appear_time"] = round(float(max(0.0, (front - clearance - max(along)) / speed)), 2)
     back = poly[:, 0].max() + ob.get("safety_radius", 0.0)
     d["duration"] = duration or float(np.ceil((back + 10.0 - min(along)) / speed / d["mpc"]["T"]) * d["mpc"]["T"])
     d["seed"] = int(rng.integers(0, 2**31))
@@ -167,6 +167,8 @@ def main(argv=None):
              for cname, make in ctrls.items()]
     from joblib import Parallel, delayed
 
+    for _, d, _, params in cases:
+        params["seed"] = d["seed"]  # with the rest of params, enough to rebuild the run
     results = Parallel(n_jobs=args.jobs)(delayed(run_case)(make, d, faults) for _, _, make, d, faults, _ in tasks)
     wall = time.perf_counter() - t0
     per: dict = {}
