@@ -224,3 +224,19 @@ def test_fault_wrapper_keeps_clean_messages_and_damages_the_wire_image():
                                                np.random.default_rng(2))
     tr.send(0, 1, 0.0, payload, size, 10.0)
     assert tr.receive(1, 0.0)[0].payload.size < payload.size
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"fixed_delay": INF}, "fixed_delay"),  # before: accepted, messages never arrived
+    ({"jitter_std": INF}, "jitter_std"),  # before: accepted, infinite arrival times
+    ({"sound_speed": "1500"}, "sound_speed"),  # before: TypeError '>' not supported ...
+    ({"bit_rate": [100.0]}, "bit_rate"),
+    ({"duplicate_prob": True}, "duplicate_prob"),  # before: taken as 1
+    ({"dropout_schedule": {(0, 1): [("x", 1.0)]}}, "dropout_schedule"),  # before: could not convert ...
+    ({"dropout_schedule": {("a", 1): [(0.0, 1.0)]}}, "dropout_schedule"),
+    ({"loss": lambda: DuneRange(sigma_d=INF)}, "DuneRange.sigma_d"),
+])
+def test_channel_parameters_found_by_the_fuzzer(kw, field):
+    with pytest.raises(ValueError) as e:
+        ChannelConfig(**{k: v() if callable(v) else v for k, v in kw.items()})
+    assert one_line(str(e.value)).startswith(field), str(e.value)
