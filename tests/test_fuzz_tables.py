@@ -134,7 +134,8 @@ def _content(folder):
         data = p.read_bytes()
         if f == "manifest.json":
             try:
-                out[f] = json.loads(data.decode())
+                # canonical text, not the dict: True == 1 in Python, not in the file
+                out[f] = json.dumps(json.loads(data.decode()), sort_keys=True)
             except (ValueError, UnicodeDecodeError):
                 out[f] = data
         else:
