@@ -6,7 +6,8 @@ the bad parameter, or accepted with finite nominal delays; a generated stream of
 through an accepted channel (bare, and wrapped in :class:`reachmpc.sim.faults.FaultyChannel`)
 raises only one-line ``ValueError`` for a bad send, never hands out a message before its arrival
 time or one that was not sent, keeps payloads intact (unless damaged on purpose), and conserves
-messages at every point: per link ``sent - lost + duplicated == delivered + in_flight``, with
+messages at every point: per link ``sent - lost - dropped + duplicated == delivered + in_flight +
+waiting`` (half-duplex queues), with
 finite loss rates in [0, 1] (:class:`reachmpc.sim.channel.LinkStats`).
 """
 
@@ -107,7 +108,8 @@ def _conserved(ch):
     for ls in [st_.total, *st_.links.values()]:
         c = ls.counts()
         assert all(isinstance(c[k], int) and c[k] >= 0 for k in c if k != "loss_rate"), c
-        assert c["sent"] - c["lost"] + c["duplicated"] == c["delivered"] + c["in_flight"], c
+        # half-duplex modems (queued frames wait for the transmitter; a bounded queue drops)
+        assert c["sent"] - c["lost"] - c["dropped"] + c["duplicated"] == c["delivered"] + c["in_flight"] + c["waiting"], c
         assert math.isfinite(c["loss_rate"]) and 0.0 <= c["loss_rate"] <= 1.0, c
     return st_
 
@@ -115,6 +117,7 @@ def _conserved(ch):
 def run_stream(ch, events, faulty):
     t = 0.0
     sent = {}  # (sender, receiver, seq) -> (send time, payload)
+    seqs = {}  # per link: the sequence number of its next accepted send (a queued frame returns None)
     for ev in events:
         t += ev[1]
         if ev[0] == "send":
@@ -129,9 +132,13 @@ def run_stream(ch, events, faulty):
                 assert bad, (exc, ev)
                 continue
             assert not bad or not ch.config.enabled, ("accepted a bad send", ev)
+            if ch.config.enabled:
+                seq = seqs.get((s, r), 0)
+                seqs[(s, r)] = seq + 1
+                sent[(s, r, seq)] = (t, payload)
             if m is not None:
                 assert m.arrival_time >= t and math.isfinite(m.arrival_time)
-                sent[(s, r, m.seq)] = (t, payload)
+                assert sent[(s, r, m.seq)][0] == t
         else:
             got = ch.receive(ev[2], t)
             for m in got:

@@ -184,7 +184,9 @@ def _fuzz(tables, tmp_path, n, cli_every):
 def test_table_file_fuzz(tables, tmp_path, capsys):
     _fuzz(tables, tmp_path, 60, 10)
     err = capsys.readouterr().err.strip().splitlines()
-    assert err and all(line.startswith("reachmpc: error: ") and "precompute" in line for line in err), err
+    # the CLI names the fix: the rebuild command, or (a folder `run` did not build) --rebuild
+    assert err and all(line.startswith("reachmpc: error: ") and ("precompute" in line or "--rebuild" in line)
+                       for line in err), err
 
 
 @pytest.mark.slow
