@@ -89,12 +89,23 @@ def test_reject_inside_agrees_with_shapely():
     world = np.zeros((4000, 6))
     world[:, :2] = rng.uniform([-25, -25], [35, 15], size=(4000, 2))
     J = np.zeros(4000)
-    n = reject_inside(packed, state, world, J)
+    n = reject_inside(packed, state, world, J, 0.0)
     mid = 0.5 * (state[:2] + world[:, :2])
     want = np.zeros(4000, bool)
     for g in polys:
         want |= shapely.contains_xy(g, world[:, 0], world[:, 1]) | shapely.contains_xy(g, mid[:, 0], mid[:, 1])
     assert want.sum() > 300 and n == want.sum()
+    np.testing.assert_array_equal(np.isinf(J), want)
+    # with a look-ahead: also the point each endpoint reaches coasting 3 s on its own velocity
+    world[:, 2] = rng.uniform(-np.pi, np.pi, 4000)
+    world[:, 3], world[:, 4] = rng.uniform(0.0, 1.5, 4000), rng.uniform(-0.2, 0.2, 4000)
+    c, sn = np.cos(world[:, 2]), np.sin(world[:, 2])
+    lx, ly = world[:, 0] + 3.0 * (c * world[:, 3] - sn * world[:, 4]), world[:, 1] + 3.0 * (sn * world[:, 3] + c * world[:, 4])
+    for g in polys:
+        want |= shapely.contains_xy(g, lx, ly)
+    J = np.zeros(4000)
+    n = reject_inside(packed, state, world, J, 3.0)
+    assert n == want.sum()
     np.testing.assert_array_equal(np.isinf(J), want)
 
 

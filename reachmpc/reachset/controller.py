@@ -93,7 +93,7 @@ class ReachSetController(Controller):
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
-                 refine_iters: int = 0):
+                 refine_iters: int = 0, obstacle_lookahead: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -105,6 +105,7 @@ class ReachSetController(Controller):
         if not (isinstance(refine_iters, int) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 20):
             raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
         self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
+        self.obstacle_lookahead = bool(obstacle_lookahead)
         self.background_updates = bool(background_updates)
         self.update_latency = update_latency
         self._worker = None
@@ -171,6 +172,8 @@ class ReachSetController(Controller):
         c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
         self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
         self._zero2 = np.zeros(2)
+        # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
+        self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
         if self.refine_iters:
@@ -433,7 +436,7 @@ class ReachSetController(Controller):
                            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                            self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
                            self._obstacle_rings(obstacles), self._VU3, self._drift,
-                           self._current_shift(self.x_ref[k_ref + 1, i]))
+                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -458,7 +461,8 @@ class ReachSetController(Controller):
                     self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
-                    self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]))
+                    self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
+                    self.lookahead)
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)
@@ -615,11 +619,16 @@ class ReachSetController(Controller):
         p = shapely.Point(state[0], state[1])
         mx = 0.5 * (state[0] + world[:, 0])
         my = 0.5 * (state[1] + world[:, 1])
+        c, sn, a = np.cos(world[:, 2]), np.sin(world[:, 2]), self.lookahead
+        lx = world[:, 0] + a * (c * world[:, 3] - sn * world[:, 4])  # the endpoint coasting `lookahead` s
+        ly = world[:, 1] + a * (sn * world[:, 3] + c * world[:, 4])
         for ob in obstacles:
             g = ob.grown
-            if g.distance(p) > reach:
+            if g.distance(p) > reach + a * float(np.max(np.hypot(world[:, 3], world[:, 4]))):
                 continue
             bad = shapely.contains_xy(g, world[:, 0], world[:, 1]) | shapely.contains_xy(g, mx, my)
+            if a > 0:
+                bad |= shapely.contains_xy(g, lx, ly)
             nrej += int(bad.sum())
             J[bad] = np.inf
         if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out

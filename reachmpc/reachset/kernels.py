@@ -249,7 +249,8 @@ def _wrap_pi(a):
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift):
+                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
+                lookahead):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -369,7 +370,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             fy = wy - nbr_pos[j, 1] - nbr_d[j, 1]
             form += L[0] * fx * fx + L[1] * fy * fy
         J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + Tf * form
-    return reject_inside(obstacles, state, world, J)
+    return reject_inside(obstacles, state, world, J, lookahead)
 
 
 def workspace(K: int, d: int) -> tuple:
@@ -438,7 +439,7 @@ def _inside(xy, ptr, owner, p, x, y):
 
 
 @numba.njit(cache=True)
-def reject_inside(obstacles, state, world, J):
+def reject_inside(obstacles, state, world, J, lookahead=0.0):
     """``J[k] = inf`` for every candidate whose endpoint ``world[k, :2]`` or path midpoint (halfway
     from ``state``) lies inside a packed obstacle (even-odd rule over every ring: what
     ``shapely.contains_xy`` decides, boundary points aside); returns how many. Bounding boxes
@@ -451,6 +452,10 @@ def reject_inside(obstacles, state, world, J):
     for k in range(world.shape[0]):
         ex, ey = world[k, 0], world[k, 1]
         mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
+        # where the endpoint coasts in `lookahead` seconds (its world velocity held)
+        cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
+        lx = ex + lookahead * (cp * world[k, 3] - sp * world[k, 4])
+        ly = ey + lookahead * (sp * world[k, 3] + cp * world[k, 4])
         for p in range(P):
             b0, b1, b2, b3 = box[p, 0], box[p, 1], box[p, 2], box[p, 3]
             hit = False
@@ -458,6 +463,8 @@ def reject_inside(obstacles, state, world, J):
                 hit = _inside(xy, ptr, owner, p, ex, ey)
             if not hit and b0 <= mx <= b2 and b1 <= my <= b3:
                 hit = _inside(xy, ptr, owner, p, mx, my)
+            if not hit and lookahead > 0.0 and b0 <= lx <= b2 and b1 <= ly <= b3:
+                hit = _inside(xy, ptr, owner, p, lx, ly)
             if hit:
                 J[k] = np.inf
                 n += 1
