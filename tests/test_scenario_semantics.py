@@ -156,3 +156,20 @@ def test_scenario_fuzz():
 @pytest.mark.slow
 def test_scenario_fuzz_long():
     _fuzz(3000)
+
+
+def test_obstacle_appearing_on_a_slot_is_warned_about():
+    """Issue 13: an obstacle that appears on top of a vehicle's slot is an unavoidable collision;
+    a person might mean it, so one warning line naming the obstacle, the vehicle and the fix."""
+    import warnings as w
+
+    d = {"reference": {"kind": "line", "speed": 1.0}, "formation": {"offsets": [[0.0, 0.0]], "edges": []},
+         "duration": 30.0,
+         "obstacles": [{"polygon": [[9.0, -1.0], [11.0, -1.0], [11.0, 1.0], [9.0, 1.0]], "appear_time": 10.0}]}
+    with pytest.warns(UserWarning, match=r"obstacles\[0\]: appears at t = 10 s on vehicle 0's slot") as rec:
+        load_scenario(d)
+    assert "\n" not in str(rec[0].message) and "appear earlier or move it" in str(rec[0].message)
+    d["obstacles"][0]["appear_time"] = 0.5  # appears 9 m ahead: avoidable, no warning
+    with w.catch_warnings():
+        w.simplefilter("error")
+        load_scenario(d)

@@ -7,6 +7,7 @@ default (``reachmpc/data/side_by_side.toml``) is the seed's Table 2.1 pair on th
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Optional
@@ -345,6 +346,16 @@ class Scenario:
                 check(not poly.intersects(shapely.Point(x0[i, 0], x0[i, 1])), f"obstacles[{k}]",
                       f"vehicle {i} starts inside it at ({x0[i, 0]:.3g}, {x0[i, 1]:.3g}) m: move the obstacle "
                       "or the start")
+            if ob.appear_time > 0.0:
+                # an obstacle that appears on a slot (grown by its safety radius) leaves that vehicle
+                # no room to avoid it: a person might mean it (a stress test), so a warning, not an error
+                xa, _ = self.reference_states(float(ob.appear_time))
+                grown = poly.buffer(ob.safety_radius) if ob.safety_radius > 0 else poly
+                for i in range(n):
+                    if grown.intersects(shapely.Point(xa[i, 0], xa[i, 1])):
+                        warnings.warn(f"obstacles[{k}]: appears at t = {ob.appear_time:g} s on vehicle {i}'s slot "
+                                      f"({xa[i, 0]:.3g}, {xa[i, 1]:.3g}) m, inside its safety radius: a collision "
+                                      "no controller can avoid; make it appear earlier or move it", stacklevel=2)
 
     # -- derived objects ----------------------------------------------------------------------
     @cached_property
