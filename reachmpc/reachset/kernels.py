@@ -92,48 +92,11 @@ def _axis(x, lo, dx, n, per):
 
 
 @numba.njit(cache=True)
-def _interp3(Vflat, shape, lo, dx, periodic, pts, out, excess):
-    """:func:`_interp` for three axes, no allocation (the kinematic table's hot path); the same
-    arithmetic in the same order, so the same values bit for bit."""
-    n0, n1, n2 = shape[0], shape[1], shape[2]
-    st0, st1 = n1 * n2, n2
-    for p in range(pts.shape[0]):
-        a0, b0, w0, e0 = _axis(pts[p, 0], lo[0], dx[0], n0, periodic[0])
-        a1, b1, w1, e1 = _axis(pts[p, 1], lo[1], dx[1], n1, periodic[1])
-        a2, b2, w2, e2 = _axis(pts[p, 2], lo[2], dx[2], n2, periodic[2])
-        acc = 0.0
-        for c in range(8):
-            wt = 1.0
-            idx = 0
-            if c & 1:
-                wt *= w0
-                idx += b0 * st0
-            else:
-                wt *= 1.0 - w0
-                idx += a0 * st0
-            if (c >> 1) & 1:
-                wt *= w1
-                idx += b1 * st1
-            else:
-                wt *= 1.0 - w1
-                idx += a1 * st1
-            if (c >> 2) & 1:
-                wt *= w2
-                idx += b2
-            else:
-                wt *= 1.0 - w2
-                idx += a2
-            acc += wt * Vflat[idx]
-        out[p] = acc
-        excess[p] = (0.0 + e0) + e1 + e2
-    return out
-
-
-@numba.njit(cache=True)
 def _interp3_multi(VU, shape, lo, dx, periodic, pts, out, tmp, excess, acc_u, acc_r, vel):
-    """:func:`_interp3` of the interleaved ``(N, 3)`` table ``VU`` at ``pts``: column 0 to ``out``
-    and, when ``vel``, columns 1 and 2 *added* to ``acc_u`` / ``acc_r`` (bit for bit the values of
-    three separate :func:`_interp3` calls); ``tmp`` unused scratch kept for the signature."""
+    """:func:`_interp` of the interleaved three-axis ``(N, 3)`` table ``VU`` at ``pts``, without
+    allocation: column 0 to ``out`` and, when ``vel``, columns 1 and 2 *added* to ``acc_u`` /
+    ``acc_r`` (the same arithmetic in the same order as three :func:`_interp` calls, so the same
+    values bit for bit); ``tmp`` unused scratch kept for the signature."""
     n0, n1, n2 = shape[0], shape[1], shape[2]
     st0, st1 = n1 * n2, n2
     for p in range(pts.shape[0]):
@@ -172,13 +135,6 @@ def _interp3_multi(VU, shape, lo, dx, periodic, pts, out, tmp, excess, acc_u, ac
             acc_u[p] += s1
             acc_r[p] += s2
     return out
-
-
-@numba.njit(cache=True)
-def _interp_any(Vflat, shape, lo, dx, periodic, pts, out, excess):
-    if shape.shape[0] == 3:
-        return _interp3(Vflat, shape, lo, dx, periodic, pts, out, excess)
-    return _interp(Vflat, shape, lo, dx, periodic, pts, out, excess)
 
 
 def interp_table(V, lo, dx, periodic, pts):
@@ -339,15 +295,15 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 vsum[k] += (val[k] + outside_weight * ex[k]) / a
                 excess[k] += ex[k]
             continue
-        _interp_any(Vstack[m], shape, lo, dx, periodic, zm, val, ex)
+        _interp(Vstack[m], shape, lo, dx, periodic, zm, val, ex)
         for k in range(K):
             vsum[k] += (val[k] + outside_weight * ex[k]) / a
             excess[k] += ex[k]
         if vel:
-            _interp_any(uopt_u[m], shape, lo, dx, periodic, zm, tmp, ex)
+            _interp(uopt_u[m], shape, lo, dx, periodic, zm, tmp, ex)
             for k in range(K):
                 wu[k] += tmp[k]
-            _interp_any(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
+            _interp(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
             for k in range(K):
                 wr[k] += tmp[k]
     for k in range(K):
@@ -408,12 +364,12 @@ def local_increment(z, Vbase, Va, Vb, wt, shape_t, lo_t, dx_t, per_t, shape, lo,
     if m == 0:
         return 0
     pts = zin[:m]
-    _interp_any(Va, shape, lo, dx, periodic, pts, va[:m], ex[:m])
+    _interp(Va, shape, lo, dx, periodic, pts, va[:m], ex[:m])
     if wt > 0:
-        _interp_any(Vb, shape, lo, dx, periodic, pts, vb[:m], ex[:m])
+        _interp(Vb, shape, lo, dx, periodic, pts, vb[:m], ex[:m])
         for i in range(m):
             va[i] = (1.0 - wt) * va[i] + wt * vb[i]
-    _interp_any(Vbase, shape_t, lo_t, dx_t, per_t, pts, v0[:m], ex[:m])
+    _interp(Vbase, shape_t, lo_t, dx_t, per_t, pts, v0[:m], ex[:m])
     for i in range(m):
         inc = va[i] - v0[i]
         if inc > 0.0:
