@@ -93,7 +93,7 @@ class ReachSetController(Controller):
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
-                 refine_iters: int = 0, obstacle_lookahead: bool = True):
+                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = False):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -106,6 +106,7 @@ class ReachSetController(Controller):
             raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
         self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
         self.obstacle_lookahead = bool(obstacle_lookahead)
+        self.lqr_core = bool(lqr_core)
         self.background_updates = bool(background_updates)
         self.update_latency = update_latency
         self._worker = None
@@ -136,7 +137,7 @@ class ReachSetController(Controller):
         self.L = np.asarray(sc.form.weight, float)
         self.beta = math.exp(-tb.discount * self.T)
         self.velocity_weights = (tuple(self.velocity_weight_scale * w for w in _velocity_weights(p, sc.cost.R, tb.U_s))
-                                 if tb.u_opt is not None else (0.0, 0.0))
+                                 if tb.u_opt is not None and not self.lqr_core else (0.0, 0.0))
         self.nbrs = setup.neighbours
         self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
         self.predict = setup.predict if self._predict is None else self._predict
@@ -152,7 +153,7 @@ class ReachSetController(Controller):
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
-        self._Vstack = np.ascontiguousarray(np.stack([t.V.ravel() for t in self.mode_tables]))
+        self._Vstack, self._Pq = self._value_reads()
         self._Ustack = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel()
                                                        for t in self.mode_tables])) for c in (0, 1)]
         self._shape = np.asarray(tb.V.shape, np.int64)
@@ -193,6 +194,21 @@ class ReachSetController(Controller):
         self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
+
+    def _value_reads(self):
+        """``(Vstack (M, N), Pq)``: what the step interpolates per mode, and the mode cores. Plain:
+        the tables' ``V`` and no core (``Pq`` of shape ``(0, 6, 6)``). ``lqr_core``
+        (docs/design.md 7.2): the residual ``V - q_table`` of each mode table on its grid
+        (``q_table`` the table problem's own linear-regime value, :mod:`reachmpc.reachset.lqr_core`)
+        and ``P6``, the six-state linear-regime cost-to-go, added exactly at the endpoint
+        (velocities included): the read is the six-state LQR value wherever the table equals its
+        own linearisation, and the table's nonlinear shape elsewhere."""
+        if not self.lqr_core:
+            return np.ascontiguousarray(np.stack([t.V.ravel() for t in self.mode_tables])), np.zeros((0, 6, 6))
+        from reachmpc.reachset.lqr_core import residual_table
+
+        rows, Ps = zip(*(residual_table(t) for t in self.mode_tables))
+        return np.ascontiguousarray(np.stack([r.ravel() for r in rows])), np.ascontiguousarray(np.stack(Ps))
 
     def _cover_reference(self, k):
         """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
@@ -390,7 +406,17 @@ class ReachSetController(Controller):
             zl[:, :2] -= shifts[m]
             zl[:, 2] -= cshift[0]  # the current's crab angle (_current_shift)
             zl[:, :3] *= a
-            v, ex = tm.value(zl)
+            if self.lqr_core:  # residual read plus the six-state core (design 7.2)
+                from reachmpc.reachset.lqr_core import residual_table
+
+                D, P6 = residual_table(tm)
+                v, ex = interp_table(D, tm.lo, tm.dx, tm.periodic, zl)
+                v = v + tm.outside_weight * ex
+                x = np.column_stack([z[:, 0] - shifts[m, 0], z[:, 1] - shifts[m, 1], z[:, 2] - cshift[0],
+                                     world[:, 3] - s1[3] - cshift[1], world[:, 4] - s1[4], world[:, 5] - s1[5]])
+                v = v + a * a * np.einsum("ki,ij,kj->k", x, P6, x)
+            else:
+                v, ex = tm.value(zl)
             Vk += v / a
             excess += ex
             if tm.u_opt is not None:
@@ -436,7 +462,7 @@ class ReachSetController(Controller):
                            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                            self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
                            self._obstacle_rings(obstacles), self._VU3, self._drift,
-                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead)
+                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead, self._Pq)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -462,7 +488,7 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead)
+                    self.lookahead, self._Pq)
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

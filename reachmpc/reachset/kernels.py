@@ -206,7 +206,7 @@ def _wrap_pi(a):
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                 nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-                lookahead):
+                lookahead, Pq):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -306,6 +306,24 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             _interp(uopt_r[m], shape, lo, dx, periodic, zm, tmp, ex)
             for k in range(K):
                 wr[k] += tmp[k]
+    if Pq.shape[0] == M:  # the linear-regime core (lqr_core, design 7.2): + a x' P6 x per mode
+        for m in range(M):
+            a = mscale[m]
+            P = Pq[m]
+            for k in range(K):
+                x0 = z[k, 0] - mshift[m, 0]
+                x1 = z[k, 1] - mshift[m, 1]
+                x2 = z[k, 2] - cshift[0]
+                x3 = world[k, 3] - s1[3] - cshift[1]
+                x4 = world[k, 4] - s1[4]
+                x5 = world[k, 5] - s1[5]
+                q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2 + P[3, 3] * x3 * x3
+                     + P[4, 4] * x4 * x4 + P[5, 5] * x5 * x5
+                     + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2 + P[0, 3] * x3 + P[0, 4] * x4 + P[0, 5] * x5)
+                              + x1 * (P[1, 2] * x2 + P[1, 3] * x3 + P[1, 4] * x4 + P[1, 5] * x5)
+                              + x2 * (P[2, 3] * x3 + P[2, 4] * x4 + P[2, 5] * x5)
+                              + x3 * (P[3, 4] * x4 + P[3, 5] * x5) + x4 * P[4, 5] * x5))
+                vsum[k] += a * q
     for k in range(K):
         wx, wy = world[k, 0], world[k, 1]
         v = vsum[k]

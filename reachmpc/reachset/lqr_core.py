@@ -1,0 +1,132 @@
+"""The linear-regime core of the value function (issue 9 items 1-2; docs/design.md sec. 7.2).
+
+Near ``e = 0`` the slot-frame problem of (2.8) is a discounted linear-quadratic problem: with the
+dynamics linearised about the slot's straight cruise, the cost-to-go is ``x' P x`` with ``P`` the
+stabilising solution of the discounted algebraic Riccati equation
+
+    (A - lam/2 I)' P + P (A - lam/2 I) - P B R^-1 B' P + Q_x = 0,
+
+``lam`` the table's discount rate (the HJB equation ``lam V = min_w [l + grad V . f]`` with a
+quadratic ``V``). Two such cores are used online:
+
+* ``P3`` of the table's own problem (``kinematic3``: state ``(e_along, e_cross, e_psi)``, commands
+  ``(u - U_s, r)`` with the kinematic weights ``R_kin``): what the table's ``V`` equals near the
+  origin, to second order (checked against the stored table in ``tests/test_lqr_core.py``);
+* ``P6`` of the full six-state problem ``(e_along, e_cross, e_psi, u - U_s, v, r)`` with the
+  scenario's force and moment weights ``R`` (dynamics (2.1) through
+  :mod:`reachmpc.reachset.problems` ``full6``, the one model definition): the exact cost-to-go of
+  the linearised vehicle, velocities and their transients included.
+
+Both come from linearising :class:`reachmpc.reachset.problems.SlotFrameProblem` by central
+differences at its equilibrium (``e = 0``, trim); no coefficient is re-typed here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+from reachmpc.reachset.problems import PROBLEMS
+
+
+def linearise(problem, x0=None, h: float = 1e-6):
+    """``(A, B)`` of ``de/dt = f0(e) + G(e) w`` at ``x0`` (default: the equilibrium), ``w = 0``,
+    by central differences of :meth:`SlotFrameProblem.rhs` (no disturbance)."""
+    n = problem.ndim
+    x0 = _equilibrium(problem) if x0 is None else np.asarray(x0, float)
+    m = len(problem.R)
+    A, B = np.zeros((n, n)), np.zeros((n, m))
+    w0 = np.zeros(m)
+    for a in range(n):
+        d = np.zeros(n)
+        d[a] = h
+        A[:, a] = (problem.rhs(x0 + d, w0) - problem.rhs(x0 - d, w0)) / (2 * h)
+    for b in range(m):
+        d = np.zeros(m)
+        d[b] = h
+        B[:, b] = (problem.rhs(x0, d) - problem.rhs(x0, -d)) / (2 * h)
+    return A, B
+
+
+def _equilibrium(problem):
+    """Zero error at trim: the velocity axes (if any) at the slot's cruise ``(U_s, 0, 0)``."""
+    x = np.zeros(problem.ndim)
+    for a, col in enumerate(problem.state_columns):
+        if col == 3:
+            x[a] = problem.U_s
+    return x
+
+
+def discounted_riccati(A, B, Qx, R, discount: float):
+    """``P`` of ``min int exp(-lam t) (x'Qx x + w'R w) dt`` for ``dx/dt = A x + B w``: the CARE
+    with ``A - lam/2 I``. Raises ``ValueError`` when no stabilising solution exists."""
+    n = A.shape[0]
+    As = np.asarray(A, float) - 0.5 * float(discount) * np.eye(n)
+    try:
+        P = scipy.linalg.solve_continuous_are(As, np.asarray(B, float), np.asarray(Qx, float),
+                                              np.diag(np.asarray(R, float)))
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(f"linear-regime core: the discounted Riccati equation has no stabilising solution ({exc})") from None
+    return 0.5 * (P + P.T)
+
+
+def state_weight(problem):
+    """``Q_x``: the problem's ``Q`` on ``(e_along, e_cross, e_psi)`` (the heading cost
+    ``2 Q_psi (1 - cos e_psi)`` is ``Q_psi e_psi^2`` to second order), zero on velocity axes."""
+    Qx = np.zeros((problem.ndim, problem.ndim))
+    Qx[0, 0], Qx[1, 1], Qx[2, 2] = problem.Q
+    return Qx
+
+
+def problem_core(problem, discount: float):
+    """``P`` of ``problem`` linearised at its equilibrium (see the module docstring)."""
+    A, B = linearise(problem)
+    return discounted_riccati(A, B, state_weight(problem), problem.R, discount)
+
+
+def cores(spec):
+    """``(P_table, P6)`` for a table built to ``spec`` (a :class:`reachmpc.reachset.spec.TableSpec`:
+    vehicle, slot speed, its ``Q`` (a formation mode's ``Q + mu L``), the scenario's ``R``,
+    discount). ``P_table`` is the core of the table's own problem on its axes (deviations from the
+    equilibrium), ``P6`` of the six-state problem at the same slot speed, on
+    ``(e_along, e_cross, e_psi, u - U_s, v, r)``."""
+    params, Q, U = spec.params(), tuple(spec.Q), float(spec.U_s)
+    tab = PROBLEMS[spec.problem_name].build(params, U, Q, spec.R, 0.0)
+    six = PROBLEMS["full6"].build(params, U, Q, spec.R, 0.0)
+    return problem_core(tab, spec.discount), problem_core(six, spec.discount)
+
+
+def grid_quadratic(P, grid_axes, periodic, x0=None):
+    """``(z - x0)' P (z - x0)`` on the tensor grid of ``grid_axes`` (1-D node arrays); periodic
+    axes (heading) use the wrapped coordinate in ``[-pi, pi)``."""
+    mesh = np.meshgrid(*[np.asarray(a, float) for a in grid_axes], indexing="ij")
+    z = np.stack(mesh, -1)
+    if x0 is not None:
+        z = z - np.asarray(x0, float)
+    for a, per in enumerate(periodic):
+        if per:
+            z[..., a] = (z[..., a] + np.pi) % (2 * np.pi) - np.pi
+    return np.einsum("...i,ij,...j->...", z, P, z)
+
+
+_RESIDUALS: dict = {}
+
+
+def residual_table(table):
+    """``(V - q_table, P6)`` of an :class:`reachmpc.reachset.online_table.OnlineTable`: the table
+    less its own linear-regime value on its grid (the smooth remainder the online step
+    interpolates) and the six-state core it adds back exactly (docs/design.md 7.2). Cached per
+    table object (tables are loaded once per process)."""
+    key = id(table)
+    hit = _RESIDUALS.get(key)
+    if hit is not None and hit[0] is table:
+        return hit[1], hit[2]
+    spec = table.spec
+    if spec is None:
+        raise ValueError("lqr_core: the table has no spec (what it was built for); load it with OnlineTable.from_tables")
+    P_tab, P6 = cores(spec)
+    prob = spec.problem()
+    q = grid_quadratic(P_tab, table.grid.coordinate_vectors, table.periodic, _equilibrium(prob))
+    D = np.ascontiguousarray(table.V - q)
+    _RESIDUALS[key] = (table, D, P6)
+    return D, P6
