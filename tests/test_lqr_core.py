@@ -13,6 +13,7 @@ from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.reachset.problems import PROBLEMS
 from reachmpc.vehicle.model import get_params, jacobians
 from small_table import build_small_table
+from test_reachset_mpc import assert_fused_equals_reference
 
 
 @pytest.fixture(scope="module")
@@ -88,15 +89,18 @@ def test_core_kernel_equals_reference(table, modes, tmp_path_factory):
         run_precompute(load_config(ROOT / "precompute/formation_n2.toml", SMALL), out, progress=False,
                        log=lambda *a: None)
         vt = (OnlineTable.from_tables(out),)
-    c = ReachSetController(table, value_tables=vt, lqr_core=True)
+    c = ReachSetController(table, value_tables=vt)
     c.reset(Setup.for_vehicle(sc, 1))
-    assert c._Pq.shape[0] == (2 if modes else 1)
-    rng = np.random.default_rng(1)
-    for k in range(4):
-        t = 0.5 * (10 + 7 * k)
-        xr, _ = sc.reference_states(t)
-        x = xr[1] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
-        J1, _, _, _, _ = c.fused_costs(t, x)
-        world, _, _ = c.endpoints(x)
-        J2, _ = c.candidate_costs(t, x, world)
-        assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
+    assert c.lqr_core and c._Pq.shape[0] == (2 if modes else 1)  # the default read
+    assert_fused_equals_reference(table, 4, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05], value_tables=vt)
+
+
+def test_core_at_the_slot_motion(table):
+    """Linearised about the nominal straight cruise the slot-motion core is the straight core; about
+    a turning, faster slot it is another positive definite matrix (the rotating frame couples
+    along- and cross-track errors)."""
+    sp = table.spec
+    assert np.allclose(lc.core_at(sp, sp.U_s, 0.0), lc.cores(sp)[1], rtol=1e-6, atol=1e-9)
+    P = lc.core_at(sp, 1.5, 0.2)
+    assert np.all(np.linalg.eigvalsh(P) > 0) and abs(P[0, 1]) > 1e-3
+    assert np.array_equal(lc.core_at(sp, 1.501, 0.2004), P)  # rounded to SPEED_STEP, TURN_STEP: cached

@@ -119,13 +119,13 @@ def test_table_must_match_the_scenario(table, change, field):
         controller(table, sc)
 
 
-def assert_fused_equals_reference(tb, n, scale):
+def assert_fused_equals_reference(tb, n, scale, **options):
     """The numba kernel and the NumPy reference agree on n perturbed states of vehicle 1 of the
     pair (vehicle 1 has a neighbour, so the formation term is exercised)."""
     from reachmpc.mission.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(tb)
+    c = ReachSetController(tb, **options)
     c.reset(Setup.for_vehicle(sc, 1))
     rng = np.random.default_rng(0)
     for k in range(n):
@@ -139,8 +139,10 @@ def assert_fused_equals_reference(tb, n, scale):
         assert np.array_equal(ex1 > 0, ex2 > 0) and np.allclose(w1, world, atol=1e-12)
 
 
-def test_fused_kernel_equals_reference_costs(table):
-    assert_fused_equals_reference(table, 5, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+@pytest.mark.parametrize("lqr_core", [True, False])
+def test_fused_kernel_equals_reference_costs(table, lqr_core):
+    """Both value reads: the linear-regime core (default) and the velocity-consistency term."""
+    assert_fused_equals_reference(table, 5, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05], lqr_core=lqr_core)
 
 
 def test_kernel_transforms_agree_with_frames(table):

@@ -93,7 +93,7 @@ class ReachSetController(Controller):
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
-                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = False):
+                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -208,7 +208,23 @@ class ReachSetController(Controller):
         from reachmpc.reachset.lqr_core import residual_table
 
         rows, Ps = zip(*(residual_table(t) for t in self.mode_tables))
+        self._core_cache = {}
         return np.ascontiguousarray(np.stack([r.ravel() for r in rows])), np.ascontiguousarray(np.stack(Ps))
+
+    def _cores(self, s1):
+        """The mode cores ``(M, 6, 6)`` linearised about the slot's motion at ``t + Delta`` (speed
+        ``s1[3]``, turn rate ``s1[5]``; :func:`reachmpc.reachset.lqr_core.core_at`), cached per
+        rounded motion; ``(0, 6, 6)`` without ``lqr_core``."""
+        if not self.lqr_core:
+            return self._Pq
+        from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, core_at
+
+        key = (round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
+        P = self._core_cache.get(key)
+        if P is None:
+            P = self._core_cache[key] = np.ascontiguousarray(
+                np.stack([core_at(t.spec, s1[3], s1[5]) for t in self.mode_tables]))
+        return P
 
     def _cover_reference(self, k):
         """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
@@ -409,7 +425,8 @@ class ReachSetController(Controller):
             if self.lqr_core:  # residual read plus the six-state core (design 7.2)
                 from reachmpc.reachset.lqr_core import residual_table
 
-                D, P6 = residual_table(tm)
+                D = residual_table(tm)[0]
+                P6 = self._cores(s1)[m]
                 v, ex = interp_table(D, tm.lo, tm.dx, tm.periodic, zl)
                 v = v + tm.outside_weight * ex
                 x = np.column_stack([z[:, 0] - shifts[m, 0], z[:, 1] - shifts[m, 1], z[:, 2] - cshift[0],
@@ -462,7 +479,8 @@ class ReachSetController(Controller):
                            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                            self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
                            self._obstacle_rings(obstacles), self._VU3, self._drift,
-                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead, self._Pq)
+                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead,
+                           self._cores(self.x_ref[k_ref + 1, i]))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -488,7 +506,7 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._Pq)
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]))
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

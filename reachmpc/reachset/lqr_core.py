@@ -29,9 +29,10 @@ import scipy.linalg
 from reachmpc.reachset.problems import PROBLEMS
 
 
-def linearise(problem, x0=None, h: float = 1e-6):
-    """``(A, B)`` of ``de/dt = f0(e) + G(e) w`` at ``x0`` (default: the equilibrium), ``w = 0``,
-    by central differences of :meth:`SlotFrameProblem.rhs` (no disturbance)."""
+def linearise(problem, x0=None, omega: float = 0.0, h: float = 1e-6):
+    """``(A, B)`` of ``de/dt = f0(e) + G(e) w + omega G_d(e)`` at ``x0`` (default: the
+    equilibrium), ``w = 0``, slot turn rate ``omega``, by central differences of
+    :meth:`SlotFrameProblem.rhs`."""
     n = problem.ndim
     x0 = _equilibrium(problem) if x0 is None else np.asarray(x0, float)
     m = len(problem.R)
@@ -40,11 +41,11 @@ def linearise(problem, x0=None, h: float = 1e-6):
     for a in range(n):
         d = np.zeros(n)
         d[a] = h
-        A[:, a] = (problem.rhs(x0 + d, w0) - problem.rhs(x0 - d, w0)) / (2 * h)
+        A[:, a] = (problem.rhs(x0 + d, w0, omega) - problem.rhs(x0 - d, w0, omega)) / (2 * h)
     for b in range(m):
         d = np.zeros(m)
         d[b] = h
-        B[:, b] = (problem.rhs(x0, d) - problem.rhs(x0, -d)) / (2 * h)
+        B[:, b] = (problem.rhs(x0, d, omega) - problem.rhs(x0, -d, omega)) / (2 * h)
     return A, B
 
 
@@ -130,3 +131,29 @@ def residual_table(table):
     D = np.ascontiguousarray(table.V - q)
     _RESIDUALS[key] = (table, D, P6)
     return D, P6
+
+
+#: resolution of the slot motion at which :func:`core_at` linearises (m/s, rad/s)
+SPEED_STEP, TURN_STEP = 0.05, 0.01
+_CORES: dict = {}
+
+
+def core_at(spec, U: float, omega: float):
+    """``P6`` of the six-state problem of ``spec`` linearised about a slot moving at speed ``U``
+    and turn rate ``omega`` (rounded to :data:`SPEED_STEP` / :data:`TURN_STEP`; cached): the
+    vehicle on its slot at ``(u, v, r) = (U, 0, omega)``, the rotating slot frame's coupling
+    ``-omega S e_p`` included. A reference whose speed varies (the sine's slots, 0.9-1.2 m/s) or
+    that turns (the survey's 0.2 rad/s) is linearised where it is, not at the table's nominal
+    ``U_s`` on a straight line; ``(U_s, 0)`` gives the second element of :func:`cores`."""
+    from reachmpc.reachset.problems import steady_speed
+
+    p = spec.params()
+    U = min(max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP), steady_speed(p, p.tau_u_max) - SPEED_STEP)
+    omega = round(float(omega) / TURN_STEP) * TURN_STEP
+    key = (spec.config_digest, tuple(spec.Q), spec.U_s, spec.discount, tuple(spec.R), spec.vehicle, U, omega)
+    P = _CORES.get(key)
+    if P is None:
+        six = PROBLEMS["full6"].build(p, U, tuple(spec.Q), spec.R, 0.0)
+        A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
+        P = _CORES[key] = discounted_riccati(A, B, state_weight(six), six.R, spec.discount)
+    return P
