@@ -337,6 +337,25 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
                          "median_ms_refined": ms["refined"], "wall_s": time.perf_counter() - t0}
 
 
+def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
+    """Issue 9 item 2, the variants of the value read measured side by side on the same cells and
+    seeds (docs/design.md 7.2): the default linear-regime core (``lqr_core``: the table's residual
+    plus the exact six-state LQR value at the endpoint) against the kinematic table with the
+    swept velocity-consistency term (``lqr_core=False``, ``velocity_weight_scale`` 10);
+    ``out["value_read"]``."""
+    t0 = time.perf_counter()
+    make = factory("reachset", table=table, value_tables=vtabs, lqr_core=False)
+    old = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    print("\nvalue read: linear-regime core (default) vs velocity-consistency term, mean C over seeds")
+    print(f"{'cell':<34}{'C core':>10}{'C vel. term':>13}{'C LQ MPC':>10}")
+    rows = {}
+    for label, r in old.items():
+        cc, cv, cl = core_runs[label].mean("C"), r.mean("C"), lq_runs[label].mean("C")
+        rows[label] = {"C_core": cc, "C_velocity_term": cv, "C_lqmpc": cl}
+        print(f"{label:<34}{cc:>10.2f}{cv:>13.2f}{cl:>10.2f}")
+    out["value_read"] = {"cells": rows, "wall_s": time.perf_counter() - t0}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
@@ -390,6 +409,9 @@ def main(argv=None):
     # --- the finite candidate set vs a continuous refinement (issue 9 item 3) ------------------
     refine_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
                    seeds, args.jobs, duration, res["reachset"], out)
+
+    value_read_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
+                       seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
 
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"
