@@ -118,3 +118,28 @@ def test_stale_neighbour_prediction_relaxes_to_its_slot():
     assert errs[0] > errs[1] > errs[2] > errs[3] and errs[3] < 1e-3
     c.relax_stale = False
     assert np.allclose(c._relax(pred, 1, 1, 101.0), pred)
+
+
+def test_turn_rate_beyond_the_table_is_warned_beyond_the_vehicle_refused(tmp_path):
+    """Issue 9 item 5: survey_sharp turns at 0.2 rad/s on a table built for 0.02: served online,
+    warned once (naming the covering rebuild); a lawnmower whose inner slot turns faster than the
+    vehicle's steady yaw rate r_ss is refused in one line."""
+    from small_table import build_small_table
+    from reachmpc.reachset.online_table import OnlineTable
+
+    tb = OnlineTable.from_tables(build_small_table(tmp_path / "t"))
+    sc = load_scenario(scenario_path("survey_sharp"))
+    with pytest.warns(UserWarning, match=r"turns at up to 0.2 rad/s, above the omega_max .*--set solver.omega_max=0.2"):
+        tb.check_scenario(sc)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tb.check_scenario(sc)  # once per table and rate
+    r_ss = steady_yaw_rate(sc.params)
+    from dataclasses import replace
+
+    narrow = replace(sc.formation, offsets=((0.0, -0.3), (0.0, 0.3)))
+    tight = sc.with_(reference=replace(sc.reference, turn_radius=0.8 / r_ss), formation=narrow)
+    with pytest.raises(ConfigError, match=r"reference: a slot turns at up to .* faster than the LAUV's steady yaw rate"):
+        tb.check_scenario(tight)

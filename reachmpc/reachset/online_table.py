@@ -8,7 +8,7 @@ its :class:`reachmpc.reachset.spec.TableSpec` alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -49,6 +49,7 @@ class OnlineTable:
     state_cols: tuple | None = None
     spec: object = None  # reachmpc.reachset.spec.TableSpec
     grid: object = None  # reachmpc.hjb.Grid of V (from the spec)
+    _turn_warned: set = field(default_factory=set, repr=False)  # (turn rate, omega_max) warned about
 
     def __post_init__(self):
         self.V = np.ascontiguousarray(self.V, dtype=np.float64)
@@ -162,3 +163,43 @@ class OnlineTable:
         if spec is not None:  # every vehicle parameter, N_p, current (TableSpec.check_scenario)
             folder = self.source.folder if self.source is not None else None
             spec.check_scenario(sc, folder, value_Q=wantQ, turn_rate=False)
+            self.check_turn_rate(sc, folder, rebuild)
+
+    def check_turn_rate(self, sc, folder=None, rebuild: str = ""):
+        """Issue 9 item 5: the reference's turn rate against what the table and the vehicle cover.
+
+        A slot that turns faster than the vehicle's steady yaw rate ``r_ss`` (the fins' moment
+        against the yaw damping of (2.1)) cannot be followed by any table: refused in one
+        :class:`reachmpc.mission.config.ConfigError` line. One that turns faster than the
+        table's adversarial bound ``omega_max`` (the disturbance of (2.8)) is served online (the
+        step compares endpoints with the slot at ``t + Delta``, the linear-regime core is
+        linearised about the slot's turn, docs/design.md 7.2), but the value no longer bounds the
+        turn the slot may make: warned once per table and rate, with the rebuild command of a
+        table that covers it."""
+        import warnings
+
+        from reachmpc.mission.config import ConfigError
+        from reachmpc.reachset.problems import scenario_turn_rate, steady_yaw_rate
+
+        omega = scenario_turn_rate(sc)
+        r_ss = steady_yaw_rate(sc.params)
+        where = f"the table {folder}" if folder is not None else "the table"
+        if omega > r_ss:
+            raise ConfigError(f"reference: a slot turns at up to {omega:.3g} rad/s, faster than the {sc.params.name}'s "
+                              f"steady yaw rate {r_ss:.3g} rad/s (fins against yaw damping, eq. 2.1): no table can follow "
+                              f"it; widen the turns or slow the reference")
+        om_tab = self.spec.omega_max
+        key = (round(omega, 6), om_tab)
+        if omega > om_tab * (1 + 1e-6) + 1e-12 and key not in self._turn_warned:
+            self._turn_warned.add(key)
+            if rebuild:
+                cmd = rebuild
+            elif self.source is not None:
+                from reachmpc.reachset.tables import rebuild_command
+
+                cmd = rebuild_command(self.source.folder, self.source.manifest)
+            else:
+                cmd = "reachmpc precompute CONFIG.toml --out DIR"
+            warnings.warn(f"reference: a slot turns at up to {omega:.3g} rad/s, above the omega_max = {om_tab:.3g} rad/s "
+                          f"{where} was built for; the online step serves the turn, the value does not bound it "
+                          f"(a covering table: {cmd} --set solver.omega_max={omega:.3g})", stacklevel=3)
