@@ -21,6 +21,7 @@ Monte Carlo sweeps (:func:`reachmpc.sim.experiments.run_tasks`, docs/design.md "
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import json
 import sys
 import time
@@ -65,8 +66,12 @@ NONLINEAR_MISSIONS = {
 }
 
 
-def _ensure(name) -> str:
-    folder, reused = ensure_table(load_config(ROOT / "precompute" / f"{name}.toml"), ROOT / "tables" / name,
+def _ensure(name, speed=None) -> str:
+    """The table of shipped config ``name`` (built when missing or stale); ``speed``: built for that
+    slot speed instead of the scenario's (``--set solver.speed=...``, a speed family's member)."""
+    over = {"solver.speed": float(speed)} if speed is not None else None
+    out = ROOT / "tables" / (name if speed is None else f"{name}_u{speed:g}")
+    folder, reused = ensure_table(load_config(ROOT / "precompute" / f"{name}.toml", over), out,
                                   progress=False, log=lambda *a: None)
     print(f"table: {folder} ({'reused' if reused else 'built'})")
     return str(folder)
@@ -356,6 +361,35 @@ def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq
     out["value_read"] = {"cells": rows, "wall_s": time.perf_counter() - t0}
 
 
+#: issue 9 item 5: the side-by-side pair at this speed, served by a speed family of tables
+FAST_SPEED = 1.2
+
+
+def speed_range_section(table, vtabs, seeds, quick, out, jobs=2, sweep=None):
+    """A table serves one slot speed; the family (1.0 m/s default tables and the same at
+    :data:`FAST_SPEED`) serves the side-by-side pair at 1.2 m/s, the step reading the set nearest
+    the slot's speed (docs/design.md 10.4). Both controllers, the same seeds; ``out["speed_range"]``."""
+    fam = (_ensure("default", FAST_SPEED), _ensure("formation_n2", FAST_SPEED))
+    sc = load_scenario(scenario_path("side_by_side"))
+    sc = sc.with_(reference=replace(sc.reference, speed=FAST_SPEED), name=f"side_by_side_u{FAST_SPEED:g}")
+    if quick:
+        sc = sc.with_(duration=60.0)
+    ctrls = {"lqmpc": factory("lqmpc"),
+             "reachset": factory("reachset", table=table, value_tables=vtabs, speed_tables=fam)}
+    tasks = [(run_key(sc.name, controller_id(make), s, sc), (make, sc, s)) for make in ctrls.values() for s in seeds]
+    runs = run_tasks(_mission_run, tasks, jobs, **(sweep or {}))
+    k = len(seeds)
+    res = {name: runs[i * k:(i + 1) * k] for i, name in enumerate(ctrls)}
+    print(f"\nspeed range: side_by_side at {FAST_SPEED:g} m/s, reach-set tables at 1.0 and {FAST_SPEED:g} m/s "
+          f"(mean over seeds {seeds[0]}..{seeds[-1]})")
+    out["speed_range"] = {"speed": FAST_SPEED, "tables": list(fam)}
+    for name, rs in res.items():
+        d = {m: float(np.mean([r[m] for r in rs])) for m in ("TM", "FM", "CM", "C", "median_ms")}
+        d["finite"] = all(r["finite"] for r in rs)
+        out["speed_range"][name] = d
+        print(f"  {name:<10} TM {d['TM']:7.2f}  FM {d['FM']:7.2f}  CM {d['CM']:7.2f}  C {d['C']:9.1f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
@@ -427,6 +461,8 @@ def main(argv=None):
             print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                   f"{r['collisions']:>6d}{min(r['min_obstacle_distance'], 99.0):>7.2f}{r['median_ms']:>8.3f}"
                   f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
+
+    speed_range_section(table, vtabs, seeds, args.quick, out, args.jobs, sweep)
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
     nl = run_missions(lambda n: controllers(*mission_tables[n], los=True), list(NONLINEAR_MISSIONS), seeds,

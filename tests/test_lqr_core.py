@@ -91,7 +91,7 @@ def test_core_kernel_equals_reference(table, modes, tmp_path_factory):
         vt = (OnlineTable.from_tables(out),)
     c = ReachSetController(table, value_tables=vt)
     c.reset(Setup.for_vehicle(sc, 1))
-    assert c.lqr_core and c._Pq.shape[0] == (2 if modes else 1)  # the default read
+    assert c.lqr_core and c._Vstack.shape[0] == (2 if modes else 1)  # the default read
     assert_fused_equals_reference(table, 4, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05], value_tables=vt)
 
 

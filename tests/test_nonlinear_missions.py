@@ -143,3 +143,39 @@ def test_turn_rate_beyond_the_table_is_warned_beyond_the_vehicle_refused(tmp_pat
     tight = sc.with_(reference=replace(sc.reference, turn_radius=0.8 / r_ss), formation=narrow)
     with pytest.raises(ConfigError, match=r"reference: a slot turns at up to .* faster than the LAUV's steady yaw rate"):
         tb.check_scenario(tight)
+
+
+def test_speed_family_serves_a_faster_mission(tmp_path):
+    """Issue 9 item 5: a table serves one slot speed; a family (here 1.0 and 1.4 m/s) serves the
+    missions between, the step reading the set nearest the slot's speed. A 1.2 m/s line mission
+    starting 2 m off converges to its slot; a 1.6 m/s one is refused naming the speeds and the
+    rebuild; without the family the 1.2 m/s mission is refused as before."""
+    from small_table import build_small_table
+    from reachmpc.control.interface import Setup
+    from reachmpc.reachset.controller import ReachSetController
+    from reachmpc.reachset.online_table import OnlineTable
+    from reachmpc.sim.simulate import simulate
+
+    t10 = OnlineTable.from_tables(build_small_table(tmp_path / "u10"))
+    t14 = OnlineTable.from_tables(build_small_table(tmp_path / "u14", **{"solver.speed": 1.4}))
+    assert t14.U_s == pytest.approx(1.4) and t14.spec.U_s == pytest.approx(1.4)
+
+    def line(speed):
+        return load_scenario({"duration": 40.0, "reference": {"kind": "line", "speed": speed},
+                              "formation": {"offsets": [[0.0, 0.0]], "edges": []}, "channel": {"mode": "none"},
+                              "initial_error": [0.0, 2.0, 0.0]})
+
+    sc = line(1.2)
+    with pytest.raises(ConfigError, match="reference.speed"):
+        ReachSetController(t10).reset(Setup.for_vehicle(sc, 0))
+    c = ReachSetController(t10, speed_tables=(t14,))
+    c.reset(Setup.for_vehicle(sc, 0))
+    assert [U for U, _ in c.speed_groups] == [1.0, 1.4]
+    res = simulate(sc, [c], seed=0)
+    xr, _ = sc.reference_states(res.t[-40:])
+    err = np.hypot(*(res.x[-40:, 0, :2] - xr[:, 0, :2]).T)
+    assert err.max() < 0.3, err.max()
+    c._speed_group(np.array([0, 0, 0, 1.3, 0, 0]))
+    assert c._cur_tables[0] is t14
+    with pytest.raises(ConfigError, match=r"serve slot speeds \[1.0, 1.4\] m/s, the scenario has 1.6.*--set solver.speed=1.6"):
+        ReachSetController(t10, speed_tables=(t14,)).reset(Setup.for_vehicle(line(1.6), 0))

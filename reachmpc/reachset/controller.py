@@ -93,7 +93,8 @@ class ReachSetController(Controller):
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
-                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True):
+                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
+                 speed_tables: tuple = ()):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -114,6 +115,9 @@ class ReachSetController(Controller):
         # formation-in-value tables (docs/design.md sec. 7.1): folders or OnlineTables, one per
         # weight Q + n L needed; vehicle i picks the one for its neighbour count n_i in reset
         self.value_tables = tuple(value_tables)
+        # issue 9 item 5: tables (base and formation weights) built for other slot speeds; the step
+        # reads the complete set whose speed is nearest the slot's (_use_group)
+        self.speed_tables = tuple(speed_tables)
         self.inner_loop = inner_loop
         self.velocity_weight_scale = float(velocity_weight_scale)
         self._predict = predict_neighbours
@@ -153,16 +157,16 @@ class ReachSetController(Controller):
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
-        self._Vstack, self._Pq = self._value_reads()
-        self._Ustack = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel()
-                                                       for t in self.mode_tables])) for c in (0, 1)]
+        self._core_cache = {}
+        self._groups = [self._group_arrays(tabs) for _, tabs in self.speed_groups]
+        self._group_speeds = np.asarray([U for U, _ in self.speed_groups], float)
+        self._use_group(int(np.argmin(np.abs(self._group_speeds - float(sc.reference.speed)))))
+        self._Pq = np.zeros((0, 6, 6))
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
         self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
-        self._VU3 = (np.ascontiguousarray(np.stack([self._Vstack, self._Ustack[0], self._Ustack[1]], -1))
-                     if tb.V.ndim == 3 else np.zeros((0, 0, 3)))
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
         self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
@@ -195,21 +199,35 @@ class ReachSetController(Controller):
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
 
-    def _value_reads(self):
-        """``(Vstack (M, N), Pq)``: what the step interpolates per mode, and the mode cores. Plain:
-        the tables' ``V`` and no core (``Pq`` of shape ``(0, 6, 6)``). ``lqr_core``
-        (docs/design.md 7.2): the residual ``V - q_table`` of each mode table on its grid
-        (``q_table`` the table problem's own linear-regime value, :mod:`reachmpc.reachset.lqr_core`)
-        and ``P6``, the six-state linear-regime cost-to-go, added exactly at the endpoint
-        (velocities included): the read is the six-state LQR value wherever the table equals its
-        own linearisation, and the table's nonlinear shape elsewhere."""
-        if not self.lqr_core:
-            return np.ascontiguousarray(np.stack([t.V.ravel() for t in self.mode_tables])), np.zeros((0, 6, 6))
-        from reachmpc.reachset.lqr_core import residual_table
+    def _group_arrays(self, tables):
+        """What the step reads for one set of mode tables (one slot speed): ``V`` per mode
+        ``(M, N)`` (``lqr_core``, docs/design.md 7.2: the residual ``V - q_table`` of each table on
+        its grid, :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added
+        exactly at the endpoint, :meth:`_cores`), the optimal commands ``u*`` of the
+        velocity-consistency term, and the three interleaved ``(M, N, 3)`` on three-axis tables."""
+        if self.lqr_core:
+            from reachmpc.reachset.lqr_core import residual_table
 
-        rows, Ps = zip(*(residual_table(t) for t in self.mode_tables))
-        self._core_cache = {}
-        return np.ascontiguousarray(np.stack([r.ravel() for r in rows])), np.ascontiguousarray(np.stack(Ps))
+            V = np.ascontiguousarray(np.stack([residual_table(t)[0].ravel() for t in tables]))
+        else:
+            V = np.ascontiguousarray(np.stack([t.V.ravel() for t in tables]))
+        U = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]))
+             for c in (0, 1)]
+        VU3 = np.ascontiguousarray(np.stack([V, U[0], U[1]], -1)) if tables[0].V.ndim == 3 else np.zeros((0, 0, 3))
+        return {"tables": tables, "V": V, "U": U, "VU3": VU3}
+
+    def _use_group(self, g):
+        """Read the mode tables of speed group ``g`` from now on (:meth:`_select_table`)."""
+        a = self._groups[g]
+        self._g, self._cur_tables = g, a["tables"]
+        self._Vstack, self._Ustack, self._VU3 = a["V"], a["U"], a["VU3"]
+
+    def _speed_group(self, s1):
+        """The speed family's set nearest the slot's speed at ``t + Delta`` (one set: nothing to do)."""
+        if len(self._groups) > 1:
+            g = int(np.argmin(np.abs(self._group_speeds - float(s1[3]))))
+            if g != self._g:
+                self._use_group(g)
 
     def _cores(self, s1):
         """The mode cores ``(M, 6, 6)`` linearised about the slot's motion at ``t + Delta`` (speed
@@ -219,11 +237,11 @@ class ReachSetController(Controller):
             return self._Pq
         from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, core_at
 
-        key = (round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
+        key = (self._g, round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
         P = self._core_cache.get(key)
         if P is None:
             P = self._core_cache[key] = np.ascontiguousarray(
-                np.stack([core_at(t.spec, s1[3], s1[5]) for t in self.mode_tables]))
+                np.stack([core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]))
         return P
 
     def _cover_reference(self, k):
@@ -237,14 +255,19 @@ class ReachSetController(Controller):
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
 
     def _select_table(self, sc, setup) -> OnlineTable:
-        """The value tables of this vehicle, one per cooperative mode (docs/design.md sec. 7.1).
+        """The value tables of this vehicle, one per cooperative mode (docs/design.md sec. 7.1), per
+        slot speed served.
 
         Without ``value_tables`` (or without neighbours): the table of the scenario's own ``Q``, the
         formation term entering over the one step of (2.7) only. With them: for each eigenvalue
         ``mu`` of the local formation graph's Laplacian that involves this vehicle, the table of
         position weight ``Q + l mu`` (:mod:`reachmpc.reachset.formation_value`), read at
-        ``P_ii (e - c_mu)`` and weighted ``1 / P_ii``. Refuses (one line) when a weight has no table.
-        Returns the table whose reach sets the step uses (the ``mu = 0`` one, the scenario's ``Q``).
+        ``P_ii (e - c_mu)`` and weighted ``1 / P_ii``. With ``speed_tables`` (issue 9 item 5) the
+        same set for every slot speed ``U_s`` the tables were built for (a *speed family*): the
+        scenario's ``reference.speed`` must lie within the family's speeds, and the step reads the
+        set nearest the slot's current speed. Refuses (one line) when a weight has no table at a
+        speed. Returns the table whose reach sets the step uses (the ``mu = 0`` one of the first
+        set; the one-step reach sets do not depend on the slot speed).
         """
         from reachmpc.mission.config import ConfigError
         from reachmpc.reachset.formation_value import check_isotropic, mode_weights, modes
@@ -252,36 +275,56 @@ class ReachSetController(Controller):
         n = len(setup.neighbours)
         self.formation_value = bool(self.value_tables) and n > 0
         base = self.base_table
-        base.check_scenario(sc)
-        if not self.formation_value:
-            self.mode_tables, self.mode_scale, self.mode_coef = [base], np.ones(1), np.zeros((1, n))
-            return base
-        l = check_isotropic(sc.form.weight)
-        cands = [base]
-        for t in self.value_tables:
+        pool = [base]
+        for t in self.value_tables + self.speed_tables:
             if not isinstance(t, OnlineTable):
                 from reachmpc.control.registry import online_table
 
                 t = online_table(t)
-            cands.append(t)
-        tabs, scale, coef = [], [], []
-        for mu, Pii, c in modes(sc.form, setup.index):
-            want = mode_weights(sc.cost.Q, l, mu)
-            m = f"{mu:g}"
-            rebuild = f"reachmpc precompute formation_n{m} --out tables/formation_n{m}"
-            hit = [t for t in cands if t.spec is not None and np.allclose(list(t.spec.Q), want)]
-            if not hit:
-                raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {m} needs a value table with "
-                                  f"Q + {m} L = {want}, none of value_tables has it; {rebuild}")
-            t = hit[0]
-            t.check_scenario(sc, value_Q=want, what=f"Q + {m} L, formation in the value", rebuild=rebuild)
-            if t.V.shape != base.V.shape or not (np.allclose(t.lo, base.lo) and np.allclose(t.dx, base.dx)):
-                raise ConfigError(f"value_tables: the table for Q + {m} L has another grid than {base.V.shape}; "
-                                  f"build all formation tables on the default grid ({rebuild})")
-            tabs.append(t)
-            scale.append(Pii)
-            coef.append(c)
-        self.mode_tables, self.mode_scale, self.mode_coef = tabs, np.asarray(scale), np.asarray(coef).reshape(len(tabs), n)
+            pool.append(t)
+        speeds = sorted({round(float(t.U_s), 6) for t in pool if t.spec is not None} | {round(float(base.U_s), 6)})
+        S = float(sc.reference.speed)
+        if len(speeds) == 1:
+            base.check_scenario(sc)
+        elif not speeds[0] - 1e-9 <= S <= speeds[-1] + 1e-9:
+            raise ConfigError(f"reference.speed: the reach-set tables serve slot speeds {speeds} m/s, the scenario has "
+                              f"{S:g}; precompute a table at it: reachmpc precompute default --out tables/default_u{S:g} "
+                              f"--set solver.speed={S:g} (and pass it in speed_tables)")
+        if self.formation_value:
+            l = check_isotropic(sc.form.weight)
+            wanted = [(mu, Pii, c, mode_weights(sc.cost.Q, l, mu)) for mu, Pii, c in modes(sc.form, setup.index)]
+        else:
+            wanted = [(0.0, 1.0, np.zeros(n), list(map(float, sc.cost.Q)))]
+        groups = []
+        for U in speeds:
+            tabs = []
+            for mu, Pii, c, want in wanted:
+                m = f"{mu:g}"
+                rebuild = (f"reachmpc precompute formation_n{m} --out tables/formation_n{m}" if mu else
+                           "reachmpc precompute default --out tables/default")
+                if len(speeds) > 1:
+                    rebuild += f"_u{U:g} --set solver.speed={U:g}"
+                hit = [t for t in pool if t.spec is not None and np.allclose(list(t.spec.Q), want)
+                       and abs(t.U_s - U) < 1e-6]
+                if not hit and not mu and abs(base.U_s - U) < 1e-6:
+                    hit = [base]
+                if not hit:
+                    what = "value_tables" if len(speeds) == 1 else f"the tables at {U:g} m/s"
+                    raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {m} needs a value table with "
+                                      f"Q + {m} L = {want}, none of {what} has it; {rebuild}")
+                t = hit[0]
+                t.check_scenario(sc, value_Q=want, what=f"Q + {m} L, formation in the value" if mu else "",
+                                 rebuild=rebuild, speed=None if len(speeds) == 1 else U)
+                if t.V.shape != base.V.shape or not (np.allclose(t.lo, base.lo) and np.allclose(t.dx, base.dx)):
+                    raise ConfigError(f"value_tables: the table for Q + {m} L has another grid than {base.V.shape}; "
+                                      f"build all formation tables on the default grid ({rebuild})")
+                tabs.append(t)
+            groups.append((U, tabs))
+        self.speed_groups = groups
+        nominal = int(np.argmin([abs(U - S) for U, _ in groups]))
+        self.mode_tables = groups[nominal][1]
+        self.mode_scale = np.asarray([w[1] for w in wanted], float)
+        self.mode_coef = np.asarray([w[2] for w in wanted], float).reshape(len(wanted), n)
         return base
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
@@ -417,7 +460,8 @@ class ReachSetController(Controller):
         cshift = self._current_shift(s1)
         Vk, excess = np.zeros(len(z)), np.zeros(len(z))
         wu, wr = np.zeros(len(z)), np.zeros(len(z))
-        for m, (tm, a) in enumerate(zip(self.mode_tables, self.mode_scale)):
+        self._speed_group(s1)
+        for m, (tm, a) in enumerate(zip(self._cur_tables, self.mode_scale)):
             zl = z.copy()  # where mode m's value is read: P_ii (e - c_mu) (design sec. 7.1)
             zl[:, :2] -= shifts[m]
             zl[:, 2] -= cshift[0]  # the current's crab angle (_current_shift)
@@ -471,6 +515,7 @@ class ReachSetController(Controller):
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
+        self._speed_group(self.x_ref[k_ref + 1, i])
         Pu, Pr = self.velocity_weights
         J, excess, world = self._J, self._excess, self._world
         nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,

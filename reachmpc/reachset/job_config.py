@@ -74,6 +74,7 @@ class SolverSection:
     dtype: str = "float32"
     discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario
     omega_max: Optional[float] = None  # rad/s; default: the scenario's largest slot turn rate
+    speed: Optional[float] = None  # m/s: the slot speed U_s of the table; default the scenario's reference.speed
     chunk_time: float = 2.0  # s of solver time per chunk (the checkpoint granularity)
     converge_tol: float = 1e-3  # relative residual, see precompute.relative_residual()
     max_time: float = 400.0  # s: stop (unconverged) after this much solver time
@@ -82,6 +83,8 @@ class SolverSection:
         _solver_settings(self)  # scheme, rk_order, cfl, dtype: the solver's own checks and names
         check(self.discount is None or self.discount > 0, "discount", "must be > 0 1/s")
         check(self.omega_max is None or self.omega_max >= 0, "omega_max", "must be >= 0 rad/s")
+        check(self.speed is None or (isinstance(self.speed, (int, float)) and not isinstance(self.speed, bool)
+                                     and 0 < self.speed < 1e3), "speed", "must be a slot speed > 0 m/s")
         check(self.chunk_time > 0, "chunk_time", "must be > 0 s")
         check(self.converge_tol > 0, "converge_tol", "must be > 0")
         check(self.max_time >= self.chunk_time, "max_time", "must be >= chunk_time")

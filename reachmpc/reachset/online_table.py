@@ -134,14 +134,15 @@ class OnlineTable:
             self._updater.warmup(full=True)
         return self._updater
 
-    def check_scenario(self, sc, value_Q=None, what: str = "", rebuild: str = ""):
+    def check_scenario(self, sc, value_Q=None, what: str = "", rebuild: str = "", speed=None):
         """Refuse a scenario whose vehicle, sampling period, speed or cost weights differ from the
         ones the table was built for (its spec); raises :class:`reachmpc.mission.config.ConfigError`.
 
         ``value_Q``: the state weights the value must carry when they are not the scenario's own
         ``cost.Q`` (the formation-in-value table of vehicle ``i`` carries ``Q + n_i L`` on the
         position, docs/design.md sec. 7.1); ``what`` says why (in the message), ``rebuild`` the
-        command that builds the right table.
+        command that builds the right table; ``speed``: the slot speed the table must serve when it
+        is not the scenario's ``reference.speed`` (a speed family's member).
         """
         from reachmpc.mission.config import ConfigError
 
@@ -150,7 +151,7 @@ class OnlineTable:
         wantQ = list(sc.cost.Q) if value_Q is None else [float(q) for q in value_Q]
         if spec is not None:
             checks += [("vehicle.name", spec.vehicle, sc.params.name),
-                       ("reference.speed", spec.U_s, sc.reference.speed),
+                       ("reference.speed", spec.U_s, sc.reference.speed if speed is None else float(speed)),
                        ("cost.Q" + (f" ({what})" if what else ""), list(spec.Q), wantQ),
                        ("cost.R", list(spec.R), list(sc.cost.R))]
         for field, have, want in checks:
@@ -162,7 +163,7 @@ class OnlineTable:
                     f"precompute a table for this scenario ({rebuild or 'reachmpc precompute CONFIG.toml --out DIR'})")
         if spec is not None:  # every vehicle parameter, N_p, current (TableSpec.check_scenario)
             folder = self.source.folder if self.source is not None else None
-            spec.check_scenario(sc, folder, value_Q=wantQ, turn_rate=False)
+            spec.check_scenario(sc, folder, value_Q=wantQ, turn_rate=False, speed=speed)
             self.check_turn_rate(sc, folder, rebuild)
 
     def check_turn_rate(self, sc, folder=None, rebuild: str = ""):

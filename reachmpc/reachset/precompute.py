@@ -81,7 +81,7 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
         raise ConfigError("scenario.current: the slot-frame tables assume no water current (set current = [0, 0])")
     omega = cfg.solver.omega_max if cfg.solver.omega_max is not None else scenario_turn_rate(sc)
     try:
-        problem = cfg.problem_class().from_scenario(sc, omega)
+        problem = cfg.problem_class().from_scenario(sc, omega, U_s=cfg.solver.speed)
     except ValueError as exc:
         raise ConfigError(f"problem: {exc}") from None
     s = cfg.solver

@@ -183,7 +183,7 @@ class TableSpec:
         return cls(**d)
 
     # -- the table/scenario check ---------------------------------------------------------
-    def check_scenario(self, scenario, folder=None, value_Q=None, turn_rate: bool = True) -> None:
+    def check_scenario(self, scenario, folder=None, value_Q=None, turn_rate: bool = True, speed=None) -> None:
         """Refuse a scenario this table was not built for: one :class:`reachmpc.mission.config.ConfigError`
         line naming the scenario field and the rebuild command.
 
@@ -193,7 +193,9 @@ class TableSpec:
         bound: the scenario's largest slot turn rate must not exceed the table's ``omega_max``
         (the disturbance bound of (2.8)). ``value_Q``: the state weights the value must carry when
         they are not the scenario's ``cost.Q`` (formation-in-value tables carry ``Q + mu L``,
-        docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound. A water current that
+        docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound; ``speed``: the slot speed
+        the table must have been built for when it is not the scenario's (a member of a speed family,
+        :class:`reachmpc.reachset.controller.ReachSetController` ``speed_tables``). A water current that
         differs from the table's is not refused: the online step adds its displacement over the
         step to every endpoint, exactly (docs/design.md sec. 9).
         """
@@ -227,7 +229,7 @@ class TableSpec:
                   ("mpc.horizon", self.N_p, scenario.mpc.horizon),
                   ("cost.Q", list(self.Q), list(scenario.cost.Q) if value_Q is None else [float(q) for q in value_Q]),
                   ("cost.R", list(self.R), list(scenario.cost.R)),
-                  ("reference.speed", self.U_s, scenario.reference.speed)]
+                  ("reference.speed", self.U_s, scenario.reference.speed if speed is None else float(speed))]
         for field, have, want in checks:
             if not same(have, want):
                 refuse(field, have, want)
