@@ -444,6 +444,27 @@ def _get(results, row, noise, key="C"):
     return math.nan if v is None else v.mean(key)
 
 
+def paired_difference(results, row_a: str, row_b: str, noise, key: str = "C") -> dict:
+    """``key`` of row ``row_a`` minus row ``row_b`` at ``noise``, paired by seed.
+
+    The cells of one table run the same seeds, and a seed fixes the noise, channel and fix
+    realisations whatever the cell (:func:`reachmpc.sim.simulate.simulate`), so the per-seed
+    differences remove the noise both rows share. Returns ``{"mean", "se", "n", "seeds",
+    "values"}``: the mean difference, its standard error ``std(d, ddof=1) / sqrt(n)`` (NaN for one
+    seed) and the per-seed differences. Raises ValueError if the cells are missing or their seeds
+    differ (never silently unpaired)."""
+    a, b = find_cell(results, row_a, noise), find_cell(results, row_b, noise)
+    if a is None or b is None:
+        raise ValueError(f"paired_difference: no {row_a if a is None else row_b} cell at noise {tuple(noise)}")
+    if list(a.seeds) != list(b.seeds):
+        raise ValueError(f"paired_difference: seeds differ ({list(a.seeds)} vs {list(b.seeds)}); "
+                         "run both rows with the same seeds")
+    d = np.subtract(a.metrics[key].values, b.metrics[key].values)
+    se = float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.nan
+    return {"mean": float(np.mean(d)), "se": se, "n": int(d.size), "seeds": list(a.seeds),
+            "values": [float(v) for v in d]}
+
+
 def check_conclusions(results) -> list[dict]:
     """The seed's three conclusions on mean values (C is the total cost (2.3)).
 
@@ -454,6 +475,10 @@ def check_conclusions(results) -> list[dict]:
     3a prediction mitigates the delay ("prevents performance degradation"): C with delay and
        prediction is closer to the undelayed C than C with delay and no prediction, every noise;
     3b and it is lower: C(delay, prediction) < C(delay, no prediction), every noise.
+
+    3b also reports, per noise level, the seed-paired difference C(prediction) - C(no
+    prediction) and its standard error (:func:`paired_difference`) under ``"paired"``: how many
+    standard errors separate the two rows.
     """
     rows = ("none", "ideal", "delay")
     nominal = _get(results, "ideal", (0.0, 0.0))
@@ -480,8 +505,15 @@ def check_conclusions(results) -> list[dict]:
                            f"{pred[(m, v)]:.1f}, none {nopred[(m, v)]:.1f}" for m, v in NOISES)
         out.append({"id": "3a", "text": "prediction keeps C closer to the undelayed C", "holds": all(d4),
                     "detail": detail})
+        paired = {}
+        for nz in NOISES:
+            with contextlib.suppress(ValueError):
+                paired[f"{nz[0]:g},{nz[1]:g}"] = paired_difference(results, "delay", "delay-nopred", nz)
+        pd = "; ".join(f"({k}) {v['mean']:+.1f} +- {v['se']:.1f}" for k, v in paired.items())
         out.append({"id": "3b", "text": "prediction lowers C under delay", "holds": all(d5),
-                    "detail": f"{sum(d5)}/{len(d5)} noise levels"})
+                    "detail": f"{sum(d5)}/{len(d5)} noise levels; paired C(prediction) - C(none), "
+                              f"mean +- SE over seeds: {pd}",
+                    "paired": paired})
     return out
 
 
