@@ -9,10 +9,15 @@ the channel; noise entering the body accelerations or the velocities as a random
 draw per period or per simulation step). Prints our mean beside the seed's numbers, checks the
 seed's five conclusions (1a, 1b, 2, 3a, 3b) and compares its ratios C(no comm) / C(comm) and
 C(mean 0.1) / C(var 0.25) with ours, ranks the interpretations, runs the reach-set MPC under the
-embedded scenarios' (default) interpretation, and times the LQ MPC step for N_p in {10, 20, 40} (warm, after one compiling run;
+embedded scenarios' (default) interpretation and reports its conclusions too, and times the LQ MPC step for N_p in {10, 20, 40} (warm, after one compiling run;
 per vehicle median / p99 / max, the phases of the step and OSQP's own solve time).
 
-    python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--json out.json]
+Every conclusion that fails is explained from the cells themselves (:func:`explain`): for 3b the
+seed-paired difference C(prediction) - C(no prediction) with its standard error, and whether the
+stale-data row even beats instant communication (then the stale data cannot help by information:
+it is a bias, docs/design.md section 4). ``goals`` is a list of ``{goal, met, detail}``.
+
+    python benchmarks/table_2_1.py [--quick] [--jobs 2] [--seeds 10] [--duration S] [--json out.json]
         [--interpretations acoustic_fix/velocity/step ...] [--controllers lqmpc reachset]
         [--runs runs.jsonl [--resume]] [--backend loky|dask [--scheduler ADDRESS]]
 
@@ -73,7 +78,7 @@ def run_interpretation(make, ip, seeds, args, duration, progress, sweep=None):
 
 
 def print_block(title, res, concl, ratios):
-    print(f"\n== {title}")
+    print(f"\n== {title}, {len(next(iter(res.values())).seeds)} seeds")
     print(format_table(res))
     bad = [k for k, v in res.items() if not v.finite]
     print(f"non-finite runs: {len(bad)}; solver fallbacks (all runs): {sum(v.fallbacks for v in res.values())}")
@@ -84,6 +89,42 @@ def print_block(title, res, concl, ratios):
     print("  C(0.1,0.02)/C(0,0.25): " + ", ".join(f"{k} {v['ours']:.2f} (seed {v['seed']:.2f})"
                                                  for k, v in ratios["mean_vs_var"].items()))
     print(f"  ratio score (mean |log10 ours/seed|, 0 = the seed's): {ratios['score']:.2f}")
+    for k, why in explain(res, concl).items():
+        print(f"  why {k} fails: {why}")
+
+
+def explain(res, concl) -> dict:
+    """Why each failing conclusion fails, from the cells: ``{id: text}``.
+
+    3b (prediction lowers C under delay): per noise level where it fails, the seed-paired
+    difference C(prediction) - C(no prediction) +- its standard error, and C with instant
+    communication. If the no-prediction row costs less than instant communication, the stale
+    data cannot be helping through information (instant data is exact): it is a bias that
+    happens to cancel another one (docs/design.md section 4: the steady lead an unseen mean
+    current causes, against the stale neighbour seen about T behind)."""
+    out = {}
+    for c in concl:
+        if c["holds"]:
+            continue
+        if c["id"] == "3b":
+            parts = []
+            for nz in NOISES:
+                key = f"{nz[0]:g},{nz[1]:g}"
+                pred, nop, ideal = (find_cell(res, r, nz) for r in ("delay", "delay-nopred", "ideal"))
+                if not (pred and nop and ideal) or pred.mean() < nop.mean():
+                    continue
+                pd = c.get("paired", {}).get(key)
+                sig = f"{pd['mean']:+.1f} +- {pd['se']:.1f} (paired over {pd['n']} seeds)" if pd else "n/a"
+                bias = nop.mean() < ideal.mean()
+                parts.append(f"({key}): C(prediction) - C(none) = {sig}; C(instant communication) = "
+                             f"{ideal.mean():.1f} {'>' if bias else '<='} C(no prediction) = {nop.mean():.1f}"
+                             + (" -> the stale data beats exact data: a bias, not information (the stale "
+                                "neighbour, seen about T behind, holds the vehicle back against the steady lead "
+                                "of the unseen mean current; docs/design.md section 4)" if bias else ""))
+            out["3b"] = "; ".join(parts) or c["detail"]
+        else:
+            out[c["id"]] = c["detail"]
+    return out
 
 
 def reachset_factory(table):
@@ -97,6 +138,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 seeds, 60 s missions, short timing")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 2)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="mission length, s (default: the scenario's 200 s; quick 60 s)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
     ap.add_argument("--json", default=None, help="write every cell (mean, std, values) here")
     ap.add_argument("--no-speed", action="store_true", help="skip the step-time section")
@@ -110,6 +153,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.jobs < 1 or (args.seeds is not None and args.seeds < 1):
         ap.error("--jobs and --seeds must be >= 1")
+    if args.duration is not None and not args.duration > 0:
+        ap.error(f"--duration must be > 0 s, got {args.duration}")
     try:
         ips = [Interpretation.parse(t) for t in args.interpretations] if args.interpretations else list(INTERPRETATIONS)
         for ip in ips:
@@ -122,11 +167,12 @@ def main(argv=None) -> int:
         ips.append(default)
     n_seeds = args.seeds or (2 if args.quick else 10)
     seeds = range(n_seeds)
-    duration = 60.0 if args.quick else None
+    duration = args.duration if args.duration is not None else 60.0 if args.quick else None
+    mission_s = duration if duration is not None else load_scenario(scenario_path("side_by_side")).duration
     progress = sys.stderr.isatty() or bool(os.environ.get("TQDM"))
     t0 = time.perf_counter()
     lqmpc = factory("lqmpc")
-    print(f"Table 2.1, mean over {n_seeds} seeds{', 60 s missions' if args.quick else ''}; seed's values in "
+    print(f"Table 2.1, mean over {n_seeds} seeds, {mission_s:g} s missions; seed's values in "
           f"parentheses; units of reachmpc.sim.metrics. Default (embedded scenarios): {default.label}")
     per, blocks = {}, {}
     for ip in ips:
@@ -142,8 +188,7 @@ def main(argv=None) -> int:
                                               "results": res, "conclusions": concl, "ratios": ratios}
         print_block(f"reach-set MPC, {default.label} (default)", res, concl, ratios)
         failed = [c["id"] for c in concl if not c["holds"]]
-        print(f"  reach-set MPC fails: {', '.join(failed) or 'none'} (the comparisons above; the reasons "
-              "are discussed in docs/design.md section 4)")
+        print(f"  reach-set MPC fails: {', '.join(failed) or 'none'}")
     ranking = rank_interpretations(per)
     print("\nInterpretations, best first (conclusions held, then ratio score):")
     for lab in ranking:
@@ -152,13 +197,35 @@ def main(argv=None) -> int:
         print(f"  {lab:34} holds {len(held)}/5 ({' '.join(held) or '-'}), ratio score {b['ratios']['score']:.2f}"
               f"{'  <- default' if lab == default.label else ''}")
     dflt = blocks[f"lqmpc {default.label}"]
-    goals = {"all_five_hold_lqmpc": all(c["holds"] for c in dflt["conclusions"]) and len(dflt["conclusions"]) == 5,
-             "comm_ratio_at_least_5": all(v["ours"] >= 5 for v in dflt["ratios"]["comm"].values()),
-             "default_is_best": ranking[0] == default.label}
+    for b in blocks.values():
+        b["why"] = explain(b["results"], b["conclusions"])
+    settings = f"{n_seeds} seeds, {mission_s:g} s missions"
+
+    def five(b, who):
+        bad = [c["id"] for c in b["conclusions"] if not c["holds"]]
+        ok = not bad and len(b["conclusions"]) == 5
+        why = "; ".join(f"{k}: {b['why'][k]}" for k in bad)
+        return ok, (f"{who}, {default.label}, {settings}: all five hold" if ok else
+                    f"{who}, {default.label}, {settings}: {', '.join(bad)} fail -- {why}")
+
+    def comm(b, who):
+        r = b["ratios"]["comm"]
+        return (all(v["ours"] >= 5 for v in r.values()),
+                f"{who}: " + ", ".join(f"({k}) {v['ours']:.1f}" for k, v in r.items()) + f" (seed 10.8, 16.5, 100.8; {settings})")
+
+    goals = [("all five seed conclusions hold under the default interpretation, LQ MPC", *five(dflt, "LQ MPC")),
+             ("C(no comm) / C(comm) >= 5 at every noise level, LQ MPC, default interpretation", *comm(dflt, "LQ MPC")),
+             ("the default interpretation ranks best of those run", ranking[0] == default.label,
+              f"best: {ranking[0]}; default: {default.label}")]
     if "reachset" in args.controllers:
-        goals["all_five_hold_reachset"] = all(c["holds"] for c in blocks[f"reachset {default.label}"]["conclusions"])
-    print("Goals under the default interpretation: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}"
-                                                                  for k, v in goals.items()))
+        rb = blocks[f"reachset {default.label}"]
+        goals.append(("the reach-set MPC shows the same five conclusions (or which fail and why)",
+                      *five(rb, "reach-set MPC")))
+        goals.append(("C(no comm) / C(comm) >= 5 at every noise level, reach-set MPC (reported)", *comm(rb, "reach-set MPC")))
+    goals = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]
+    print("\nGoals:")
+    for g in goals:
+        print(f"  [{'met' if g['met'] else 'NOT met'}] {g['goal']}: {g['detail']}")
     speed = None
     if not args.no_speed:
         speed = step_time_benchmark(lqmpc, duration=15.0 if args.quick else 60.0)
@@ -181,9 +248,11 @@ def main(argv=None) -> int:
         out = {"quick": args.quick, "seeds": n_seeds, "duration": duration, "cells": cells,
                "seed_table": {r: {f"{m:g},{v:g}": s for (m, v), s in d.items()} for r, d in SEED_TABLE.items()},
                "seed_nominal": SEED_NOMINAL, "default_interpretation": default.label,
-               "conclusions": dflt["conclusions"],
+               "conclusions": dflt["conclusions"], "why": dflt["why"],
+               "reachset_conclusions": (blocks[f"reachset {default.label}"]["conclusions"]
+                                        if "reachset" in args.controllers else None),
                "by_interpretation": {k: {"controller": b["controller"], "interpretation": b["interpretation"].label,
-                                         "conclusions": b["conclusions"], "ratios": b["ratios"]}
+                                         "conclusions": b["conclusions"], "ratios": b["ratios"], "why": b["why"]}
                                      for k, b in blocks.items()},
                "ratios": dflt["ratios"], "ranking": ranking, "goals": goals, "step_time": speed}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
