@@ -53,10 +53,11 @@ def test_prediction_is_exact_for_a_neighbour_following_its_shared_plan():
 
 
 def test_prediction_with_the_fast_lower_layer_stays_close():
-    """With the lower layer's LQR correction the neighbour deviates from its shared plan only by
-    the per-period linearisation error: still under 1 mm (stale: about 0.5 m)."""
+    """With the lower layer's LQR correction (``tau_plan + K e``) the neighbour deviates from its
+    shared plan only by the lower layer's own small corrections: still within 1e-4 m (measured
+    1.5e-5; stale: about 0.5 m)."""
     sc, res = _pair(inner_gain=True)
-    assert np.linalg.norm(_errors(sc, res), axis=-1).max() < 1e-3
+    assert np.linalg.norm(_errors(sc, res), axis=-1).max() < 1e-4
 
 
 def test_unseen_noise_current_is_exactly_the_prediction_error():
