@@ -118,9 +118,10 @@ def explain(res, concl) -> dict:
                 bias = nop.mean() < ideal.mean()
                 parts.append(f"({key}): C(prediction) - C(none) = {sig}; C(instant communication) = "
                              f"{ideal.mean():.1f} {'>' if bias else '<='} C(no prediction) = {nop.mean():.1f}"
-                             + (" -> the stale data beats exact data: a bias, not information (the stale "
-                                "neighbour, seen about T behind, holds the vehicle back against the steady lead "
-                                "of the unseen mean current; docs/design.md section 4)" if bias else ""))
+                             + (" -> the stale data beats exact, instant data: a bias, not information (under "
+                                "the default reading: the stale neighbour, seen about T behind, holds the vehicle "
+                                "back against the steady lead of the unseen mean current; docs/design.md "
+                                "section 4)" if bias else ""))
             out["3b"] = "; ".join(parts) or c["detail"]
         else:
             out[c["id"]] = c["detail"]
