@@ -42,7 +42,7 @@ from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.mission.config import ConfigError  # noqa: E402
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.experiments import (INTERPRETATIONS, METRICS, NOISES, ROW_TITLES, SEED_NOMINAL,  # noqa: E402
-                                      SEED_TABLE, Cell, Interpretation, check_conclusions, find_cell,
+                                      SEED_TABLE, Cell, Interpretation, check_conclusions, find_cell, paired_difference,
                                       rank_interpretations, ratio_comparison, run_cells, step_time_benchmark,
                                       table_cells, add_sweep_arguments, sweep_options)
 
@@ -96,9 +96,12 @@ def print_block(title, res, concl, ratios):
 def explain(res, concl) -> dict:
     """Why each failing conclusion fails, from the cells: ``{id: text}``.
 
+    3a (prediction keeps C closer to the undelayed C): per failing noise level, the seed-paired
+    differences of both delay rows from the undelayed C, and whether both are within two standard
+    errors of it (then the delay itself makes no measurable difference).
     3b (prediction lowers C under delay): per noise level where it fails, the seed-paired
-    difference C(prediction) - C(no prediction) +- its standard error, and C with instant
-    communication. If the no-prediction row costs less than instant communication, the stale
+    difference C(prediction) - C(no prediction) +- its standard error (within two standard errors
+    of zero: no measurable difference) and C with instant communication. If the no-prediction row costs less than instant communication, the stale
     data cannot be helping through information (instant data is exact): it is a bias that
     happens to cancel another one (docs/design.md section 4: the steady lead an unseen mean
     current causes, against the stale neighbour seen about T behind)."""
@@ -106,7 +109,24 @@ def explain(res, concl) -> dict:
     for c in concl:
         if c["holds"]:
             continue
-        if c["id"] == "3b":
+        if c["id"] == "3a":
+            parts = []
+            for nz in NOISES:
+                key = f"{nz[0]:g},{nz[1]:g}"
+                try:
+                    dp = paired_difference(res, "delay", "ideal", nz)
+                    dn = paired_difference(res, "delay-nopred", "ideal", nz)
+                except ValueError:
+                    continue
+                if abs(dp["mean"]) < abs(dn["mean"]):
+                    continue
+                flat = all(abs(d["mean"]) <= 2 * d["se"] for d in (dp, dn))
+                parts.append(f"({key}): C - C(no delay), paired: prediction {dp['mean']:+.1f} +- {dp['se']:.1f}, "
+                             f"none {dn['mean']:+.1f} +- {dn['se']:.1f}"
+                             + (" -> both within 2 standard errors of the undelayed C: the delay makes no "
+                                "measurable difference here" if flat else ""))
+            out["3a"] = "; ".join(parts) or c["detail"]
+        elif c["id"] == "3b":
             parts = []
             for nz in NOISES:
                 key = f"{nz[0]:g},{nz[1]:g}"
@@ -115,6 +135,10 @@ def explain(res, concl) -> dict:
                     continue
                 pd = c.get("paired", {}).get(key)
                 sig = f"{pd['mean']:+.1f} +- {pd['se']:.1f} (paired over {pd['n']} seeds)" if pd else "n/a"
+                if pd and abs(pd["mean"]) <= 2 * pd["se"]:
+                    parts.append(f"({key}): C(prediction) - C(none) = {sig} -> within 2 standard errors of 0: "
+                                 "prediction makes no measurable difference here")
+                    continue
                 bias = nop.mean() < ideal.mean()
                 parts.append(f"({key}): C(prediction) - C(none) = {sig}; C(instant communication) = "
                              f"{ideal.mean():.1f} {'>' if bias else '<='} C(no prediction) = {nop.mean():.1f}"
