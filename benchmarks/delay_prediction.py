@@ -150,7 +150,7 @@ def main(argv=None) -> int:
     print(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(args.json).with_suffix(".tmp")
+        tmp = Path(args.json).with_name(Path(args.json).name + ".tmp")
         tmp.write_text(json.dumps({"quick": args.quick, "noise": list(noise), "seeds": n_seeds,
                                    "duration": duration, "cells": out, "goals": goals}, indent=2))
         tmp.replace(args.json)

@@ -281,7 +281,9 @@ def main(argv=None) -> int:
                                      for k, b in blocks.items()},
                "ratios": dflt["ratios"], "ranking": ranking, "goals": goals, "step_time": speed}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2))
+        tmp = Path(args.json).with_name(Path(args.json).name + ".tmp")
+        tmp.write_text(json.dumps(out, indent=2))
+        tmp.replace(args.json)  # atomic: a killed run never leaves half a file
         print(f"wrote {args.json}")
     return 0
 
