@@ -7,7 +7,8 @@ neighbour's shared plan and the scenario's *known* current (seed sec. 2.3, step 
 neighbour: exact (to the float32 payload) for a neighbour that applies its shared plan in the
 model's dynamics, and off by exactly ``w T`` for an unseen constant noise current ``w`` (which
 neither the model nor the neighbour's own navigation knows of). Also: the Table 2.1 comparison
-is paired by seed (:func:`reachmpc.sim.experiments.paired_difference`).
+is paired by seed (:func:`reachmpc.sim.experiments.paired_difference`), and a sweep's run log
+keys the reach-set MPC's runs by their table.
 """
 
 import numpy as np
@@ -88,3 +89,14 @@ def test_paired_difference_by_seed():
     lab, short = _cell(False, b[:3])
     with pytest.raises(ValueError, match="seeds"):
         paired_difference({**res, lab: short}, "delay", "delay-nopred", (0.1, 0.02))
+
+
+def test_run_log_key_names_the_reachset_table():
+    """A run log keyed by controller never hands one table's reach-set runs to another."""
+    from reachmpc.control.registry import factory
+    from reachmpc.sim.experiments import controller_id
+
+    a, b = controller_id(factory("reachset", table="tables/a")), controller_id(factory("reachset", table="tables/b"))
+    assert a != b and "tables/a" in a
+    assert controller_id(factory("lqmpc")) == "lqmpc"
+    assert controller_id(factory("reachset", table="t", lqr_core=False)) == "reachset(table=t, lqr_core=False)"

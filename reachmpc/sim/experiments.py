@@ -233,8 +233,11 @@ def scenario_hash(sc) -> str:
 
 
 def controller_id(make) -> str:
-    """``name`` of a controller factory, with its options (e.g. the table) if any."""
-    opts = getattr(make, "options", ())
+    """``name`` of a controller factory, with its options and, for the reach-set MPC, its table
+    folder (so a run log never hands one table's runs to another)."""
+    opts = tuple(getattr(make, "options", ()))
+    if getattr(make, "table", None) is not None:
+        opts = (("table", str(make.table)),) + opts
     name = getattr(make, "name", type(make).__name__)
     return name if not opts else f"{name}(" + ", ".join(f"{k}={v}" for k, v in opts) + ")"
 
