@@ -240,9 +240,19 @@ class ReachSetController(Controller):
         key = (self._g, round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
         P = self._core_cache.get(key)
         if P is None:
-            P = self._core_cache[key] = np.ascontiguousarray(
-                np.stack([core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]))
+            Ps = [core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]
+            import os
+            P = self._core_cache[key] = np.ascontiguousarray(np.stack(Ps))
         return P
+
+    def _coupling(self, t) -> int:
+        """How the six-state core couples position and velocity errors (docs/design.md 7.2): 1,
+        with the endpoint's slot-frame velocity error ``R(e_psi) (u, v) - (U, 0)`` (exact
+        kinematics, so the coupling keeps its meaning tens of metres and tens of degrees from the
+        slot); 0, with the body-frame velocity deviations, while a local obstacle value is active
+        (the vehicle is then meant to leave its slot's motion: heading across the track to go
+        round the obstacle must not read as a velocity error)."""
+        return 0 if any(lv.active(t + self.T) for lv in self.local_values) else 1
 
     def _cover_reference(self, k):
         """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
@@ -475,7 +485,15 @@ class ReachSetController(Controller):
                 v = v + tm.outside_weight * ex
                 x = np.column_stack([z[:, 0] - shifts[m, 0], z[:, 1] - shifts[m, 1], z[:, 2] - cshift[0],
                                      world[:, 3] - s1[3] - cshift[1], world[:, 4] - s1[4], world[:, 5] - s1[5]])
-                v = v + a * a * np.einsum("ki,ij,kj->k", x, P6, x)
+                y = x.copy()  # the position-velocity coupling's velocity error (_coupling)
+                if self._coupling(t):
+                    ce, se = np.cos(z[:, 2]), np.sin(z[:, 2])
+                    y[:, 3] = world[:, 3] * ce - world[:, 4] * se - s1[3] - cshift[1]
+                    y[:, 4] = world[:, 3] * se + world[:, 4] * ce - s1[3] * x[:, 2]
+                p, n = x[:, :3], x[:, 3:]
+                q = (np.einsum("ki,ij,kj->k", p, P6[:3, :3], p) + 2.0 * np.einsum("ki,ij,kj->k", p, P6[:3, 3:], y[:, 3:])
+                     + np.einsum("ki,ij,kj->k", n, P6[3:, 3:], n))
+                v = v + a * a * q
             else:
                 v, ex = tm.value(zl)
             Vk += v / a
@@ -525,7 +543,7 @@ class ReachSetController(Controller):
                            self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
                            self._obstacle_rings(obstacles), self._VU3, self._drift,
                            self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead,
-                           self._cores(self.x_ref[k_ref + 1, i]))
+                           self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -551,7 +569,7 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]))
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

@@ -206,7 +206,7 @@ def _wrap_pi(a):
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                 nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-                lookahead, Pq):
+                lookahead, Pq, coupling=1):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -231,6 +231,10 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     to every endpoint (exact: the current enters (2.1) only through the kinematics). ``cshift``
     (2,): the current's stationary crab angle and surge change, ``(psi_c, du_c)``: the value is read
     at ``e_psi - psi_c`` and the velocity term's surge reference moved by ``du_c`` (design sec. 9).
+    ``Pq`` ``(M, 6, 6)``: the six-state cores of the linear-regime read (docs/design.md 7.2), added
+    per mode as ``mscale[m] x' P x`` at ``x = (z - shift, u - U, v, r - omega)``, with the
+    position-velocity block taking the slot-frame velocity error ``R(e_psi) (u, v) - (U, 0)`` in
+    those coordinates when ``coupling`` is 1 (body-frame deviations when 0); ``(0, 6, 6)``: none.
     ``obstacles``: the packed grown obstacles of :func:`reachmpc.reachset.step_kernels.pack_obstacles`;
     a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
     number of candidates so rejected.
@@ -317,6 +321,20 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 x3 = world[k, 3] - s1[3] - cshift[1]
                 x4 = world[k, 4] - s1[4]
                 x5 = world[k, 5] - s1[5]
+                if coupling == 1:  # slot-frame velocity error in the position-velocity coupling
+                    ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
+                    uu, vv = world[k, 3], world[k, 4]
+                    y3 = uu * ce - vv * se - s1[3] - cshift[1]
+                    y4 = uu * se + vv * ce - s1[3] * x2
+                    q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2
+                         + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2) + x1 * P[1, 2] * x2)
+                         + 2.0 * (x0 * (P[0, 3] * y3 + P[0, 4] * y4 + P[0, 5] * x5)
+                                  + x1 * (P[1, 3] * y3 + P[1, 4] * y4 + P[1, 5] * x5)
+                                  + x2 * (P[2, 3] * y3 + P[2, 4] * y4 + P[2, 5] * x5))
+                         + P[3, 3] * x3 * x3 + P[4, 4] * x4 * x4 + P[5, 5] * x5 * x5
+                         + 2.0 * (x3 * (P[3, 4] * x4 + P[3, 5] * x5) + x4 * P[4, 5] * x5))
+                    vsum[k] += a * q
+                    continue
                 q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2 + P[3, 3] * x3 * x3
                      + P[4, 4] * x4 * x4 + P[5, 5] * x5 * x5
                      + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2 + P[0, 3] * x3 + P[0, 4] * x4 + P[0, 5] * x5)
