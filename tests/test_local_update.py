@@ -175,3 +175,42 @@ def test_signed_distance_and_scenario_pose():
     sc = load_scenario(scenario_path("triangle_obstacle"))
     p, psi = scenario_slot_pose(sc, 0)(np.array([0.0, 40.0]))
     assert p[1] == pytest.approx([45.77, 0.0]) and psi == pytest.approx([0.0, 0.0])
+
+
+def test_obstacle_beside_the_slot_uses_a_side_window(setup):
+    """An obstacle passing beside the slot (e_cross 2..6.5 m) does not fit the centred window
+    laterally; the side window of the same shape shifted 4 nodes across takes it (compiled at
+    warmup: nothing compiles), and agrees with the re-solve on the whole grid as the centred window
+    does (test_local_matches_full_resolve's bounds)."""
+    _, _, grid, V, up = setup
+    obs = box(6, 3, 10, 5.5)
+    n = hjb.compiled_count()
+    lv = up.update(obs, line_pose, 0.0, np.zeros(3))
+    assert hjb.compiled_count() == n
+    assert lv.stats["grid"] == "side+" and lv.report["window"] == "side+" and lv.report["fits"]
+    assert any("e_cross" in r for r in lv.report["centre_reasons"])
+    assert lv.grid.shape == up.sub_grid.shape and lv.grid.lo[1] == pytest.approx(-5.0)
+    fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))
+    A, B = lv.values.astype(float), fv.values[(slice(None),) + lv.window].astype(float)
+    Vw = V[lv.window]
+    rng = float(Vw.max() - Vw.min())
+    C, _ = up._constraints(lv.grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
+    inner = np.zeros(A.shape[1:], bool)
+    inner[lv.interior] = True
+    d = np.abs(A - B)
+    assert d[0][inner & ~band[0]].max() < 0.08 * rng
+    assert d[0][9, 5, :].max() < 0.02 * rng  # e = 0: e_cross node 5 of the window [-5, 13]
+    assert np.mean([d[k][inner & ~band[k]].mean() for k in range(len(lv.times))]) < 0.02 * rng
+    # the obstacle raised V in its footprint (e_along 6..10, e_cross 3..5.5 at t0)
+    cv = lv.grid.coordinate_vectors
+    blk = np.ix_(np.flatnonzero((cv[0] > 6.5) & (cv[0] < 9.5)), np.flatnonzero((cv[1] > 3.5) & (cv[1] < 5)),
+                 np.arange(16))
+    assert np.all(A[0][blk] > Vw[blk] + 0.5 * rng)
+    # without side windows the same obstacle does not fit (reported, centred window)
+    plain = LocalUpdater(up.problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
+                         dynamics=up.dynamics, on_overflow="raise", side_shift=0)
+    with pytest.raises(RegionError, match="e_cross"):
+        plain.update(obs, line_pose, 0.0, np.zeros(3))
+    with pytest.raises(ValueError, match="side_shift"):
+        LocalUpdater(up.problem, grid, V, discount=DISCOUNT, dynamics=up.dynamics, side_shift=-1)

@@ -9,7 +9,11 @@ obstacle is overcome". :class:`LocalUpdater` does exactly that:
 
 * the region is a fixed index window of the table grid centred at ``e = 0`` (the rejoin point:
   every optimal path ends there), same spacing, all headings. Fixed shape and bounds, so the HJB
-  program is compiled **once** (:meth:`LocalUpdater.warmup`, at controller construction);
+  program is compiled **once** (:meth:`LocalUpdater.warmup`, at controller construction). Two
+  *side windows* of the same shape, shifted across the path by ``side_shift`` nodes, take an
+  obstacle that passes beside the slot (a wing vehicle of a formation whose neighbour's path the
+  obstacle blocks): it does not fit the centred window laterally, and without them the update
+  fell back to the whole grid (2.7x the window's nodes, docs/design.md sec. 9);
 * the time window is ``[t0, t0 + H]`` with ``H`` the time until the obstacle has left the region
   behind the slot (from the obstacle's extent along the path), capped; at ``t0 + H`` the old ``V``
   is the terminal value (the obstacle no longer matters there);
@@ -164,8 +168,13 @@ class LocalUpdater:
         ``2 max(V on the window) / min(dx)`` (one cell inside costs twice the largest table value).
     fit_margin : metres of room the swept obstacle must leave to the updated region's lateral
         edges (default: ``layer`` cells).
-    on_overflow : what :meth:`update` does when ``e0`` or the obstacle's swept region does not fit
-        the window: ``"full"`` (re-solve on the full table grid, compiled at :meth:`warmup`),
+    side_shift : nodes by which the two side windows (same shape as the centred one) are shifted
+        across the path (axis 1), each way; ``None``: a quarter of the window's nodes on that axis;
+        ``0``: no side windows. When the centred window does not fit, the first side window that
+        does (``e0`` and the swept obstacle, same test) is used (``stats["grid"]``: ``"side-"`` /
+        ``"side+"``); each is compiled at :meth:`warmup`.
+    on_overflow : what :meth:`update` does when ``e0`` or the obstacle's swept region fits neither
+        the window nor a side window: ``"full"`` (re-solve on the full table grid, compiled at :meth:`warmup`),
         ``"report"`` (update the window anyway, ``report["fits"] = False``), ``"raise"``
         (:class:`RegionError`).
     """
@@ -174,7 +183,8 @@ class LocalUpdater:
                  sub_fraction: float = 0.6, chunk: float = 2.0, horizon="auto", horizon_max: float = 120.0,
                  pass_margin: Optional[float] = None, settings: hjb.SolverSettings = hjb.SolverSettings(),
                  constraint_scale: Optional[float] = None, layer: int = 3, fit_margin: Optional[float] = None,
-                 on_overflow: str = "full", samples_per_cell: float = 2.0, dynamics=None):
+                 on_overflow: str = "full", samples_per_cell: float = 2.0, dynamics=None,
+                 side_shift: Optional[int] = None):
         if not isinstance(grid, hjb.Grid):
             raise ValueError("grid: expected a reachmpc.hjb.Grid (the table grid)")
         V = np.asarray(V)
@@ -210,6 +220,7 @@ class LocalUpdater:
         self.mask_full = layer_mask(grid.shape, grid.periodic, layer)
         dx = self.grid.spacings
         self.dx_pos = min(dx[0], dx[1])
+        scale_given = constraint_scale is not None
         if constraint_scale is None:
             constraint_scale = 2.0 * max(float(np.max(self.V_sub)), 1e-6) / self.dx_pos
         if not (math.isfinite(constraint_scale) and constraint_scale > 0):
@@ -220,7 +231,28 @@ class LocalUpdater:
         self._int_lo = np.array([c[0] if p else c[layer] for c, p in zip(cv, self.sub_grid.periodic)])
         self._int_hi = np.array([c[-1] if p else c[-1 - layer] for c, p in zip(cv, self.sub_grid.periodic)])
         self.pass_margin = (-self._int_lo[0]) if pass_margin is None else float(pass_margin)
-        self._warm = {"sub": False, "full": False}
+        if side_shift is not None and not (isinstance(side_shift, (int, np.integer)) and side_shift >= 0):
+            raise ValueError(f"side_shift: an integer number of nodes >= 0, got {side_shift!r}")
+        # "sub": the centred window; "side-" / "side+": the same shape shifted across the path
+        self._windows = {"sub": (self.window, self.sub_grid, self.V_sub, self._int_lo, self._int_hi,
+                                 self.constraint_scale)}
+        w1, n1 = self.window[1], grid.shape[1]
+        m1 = w1.stop - w1.start
+        shift = m1 // 4 if side_shift is None else int(side_shift)
+        for name, sgn in (("side-", -1), ("side+", 1)):
+            i0 = min(max(w1.start + sgn * shift, 0), n1 - m1)
+            if shift == 0 or i0 == w1.start:
+                continue
+            win = (self.window[0], slice(i0, i0 + m1)) + tuple(self.window[2:])
+            g = subgrid(grid, win)
+            Vw = np.ascontiguousarray(V[win])
+            cvw = g.coordinate_vectors
+            lo = np.array([c[0] if p else c[layer] for c, p in zip(cvw, g.periodic)])
+            hi = np.array([c[-1] if p else c[-1 - layer] for c, p in zip(cvw, g.periodic)])
+            # the same exact-penalty rule on this window's own values (unless a slope was given)
+            cs = self.constraint_scale if scale_given else 2.0 * max(float(np.max(Vw)), 1e-6) / self.dx_pos
+            self._windows[name] = (win, g, Vw, lo, hi, cs)
+        self._warm = {k: False for k in (*self._windows, "full")}
 
     # -- sizes ---------------------------------------------------------------------------------
     @property
@@ -233,16 +265,17 @@ class LocalUpdater:
 
     # -- compilation ---------------------------------------------------------------------------
     def warmup(self, full: Optional[bool] = None) -> dict:
-        """Compile the window's chunk program (and the full-grid one if ``full``, default: when
-        ``on_overflow == "full"``) and the interpolation kernel; returns the wall times."""
+        """Compile the chunk program of the window and of each side window (and the full-grid one if
+        ``full``, default: when ``on_overflow == "full"``) and the interpolation kernel; returns the
+        wall times."""
         full = (self.on_overflow == "full") if full is None else full
         out = {}
-        for which in ("sub",) + (("full",) if full else ()):
+        for which in tuple(self._windows) + (("full",) if full else ()):
             t = time.perf_counter()
             g, V0, mask = self._target(which)
             c = -np.ones(g.shape, V0.dtype)
             hjb.solve(g, self.dynamics, V0, [0.0, -1e-3], settings=self.settings, constraint=c,
-                      constraint_scale=self.constraint_scale, fixed_mask=mask, discount=self.discount)
+                      constraint_scale=self._scale(which), fixed_mask=mask, discount=self.discount)
             out[which + "_s"] = time.perf_counter() - t
             self._warm[which] = True
         lv = LocalValue(np.array([0.0, 1.0]), np.stack([self.V_sub] * 2), self.sub_grid, self.window, self.layer)
@@ -250,9 +283,13 @@ class LocalUpdater:
         return out
 
     def _target(self, which):
-        if which == "sub":
-            return self.sub_grid, self.V_sub, self.mask_sub
+        if which in self._windows:
+            _, g, Vw, *_ = self._windows[which]
+            return g, Vw, self.mask_sub  # the side windows have the centred one's shape
         return self.grid, self.V, self.mask_full
+
+    def _scale(self, which) -> float:
+        return self._windows[which][5] if which in self._windows else self.constraint_scale
 
     # -- the update ----------------------------------------------------------------------------
     def _horizon(self, obstacle, slot_pose, t0) -> tuple[float, bool, np.ndarray, np.ndarray, np.ndarray]:
@@ -275,12 +312,13 @@ class LocalUpdater:
         n = max(1, int(math.ceil(H / self.chunk - 1e-9)))
         return n * self.chunk, capped, taus, p, psi
 
-    def _fit(self, obstacle, e0, taus, p, psi, H, t0) -> dict:
-        """Fit check of ``e0`` and the obstacle's swept region against the updated region."""
+    def _fit(self, obstacle, e0, taus, p, psi, H, t0, which="sub") -> dict:
+        """Fit check of ``e0`` and the obstacle's swept region against the updated region of window
+        ``which`` (``"sub"`` or a side window)."""
         rep = {"reasons": []}
-        lo, hi = self._int_lo, self._int_hi
+        _, g, _, lo, hi, _ = self._windows[which]
         if e0 is not None:
-            per = np.asarray(self.sub_grid.periodic)
+            per = np.asarray(g.periodic)
             ok = bool(np.all(per | ((e0 >= lo) & (e0 <= hi))))
             rep["e0_inside"] = ok
             if not ok:
@@ -291,7 +329,7 @@ class LocalUpdater:
         box = shapely.box(lo[0], lo[1], hi[0], hi[1])
         strip = shapely.box(lo[0], -1e9, hi[0], 1e9)
         part = shapely.intersection(sweep, strip)
-        cv = self.sub_grid.coordinate_vectors
+        cv = g.coordinate_vectors
         whole = shapely.intersection(sweep, shapely.box(cv[0][0], cv[1][0], cv[0][-1], cv[1][-1]))
         rep["touches"] = bool(not whole.is_empty and whole.area > 0)
         rep["swept_area_m2"] = float(sweep.area)
@@ -332,6 +370,7 @@ class LocalUpdater:
 
     def _march(self, which, obstacle, slot_pose, t0, H, report, wall0) -> LocalValue:
         g, V0, mask = self._target(which)
+        cscale = self._scale(which)
         if not self._warm[which]:
             self.warmup(full=(which == "full"))
         n_chunks = int(round(H / self.chunk))
@@ -344,22 +383,22 @@ class LocalUpdater:
         ts = time.perf_counter()
         for k in range(n_chunks - 1, -1, -1):
             if mask is not None:  # Dirichlet data: the old V with this chunk's obstacle floor applied
-                Vk = np.where(mask, np.maximum(V0, self.constraint_scale * C[k]), Vk)
+                Vk = np.where(mask, np.maximum(V0, cscale * C[k]), Vk)
             sol = hjb.solve(g, self.dynamics, Vk, [0.0, -self.chunk], settings=self.settings, constraint=C[k],
-                            constraint_scale=self.constraint_scale, fixed_mask=mask, discount=self.discount)
+                            constraint_scale=cscale, fixed_mask=mask, discount=self.discount)
             Vk = np.asarray(sol.final)
             values[k] = Vk
             steps += sol.steps
         t_solve = time.perf_counter() - ts
         if not np.all(np.isfinite(values)):
             raise RuntimeError("local update produced NaN/inf: reduce settings.cfl or constraint_scale")
-        window = self.window if which == "sub" else tuple(slice(0, n) for n in g.shape)
+        window = self._windows[which][0] if which in self._windows else tuple(slice(0, n) for n in g.shape)
         stats = {
             "grid": which, "wall_s": time.perf_counter() - wall0, "solve_s": t_solve,
             "constraint_s": t_constraint, "horizon_s": H, "chunks": n_chunks, "steps": steps,
             "samples_per_chunk": ns, "region_shape": list(g.shape),
             "region_nodes": g.size, "region_fraction": g.size / self.grid.size,
-            "constraint_scale": self.constraint_scale,
+            "constraint_scale": cscale,
         }
         times = t0 + self.chunk * np.arange(n_chunks + 1)
         return LocalValue(times, values, g, window, self.layer, stats, report)
@@ -382,7 +421,27 @@ class LocalUpdater:
         if capped:
             report["reasons"].append(f"the obstacle is not {self.pass_margin:.1f} m behind the slot within "
                                      f"{self.horizon_max:g} s: horizon capped")
-        return obstacle, e0, H, report
+        report["window"] = "sub"
+        return obstacle, e0, H, report, (taus, p, psi)
+
+    @staticmethod
+    def _fits(report, e0) -> bool:
+        return bool((report["e0_inside"] if e0 is not None else True) and report["lateral_fits"])
+
+    def _side_window(self, obstacle, e0, H, t0, report, poses):
+        """The first side window that ``e0`` and the swept obstacle fit, with its fit report (the
+        centred window's reasons kept as ``centre_reasons``); ``(None, report)`` when none does."""
+        for which in self._windows:
+            if which == "sub":
+                continue
+            rep = self._fit(obstacle, e0, *poses, H, t0, which)
+            if self._fits(rep, e0):
+                rep.update(horizon_capped=report["horizon_capped"], window=which,
+                           centre_reasons=list(report["reasons"]))
+                if report["horizon_capped"]:
+                    rep["reasons"] += [r for r in report["reasons"] if "horizon capped" in r]
+                return which, rep
+        return None, report
 
     def update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
         """:meth:`_update`, with a log line (logger ``reachmpc.local_update``, INFO) when it starts and ends."""
@@ -398,13 +457,17 @@ class LocalUpdater:
         """Re-solve ``V`` on the window for ``[t0, t0 + H]`` with ``obstacle`` (world frame, grown
         by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error.
 
-        ``report["fits"]`` says whether ``e0`` and the swept obstacle fit the window; if not,
+        ``report["fits"]`` says whether ``e0`` and the swept obstacle fit the window (``report["window"]``:
+        the centred one or the side window used); if none does,
         ``on_overflow`` decides (``stats["grid"]`` is ``"full"`` after a fallback).
         """
         wall0 = time.perf_counter()
-        obstacle, e0, H, report = self._prepare(obstacle, slot_pose, t0, e0)
-        fits = report["e0_inside"] if e0 is not None else True
-        fits = fits and report["lateral_fits"]
+        obstacle, e0, H, report, poses = self._prepare(obstacle, slot_pose, t0, e0)
+        fits = self._fits(report, e0)
+        if not fits:  # an obstacle beside the slot: a side window of the same shape, if one fits
+            which, side = self._side_window(obstacle, e0, H, float(t0), report, poses)
+            if which is not None:
+                return self._march(which, obstacle, slot_pose, float(t0), H, side, wall0)
         if not fits and self.on_overflow == "raise":
             raise RegionError("local update: " + "; ".join(report["reasons"]))
         if not fits and self.on_overflow == "full":
@@ -423,7 +486,7 @@ class LocalUpdater:
         """The same chunked computation (same horizon, chunks, constraint, held layer) on the whole
         table grid: the reference for the window, and the ``on_overflow="full"`` fallback."""
         wall0 = time.perf_counter()
-        obstacle, e0, H, report = self._prepare(obstacle, slot_pose, t0, e0)
+        obstacle, e0, H, report, _ = self._prepare(obstacle, slot_pose, t0, e0)
         return self._march("full", obstacle, slot_pose, float(t0), H, report, wall0)
 
     def window_of(self, lv: LocalValue) -> np.ndarray:
