@@ -5,6 +5,10 @@ square 70..78 x -4..4 m appearing at t = 40 s, safety radius 2 m; slot of vehicl
 kinematic 3-state table is solved here with the precompute pipeline's problem, grid and settings
 (reachmpc.reachset.precompute.make_setup; eno2 + RK2, discount 1 / (N_p T)), then the update at t0 = 40 s
 is timed against the same chunked computation on the whole table grid (both compiled beforehand).
+Then the mission's case: the three vehicles' updates at once, each in its own thread (as the
+controllers' worker threads run them, reachmpc/reachset/controller.py), the wings on their side
+windows (the obstacle passes beside their slots), against the 10 s latency budget the simulation
+assumes (``update_latency``, docs/design.md sec. 9).
 
     python benchmarks/local_update.py --quick            # 41 x 41 x 24 table, 1 m cells
     python benchmarks/local_update.py                    # 81 x 81 x 48 (precompute/default.toml grid)
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -30,6 +35,22 @@ from reachmpc.reachset.geometry import scenario_slot_pose  # noqa: E402
 from reachmpc.reachset.job_config import load_config  # noqa: E402
 from reachmpc.reachset.local_update import LocalUpdater  # noqa: E402
 from reachmpc.reachset.precompute import make_setup  # noqa: E402
+
+#: the controller's default latency budget (ReachSetController update_latency), s
+BUDGET_S = 10.0
+
+
+def concurrent_updates(up, sc, ob, t0):
+    """Every vehicle's update of the scenario at once, one thread each (the controllers' worker
+    threads): ``[{vehicle, grid, wall_s, fits}]``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = len(sc.form.offsets)
+    with ThreadPoolExecutor(n) as pool:
+        futs = [pool.submit(up.update, ob.grown, scenario_slot_pose(sc, i), t0, np.zeros(3)) for i in range(n)]
+        lvs = [f.result() for f in futs]
+    return [{"vehicle": i, "grid": lv.stats["grid"], "wall_s": lv.stats["wall_s"], "fits": lv.report["fits"],
+             "chunks": lv.stats["chunks"]} for i, lv in enumerate(lvs)]
 
 
 def build_table(n_pos, n_psi, extent):
@@ -64,7 +85,7 @@ def main(argv=None):
     pose = scenario_slot_pose(sc, 0)
     e0 = np.zeros(3)
     up = LocalUpdater(setup.problem, setup.grid, V, discount=setup.discount, sub_fraction=a.sub_fraction,
-                      chunk=a.chunk, settings=setup.settings, dynamics=setup.dynamics, on_overflow="report")
+                      chunk=a.chunk, settings=setup.settings, dynamics=setup.dynamics, on_overflow="full")
     warm = up.warmup(full=True)
     n_comp = hjb.compiled_count()
     loc, full = [], []
@@ -73,6 +94,13 @@ def main(argv=None):
         loc.append(lv.stats["wall_s"])
         fv = up.full_resolve(ob.grown, pose, t0, e0)
         full.append(fv.stats["wall_s"])
+    wings = []
+    for i in (1, 2):  # the wings alone, one after the other: their side window against the full grid
+        wl = up.update(ob.grown, scenario_slot_pose(sc, i), t0, e0)
+        wf = up.full_resolve(ob.grown, scenario_slot_pose(sc, i), t0, e0)
+        wings.append({"vehicle": i, "grid": wl.stats["grid"], "wall_s": wl.stats["wall_s"],
+                      "full_s": wf.stats["wall_s"], "centre_reasons": wl.report.get("centre_reasons", [])})
+    conc = [concurrent_updates(up, sc, ob, t0) for _ in range(reps)]
     recompiled = hjb.compiled_count() - n_comp
 
     A, B = lv.values.astype(float), up.window_of(fv).astype(float)
@@ -104,8 +132,19 @@ def main(argv=None):
         "diff_interior_outside_obstacle": {"max": float(d_out.max()), "mean": float(d_out.mean())},
         "diff_t0_outside_obstacle": {"max": float(d_t0.max()), "mean": float(d_t0.mean())},
         "V_at_e0_t0": {"local": v_e0[0], "full": v_e0[1], "table": float(hjb.interpolate(setup.grid, V, e0[None])[0][0])},
+        "wings": wings, "concurrent": conc, "budget_s": BUDGET_S, "loadavg_end": os.getloadavg(),
+        "cpus": os.cpu_count(),
         **tinfo,
     }
+    worst = max(u["wall_s"] for rnd in conc for u in rnd)
+    res["goals"] = [
+        {"goal": "every vehicle's update on a window (centred or side), no full-grid fallback",
+         "met": all(u["grid"] != "full" for rnd in conc for u in rnd),
+         "detail": ", ".join(f"vehicle {u['vehicle']}: {u['grid']}" for u in conc[0])},
+        {"goal": f"each update below its {BUDGET_S:g} s budget, the three at once (threads)", "met": worst < BUDGET_S,
+         "detail": f"worst {worst:.2f} s over {reps} rounds"},
+        {"goal": "nothing compiles during the updates", "met": recompiled == 0, "detail": f"{recompiled} programs"},
+    ]
     r = lambda x: f"{x:.3g}"
     print(f"local value update, triangle scenario, vehicle 0, t0 = {t0:g} s ({'quick' if a.quick else 'full'})")
     print(f"table {'x'.join(map(str, res['grid']))} ({tinfo['table_solve_s']:.1f} s to solve), window "
@@ -124,6 +163,15 @@ def main(argv=None):
         x = res[key]
         print(f"  {lab:36} max {r(x['max'])} ({x['max'] / rng:.1%})  mean {r(x['mean'])} ({x['mean'] / rng:.2%})")
     print(f"  V(t0, e0=0): local {v_e0[0]:.2f}, full {v_e0[1]:.2f}, table (no obstacle) {res['V_at_e0_t0']['table']:.2f}")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    for w in wings:
+        print(f"wing {w['vehicle']}: {w['grid']} window {w['wall_s']:.2f} s, full grid {w['full_s']:.2f} s")
+    for k, rnd in enumerate(conc):
+        print(f"three updates at once, round {k + 1}: " + ", ".join(
+            f"vehicle {u['vehicle']} {u['grid']} {u['wall_s']:.2f} s" for u in rnd))
+    print("goals")
+    for g in res["goals"]:
+        print(f"  [{'met' if g['met'] else 'NOT met'}] {g['goal']}: {g['detail']}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2, default=float))
         print(f"wrote {a.json}")

@@ -107,7 +107,7 @@ def test_formation_shift_kernel_equals_reference(tables):
     from reachmpc.control.interface import Setup
 
     sc = pair()
-    c = ReachSetController(tables["base"], value_tables=(tables["n2"],))
+    c = ReachSetController(tables["base"], value_tables=(tables["n2"],), table_dtype="float64")
     c.reset(Setup.for_vehicle(sc, 0))
     c.models[1].reset(3.0, np.array([3.0, 6.5, 0.1, 1.0, 0.0, 0.02]))
     for x in ([4.0, -3.0, 0.2, 1.1, 0.05, -0.1], [2.0, -6.0, -0.3, 0.9, 0.0, 0.1]):

@@ -88,7 +88,7 @@ def test_core_kernel_equals_reference(table, modes, tmp_path_factory):
         run_precompute(load_config(ROOT / "precompute/formation_n2.toml", SMALL), out, progress=False,
                        log=lambda *a: None)
         vt = (OnlineTable.from_tables(out),)
-    c = ReachSetController(table, value_tables=vt, lqr_core=True)
+    c = ReachSetController(table, value_tables=vt, lqr_core=True, table_dtype="float64")
     c.reset(Setup.for_vehicle(sc, 1))
     assert c._Pq.shape[0] == (2 if modes else 1)
     rng = np.random.default_rng(1)

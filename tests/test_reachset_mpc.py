@@ -125,7 +125,7 @@ def assert_fused_equals_reference(tb, n, scale):
     from reachmpc.mission.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(tb)
+    c = ReachSetController(tb, table_dtype="float64")  # the reference's own float64 arrays
     c.reset(Setup.for_vehicle(sc, 1))
     rng = np.random.default_rng(0)
     for k in range(n):
@@ -150,7 +150,7 @@ def test_kernel_transforms_agree_with_frames(table):
     from reachmpc.vehicle.frames import body_to_world, to_slot, wrap_angle
 
     sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(table)
+    c = ReachSetController(table, table_dtype="float64")
     c.reset(Setup.for_vehicle(sc, 0))
     rng = np.random.default_rng(3)
     for k in range(4):
@@ -246,7 +246,7 @@ def test_water_current_is_held_without_a_standing_offset(table):
     e = to_slot(res.x[:, 0], res.x_ref[:, 0])
     half = e[len(e) // 2:]
     assert abs(half[:, 1].mean()) < 0.15 and abs(half[:, 0].mean()) < 0.15
-    c = ReachSetController(table)
+    c = ReachSetController(table, table_dtype="float64")
     c.reset(Setup.for_vehicle(sc, 0))
     rng = np.random.default_rng(2)
     for k in range(3):  # the compiled step and the NumPy reference agree with a current

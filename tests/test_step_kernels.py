@@ -25,7 +25,7 @@ def table(tmp_path_factory):
 
 def pair_controller(table, index=1, **kw):
     sc = load_scenario(scenario_path("side_by_side"))
-    c = ReachSetController(table, **kw)
+    c = ReachSetController(table, **{"table_dtype": "float64", **kw})  # the reference's float64 arrays
     c.reset(Setup.for_vehicle(sc, index))
     return sc, c
 
@@ -165,3 +165,40 @@ def test_local_increment_equals_local_value_evaluate(table):
         hits += int(np.sum(J1 != J0))
         assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
     assert hits > 50  # the bump was actually met
+
+
+def test_float32_table_read_equals_float64_to_float32_rounding(table):
+    """Issue 10: the step reads the reach endpoints and the interleaved value / optimal-command
+    table stored in float32 (``table_dtype``, the default; arithmetic in float64). Against the
+    float64 read: endpoints within float32 rounding of the body-frame endpoint (<= 4 eps32 of its
+    size), costs within 4 eps32 of the cost scale, the same rejected set with an obstacle in view,
+    the same neighbour prediction to float32 rounding; and every controller on the table shares
+    one copy of the arrays (more vehicles, no more memory to read)."""
+    from reachmpc.mission.scenario import Obstacle
+
+    sc, c64 = pair_controller(table)
+    _, c32 = pair_controller(table, table_dtype="float32")
+    _, c32b = pair_controller(table, index=0, table_dtype="float32")
+    assert c32._ends_flat.dtype == np.float32 and c32._ends_flat is c32b._ends_flat
+    assert c32._VU3 is c32b._VU3 and c32._VU3.dtype == np.float32 and c64._VU3.dtype == np.float64
+    eps = float(np.finfo(np.float32).eps)
+    size = float(np.abs(table.endpoints[..., :2]).max())
+    rng = np.random.default_rng(7)
+    for k in range(6):
+        t = 0.5 * (10 + 5 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[0.5, 0.5, 0.1, 0.05, 0.02, 0.02])
+        w2, _, _ = c64.endpoints(x)
+        ob = Obstacle(polygon=shapely.box(x[0] - 3.0, float(np.median(w2[:, 1])) + 0.01, x[0] + 3.0, x[1] + 4.0),
+                      appear_time=0.0, safety_radius=0.0)
+        J64, _, W64, _, n64 = (np.array(v, copy=True) for v in c64.fused_costs(t, x, (ob,)))
+        J32, _, W32, _, n32 = c32.fused_costs(t, x, (ob,))
+        assert np.abs(W32 - W64).max() <= 4 * eps * max(size, 1.0)
+        assert n32 == n64 and 0 < n32 < len(J32)
+        np.testing.assert_array_equal(np.isinf(J32), np.isinf(J64))
+        fin = np.isfinite(J64)
+        assert np.abs(J32[fin] - J64[fin]).max() <= 4 * eps * np.abs(J64[fin]).max()
+        assert np.abs(J64[fin] - J64[fin].min()).max() > 1e3 * 4 * eps * np.abs(J64[fin]).max()  # not trivial
+        p64 = flow_steps(c64._ends_flat, *c64._vax, x, 5, c64.k_trim, 3, c64._drift, np.empty(6))
+        p32 = flow_steps(c32._ends_flat, *c32._vax, x, 5, c32.k_trim, 3, c32._drift, np.empty(6))
+        assert np.abs(p32 - p64).max() <= 3 * 4 * eps * max(size, 1.0)

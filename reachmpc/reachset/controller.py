@@ -93,7 +93,8 @@ class ReachSetController(Controller):
     def __init__(self, table: OnlineTable, predict_neighbours: bool | None = None, local_updates: bool = True,
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
-                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = False):
+                 refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = False,
+                 table_dtype: str = "float32"):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -105,6 +106,11 @@ class ReachSetController(Controller):
         if not (isinstance(refine_iters, int) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 20):
             raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
         self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
+        # issue 10: the step's table reads (reach endpoints, value and optimal command) stored in
+        # float32, half the memory traffic (V is float32 on disk already); "float64": the reference
+        if table_dtype not in ("float32", "float64"):
+            raise ValueError(f"table_dtype: 'float32' or 'float64', got {table_dtype!r}")
+        self.table_dtype = table_dtype
         self.obstacle_lookahead = bool(obstacle_lookahead)
         self.lqr_core = bool(lqr_core)
         self.background_updates = bool(background_updates)
@@ -152,17 +158,12 @@ class ReachSetController(Controller):
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
-        self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
-        self._Vstack, self._Pq = self._value_reads()
-        self._Ustack = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel()
-                                                       for t in self.mode_tables])) for c in (0, 1)]
+        self._ends_flat, self._Vstack, self._Pq, self._Ustack, self._VU3 = self._online_reads()
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
         self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
-        self._VU3 = (np.ascontiguousarray(np.stack([self._Vstack, self._Ustack[0], self._Ustack[1]], -1))
-                     if tb.V.ndim == 3 else np.zeros((0, 0, 3)))
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
         self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
@@ -194,6 +195,35 @@ class ReachSetController(Controller):
         self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
+
+    def _online_reads(self):
+        """``(ends_flat, Vstack, Pq, (u*_u, u*_r), VU3)``: the arrays the compiled step reads, in
+        ``table_dtype``, built once per process for each set of mode tables and shared by every
+        controller on them (cached on the base table: one copy for any number of vehicles, so more
+        vehicles do not mean more distinct memory to read). ``ends_flat`` ``(cells, K, 6)``: the
+        reach endpoints, one contiguous block per velocity cell. On three-axis tables ``VU3``
+        ``(M, N, 3)`` interleaves ``V``, ``u*_u``, ``u*_r`` (read with one set of weights) and
+        ``Vstack`` / ``u*`` are ``(M, 0)`` (unread: the kernel takes ``M`` from them); otherwise
+        ``VU3`` is ``(0, 0, 3)``."""
+        tb = self.table
+        dt = np.dtype(self.table_dtype)
+        key = (tuple(id(t) for t in self.mode_tables), self.lqr_core, dt.str)
+        cache = self.base_table.__dict__.setdefault("_online_reads", {})
+        if key not in cache:
+            ends = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]), dtype=dt)
+            Vstack, Pq = self._value_reads()
+            U = [np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in self.mode_tables])
+                 for c in (0, 1)]
+            if tb.V.ndim == 3:
+                VU3 = np.ascontiguousarray(np.stack([Vstack, U[0], U[1]], -1), dtype=dt)
+                M = Vstack.shape[0]
+                Vstack, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
+            else:
+                VU3 = np.zeros((0, 0, 3), dt)
+                Vstack, U = np.ascontiguousarray(Vstack, dtype=dt), [np.ascontiguousarray(u, dtype=dt) for u in U]
+            # the mode tables are kept alive with their arrays, so their ids stay unique in the key
+            cache[key] = (tuple(self.mode_tables), (ends, Vstack, Pq, tuple(U), VU3))
+        return cache[key][1]
 
     def _value_reads(self):
         """``(Vstack (M, N), Pq)``: what the step interpolates per mode, and the mode cores. Plain:
