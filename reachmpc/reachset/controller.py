@@ -169,10 +169,20 @@ class ReachSetController(Controller):
         self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
                                               np.empty((tb.controls.shape[0], 6)))
         self._nbr_buf = np.empty(6)
+        # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
+        nn = len(self.nbrs)
+        self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
+        self._zero_shifts = np.zeros((len(self.mode_tables), 2))
+        self._shifts = np.empty((len(self.mode_tables), 2))
+        self._box_cols = [a for a in range(tb.ndim) if not tb.periodic[a]]
+        self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in self._box_cols]
+        self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
+        self._tau_out = np.empty(2)
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
         # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
         c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
         self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._has_drift = bool(self._drift.any())
         self._zero2 = np.zeros(2)
         # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
         self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
@@ -301,18 +311,21 @@ class ReachSetController(Controller):
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
         """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 2)``, slot frame at ``t + Delta``:
         ``e~_j`` is neighbour ``j``'s predicted position plus ``d^ij`` in this vehicle's slot frame."""
-        M = len(self.mode_tables)
         if not self.formation_value or len(nbr_pos) == 0:
-            return np.zeros((M, 2))
+            return self._zero_shifts
         c, s = math.cos(s1[2]), math.sin(s1[2])
         q = nbr_pos + nbr_d - s1[:2]
         et = np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
-        return -self.mode_coef @ et
+        return np.matmul(-self.mode_coef, et, out=self._shifts)
 
     def _neighbour_data(self, k_ref, t):
-        nbr_pos = np.array([self._neighbour_position(j, k_ref + 1, t + self.T) for j in self.nbrs]).reshape(-1, 2)
-        nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
-        return nbr_pos, nbr_d
+        """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
+        ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step)."""
+        pos, dd = self._nbr_pos, self._nbr_d
+        for a, j in enumerate(self.nbrs):
+            pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T)
+            dd[a] = self.d_ref[j][k_ref + 1]
+        return pos, dd
 
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
@@ -332,7 +345,7 @@ class ReachSetController(Controller):
             return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
         k0 = self._nbr_k.get(j, self.k_trim)
         x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
-        return self._relax(x[:2].copy(), k_ref, j, t_target - m.stamp)
+        return self._relax(x[:2], k_ref, j, t_target - m.stamp)  # copied into the caller's buffer
 
     def _relax(self, pos, k_ref, j, age):
         """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
@@ -359,22 +372,27 @@ class ReachSetController(Controller):
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
         i, tb = self.setup.index, self.table
-        state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
+        if (type(state) is np.ndarray and state.dtype == np.float64 and state.shape == (6,)
+                and math.isfinite(sum(state.tolist()))):  # the common case, checked without a NumPy call
+            state = state.copy()
+        else:
+            state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
         k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
         t = k_ref * self.T
         self._cover_reference(k_ref)
-        self._read_inbox(inbox)
+        if inbox:
+            self._read_inbox(inbox)
         e0 = self._error0(state, self.x_ref[k_ref, i])
         info = {"outside": False}
         self._fallback, self._local_update = None, None
-        if not tb.inside(e0[list(tb.state_cols)]):
+        if not self._inside_box(e0):
             # Outside the table: V is continued by its boundary value plus a quadratic penalty on
             # the distance to the box (OnlineTable.value), which steers back into the table while
             # obstacle rejection still applies; counted and reported.
             self.n_fallback += 1
             self._fallback = "extended_value"
             info["outside"] = True
-        if self.local_updates:
+        if self.local_updates and (obstacles or self._pending):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
@@ -393,8 +411,16 @@ class ReachSetController(Controller):
         if self.refine_iters and np.isfinite(J[k]):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
         d = self._decision(t, state, self.plan[0], info)
-        d.planned_state = np.array(planned, dtype=float)  # the chosen endpoint at t + T
+        d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
+
+    def _inside_box(self, e0) -> bool:
+        """:meth:`OnlineTable.inside` of the error ``e0`` (6,) on the table's axes, with the bounds
+        bound in :meth:`reset`."""
+        for col, lo, hi in self._box:
+            if not lo <= e0[col] <= hi:
+                return False
+        return True
 
     def endpoints(self, state):
         """The reach set of ``state``: candidate endpoints in the world ``(K, 6)`` after ``Delta``.
@@ -540,7 +566,7 @@ class ReachSetController(Controller):
         current the table was not built for (design sec. 9). In the slot frame at ``s1`` the current
         is ``d = R(-psi_s) (c - c_table)``; holding ``e = 0`` at speed ``u`` needs
         ``u sin(psi_c) = -d_cross`` and ``u cos(psi_c) = U - d_along`` (``U`` the slot speed)."""
-        if not self._drift.any():
+        if not self._has_drift:
             return self._zero2
         d = self._drift / self.T
         c, s = math.cos(s1[2]), math.sin(s1[2])
@@ -708,8 +734,8 @@ class ReachSetController(Controller):
     def _decision(self, t, state, tau, info):
         self.t_plan = t
         self.low.plan(t, state, self.plan)
-        p = self.params
-        tau = np.clip(tau, p.tau_lb, p.tau_ub)
+        l0, h0, l1, h1 = self._tau_box
+        tau = np.array((min(max(float(tau[0]), l0), h0), min(max(float(tau[1]), l1), h1)))
         typed = dict(fallback=self._fallback, local_update=self._local_update)
         if not self.comm:
             return Decision(tau=tau, info=info, **typed)
