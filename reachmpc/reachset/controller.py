@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -39,6 +40,22 @@ from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, n
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(K: int, d: int) -> tuple:
+    """``(workspace, J, excess, world)`` of the compiled step for ``K`` candidates on a ``d``-axis
+    table, one set per thread, shared by every controller that steps in it (issue 10: the step's
+    scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
+    between steps; steps in one thread never overlap). The arrays are valid until the next step
+    in the thread."""
+    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    got = bufs.get((K, d))
+    if got is None:
+        got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
+    return got
 
 
 def _velocity_weights(p, R, U_s):
@@ -162,12 +179,10 @@ class ReachSetController(Controller):
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
-        self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
+        self._ws, self._J, self._excess, self._world = _scratch(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
-        self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
-                                              np.empty((tb.controls.shape[0], 6)))
         self._nbr_buf = np.empty(6)
         # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
         nn = len(self.nbrs)
@@ -511,6 +526,9 @@ class ReachSetController(Controller):
         shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
         Pu, Pr = self.velocity_weights
+        # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
+        # for any number of vehicles)
+        self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
                            self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
