@@ -247,6 +247,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z, q1s, E, vsum, wu, wr, zm, val, ex, tmp = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8], ws[9]
+    zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
     E[:] = 0.0
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
     for ci in range(cells.shape[0]):  # cell-major: one contiguous (K * 6) stream per cell
