@@ -220,6 +220,20 @@ class ReachSetController(Controller):
         self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
+            self._warm_local_increment()
+
+    def _warm_local_increment(self):
+        """Compile (or load from numba's cache) the local increment for the updater's value dtype
+        now: its first use, when the first local value becomes usable mid-mission, would otherwise
+        take the compilation's seconds inside a step (seen: 2.3 s at the swap of triangle_obstacle)."""
+        from reachmpc.reachset.local_update import LocalValue
+
+        up = self.table.local_updater()
+        lv = LocalValue(np.array([0.0, 1.0]), np.stack([up.V_sub] * 2), up.sub_grid, up.window, up.layer)
+        ws = workspace(len(self.table.controls), self.table.ndim)
+        for a in ws:
+            a[...] = 0  # defined points (e = 0, in the region)
+        self._add_local(lv, 0.5, np.zeros(len(self.table.controls)), ws)
 
     def _online_reads(self):
         """``(ends_flat, Vstack, Pq, (u*_u, u*_r), VU3)``: the arrays the compiled step reads, in
