@@ -212,6 +212,37 @@ def step_times(make, n, duration, seed=0, obstacle=False):
     return _summary([_timed_run(make, n, duration, seed, obstacle)])
 
 
+def hot_loop(make, calls=2000):
+    """The reach-set step of one vehicle of the pair (one neighbour message, no obstacle) in a hot
+    loop, in us (median and minimum over ``calls``): ``decide`` (the validated boundary), ``step``
+    and the compiled cost pass alone (``fused_costs``): what the step costs when its data stay in
+    the caches, beside the in-simulation figures where the simulator's work between steps evicts
+    them (docs/design.md sec. 9, "What bounds it")."""
+    from reachmpc.control.messages import Message, encode_state
+
+    sc = speed_scenario(2, 2.0)
+    ctrls = make(sc)
+    simulate(sc, ctrls)
+    c, x0 = ctrls[1], sc.initial_states()
+    msg = Message(sender=0, receiver=1, send_time=1.0, payload=encode_state(1.0, x0[0], c.plan, c.T / c.S)[0],
+                  size_bytes=40, arrival_time=1.1)
+
+    def decide():
+        c._last_t = None
+        c.decide(1.5, x0[1], [msg])
+
+    out = {}
+    for name, f in (("decide_us", decide), ("step_us", lambda: c.step(1.5, x0[1], [msg])),
+                    ("fused_costs_us", lambda: c.fused_costs(1.5, x0[1]))):
+        ts = np.empty(calls)
+        for k in range(calls):
+            t0 = time.perf_counter()
+            f()
+            ts[k] = time.perf_counter() - t0
+        out[name] = {"median": float(np.median(ts) * 1e6), "min": float(ts.min() * 1e6)}
+    return out
+
+
 def speed_section(ctrls, quick, out, repeats=None):
     """Both controllers, the same missions, serial and interleaved (per n and obstacle setting,
     ``repeats`` rounds of LQ MPC then reach-set, times pooled) so they meet the same machine load.
@@ -232,6 +263,9 @@ def speed_section(ctrls, quick, out, repeats=None):
         step_times(make, 2, 2 * 0.5, obstacle=True)
         warm[name] = time.perf_counter() - t0
     out["speed_warmup_s"] = warm
+    out["speed_hot_loop"] = hot = hot_loop(rs_noupd)
+    print("\nreach-set step in a hot loop (pair, one message; median / min us): " + ", ".join(
+        f"{k[:-3]} {v['median']:.1f} / {v['min']:.1f}" for k, v in hot.items()))
     print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions x {repeats}, "
           f"warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
           f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs")
