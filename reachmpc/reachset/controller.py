@@ -189,10 +189,8 @@ class ReachSetController(Controller):
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
         self._zero_shifts = np.zeros((len(self.mode_tables), 2))
         self._shifts = np.empty((len(self.mode_tables), 2))
-        self._box_cols = [a for a in range(tb.ndim) if not tb.periodic[a]]
-        self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in self._box_cols]
+        self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
         self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
-        self._tau_out = np.empty(2)
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
         # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
         c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
