@@ -89,7 +89,7 @@ def test_core_kernel_equals_reference(table, modes, tmp_path_factory):
         run_precompute(load_config(ROOT / "precompute/formation_n2.toml", SMALL), out, progress=False,
                        log=lambda *a: None)
         vt = (OnlineTable.from_tables(out),)
-    c = ReachSetController(table, value_tables=vt)
+    c = ReachSetController(table, value_tables=vt, table_dtype="float64")
     c.reset(Setup.for_vehicle(sc, 1))
     assert c.lqr_core and c._Vstack.shape[0] == (2 if modes else 1)  # the default read
     assert_fused_equals_reference(table, 4, [1.0, 1.0, 0.2, 0.1, 0.05, 0.05], value_tables=vt)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -39,6 +40,22 @@ from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, n
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(K: int, d: int) -> tuple:
+    """``(workspace, J, excess, world)`` of the compiled step for ``K`` candidates on a ``d``-axis
+    table, one set per thread, shared by every controller that steps in it (issue 10: the step's
+    scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
+    between steps; steps in one thread never overlap). The arrays are valid until the next step
+    in the thread."""
+    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    got = bufs.get((K, d))
+    if got is None:
+        got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
+    return got
 
 
 def _velocity_weights(p, R, U_s):
@@ -94,7 +111,7 @@ class ReachSetController(Controller):
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
-                 speed_tables: tuple = ()):
+                 speed_tables: tuple = (), table_dtype: str = "float32"):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -106,6 +123,11 @@ class ReachSetController(Controller):
         if not (isinstance(refine_iters, int) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 20):
             raise ValueError(f"refine_iters: an integer in 0..20, got {refine_iters!r}")
         self.refine_iters = refine_iters  # issue 9 item 3: continuous refinement of the argmin
+        # issue 10: the step's table reads (reach endpoints, value and optimal command) stored in
+        # float32, half the memory traffic (V is float32 on disk already); "float64": the reference
+        if table_dtype not in ("float32", "float64"):
+            raise ValueError(f"table_dtype: 'float32' or 'float64', got {table_dtype!r}")
+        self.table_dtype = table_dtype
         self.obstacle_lookahead = bool(obstacle_lookahead)
         self.lqr_core = bool(lqr_core)
         self.background_updates = bool(background_updates)
@@ -156,26 +178,32 @@ class ReachSetController(Controller):
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
-        self._ends_flat = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]))
         self._core_cache = {}
-        self._groups = [self._group_arrays(tabs) for _, tabs in self.speed_groups]
+        self._groups = [self._online_reads(tabs) for _, tabs in self.speed_groups]
         self._group_speeds = np.asarray([U for U, _ in self.speed_groups], float)
         self._use_group(int(np.argmin(np.abs(self._group_speeds - float(sc.reference.speed)))))
+        self._ends_flat = self._groups[0]["ends"]
         self._Pq = np.zeros((0, 6, 6))
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
-        self._ws = workspace(tb.controls.shape[0], tb.V.ndim)
+        self._ws, self._J, self._excess, self._world = _scratch(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
-        self._J, self._excess, self._world = (np.empty(tb.controls.shape[0]), np.empty(tb.controls.shape[0]),
-                                              np.empty((tb.controls.shape[0], 6)))
         self._nbr_buf = np.empty(6)
+        # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
+        nn = len(self.nbrs)
+        self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
+        self._zero_shifts = np.zeros((len(self.mode_tables), 2))
+        self._shifts = np.empty((len(self.mode_tables), 2))
+        self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
+        self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
         # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
         c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
         self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._has_drift = bool(self._drift.any())
         self._zero2 = np.zeros(2)
         # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
         self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
@@ -198,23 +226,56 @@ class ReachSetController(Controller):
         self.updates_failed = 0
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
+            self._warm_local_increment()
 
-    def _group_arrays(self, tables):
-        """What the step reads for one set of mode tables (one slot speed): ``V`` per mode
-        ``(M, N)`` (``lqr_core``, docs/design.md 7.2: the residual ``V - q_table`` of each table on
-        its grid, :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added
-        exactly at the endpoint, :meth:`_cores`), the optimal commands ``u*`` of the
-        velocity-consistency term, and the three interleaved ``(M, N, 3)`` on three-axis tables."""
-        if self.lqr_core:
-            from reachmpc.reachset.lqr_core import residual_table
+    def _warm_local_increment(self):
+        """Compile (or load from numba's cache) the local increment for the updater's value dtype
+        now: its first use, when the first local value becomes usable mid-mission, would otherwise
+        take the compilation's seconds inside a step (seen: 2.3 s at the swap of triangle_obstacle)."""
+        from reachmpc.reachset.local_update import LocalValue
 
-            V = np.ascontiguousarray(np.stack([residual_table(t)[0].ravel() for t in tables]))
-        else:
-            V = np.ascontiguousarray(np.stack([t.V.ravel() for t in tables]))
-        U = [np.ascontiguousarray(np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]))
-             for c in (0, 1)]
-        VU3 = np.ascontiguousarray(np.stack([V, U[0], U[1]], -1)) if tables[0].V.ndim == 3 else np.zeros((0, 0, 3))
-        return {"tables": tables, "V": V, "U": U, "VU3": VU3}
+        up = self.table.local_updater()
+        lv = LocalValue(np.array([0.0, 1.0]), np.stack([up.V_sub] * 2), up.sub_grid, up.window, up.layer)
+        ws = workspace(len(self.table.controls), self.table.ndim)
+        for a in ws:
+            a[...] = 0  # defined points (e = 0, in the region)
+        self._add_local(lv, 0.5, np.zeros(len(self.table.controls)), ws)
+
+    def _online_reads(self, tables):
+        """What the compiled step reads for one set of mode tables (one slot speed), in
+        ``table_dtype``, built once per process and shared by every controller on them (cached on
+        the base table: one copy for any number of vehicles, so more vehicles do not mean more
+        distinct memory to read): ``ends`` ``(cells, K, 6)``, the reach endpoints, one contiguous
+        block per velocity cell; ``V`` per mode ``(M, N)`` (``lqr_core``, docs/design.md 7.2: the
+        residual ``V - q_table`` of each table on its grid,
+        :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added exactly at
+        the endpoint, :meth:`_cores`), the optimal commands ``U = (u*_u, u*_r)`` of the
+        velocity-consistency term; on three-axis tables ``VU3`` ``(M, N, 3)`` interleaves the three
+        (read with one set of weights) and ``V`` / ``U`` are ``(M, 0)`` (unread: the kernel takes
+        ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
+        tb = self.table
+        dt = np.dtype(self.table_dtype)
+        key = (tuple(id(t) for t in tables), self.lqr_core, dt.str)
+        cache = self.base_table.__dict__.setdefault("_online_reads", {})
+        if key not in cache:
+            ends = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]), dtype=dt)
+            if self.lqr_core:
+                from reachmpc.reachset.lqr_core import residual_table
+
+                V = np.stack([residual_table(t)[0].ravel() for t in tables])
+            else:
+                V = np.stack([t.V.ravel() for t in tables])
+            U = [np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]) for c in (0, 1)]
+            if tb.V.ndim == 3:
+                VU3 = np.ascontiguousarray(np.stack([V, U[0], U[1]], -1), dtype=dt)
+                M = V.shape[0]
+                V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
+            else:
+                VU3 = np.zeros((0, 0, 3), dt)
+                V, U = np.ascontiguousarray(V, dtype=dt), [np.ascontiguousarray(u, dtype=dt) for u in U]
+            # the mode tables are kept alive with their arrays, so their ids stay unique in the key
+            cache[key] = (tuple(tables), {"tables": list(tables), "ends": ends, "V": V, "U": U, "VU3": VU3})
+        return cache[key][1]
 
     def _use_group(self, g):
         """Read the mode tables of speed group ``g`` from now on (:meth:`_select_table`)."""
@@ -240,9 +301,8 @@ class ReachSetController(Controller):
         key = (self._g, round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
         P = self._core_cache.get(key)
         if P is None:
-            Ps = [core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]
-            import os
-            P = self._core_cache[key] = np.ascontiguousarray(np.stack(Ps))
+            P = self._core_cache[key] = np.ascontiguousarray(
+                np.stack([core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]))
         return P
 
     def _coupling(self, t) -> int:
@@ -340,18 +400,21 @@ class ReachSetController(Controller):
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
         """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 2)``, slot frame at ``t + Delta``:
         ``e~_j`` is neighbour ``j``'s predicted position plus ``d^ij`` in this vehicle's slot frame."""
-        M = len(self.mode_tables)
         if not self.formation_value or len(nbr_pos) == 0:
-            return np.zeros((M, 2))
+            return self._zero_shifts
         c, s = math.cos(s1[2]), math.sin(s1[2])
         q = nbr_pos + nbr_d - s1[:2]
         et = np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
-        return -self.mode_coef @ et
+        return np.matmul(-self.mode_coef, et, out=self._shifts)
 
     def _neighbour_data(self, k_ref, t):
-        nbr_pos = np.array([self._neighbour_position(j, k_ref + 1, t + self.T) for j in self.nbrs]).reshape(-1, 2)
-        nbr_d = np.array([self.d_ref[j][k_ref + 1] for j in self.nbrs]).reshape(-1, 2)
-        return nbr_pos, nbr_d
+        """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
+        ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step)."""
+        pos, dd = self._nbr_pos, self._nbr_d
+        for a, j in enumerate(self.nbrs):
+            pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T)
+            dd[a] = self.d_ref[j][k_ref + 1]
+        return pos, dd
 
     def _neighbour_position(self, j, k_ref, t_target):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
@@ -371,7 +434,7 @@ class ReachSetController(Controller):
             return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
         k0 = self._nbr_k.get(j, self.k_trim)
         x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
-        return self._relax(x[:2].copy(), k_ref, j, t_target - m.stamp)
+        return self._relax(x[:2], k_ref, j, t_target - m.stamp)  # copied into the caller's buffer
 
     def _relax(self, pos, k_ref, j, age):
         """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
@@ -398,22 +461,27 @@ class ReachSetController(Controller):
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
         i, tb = self.setup.index, self.table
-        state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
+        if (type(state) is np.ndarray and state.dtype == np.float64 and state.shape == (6,)
+                and math.isfinite(sum(state.tolist()))):  # the common case, checked without a NumPy call
+            state = state.copy()
+        else:
+            state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
         k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
         t = k_ref * self.T
         self._cover_reference(k_ref)
-        self._read_inbox(inbox)
+        if inbox:
+            self._read_inbox(inbox)
         e0 = self._error0(state, self.x_ref[k_ref, i])
         info = {"outside": False}
         self._fallback, self._local_update = None, None
-        if not tb.inside(e0[list(tb.state_cols)]):
+        if not self._inside_box(e0):
             # Outside the table: V is continued by its boundary value plus a quadratic penalty on
             # the distance to the box (OnlineTable.value), which steers back into the table while
             # obstacle rejection still applies; counted and reported.
             self.n_fallback += 1
             self._fallback = "extended_value"
             info["outside"] = True
-        if self.local_updates:
+        if self.local_updates and (obstacles or self._pending):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
@@ -432,8 +500,16 @@ class ReachSetController(Controller):
         if self.refine_iters and np.isfinite(J[k]):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
         d = self._decision(t, state, self.plan[0], info)
-        d.planned_state = np.array(planned, dtype=float)  # the chosen endpoint at t + T
+        d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
+
+    def _inside_box(self, e0) -> bool:
+        """:meth:`OnlineTable.inside` of the error ``e0`` (6,) on the table's axes, with the bounds
+        bound in :meth:`reset`."""
+        for col, lo, hi in self._box:
+            if not lo <= e0[col] <= hi:
+                return False
+        return True
 
     def endpoints(self, state):
         """The reach set of ``state``: candidate endpoints in the world ``(K, 6)`` after ``Delta``.
@@ -535,6 +611,9 @@ class ReachSetController(Controller):
         self._step_data = (nbr_pos, nbr_d, shifts)
         self._speed_group(self.x_ref[k_ref + 1, i])
         Pu, Pr = self.velocity_weights
+        # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
+        # for any number of vehicles)
+        self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
                            self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
@@ -591,7 +670,7 @@ class ReachSetController(Controller):
         current the table was not built for (design sec. 9). In the slot frame at ``s1`` the current
         is ``d = R(-psi_s) (c - c_table)``; holding ``e = 0`` at speed ``u`` needs
         ``u sin(psi_c) = -d_cross`` and ``u cos(psi_c) = U - d_along`` (``U`` the slot speed)."""
-        if not self._drift.any():
+        if not self._has_drift:
             return self._zero2
         d = self._drift / self.T
         c, s = math.cos(s1[2]), math.sin(s1[2])
@@ -759,8 +838,8 @@ class ReachSetController(Controller):
     def _decision(self, t, state, tau, info):
         self.t_plan = t
         self.low.plan(t, state, self.plan)
-        p = self.params
-        tau = np.clip(tau, p.tau_lb, p.tau_ub)
+        l0, h0, l1, h1 = self._tau_box
+        tau = np.array((min(max(float(tau[0]), l0), h0), min(max(float(tau[1]), l1), h1)))
         typed = dict(fallback=self._fallback, local_update=self._local_update)
         if not self.comm:
             return Decision(tau=tau, info=info, **typed)
