@@ -227,6 +227,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ``ws``: the workspace of :func:`workspace` (bound once per mission: no allocation per step).
     ``VU3`` ``(M, N, 3)``: ``Vstack``, ``uopt_u`` and ``uopt_r`` interleaved (three-axis tables;
     read with one set of weights, the same values as three reads); ``(0, 0, 3)`` to read them apart.
+    ``ends_flat``, ``Vstack``, ``uopt_*`` and ``VU3`` may be stored in float32 (the controller's
+    ``table_dtype``, issue 10: half the memory); every sum and product is float64.
     ``drift`` (2,): the water current's displacement over the step, ``(c - c_table) Delta``, added
     to every endpoint (exact: the current enters (2.1) only through the kinematics). ``cshift``
     (2,): the current's stationary crab angle and surge change, ``(psi_c, du_c)``: the value is read
