@@ -13,6 +13,13 @@ goals of issue 10 (:func:`speed_goals`).
 
     python benchmarks/compare_controllers.py --quick --json out.json
         [--runs runs.jsonl [--resume]] [--backend loky|dask [--scheduler ADDRESS]]
+        [--full6 PATH | --full6 none] [--full6-only]
+
+``--full6 PATH``: the full six-state value table (issue 15 item 2, ``reachmpc precompute full6 --out
+PATH``; never built here) beside the three-state one in every Table 2.1 cell, read plainly and with
+the exact six-state LQR core (``lqr_core=True``), with its step time (:func:`full6_section`).
+Default: ``tables/full6`` when it holds a table (not in ``--quick``); ``--full6-only`` runs the LQ
+MPC, the three-state reach-set MPC and that section only.
 
 ``--runs`` / ``--resume`` / ``--backend``: the Table 2.1 cells and the nonlinear missions are
 Monte Carlo sweeps (:func:`reachmpc.sim.experiments.run_tasks`, docs/design.md "Sweeps").
@@ -337,6 +344,106 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
                          "median_ms_refined": ms["refined"], "wall_s": time.perf_counter() - t0}
 
 
+def full6_table(arg, quick: bool):
+    """The full6 table folder to compare (:func:`full6_section`), or None: ``arg`` (``--full6``) if
+    given (``"none"``: skip), else ``tables/full6`` when it holds a table and not ``quick``."""
+    from reachmpc.reachset.tables import TableError, load_table
+
+    if arg is not None and str(arg).lower() == "none":
+        return None
+    path = Path(arg) if arg is not None else ROOT / "tables" / "full6"
+    if arg is None and (quick or not (path / "manifest.json").is_file()):
+        return None
+    try:
+        t = load_table(path)
+    except TableError as exc:
+        raise SystemExit(f"--full6 {path}: {exc}") from None
+    if t.spec is None or t.spec.problem_name != "full6":
+        raise SystemExit(f"--full6 {path}: not a full6 table (problem "
+                         f"{t.spec.problem_name if t.spec else '?'}); build one with reachmpc precompute full6")
+    return str(path)
+
+
+#: the full6 section's controllers: the full6 table read plainly, with the six-state LQR core, and
+#: the three-state table the same way (its own table, no formation-in-value tables: like full6)
+FULL6_CONTROLLERS = ("full6", "full6_lqr_core", "kinematic3")
+
+
+def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, given=None):
+    """The full six-state table (issue 15 item 2; docs/design.md 8.7) beside the three-state one and
+    the LQ MPC in every Table 2.1 cell, same seeds: mean C per cell of ``full6`` (the table's V
+    interpolated on its 6 axes, no velocity-consistency term), ``full6_lqr_core``
+    (``interp(V - q6) + x' P6 x``, :mod:`reachmpc.reachset.lqr_core`), ``kinematic3`` (the 3-state
+    table, no formation-in-value tables), and, from ``given`` (``{name: run_cells result}``, run here
+    when absent), ``lqmpc`` and ``kinematic3_fv`` (the 3-state reach-set MPC of the cells section, with
+    the formation-in-value tables). Median / p99 step time of each reach-set variant on one mission
+    of the first cell (60 s). The table's build figures come from its manifest. ``out["full6"]``."""
+    from reachmpc.reachset.tables import load_table
+
+    t0 = time.perf_counter()
+    given = dict(given or {})
+    makers = {"full6": factory("reachset", table=full6), "full6_lqr_core": factory("reachset", table=full6, lqr_core=True),
+              "kinematic3": factory("reachset", table=table)}
+    for name in ("lqmpc", "kinematic3_fv"):
+        if name not in given:
+            make = factory("lqmpc") if name == "lqmpc" else factory("reachset", table=table,
+                                                                     value_tables=get_value_tables(None))
+            given[name] = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
+    runs = {name: run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
+            for name, make in makers.items()}
+    runs.update(given)
+    names = FULL6_CONTROLLERS + ("kinematic3_fv", "lqmpc")
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
+    steps = {}
+    for name, make in makers.items():
+        mission(make, sc.with_(duration=2.0))  # warm: table load, compilation
+        r = mission(make, sc)
+        steps[name] = {"median_ms": r["median_ms"], "p99_ms": r["p99_ms"], "max_ms": r["max_ms"]}
+    m = load_table(full6).manifest
+    sm = m["summary"]
+    build = {"grid_shape": sm["grid_shape"], "grid_points": sm["grid_points"], "steps": sm["steps"],
+             "chunks": sm["chunks"], "residual": sm["residual"], "converged": sm["converged"],
+             "converge_tol": m["scheme"]["converge_tol"], "hamiltonian": m["scheme"]["hamiltonian"],
+             "value_wall_s": sm["wall_s"].get("value_all_runs", sm["wall_s"]["value_this_run"]),
+             "total_wall_s_last_run": sm["wall_s"]["total_this_run"], "peak_rss_mb": sm["peak_rss_mb"]}
+    print(f"\nfull6 table {full6}: grid {'x'.join(map(str, build['grid_shape']))} = {build['grid_points']:,} points, "
+          f"{build['steps']:,} steps, residual {build['residual']:.2g} "
+          f"({'converged' if build['converged'] else 'NOT converged'}), value solve {build['value_wall_s']:.0f} s, "
+          f"peak RSS {build['peak_rss_mb']:.0f} MB")
+    print(f"mean C over seeds {seeds[0]}..{seeds[-1]}" + (f", {duration:g} s missions" if duration else ""))
+    print(f"{'cell':<44}" + "".join(f"{n:>16}" for n in names))
+    rows = {}
+    for label, lq in runs["lqmpc"].items():
+        cell = lq.cell
+        title = f"{ROW_TITLES[cell.row]} ({cell.noise[0]:g}, {cell.noise[1]:g})"
+        rows[label] = {n: {"C": runs[n][label].mean("C"), "C_values": list(runs[n][label].metrics["C"].values),
+                           **{k: runs[n][label].mean(k) for k in METRICS if k != "C"}} for n in names}
+        print(f"{title:<44}" + "".join(f"{rows[label][n]['C']:>16.1f}" for n in names))
+    print("step time on one 60 s mission of the first cell (median / p99 ms): " + "; ".join(
+        f"{n} {v['median_ms']:.3f} / {v['p99_ms']:.3f}" for n, v in steps.items()))
+    out["full6"] = {"table": full6, "build": build, "seeds": list(seeds), "duration": duration, "cells": rows,
+                    "step_ms": steps, "wall_s": time.perf_counter() - t0}
+
+
+def full6_goals(f6) -> list:
+    """Issue 15's goals for the full6 table (build figures from its manifest, C in every cell)."""
+    b = f6["build"]
+    rows = f6["cells"].values()
+    shown = bool(rows) and all(np.isfinite(r[n]["C"]) for r in rows for n in ("full6", "kinematic3", "lqmpc"))
+    best = {n: sum(r[n]["C"] <= r["lqmpc"]["C"] for r in rows) for n in ("full6", "full6_lqr_core")}
+    return [
+        ("full6 table converged (residual below the default tolerance) with >= 2 M points",
+         bool(b["converged"]) and b["residual"] < b["converge_tol"] and b["grid_points"] >= 2_000_000,
+         f"{b['grid_points']:,} points, residual {b['residual']:.2g} (tol {b['converge_tol']:g}), {b['steps']:,} steps"),
+        ("full6 table built in <= 1 hour on the 2-core box, peak memory reported",
+         b["value_wall_s"] <= 3600.0 and b["peak_rss_mb"] > 0,
+         f"value solve {b['value_wall_s']:.0f} s (all runs), peak RSS {b['peak_rss_mb']:.0f} MB"),
+        ("full6 closed-loop C beside kinematic3 and the LQ MPC in every Table 2.1 cell", shown,
+         f"{len(f6['cells'])} cells, {len(f6['seeds'])} seeds; C <= LQ MPC in "
+         f"{best['full6']} (plain) / {best['full6_lqr_core']} (LQR core) of {len(f6['cells'])} cells"),
+    ]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
@@ -346,6 +453,11 @@ def main(argv=None):
                     help="table folder, reused if valid, else built from the built-in default config "
                          "(default: tables/default)")
     ap.add_argument("--json", default=None, help="write every number here")
+    ap.add_argument("--full6", default=None, metavar="PATH",
+                    help="full6 table folder to compare (default: tables/full6 if it holds a table, not in "
+                         "--quick; 'none': skip); never built here")
+    ap.add_argument("--full6-only", action="store_true",
+                    help="run only the full6 section (with the LQ MPC and the 3-state reach-set MPC beside it)")
     add_sweep_arguments(ap)
     args = ap.parse_args(argv)
     try:
@@ -357,7 +469,12 @@ def main(argv=None):
     cells = table_cells(no_prediction=False)
     if args.quick:
         cells = [cells[0], Cell("none", (0.0, 0.1)), Cell("ideal", (0.0, 0.25)), Cell("delay", (0.1, 0.02))]
+    full6 = full6_table(args.full6, args.quick)
+    if args.full6_only and full6 is None:
+        ap.error("--full6-only: needs a full6 table (--full6 PATH, or one in tables/full6)")
     table = get_table(args)
+    if args.full6_only:
+        return full6_main(full6, table, cells, seeds, args, duration, sweep)
     ctrls = controllers(table)  # the speed section's (plain table: any formation size)
     vtabs = get_value_tables(args)
     ctrls_fv = controllers(table, vtabs)  # cells: formation in the value
@@ -421,6 +538,11 @@ def main(argv=None):
     # --- step time and scaling (serial, so the two controllers meet the same machine load) ------
     speed_section(ctrls, args.quick, out)
 
+    # --- the full six-state table (issue 15 item 2), when one is available --------------------------
+    if full6 is not None:
+        full6_section(full6, table, cells, seeds, args.jobs, duration, out, sweep,
+                      given={"lqmpc": res["lqmpc"], "kinematic3_fv": res["reachset"]})
+
     # --- goals -----------------------------------------------------------------------------------
     sp = out["speed"][2]
     rs_coll = sum(m["reachset"]["collisions"] for m in out["missions"].values())
@@ -449,6 +571,8 @@ def main(argv=None):
         ("zero collisions (reach-set)", rs_coll == 0, f"{rs_coll} reach-set, {coll} both"),
     ]
     goals += speed_goals(out, load_scenario(scenario_path("side_by_side")).mpc.T, time.perf_counter() - t0, args.quick)
+    if "full6" in out:
+        goals += full6_goals(out["full6"])
     out["goals"] = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]
     print("\ngoals")
     for g, ok, d in goals:
@@ -462,6 +586,25 @@ def main(argv=None):
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
         print(f"wrote {args.json}")
     return 0 if finite else 1
+
+
+def full6_main(full6, table, cells, seeds, args, duration, sweep):
+    """``--full6-only``: the full6 section alone (its goals; the JSON holds the same ``full6`` key)."""
+    t0 = time.perf_counter()
+    out = {"seeds": seeds, "duration": duration, "table": table}
+    full6_section(full6, table, cells, seeds, args.jobs, duration, out, sweep)
+    goals = full6_goals(out["full6"])
+    out["goals"] = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]
+    print("\ngoals")
+    for g, ok, d in goals:
+        print(f"  [{'met' if ok else 'NOT met'}] {g}: {d}")
+    out["all_finite"] = all(np.isfinite(r[n]["C"]) for r in out["full6"]["cells"].values() for n in r)
+    out["wall_s"] = time.perf_counter() - t0
+    print(f"\nwall {out['wall_s']:.1f} s")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2, default=float))
+        print(f"wrote {args.json}")
+    return 0 if out["all_finite"] else 1
 
 
 if __name__ == "__main__":

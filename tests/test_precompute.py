@@ -33,6 +33,9 @@ def test_resume_after_interrupt_is_bit_identical(tmp_path):
     _run(tmp_path / "cut", resume=True)
     a, b = (json.loads((tmp_path / n / "manifest.json").read_text()) for n in ("full", "cut"))
     assert a["summary"]["chunks"] == b["summary"]["chunks"] == 6
+    # the value-solve wall time of the resumed table counts the interrupted run's chunks too
+    wa, wb = a["summary"]["wall_s"], b["summary"]["wall_s"]
+    assert wa["value_all_runs"] == wa["value_this_run"] and wb["value_all_runs"] > wb["value_this_run"] > 0
     for key in a["arrays"]:
         assert a["arrays"][key]["sha256"] == b["arrays"][key]["sha256"], key
     for name in a["files"]:

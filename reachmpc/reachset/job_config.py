@@ -48,7 +48,8 @@ def _solver_settings(s):
     from reachmpc import hjb
 
     try:
-        return hjb.SolverSettings(scheme=s.scheme, rk_order=s.rk_order, cfl=s.cfl, dtype=s.dtype)
+        kw = {} if s.hamiltonian is None else {"hamiltonian": s.hamiltonian}
+        return hjb.SolverSettings(scheme=s.scheme, rk_order=s.rk_order, cfl=s.cfl, dtype=s.dtype, **kw)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -72,6 +73,9 @@ class SolverSection:
     rk_order: int = 2
     cfl: float = 0.75
     dtype: str = "float32"
+    # numerical Hamiltonian (hjb.Dissipation): None = "local_lf" (kept out of the config digest, so
+    # tables built before the key existed stay valid); "local_local_lf" for the full6 table (design 8.7)
+    hamiltonian: Optional[str] = None
     discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario
     omega_max: Optional[float] = None  # rad/s; default: the scenario's largest slot turn rate
     chunk_time: float = 2.0  # s of solver time per chunk (the checkpoint granularity)

@@ -100,11 +100,11 @@ def checkpoint_path(out) -> Path:
     return out.parent / f"{out.name}.checkpoint.npz"
 
 
-def _save_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: str):
+def _save_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: str, wall_s: float = 0.0):
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "wb") as fh:
         np.savez(fh, V=np.asarray(V), chunks=chunks, steps=steps, residuals=np.asarray(residuals, float),
-                 digest=np.array(digest))
+                 digest=np.array(digest), wall_s=float(wall_s))
     os.replace(tmp, path)
 
 
@@ -121,7 +121,9 @@ def _load_checkpoint(path: Path, digest: str, shape):
     if tuple(data["V"].shape) != tuple(shape):
         raise ConfigError(f"{path}: checkpoint grid {data['V'].shape} differs from {tuple(shape)}; "
                           "run without --resume")
-    return data["V"], int(data["chunks"]), int(data["steps"]), list(data["residuals"])
+    # wall_s: value-solve seconds of the runs before (absent in checkpoints of older versions)
+    return (data["V"], int(data["chunks"]), int(data["steps"]), list(data["residuals"]),
+            float(data["wall_s"]) if "wall_s" in data else 0.0)
 
 
 def relative_residual(V_old, V_new, chunk_time: float, discount: float) -> float:
@@ -137,7 +139,7 @@ def relative_residual(V_old, V_new, chunk_time: float, discount: float) -> float
 
 #: grid-point updates per second of one RK2 + ENO2 step by number of axes, measured with
 #: benchmarks/precompute_scaling.py on the 2-core dev box (docs/design.md sec. 8.5), rounded down
-UPDATES_PER_S = {1: 2e7, 2: 2e7, 3: 1.5e7, 4: 5e6, 5: 2e6, 6: 1e6}
+UPDATES_PER_S = {1: 2e7, 2: 2e7, 3: 1.5e7, 4: 5e6, 5: 5e6, 6: 5e6}  # 5-6 axes: since issue 15 item 1
 #: a job whose worst case (solver.max_time reached) exceeds either limit needs ``force=True``
 MAX_STEPS = 200_000
 MAX_WALL_S = 6 * 3600.0
@@ -203,8 +205,9 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     V = np.zeros(setup.grid.shape, dtype=setup.settings.dtype)
     chunks = steps = 0
     residuals: list = []
+    wall_before = 0.0  # value-solve wall seconds of earlier (interrupted) runs, from the checkpoint
     if resume and ck.is_file():
-        V, chunks, steps, residuals = _load_checkpoint(ck, setup.digest, setup.grid.shape)
+        V, chunks, steps, residuals, wall_before = _load_checkpoint(ck, setup.digest, setup.grid.shape)
         log(f"resuming from {ck}: {chunks} chunks done, t = {chunks * s.chunk_time:g} s")
     elif resume:
         log(f"no checkpoint at {ck}: starting from V = 0")
@@ -243,7 +246,8 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             stop = max_chunks is not None and this_call >= max_chunks
             if (since_ck >= setup.cfg.job.checkpoint_chunks or now - last_ck >= setup.cfg.job.checkpoint_seconds
                     or stop) and not converged:
-                _save_checkpoint(ck, V, chunks, steps, residuals, setup.digest)
+                _save_checkpoint(ck, V, chunks, steps, residuals, setup.digest,
+                                 wall_before + time.perf_counter() - t_wall)
                 since_ck, last_ck = 0, now
             if stop and not converged:
                 raise Interrupted(f"stopped after {this_call} chunks (checkpoint {ck})")
@@ -251,7 +255,8 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
         bar.close()
     info = {"chunks": chunks, "steps": steps, "solver_time_s": chunks * s.chunk_time, "dt": dt,
             "residual": residuals[-1] if residuals else float("nan"), "residuals": residuals,
-            "converged": converged, "wall_s_this_run": time.perf_counter() - t_wall}
+            "converged": converged, "wall_s_this_run": time.perf_counter() - t_wall,
+            "wall_s_all_runs": wall_before + time.perf_counter() - t_wall}
     return V, info
 
 
@@ -402,7 +407,8 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
         "grid_shape": list(g.shape), "grid_points": g.size, "chunks": info["chunks"], "steps": info["steps"],
         "residual": info["residual"], "converged": info["converged"],
         "solver_time_s": info["solver_time_s"], "dt": info["dt"],
-        "wall_s": {"reach": t_reach, "value_this_run": info["wall_s_this_run"], "tables_and_levelset": t_ls,
+        "wall_s": {"reach": t_reach, "value_this_run": info["wall_s_this_run"],
+                   "value_all_runs": info["wall_s_all_runs"], "tables_and_levelset": t_ls,
                    "total_this_run": time.perf_counter() - t0},
         "peak_rss_mb": peak_mb,
         "point_updates_per_s": (g.size * (info["steps"]) / info["wall_s_this_run"]) if not resume and
@@ -426,7 +432,7 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
                     "discount": setup.discount, "tau_trim": list(pr.tau_trim),
                     "value_definition": "V(e) = min_w max_omega int_0^inf exp(-discount t) l dt"},
         "scheme": {"spatial": cfg.solver.scheme, "rk_order": cfg.solver.rk_order, "cfl": cfg.solver.cfl,
-                   "hamiltonian": "local_lf", "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
+                   "hamiltonian": setup.settings.hamiltonian.value, "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
                    "converge_tol": cfg.solver.converge_tol, "residual": info["residual"],
                    "residual_definition": "max |V(chunk end) - V(chunk start)| / (chunk_time * discount * max |V|)",
                    "converged": info["converged"]},
