@@ -45,7 +45,7 @@ def test_ghost_cells(bc):
     np.testing.assert_allclose(p, expect)
 
 
-@pytest.mark.parametrize("scheme,order", [("upwind1", 1), ("eno2", 2), ("eno3", 3), ("weno5", 5)])
+@pytest.mark.parametrize("scheme,order", [("upwind1", 1), ("eno2", 2), ("minmod2", 2), ("eno3", 3), ("weno5", 5)])
 def test_one_sided_derivative_orders(scheme, order):
     errs = []
     with jax.enable_x64(True):
@@ -65,12 +65,30 @@ def test_eno_weno_exact_for_polynomials():
         dx = x[1] - x[0]
         for scheme, poly, dpoly in [
             ("eno2", lambda t: 3 * t**2 - t, lambda t: 6 * t - 1),
+            ("minmod2", lambda t: 3 * t**2 - t, lambda t: 6 * t - 1),
             ("eno3", lambda t: t**3 - 2 * t, lambda t: 3 * t**2 - 2),
         ]:
             lo, hi = hjb.one_sided_derivatives(jnp.asarray(poly(x)), 0, dx, hjb.BoundaryCondition.LINEAR,
                                                hjb.Scheme(scheme))
             np.testing.assert_allclose(np.asarray(lo)[4:-4], dpoly(x)[4:-4], atol=1e-10)
             np.testing.assert_allclose(np.asarray(hi)[4:-4], dpoly(x)[4:-4], atol=1e-10)
+
+
+def test_minmod2_is_continuous_where_eno2_switches_stencil():
+    """Second differences of opposite sign and nearly equal magnitude at a node: ENO2's
+    smaller-magnitude choice jumps between them (by their sum) as one crosses the other; minmod2
+    (0 there) moves by the size of the perturbation only (docs/design.md 8.7)."""
+    with jax.enable_x64(True):
+        out = {}
+        for scheme in ("eno2", "minmod2"):
+            got = []
+            for eps in (-1e-7, 1e-7):
+                # differences around node 3: D = 1, 2, 1, 2 + eps, ... -> c_lo = 1, c_mid = -1, c_hi = 1 + eps
+                v = jnp.asarray(np.cumsum([0.0, 1.0, 2.0, 1.0, 2.0 + eps, 3.0, 4.0]))
+                lo, hi = hjb.one_sided_derivatives(v, 0, 1.0, hjb.BoundaryCondition.LINEAR, hjb.Scheme(scheme))
+                got.append(float(hi[2]))
+            out[scheme] = abs(got[1] - got[0])
+        assert out["eno2"] > 0.9 and out["minmod2"] < 1e-6, out
 
 
 def grid3():

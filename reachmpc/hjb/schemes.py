@@ -1,4 +1,4 @@
-"""Upwind one-sided spatial derivatives: first order, ENO2, ENO3, WENO5.
+"""Upwind one-sided spatial derivatives: first order, ENO2, minmod-limited second order, ENO3, WENO5.
 
 All follow Osher & Fedkiw, *Level Set Methods and Dynamic Implicit Surfaces* (2003), ch. 3
 (sec. 3.3 ENO, sec. 3.4 HJ-WENO), written on the undivided first differences
@@ -26,18 +26,19 @@ class Scheme(enum.Enum):
 
     UPWIND1 = "upwind1"
     ENO2 = "eno2"
+    MINMOD2 = "minmod2"  # ENO2's stencils, the second-difference correction limited by minmod
     ENO3 = "eno3"
     WENO5 = "weno5"
 
     @property
     def half_width(self) -> int:
         """Ghost cells needed on each side of an axis."""
-        return {"upwind1": 1, "eno2": 2, "eno3": 3, "weno5": 3}[self.value]
+        return {"upwind1": 1, "eno2": 2, "minmod2": 2, "eno3": 3, "weno5": 3}[self.value]
 
     @property
     def order(self) -> int:
         """Formal order on smooth data."""
-        return {"upwind1": 1, "eno2": 2, "eno3": 3, "weno5": 5}[self.value]
+        return {"upwind1": 1, "eno2": 2, "minmod2": 2, "eno3": 3, "weno5": 5}[self.value]
 
     @classmethod
     def parse(cls, value) -> "Scheme":
@@ -47,6 +48,12 @@ class Scheme(enum.Enum):
 
 def _minabs(a, b):
     return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
+
+
+def _minmod(a, b):
+    """``minmod(a, b)``: the smaller magnitude when ``a`` and ``b`` agree in sign, else 0 (a
+    Lipschitz-continuous function of ``(a, b)``, unlike ENO's choice :func:`_minabs`)."""
+    return 0.5 * (jnp.sign(a) + jnp.sign(b)) * jnp.minimum(jnp.abs(a), jnp.abs(b))
 
 
 def differences(ext, base: int, size: int, stride: int, n: int, idx, bc, width: int, wrapped: bool = False):
@@ -107,6 +114,15 @@ def derivatives_from_differences(D, dx: float, scheme: Scheme, floor: float = 1e
         # with dd_j = D_{j+1/2} - D_{j-1/2} (undivided second difference at node j).
         c_lo, c_mid, c_hi = D[-1] - D[-2], D[0] - D[-1], D[1] - D[0]
         return (D[-1] + 0.5 * _minabs(c_lo, c_mid)) / dx, (D[0] - 0.5 * _minabs(c_mid, c_hi)) / dx
+    if scheme is Scheme.MINMOD2:
+        # ENO2's formula with minmod for ENO's smaller-magnitude choice (Osher & Fedkiw sec. 3.3 and
+        # the minmod limiter of MUSCL/TVD schemes, LeVeque 2002 sec. 6.9): the same value where both
+        # second differences agree in sign (exact on quadratics), first order where they do not.
+        # ENO2's choice jumps between the two stencils when they are close in magnitude and of
+        # opposite sign; minmod is continuous there, which lets a discounted stationary solve
+        # settle where ENO2 keeps a limit cycle (the full6 table, docs/design.md 8.7).
+        c_lo, c_mid, c_hi = D[-1] - D[-2], D[0] - D[-1], D[1] - D[0]
+        return (D[-1] + 0.5 * _minmod(c_lo, c_mid)) / dx, (D[0] - 0.5 * _minmod(c_mid, c_hi)) / dx
     left = _five(D[-3], D[-2], D[-1], D[0], D[1], scheme, floor, left=True)
     right = _five(D[-2], D[-1], D[0], D[1], D[2], scheme, floor, left=False)
     return left / dx, right / dx

@@ -68,7 +68,7 @@ _TUBES = ("none", "min_hamiltonian", "min_target")
 class SolverSettings:
     """Numerical settings (frozen, hashable).
 
-    scheme : ``"upwind1" | "eno2" | "eno3" | "weno5"`` (or :class:`Scheme`).
+    scheme : ``"upwind1" | "eno2" | "minmod2" | "eno3" | "weno5"`` (or :class:`Scheme`).
     hamiltonian : ``"local_lf" | "global_lf"`` (or :class:`Dissipation`).
     rk_order : TVD Runge-Kutta order, 1, 2 or 3.
     cfl : CFL number in (0, 1].
