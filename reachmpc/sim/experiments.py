@@ -233,8 +233,11 @@ def scenario_hash(sc) -> str:
 
 
 def controller_id(make) -> str:
-    """``name`` of a controller factory, with its options (e.g. the table) if any."""
-    opts = getattr(make, "options", ())
+    """``name`` of a controller factory, with its options and its table (reach-set MPC) if any:
+    runs of two tables never share a key in a :class:`RunLog`."""
+    opts = tuple(getattr(make, "options", ()))
+    if getattr(make, "table", None) is not None:
+        opts = tuple(sorted(opts + (("table", str(make.table)),), key=lambda kv: kv[0]))
     name = getattr(make, "name", type(make).__name__)
     return name if not opts else f"{name}(" + ", ".join(f"{k}={v}" for k, v in opts) + ")"
 
