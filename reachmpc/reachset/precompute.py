@@ -253,10 +253,10 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
                 raise Interrupted(f"stopped after {this_call} chunks (checkpoint {ck})")
     finally:
         bar.close()
+    wall = time.perf_counter() - t_wall
     info = {"chunks": chunks, "steps": steps, "solver_time_s": chunks * s.chunk_time, "dt": dt,
             "residual": residuals[-1] if residuals else float("nan"), "residuals": residuals,
-            "converged": converged, "wall_s_this_run": time.perf_counter() - t_wall,
-            "wall_s_all_runs": wall_before + time.perf_counter() - t_wall}
+            "converged": converged, "wall_s_this_run": wall, "wall_s_all_runs": wall_before + wall}
     return V, info
 
 
