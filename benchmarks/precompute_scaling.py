@@ -75,7 +75,7 @@ def cases(quick: bool):
                     "config": "precompute/default.toml", "shape": [n, n, max(12, n // 2)], "time": 1.0})
     for s in ([[7, 7, 6, 3, 3, 3]] if quick else [[7, 7, 6, 3, 3, 3], [11, 11, 8, 5, 5, 5], [15, 15, 12, 7, 5, 7]]):
         out.append({"label": "nauv full6 " + "x".join(map(str, s)), "kind": "nauv", "dims": 6,
-                    "config": "precompute/full6.toml", "shape": s, "time": 0.1 if quick else 0.3})
+                    "config": "precompute/full6_coarse.toml", "shape": s, "time": 0.1 if quick else 0.3})
     # full run: the largest grid of each dimension has >= 1 M points (101^3, 32^4, 16^5, 10^6)
     per_axis = {3: [41, 81, 101], 4: [15, 25, 32], 5: [9, 13, 16], 6: [7, 9, 10]}
     for d, sizes in per_axis.items():
