@@ -21,7 +21,7 @@ TINY = {
 }
 
 
-def test_full6_config_is_a_converging_job_of_two_million_points():
+def test_full6_config_is_a_two_million_point_job_that_runs_without_force():
     cfg = load_config("precompute/full6.toml")
     st = make_setup(cfg)
     assert st.grid.size >= 2_000_000 and st.grid.ndim == 6
@@ -55,14 +55,14 @@ def test_hamiltonian_key_leaves_older_digests_alone():
 
 
 def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path):
-    """Independent check of the 6-D solve (LLLF, ENO2 + RK2, float32): near the straight cruise
-    the value is the discounted LQR cost-to-go ``x' P6 x`` of the linearised vehicle
-    (:func:`reachmpc.reachset.lqr_core.cores`, scipy's CARE; velocities as deviations from
-    ``(U_s, 0, 0)``). Compared at the nodes with zero heading error, ``|e_along|, |e_cross| <= 1 m``
-    and every inner velocity node (``x' P6 x`` >= 5 % of its largest value there). Measured
-    (2-core box, loaded): converged in 12 chunks, mean relative error 1.5 %, max 6.4 %; with the
-    headings +-30 deg as well 7.6 % mean (the heading nonlinearity, sin and 1 - cos, and the
-    30 deg spacing)."""
+    """Independent check of the 6-D solve (the shipped scheme: minmod2 + RK2, LLLF, float32):
+    near the straight cruise the value is the discounted LQR cost-to-go ``x' P6 x`` of the
+    linearised vehicle (:func:`reachmpc.reachset.lqr_core.cores`, scipy's CARE; velocities as
+    deviations from ``(U_s, 0, 0)``). Compared at the nodes with zero heading error,
+    ``|e_along|, |e_cross| <= 1 m`` and every inner velocity node (``x' P6 x`` >= 5 % of its
+    largest value there). Measured (2-core box, loaded): converged in 9 chunks, mean relative
+    error 1.5 %, max 6.3 % (ENO2: the same to 0.1 %, in 12 chunks); with the headings +-30 deg as
+    well 7.6 % mean (the heading nonlinearity, sin and 1 - cos, and the 30 deg spacing)."""
     s = run_precompute(load_config("precompute/full6.toml", TINY), tmp_path / "t", progress=False,
                        log=lambda *a: None)
     assert s["converged"] and s["residual"] < 1e-3
