@@ -382,8 +382,10 @@ def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, g
 
     t0 = time.perf_counter()
     given = dict(given or {})
-    makers = {"full6": factory("reachset", table=full6), "full6_lqr_core": factory("reachset", table=full6, lqr_core=True),
-              "kinematic3": factory("reachset", table=table)}
+    # lqr_core given explicitly: the section's meaning does not follow the controller's default
+    makers = {"full6": factory("reachset", table=full6, lqr_core=False),
+              "full6_lqr_core": factory("reachset", table=full6, lqr_core=True),
+              "kinematic3": factory("reachset", table=table, lqr_core=False)}
     for name in ("lqmpc", "kinematic3_fv"):
         if name not in given:
             make = factory("lqmpc") if name == "lqmpc" else factory("reachset", table=table,
