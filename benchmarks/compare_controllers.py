@@ -366,15 +366,15 @@ def full6_table(arg, quick: bool):
 
 #: the full6 section's controllers: the full6 table read plainly, with the six-state LQR core, and
 #: the three-state table the same way (its own table, no formation-in-value tables: like full6)
-FULL6_CONTROLLERS = ("full6", "full6_lqr_core", "kinematic3")
+FULL6_CONTROLLERS = ("full6", "full6_lqr_core", "kinematic3", "kinematic3_lqr_core")
 
 
 def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, given=None):
     """The full six-state table (issue 15 item 2; docs/design.md 8.7) beside the three-state one and
     the LQ MPC in every Table 2.1 cell, same seeds: mean C per cell of ``full6`` (the table's V
     interpolated on its 6 axes, no velocity-consistency term), ``full6_lqr_core``
-    (``interp(V - q6) + x' P6 x``, :mod:`reachmpc.reachset.lqr_core`), ``kinematic3`` (the 3-state
-    table, no formation-in-value tables), and, from ``given`` (``{name: run_cells result}``, run here
+    (``interp(V - q6) + x' P6 x``, :mod:`reachmpc.reachset.lqr_core`), ``kinematic3`` and
+    ``kinematic3_lqr_core`` (the 3-state table read both ways, no formation-in-value tables), and, from ``given`` (``{name: run_cells result}``, run here
     when absent), ``lqmpc`` and ``kinematic3_fv`` (the 3-state reach-set MPC of the cells section, with
     the formation-in-value tables). Median / p99 step time of each reach-set variant on one mission
     of the first cell (60 s). The table's build figures come from its manifest. ``out["full6"]``."""
@@ -385,7 +385,8 @@ def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, g
     # lqr_core given explicitly: the section's meaning does not follow the controller's default
     makers = {"full6": factory("reachset", table=full6, lqr_core=False),
               "full6_lqr_core": factory("reachset", table=full6, lqr_core=True),
-              "kinematic3": factory("reachset", table=table, lqr_core=False)}
+              "kinematic3": factory("reachset", table=table, lqr_core=False),
+              "kinematic3_lqr_core": factory("reachset", table=table, lqr_core=True)}
     for name in ("lqmpc", "kinematic3_fv"):
         if name not in given:
             make = factory("lqmpc") if name == "lqmpc" else factory("reachset", table=table,
@@ -413,14 +414,14 @@ def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, g
           f"({'converged' if build['converged'] else 'NOT converged'}), value solve {build['value_wall_s']:.0f} s, "
           f"peak RSS {build['peak_rss_mb']:.0f} MB")
     print(f"mean C over seeds {seeds[0]}..{seeds[-1]}" + (f", {duration:g} s missions" if duration else ""))
-    print(f"{'cell':<44}" + "".join(f"{n:>16}" for n in names))
+    print(f"{'cell':<44}" + "".join(f"{n:>20}" for n in names))
     rows = {}
     for label, lq in runs["lqmpc"].items():
         cell = lq.cell
         title = f"{ROW_TITLES[cell.row]} ({cell.noise[0]:g}, {cell.noise[1]:g})"
         rows[label] = {n: {"C": runs[n][label].mean("C"), "C_values": list(runs[n][label].metrics["C"].values),
                            **{k: runs[n][label].mean(k) for k in METRICS if k != "C"}} for n in names}
-        print(f"{title:<44}" + "".join(f"{rows[label][n]['C']:>16.1f}" for n in names))
+        print(f"{title:<44}" + "".join(f"{rows[label][n]['C']:>20.1f}" for n in names))
     print("step time on one 60 s mission of the first cell (median / p99 ms): " + "; ".join(
         f"{n} {v['median_ms']:.3f} / {v['p99_ms']:.3f}" for n, v in steps.items()))
     out["full6"] = {"table": full6, "build": build, "seeds": list(seeds), "duration": duration, "cells": rows,
