@@ -25,7 +25,7 @@ def test_full6_config_is_a_two_million_point_job_that_runs_without_force():
     cfg = load_config("precompute/full6.toml")
     st = make_setup(cfg)
     assert st.grid.size >= 2_000_000 and st.grid.ndim == 6
-    assert st.settings.hamiltonian.value == "local_local_lf" and cfg.solver.converge_tol == 1e-3
+    assert st.settings.scheme.value == "minmod2" and cfg.solver.converge_tol == 1e-3
     # the CFL step on a 3-node cut of the position / heading axes (same velocity axes: the bound is
     # the yaw-rate axis', |tau_r| / m33 at the actuator bound over its spacing; seconds, not the
     # full grid's tabulation), scaled to the full grid's points for the job's cost check
@@ -54,17 +54,20 @@ def test_hamiltonian_key_leaves_older_digests_alone():
         load_config("precompute/default.toml", {"solver.hamiltonian": "central"})
 
 
-def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path):
-    """Independent check of the 6-D solve (the shipped scheme: minmod2 + RK2, LLLF, float32):
-    near the straight cruise the value is the discounted LQR cost-to-go ``x' P6 x`` of the
-    linearised vehicle (:func:`reachmpc.reachset.lqr_core.cores`, scipy's CARE; velocities as
-    deviations from ``(U_s, 0, 0)``). Compared at the nodes with zero heading error,
+@pytest.mark.parametrize("hamiltonian,mean_tol,max_tol", [("local_lf", 0.06, 0.16), ("local_local_lf", 0.03, 0.1)])
+def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path, hamiltonian, mean_tol, max_tol):
+    """Independent check of the 6-D solve (the shipped scheme, minmod2 + RK2, float32, with both
+    LF variants): near the straight cruise the value is the discounted LQR cost-to-go ``x' P6 x``
+    of the linearised vehicle (:func:`reachmpc.reachset.lqr_core.cores`, scipy's CARE; velocities
+    as deviations from ``(U_s, 0, 0)``). Compared at the nodes with zero heading error,
     ``|e_along|, |e_cross| <= 1 m`` and every inner velocity node (``x' P6 x`` >= 5 % of its
-    largest value there). Measured (2-core box, loaded): converged in 9 chunks, mean relative
-    error 1.5 %, max 6.3 % (ENO2: the same to 0.1 %, in 12 chunks); with the headings +-30 deg as
-    well 7.6 % mean (the heading nonlinearity, sin and 1 - cos, and the 30 deg spacing)."""
-    s = run_precompute(load_config("precompute/full6.toml", TINY), tmp_path / "t", progress=False,
-                       log=lambda *a: None)
+    largest value there). Measured (2-core box, loaded), converged in 9 chunks either way: mean
+    relative error 3.9 %, max 11.7 % with ``local_lf`` (the shipped full6 setting, biased high by
+    its dissipation), 1.5 % / 6.3 % with ``local_local_lf`` (ENO2: the same to 0.1 %); with the
+    headings +-30 deg as well 9.2 % / 7.6 % mean (the heading nonlinearity, sin and 1 - cos, and
+    the 30 deg spacing)."""
+    cfg = load_config("precompute/full6.toml", {**TINY, "solver.hamiltonian": hamiltonian})
+    s = run_precompute(cfg, tmp_path / "t", progress=False, log=lambda *a: None)
     assert s["converged"] and s["residual"] < 1e-3
     tb = OnlineTable.from_tables(tmp_path / "t")
     _, P6 = lc.cores(tb.spec)
@@ -73,9 +76,9 @@ def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path):
     z = np.stack(np.meshgrid(*tb.grid.coordinate_vectors, indexing="ij"), -1) - x0
     z[..., 2] = (z[..., 2] + np.pi) % (2 * np.pi) - np.pi
     V = tb.V.astype(float)
-    for psi, mean_tol, max_tol in ((0.01, 0.04, 0.12), (0.6, 0.12, 0.4)):
+    for psi, tol_mean, tol_max in ((0.01, mean_tol, max_tol), (0.6, 0.12, 0.4)):
         m = np.all(np.abs(z) <= np.array([1.01, 1.01, psi, 0.16, 0.11, 0.11]), -1)
         m &= q >= 0.05 * q[m].max()
         rel = np.abs(V[m] - q[m]) / q[m]
-        assert m.sum() > 100 and rel.mean() <= mean_tol and rel.max() <= max_tol, (psi, rel.mean(), rel.max())
+        assert m.sum() > 100 and rel.mean() <= tol_mean and rel.max() <= tol_max, (psi, rel.mean(), rel.max())
     assert V.min() >= 0 and V.flat[np.argmin(q)] < 0.01 * q[np.abs(z[..., 2]) < 0.01].max()
