@@ -441,12 +441,14 @@ class ReachSetController(Controller):
         open-loop prediction (trim from a stale state) drifts off the curving slot, while the
         neighbour itself is steering back to it under the same value function. The predicted error
         is relaxed toward the slot as ``exp(-lambda (age - 2 T))``, ``lambda`` the value's discount
-        rate (its horizon ``1 / lambda = N_p T``): derived from the table, not tuned."""
+        rate (its horizon ``1 / lambda = N_p T``): derived from the table, not tuned. An undiscounted
+        finite-horizon table (design 7.3) uses the same ``1 / (N_p T)``."""
         grace = 2.0 * self.T
         if not self.relax_stale or age <= grace + 1e-9:
             return pos
         slot = self.x_ref[k_ref, j, :2]
-        return slot + (pos - slot) * math.exp(-self.table.discount * (age - grace))
+        lam = self.table.discount or 1.0 / (self.table.spec.N_p * self.T)
+        return slot + (pos - slot) * math.exp(-lam * (age - grace))
 
     def _read_inbox(self, inbox):
         for msg in inbox:

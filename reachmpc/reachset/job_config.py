@@ -10,6 +10,7 @@ rule of the discounted stationary solve of (2.8).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -67,7 +68,8 @@ class GridSection(dict):
 
 @dataclass(frozen=True)
 class SolverSection:
-    """HJB solver settings and the stopping rule (seed eq. 2.8, discounted, stationary)."""
+    """HJB solver settings and the stopping rule (seed eq. 2.8: discounted and stationary, or with
+    ``horizon`` the finite time-to-go value)."""
 
     scheme: str = "eno2"
     rk_order: int = 2
@@ -76,7 +78,11 @@ class SolverSection:
     # numerical Hamiltonian (hjb.Dissipation): None = "local_lf" (kept out of the config digest, so
     # tables built before the key existed stay valid); "local_local_lf" for the full6 table (design 8.7)
     hamiltonian: Optional[str] = None
-    discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario
+    discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario (0 with horizon)
+    # s: finite time-to-go of the value (docs/design.md 7.3): march (2.8) from V = 0 for exactly this
+    # long and stop (no convergence test), V(e) = min int_0^horizon exp(-discount t) l dt; None: the
+    # infinite-horizon discounted stationary value (kept out of the config digest when None)
+    horizon: Optional[float] = None
     omega_max: Optional[float] = None  # rad/s; default: the scenario's largest slot turn rate
     speed: Optional[float] = None  # m/s: the slot speed U_s of the table; default the scenario's reference.speed
     chunk_time: float = 2.0  # s of solver time per chunk (the checkpoint granularity)
@@ -85,7 +91,13 @@ class SolverSection:
 
     def __post_init__(self):
         _solver_settings(self)  # scheme, rk_order, cfl, dtype: the solver's own checks and names
-        check(self.discount is None or self.discount > 0, "discount", "must be > 0 1/s")
+        for k, v in (("discount", self.discount), ("horizon", self.horizon)):
+            check(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)),
+                  k, f"expected a number, got {v!r}")
+        check(self.horizon is None or self.horizon > 0, "horizon",
+              "must be > 0 s (the table's time-to-go, e.g. N_p T - Delta = 9.5 s), or left out for the stationary value")
+        check(self.discount is None or self.discount > 0 or (self.discount == 0 and self.horizon is not None),
+              "discount", "must be > 0 1/s (0 only with solver.horizon: an undiscounted value needs a finite horizon)")
         check(self.omega_max is None or self.omega_max >= 0, "omega_max", "must be >= 0 rad/s")
         check(self.speed is None or (isinstance(self.speed, (int, float)) and not isinstance(self.speed, bool)
                                      and 0 < self.speed < 1e3), "speed", "must be a slot speed > 0 m/s")

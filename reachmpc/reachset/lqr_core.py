@@ -19,6 +19,12 @@ quadratic ``V``). Two such cores are used online:
 
 Both come from linearising :class:`reachmpc.reachset.problems.SlotFrameProblem` by central
 differences at its equilibrium (``e = 0``, trim); no coefficient is re-typed here.
+
+A finite-horizon table (``TableSpec.horizon``, ``[solver] horizon``; docs/design.md sec. 7.3) is
+the time-to-go value ``V(e) = min int_0^H exp(-lam t) l dt`` with ``V = 0`` at the horizon; its
+cores are the Riccati *differential* equation's solution at time-to-go ``H``
+(:func:`finite_riccati`), the same quadratic the (2.8) march from ``V = 0`` produces in the linear
+regime.
 """
 
 from __future__ import annotations
@@ -71,6 +77,46 @@ def discounted_riccati(A, B, Qx, R, discount: float):
     return 0.5 * (P + P.T)
 
 
+def finite_riccati(A, B, Qx, R, horizon: float, discount: float = 0.0):
+    """``P(H)`` of ``min int_0^H exp(-lam t) (x'Qx x + w'R w) dt``, ``dx/dt = A x + B w``, free end
+    (``V = 0`` at ``t = H``): the Riccati differential equation in time-to-go ``s``,
+
+        dP/ds = As' P + P As - P B R^-1 B' P + Qx,   P(0) = 0,   As = A - lam/2 I,
+
+    integrated from ``s = 0`` to ``H`` (scipy ``solve_ivp``, LSODA, rtol 1e-10). For ``H -> inf``
+    and ``lam > 0`` it tends to :func:`discounted_riccati`. Raises ``ValueError`` for ``H <= 0`` or a
+    non-finite solution."""
+    import scipy.integrate
+
+    H = float(horizon)
+    if not (np.isfinite(H) and H > 0):
+        raise ValueError(f"linear-regime core: the horizon must be a finite time > 0 s, got {horizon!r}")
+    n = A.shape[0]
+    As = np.asarray(A, float) - 0.5 * float(discount) * np.eye(n)
+    B = np.asarray(B, float)
+    S = B @ np.diag(1.0 / np.asarray(R, float)) @ B.T
+    Qx = np.asarray(Qx, float)
+
+    def rhs(_s, p):
+        P = p.reshape(n, n)
+        return (As.T @ P + P @ As - P @ S @ P + Qx).ravel()
+
+    sol = scipy.integrate.solve_ivp(rhs, (0.0, H), np.zeros(n * n), method="LSODA", rtol=1e-10, atol=1e-12)
+    P = sol.y[:, -1].reshape(n, n)
+    if not sol.success or not np.all(np.isfinite(P)):
+        raise ValueError(f"linear-regime core: the Riccati differential equation failed ({sol.message})")
+    return 0.5 * (P + P.T)
+
+
+def spec_riccati(A, B, Qx, R, spec):
+    """The core of a table built to ``spec``: :func:`finite_riccati` at ``spec.horizon`` for a
+    finite-horizon table, else the stationary :func:`discounted_riccati`."""
+    horizon = getattr(spec, "horizon", None)
+    if horizon is not None:
+        return finite_riccati(A, B, Qx, R, horizon, spec.discount)
+    return discounted_riccati(A, B, Qx, R, spec.discount)
+
+
 def state_weight(problem):
     """``Q_x``: the problem's ``Q`` on ``(e_along, e_cross, e_psi)`` (the heading cost
     ``2 Q_psi (1 - cos e_psi)`` is ``Q_psi e_psi^2`` to second order), zero on velocity axes."""
@@ -79,22 +125,26 @@ def state_weight(problem):
     return Qx
 
 
-def problem_core(problem, discount: float):
-    """``P`` of ``problem`` linearised at its equilibrium (see the module docstring)."""
+def problem_core(problem, discount: float, horizon=None):
+    """``P`` of ``problem`` linearised at its equilibrium (see the module docstring); ``horizon``
+    (s): the finite time-to-go core (:func:`finite_riccati`), ``None`` the stationary one."""
     A, B = linearise(problem)
+    if horizon is not None:
+        return finite_riccati(A, B, state_weight(problem), problem.R, horizon, discount)
     return discounted_riccati(A, B, state_weight(problem), problem.R, discount)
 
 
 def cores(spec):
     """``(P_table, P6)`` for a table built to ``spec`` (a :class:`reachmpc.reachset.spec.TableSpec`:
     vehicle, slot speed, its ``Q`` (a formation mode's ``Q + mu L``), the scenario's ``R``,
-    discount). ``P_table`` is the core of the table's own problem on its axes (deviations from the
+    discount, horizon). ``P_table`` is the core of the table's own problem on its axes (deviations from the
     equilibrium), ``P6`` of the six-state problem at the same slot speed, on
     ``(e_along, e_cross, e_psi, u - U_s, v, r)``."""
     params, Q, U = spec.params(), tuple(spec.Q), float(spec.U_s)
     tab = PROBLEMS[spec.problem_name].build(params, U, Q, spec.R, 0.0)
     six = PROBLEMS["full6"].build(params, U, Q, spec.R, 0.0)
-    return problem_core(tab, spec.discount), problem_core(six, spec.discount)
+    h = getattr(spec, "horizon", None)
+    return problem_core(tab, spec.discount, h), problem_core(six, spec.discount, h)
 
 
 def grid_quadratic(P, grid_axes, periodic, x0=None):
@@ -150,10 +200,11 @@ def core_at(spec, U: float, omega: float):
     p = spec.params()
     U = min(max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP), steady_speed(p, p.tau_u_max) - SPEED_STEP)
     omega = round(float(omega) / TURN_STEP) * TURN_STEP
-    key = (spec.config_digest, tuple(spec.Q), spec.U_s, spec.discount, tuple(spec.R), spec.vehicle, U, omega)
+    key = (spec.config_digest, tuple(spec.Q), spec.U_s, spec.discount, getattr(spec, "horizon", None), tuple(spec.R),
+           spec.vehicle, U, omega)
     P = _CORES.get(key)
     if P is None:
         six = PROBLEMS["full6"].build(p, U, tuple(spec.Q), spec.R, 0.0)
         A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
-        P = _CORES[key] = discounted_riccati(A, B, state_weight(six), six.R, spec.discount)
+        P = _CORES[key] = spec_riccati(A, B, state_weight(six), six.R, spec)
     return P

@@ -70,7 +70,7 @@ def make_spec(cfg: PrecomputeConfig, sc, problem, settings, discount: float, dig
         control_weights=tuple(float(v) for v in problem.R), tau_trim=tuple(float(v) for v in problem.tau_trim),
         omega_max=float(problem.omega_max), current=tuple(float(c) for c in sc.current),
         scheme=SchemeSpec.from_settings(settings), velocity_consistency=bool(problem.velocity_consistency),
-        config_digest=digest, scenario=sc.name)
+        config_digest=digest, scenario=sc.name, horizon=cfg.solver.horizon)
 
 
 def make_setup(cfg: PrecomputeConfig) -> Setup:
@@ -86,7 +86,9 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
         raise ConfigError(f"problem: {exc}") from None
     s = cfg.solver
     settings = cfg.settings()
-    discount = s.discount if s.discount is not None else 1.0 / (sc.mpc.horizon * sc.mpc.T)
+    # the default discount 1 / (N_p T) of the stationary value; a finite-horizon table (solver.horizon,
+    # design 7.3) is undiscounted unless told otherwise, like the LQ MPC's cost
+    discount = s.discount if s.discount is not None else (0.0 if s.horizon is not None else 1.0 / (sc.mpc.horizon * sc.mpc.T))
     blob = json.dumps({"cfg": as_dict(replace(cfg, base_dir="", job=JobSection())), "scenario": as_dict(sc)},
                       sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()
@@ -161,7 +163,7 @@ def estimate_cost(setup: Setup) -> dict:
                            "float64" else jnp.float32)
     rate = float(bound) + setup.discount
     dt = setup.settings.cfl / rate if rate > 0 and math.isfinite(rate) else (0.0 if rate > 0 else math.inf)
-    chunks = int(math.ceil(s.max_time / s.chunk_time - 1e-9))
+    chunks = int(math.ceil(_stop_time(s) / s.chunk_time - 1e-9))
     per_chunk = max(1, math.ceil(s.chunk_time / dt)) if dt > 0 and math.isfinite(dt) else (1 if dt else math.inf)
     steps = chunks * per_chunk
     upd = UPDATES_PER_S.get(setup.grid.ndim, 1e6)
@@ -184,6 +186,11 @@ def check_cost(est: dict, force: bool):
         f"(about {_fmt_s(est['max_wall_s'])} on 2 cores), beyond the limit of {MAX_STEPS:,} steps / "
         f"{_fmt_s(MAX_WALL_S)}; lower solver.omega_max, coarsen the grid or shorten solver.max_time, "
         "or pass --force")
+
+
+def _stop_time(s) -> float:
+    """Solver time of the march: the finite ``horizon`` exactly, else at most ``max_time``."""
+    return float(s.horizon) if s.horizon is not None else float(s.max_time)
 
 
 class Interrupted(Exception):
@@ -211,8 +218,13 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
         log(f"resuming from {ck}: {chunks} chunks done, t = {chunks * s.chunk_time:g} s")
     elif resume:
         log(f"no checkpoint at {ck}: starting from V = 0")
-    max_total = int(math.ceil(s.max_time / s.chunk_time - 1e-9))
-    converged = bool(residuals) and residuals[-1] < s.converge_tol
+    stop_t = _stop_time(s)
+    max_total = int(math.ceil(stop_t / s.chunk_time - 1e-9))
+    # a finite-horizon table (solver.horizon) is done when the march reaches the horizon (the last
+    # chunk is cut to end there); its residual is reported relative to 1 / horizon, not tested
+    finite = s.horizon is not None
+    rate_ref = setup.discount if setup.discount > 0 else 1.0 / stop_t
+    converged = (chunks >= max_total) if finite else (bool(residuals) and residuals[-1] < s.converge_tol)
     est = estimate or estimate_cost(setup)
     bar = tqdm(total=max_total, initial=chunks, disable=not progress, unit="chunk",
                desc=f"value function: HJB solve (<= {est['max_steps']:,} steps, est. <= {_fmt_s(est['max_wall_s'])})",
@@ -221,15 +233,16 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     since_ck, this_call, dt = 0, 0, float("nan")
     try:
         while not converged and chunks < max_total:
-            sol = hjb.solve(setup.grid, setup.dynamics, V, [0.0, -s.chunk_time], settings=setup.settings,
+            span = min(s.chunk_time, stop_t - chunks * s.chunk_time) if finite else s.chunk_time
+            sol = hjb.solve(setup.grid, setup.dynamics, V, [0.0, -span], settings=setup.settings,
                             discount=setup.discount)
             Vn = np.asarray(sol.final)
-            res = relative_residual(V, Vn, s.chunk_time, setup.discount)
+            res = relative_residual(V, Vn, span, rate_ref)
             if not np.all(np.isfinite(Vn)):
                 raise RuntimeError("HJB solve produced NaN/inf: reduce solver.cfl or refine the grid")
             V, chunks, steps, dt = Vn, chunks + 1, steps + sol.steps, sol.dt
             residuals.append(res)
-            converged = res < s.converge_tol
+            converged = (chunks >= max_total) if finite else res < s.converge_tol
             this_call, since_ck = this_call + 1, since_ck + 1
             post = {"residual": f"{res:.3g}"}
             if len(residuals) >= 3 and residuals[-1] > 0 and residuals[-3] > residuals[-1]:
@@ -254,7 +267,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     finally:
         bar.close()
     wall = time.perf_counter() - t_wall
-    info = {"chunks": chunks, "steps": steps, "solver_time_s": chunks * s.chunk_time, "dt": dt,
+    info = {"chunks": chunks, "steps": steps, "solver_time_s": min(chunks * s.chunk_time, stop_t), "dt": dt,
             "residual": residuals[-1] if residuals else float("nan"), "residuals": residuals,
             "converged": converged, "wall_s_this_run": wall, "wall_s_all_runs": wall_before + wall}
     return V, info
@@ -430,7 +443,10 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
                     "control_lb": list(pr.u_lb), "control_ub": list(pr.u_ub), "control_weights": list(pr.R),
                     "Q": list(pr.Q), "heading_cost": pr.heading_cost, "omega_max": pr.omega_max,
                     "discount": setup.discount, "tau_trim": list(pr.tau_trim),
-                    "value_definition": "V(e) = min_w max_omega int_0^inf exp(-discount t) l dt"},
+                    "horizon": cfg.solver.horizon,
+                    "value_definition": ("V(e) = min_w max_omega int_0^inf exp(-discount t) l dt"
+                                         if cfg.solver.horizon is None else
+                                         "V(e) = min_w max_omega int_0^horizon exp(-discount t) l dt, V = 0 at the horizon")},
         "scheme": {"spatial": cfg.solver.scheme, "rk_order": cfg.solver.rk_order, "cfl": cfg.solver.cfl,
                    "hamiltonian": setup.settings.hamiltonian.value, "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
                    "converge_tol": cfg.solver.converge_tol, "residual": info["residual"],

@@ -2,7 +2,8 @@
 
 :class:`TableSpec` names the slot-frame problem (:mod:`reachmpc.reachset.problems`), its grid
 axes, which columns of the 6-state slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` the axes
-are, the slot speed ``U_s``, the discount of the value (``V(e) = min_w max_omega int exp(-lam t) l dt``),
+are, the slot speed ``U_s``, the discount of the value (``V(e) = min_w max_omega int exp(-lam t) l dt``)
+and its horizon (infinite, or a finite time-to-go with ``lam >= 0``),
 the reach-set step ``Delta`` and the mission's ``T``/``N_p``, the vehicle and its full parameters,
 the scenario weights ``Q``/``R``, the controls (names, units, bounds, weights), ``tau_trim``,
 ``omega_max``, the water current and the solver settings, plus the config digest.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Optional
 
 SPEC_VERSION = 1
 
@@ -85,6 +87,9 @@ class TableSpec:
     velocity_consistency: bool = False  # the table's u_opt feeds the online velocity term
     config_digest: str = ""
     scenario: str = ""  # name of the scenario it was built from (information only)
+    # s: the value's finite time-to-go (``V(e) = min int_0^horizon exp(-discount t) l dt``, solver
+    # ``[solver] horizon``, docs/design.md 7.3); None: the infinite-horizon stationary value
+    horizon: Optional[float] = None
     version: int = SPEC_VERSION
 
     # -- derived objects ----------------------------------------------------------------------
@@ -155,8 +160,15 @@ class TableSpec:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
                 raise ValueError(f"spec.{key}: must be a finite number{' > 0' if positive else ''}, got {v!r}")
 
-        for key in ("U_s", "discount", "Delta", "T"):
+        for key in ("U_s", "Delta", "T"):
             finite(key, d[key], positive=True)
+        if d.get("horizon") is not None:
+            finite("horizon", d["horizon"], positive=True)
+            finite("discount", d["discount"])
+            if d["discount"] < 0:
+                raise ValueError(f"spec.discount: must be >= 0, got {d['discount']!r}")
+        else:
+            finite("discount", d["discount"], positive=True)
         finite("omega_max", d["omega_max"])
         if isinstance(d["N_p"], bool) or not isinstance(d["N_p"], int) or d["N_p"] < 1:
             raise ValueError(f"spec.N_p: must be an integer >= 1, got {d['N_p']!r}")
