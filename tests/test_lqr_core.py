@@ -104,3 +104,111 @@ def test_core_at_the_slot_motion(table):
     P = lc.core_at(sp, 1.5, 0.2)
     assert np.all(np.linalg.eigvalsh(P) > 0) and abs(P[0, 1]) > 1e-3
     assert np.array_equal(lc.core_at(sp, 1.501, 0.2004), P)  # rounded to SPEED_STEP, TURN_STEP: cached
+
+
+# --- the finite-horizon core (docs/design.md 7.3) ---------------------------------------------------
+def test_scalar_finite_riccati_closed_form():
+    """Time-to-go ``H``, ``V = 0`` at the horizon: for dx/dt = a x + b w and cost q x^2 + r w^2
+    (discount lam, a' = a - lam / 2) the Riccati ODE dP/ds = 2 a' P - b^2 P^2 / r + q, P(0) = 0, has
+    P(H) = q sinh(g H) / (g cosh(g H) - a' sinh(g H)), g = sqrt(a'^2 + b^2 q / r); large H gives
+    the stationary (discounted) solution."""
+    for a, b, q, r, lam, H in ((0.0, 1.0, 1.0, 1.0, 0.0, 0.7), (-0.4, 0.05, 2.0, 0.02, 0.0, 9.5),
+                               (0.3, 2.0, 0.5, 3.0, 0.1, 4.0), (-1.0, 0.5, 1.0, 0.2, 0.2, 9.5)):
+        ap = a - lam / 2
+        g = math.sqrt(ap * ap + b * b * q / r)
+        want = q * math.sinh(g * H) / (g * math.cosh(g * H) - ap * math.sinh(g * H))
+        P = lc.finite_riccati(np.array([[a]]), np.array([[b]]), np.array([[q]]), [r], H, lam)[0, 0]
+        assert P == pytest.approx(want, rel=1e-7)
+    A, B, Q, R = np.array([[0.3]]), np.array([[2.0]]), np.array([[0.5]]), [3.0]
+    assert lc.finite_riccati(A, B, Q, R, 200.0, 0.1) == pytest.approx(lc.discounted_riccati(A, B, Q, R, 0.1), rel=1e-7)
+    with pytest.raises(ValueError, match="horizon"):
+        lc.finite_riccati(A, B, Q, R, 0.0)
+
+
+def _six_state_model():
+    p = get_params("LAUV")
+    six = PROBLEMS["full6"].build(p, 1.0, (1.0, 1.0, 2.0), (0.02, 0.2), 0.0)
+    A, B = lc.linearise(six)
+    return A, B, lc.state_weight(six), np.asarray(six.R, float)
+
+
+def test_six_state_finite_riccati_equals_the_least_squares_optimum():
+    """Independent of the Riccati equation: the finite-horizon LQ problem of the linearised vehicle
+    (9.5 s, no terminal cost) as one least-squares problem over 190 zero-order-hold inputs of
+    0.05 s (stacked prediction matrices, numpy lstsq, rectangle rule) has optimal cost
+    ``x0' P(9.5) x0`` to the discretisation's O(dt) (measured: +0.6 % / +0.9 % at 0.05 s,
+    +0.3 % / +0.5 % at 0.025 s) for two initial errors with velocities."""
+    import scipy.linalg
+
+    A, B, Qx, R = _six_state_model()
+    H, n_st = 9.5, 190
+    dt = H / n_st
+    M = np.zeros((8, 8))
+    M[:6, :6], M[:6, 6:] = A * dt, B * dt
+    E = scipy.linalg.expm(M)
+    Ad, Bd = E[:6, :6], E[:6, 6:]
+    # x_k = Ad^k x0 + sum_{j<k} Ad^(k-1-j) Bd w_j, k = 0..n-1 (rectangle rule on [0, H))
+    powers = [np.eye(6)]
+    for _ in range(n_st):
+        powers.append(Ad @ powers[-1])
+    Sx = np.concatenate(powers[:n_st])
+    Su = np.zeros((n_st, 6, n_st, 2))
+    for lag in range(1, n_st):
+        k = np.arange(lag, n_st)
+        Su[k, :, k - lag, :] = powers[lag - 1] @ Bd
+    Su = Su.reshape(6 * n_st, 2 * n_st)
+    Wq = np.tile(np.sqrt(np.diag(Qx) * dt), n_st)
+    G = np.vstack([Wq[:, None] * Su, np.diag(np.tile(np.sqrt(R * dt), n_st))])  # min |G w - h|^2
+    X0 = np.array([[0.0, 3.0, 0.0, 0.0, 0.0, 0.0], [2.0, -1.0, 0.3, 0.2, 0.05, -0.1]]).T
+    h = np.vstack([-Wq[:, None] * (Sx @ X0), np.zeros((2 * n_st, 2))])
+    w = np.linalg.lstsq(G, h, rcond=None)[0]
+    cost = np.sum((G @ w - h) ** 2, axis=0)
+    P = lc.finite_riccati(A, B, Qx, R, H)
+    want = np.einsum("ik,ij,jk->k", X0, P, X0)
+    assert np.all(cost >= want) and np.all(cost < 1.015 * want), (cost, want)
+
+
+def _pair_step_equilibrium(P_value, reply: bool):
+    """Settled cross error of vehicle 0 (neighbour held 4 m off, linearised pair): the reach-set
+    step ``min_w0 T w0'R w0 + T/2 y1'Q_J y1 + x1' P x1`` over one ZOH step T = 0.5 s, the
+    neighbour's input trim (``reply`` False) or its joint-optimal first input."""
+    import scipy.linalg as sl
+
+    A, B, Qx, R = _six_state_model()
+    T = 0.5
+    AJ, BJ = sl.block_diag(A, A), sl.block_diag(B, B)
+    D = np.zeros((2, 12))
+    D[0, 0], D[0, 6], D[1, 1], D[1, 7] = 1, -1, 1, -1
+    QJ, RJ = sl.block_diag(Qx, Qx) + D.T @ D, np.diag(np.tile(R, 2))
+    M = np.zeros((16, 16))
+    M[:12, :12], M[:12, 12:] = AJ * T, BJ * T
+    E = sl.expm(M)
+    Ad, Bd = E[:12, :12], E[:12, 12:]
+    W = 0.5 * T * QJ + (P_value(AJ, BJ, QJ, np.diag(RJ)) if callable(P_value) else P_value)
+    K = np.linalg.solve(T * RJ + Bd.T @ W @ Bd, Bd.T @ W @ Ad)
+    Acl = Ad - Bd[:, 2:] @ K[2:] if reply else Ad
+    K0 = np.linalg.solve(T * RJ[:2, :2] + Bd[:, :2].T @ W @ Bd[:, :2], Bd[:, :2].T @ W @ Acl)
+    return -4.0 * K0[1, 7] / K0[1, 1], (Ad, Bd, QJ, RJ)
+
+
+def test_finite_horizon_core_reproduces_the_lq_mpc_compromise_in_the_linear_regime():
+    """Design 7.3: the LQ MPC's QP for the linearised pair (20 ZOH steps of 0.5 s, sampled output
+    and formation cost, no terminal cost; its first-input gain from the backward Riccati recursion
+    of that discrete problem) settles vehicle 0 at the point where its first input is trim. The
+    reach-set step on the finite-horizon core ``P(9.5 s)`` with the neighbour's cooperative first
+    input gives the same point within 0.01 m; the stationary discounted core, or a neighbour held
+    at trim over the step (what the online step predicts), do not (measured: 0.99 LQ, 0.99 finite
+    with reply, 1.07 discounted with reply, 1.15 finite held, 1.23 discounted held)."""
+    fin = lambda A, B, Q, R: lc.finite_riccati(A, B, Q, R, 9.5)  # noqa: E731
+    disc = lambda A, B, Q, R: math.exp(-0.05) * lc.discounted_riccati(A, B, Q, R, 0.1)  # noqa: E731
+    e_fin, (Ad, Bd, QJ, RJ) = _pair_step_equilibrium(fin, reply=True)
+    P = np.zeros((12, 12))
+    for _ in range(20):  # the LQ MPC's 20-step problem, stage y_{k+1}' Q_J y_{k+1} + w_k' R w_k
+        Pq = QJ + P
+        K = np.linalg.solve(RJ + Bd.T @ Pq @ Bd, Bd.T @ Pq @ Ad)
+        P = Ad.T @ Pq @ (Ad - Bd @ K)
+    e_lq = -4.0 * K[1, 7] / K[1, 1]
+    assert 0.8 < e_lq < 1.1
+    assert abs(e_fin - e_lq) < 0.01, (e_fin, e_lq)
+    assert abs(_pair_step_equilibrium(disc, reply=True)[0] - e_lq) > 0.05
+    assert abs(_pair_step_equilibrium(fin, reply=False)[0] - e_lq) > 0.1
