@@ -212,3 +212,61 @@ def test_finite_horizon_core_reproduces_the_lq_mpc_compromise_in_the_linear_regi
     assert abs(e_fin - e_lq) < 0.01, (e_fin, e_lq)
     assert abs(_pair_step_equilibrium(disc, reply=True)[0] - e_lq) > 0.05
     assert abs(_pair_step_equilibrium(fin, reply=False)[0] - e_lq) > 0.1
+
+
+def test_finite_horizon_table_has_the_finite_riccati_curvature(tmp_path):
+    """The ``[solver] horizon`` march (2.8) from V = 0 for exactly 9.5 s, undiscounted, against the
+    Riccati ODE: the ratio of the fitted curvatures of the finite-horizon and the stationary
+    tables (the grid's bias cancels; same fit as above) equals ``P3(9.5 s) / P3(stationary)``.
+    Measured (2-core dev box): along 1.10 / cross 1.18 / heading 1.16 / cross-heading 1.18 against
+    1.05 / 1.17 / 1.14 / 1.17. The table records what it is: ``spec.horizon``, discount 0, 9.5 s
+    of solver time, and the online step's ``beta = 1``."""
+    import json
+
+    grid = {"grid.e_along": [-6.0, 6.0, 25], "grid.e_cross": [-6.0, 6.0, 25], "grid.e_psi": 32, "solver.omega_max": 0.0}
+    fits, cores = {}, {}
+    for tag, more in (("fin", {"solver.horizon": 9.5, "solver.discount": 0.0, "solver.chunk_time": 2.0}),
+                      ("inf", {"solver.max_time": 300.0})):
+        folder = build_small_table(tmp_path / tag, **grid, **more)
+        tb = OnlineTable.from_tables(folder)
+        P3, _ = lc.cores(tb.spec)
+        ea, ec, ep = (g.ravel() for g in np.meshgrid(*tb.grid.coordinate_vectors, indexing="ij"))
+        ep = (ep + np.pi) % (2 * np.pi) - np.pi
+        m = (np.abs(ea) <= 1.5) & (np.abs(ec) <= 1.5) & (np.abs(ep) <= 0.4)
+        X = np.stack([np.ones(m.sum()), ea[m] ** 2, ec[m] ** 2, ep[m] ** 2, 2 * ec[m] * ep[m], ea[m], ec[m], ep[m]], 1)
+        fits[tag] = np.linalg.lstsq(X, tb.V.ravel()[m], rcond=None)[0][1:5]
+        cores[tag] = np.array([P3[0, 0], P3[1, 1], P3[2, 2], P3[1, 2]])
+        if tag == "fin":
+            man = json.loads((folder / "manifest.json").read_text())
+            assert tb.spec.horizon == 9.5 and tb.spec.discount == 0.0
+            assert man["summary"]["solver_time_s"] == pytest.approx(9.5) and man["summary"]["chunks"] == 5
+            c = ReachSetController(tb)
+            c.reset(Setup.for_vehicle(load_scenario(scenario_path("side_by_side")), 0))
+            assert c.beta == 1.0
+    want = cores["fin"] / cores["inf"]
+    assert np.all(want[1:] > 1.1)  # the two values differ by more than the tolerance below
+    np.testing.assert_allclose(fits["fin"] / fits["inf"], want, atol=0.06)
+
+
+def test_horizon_config_and_spec_refuse_bad_values(table):
+    from reachmpc.mission.config import ConfigError, as_dict
+    from reachmpc.reachset.job_config import load_config
+    from reachmpc.reachset.spec import TableSpec
+
+    for over, msg in (({"solver.horizon": -1.0}, r"^solver\.horizon: must be > 0 s"),
+                      ({"solver.horizon": float("inf")}, r"^solver\.horizon: must be a finite number"),
+                      ({"solver.horizon": "long"}, r"^solver\.horizon: expected a number"),
+                      ({"solver.discount": 0.0}, r"^solver\.discount: must be > 0 1/s \(0 only with solver\.horizon")):
+        with pytest.raises(ConfigError, match=msg):
+            load_config("precompute/default.toml", over)
+    cfg = load_config("precompute/default_h.toml")
+    assert cfg.solver.horizon == 9.5 and cfg.solver.discount == 0.0
+    # the config digest of a stationary table does not see the new key (tables built before stay valid)
+    assert "horizon" not in as_dict(load_config("precompute/default.toml").solver)
+    spec = table.spec.to_dict()
+    assert spec["horizon"] is None
+    with pytest.raises(ValueError, match=r"spec\.discount: must be a finite number > 0"):
+        TableSpec.from_dict({**spec, "discount": 0.0})
+    assert TableSpec.from_dict({**spec, "discount": 0.0, "horizon": 9.5}).horizon == 9.5
+    with pytest.raises(ValueError, match=r"spec\.horizon: must be a finite number > 0"):
+        TableSpec.from_dict({**spec, "horizon": -2.0})
