@@ -30,9 +30,13 @@ SHIFT = 4.0  # m: the neighbour holds its slot + 4 m cross-track
 @pytest.fixture(scope="module")
 def tables(tmp_path_factory):
     out = {}
-    for name, cfg in (("base", "precompute/default.toml"), ("n2", "precompute/formation_n2.toml")):
+    # *_h: the finite-horizon value (design 7.3: 9.5 s time-to-go, undiscounted, from V = 0)
+    horizon = {k: v for k, v in SMALL.items() if k != "solver.max_time"}
+    for name, cfg, over in (("base", "precompute/default.toml", SMALL), ("n2", "precompute/formation_n2.toml", SMALL),
+                            ("base_h", "precompute/default_h.toml", horizon),
+                            ("n2_h", "precompute/formation_n2_h.toml", horizon)):
         d = tmp_path_factory.mktemp("tables") / name
-        run_precompute(load_config(cfg, SMALL), d, progress=False, log=lambda *a: None)
+        run_precompute(load_config(cfg, over), d, progress=False, log=lambda *a: None)
         out[name] = OnlineTable.from_tables(d)
     return out
 
@@ -73,21 +77,27 @@ def test_formation_in_value_converges_to_the_lq_mpc_compromise(tables):
     sc = pair()
     runs = {}
     for name, c0 in (("lqmpc", LQMPC()), ("value", ReachSetController(tables["base"], value_tables=(tables["n2"],))),
-                     ("one_step", ReachSetController(tables["base"]))):
+                     ("one_step", ReachSetController(tables["base"])),
+                     ("horizon", ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],)))):
         res = simulate(sc, [c0, OffsetHolder(SHIFT)], seed=0)
         runs[name] = settled_cross_errors(res, sc)
-    e_lq, e_fv, e_os = runs["lqmpc"][0], runs["value"][0], runs["one_step"][0]
+    e_lq, e_fv, e_os, e_h = runs["lqmpc"][0], runs["value"][0], runs["one_step"][0], runs["horizon"][0]
     held = runs["value"][1]  # the neighbour's own error (the line-of-sight law holds it near SHIFT)
     assert held == pytest.approx(SHIFT, abs=0.3)
     # the LQ MPC plans the neighbour too (cooperative): it settles well inside the naive
     # compromise e_1 L / (Q + L) = e_1 / 2 of a neighbour assumed to stay where it is
     assert 0.1 * held < e_lq < 0.5 * held
-    print(f"settled cross errors: LQ MPC {e_lq:.3f}, formation value {e_fv:.3f}, one-step {e_os:.3f} m")
-    # The issue asks for 0.1 m; measured (design sec. 7.1): 0.21 m on the default grid, 0.35 m on
-    # this test grid (the LQ MPC's finite 10 s horizon discounts the slow mean mode more than the
-    # infinite discounted value does). The test holds the measured bound and the improvement.
+    print(f"settled cross errors: LQ MPC {e_lq:.3f}, formation value {e_fv:.3f}, one-step {e_os:.3f}, "
+          f"finite-horizon value {e_h:.3f} m")
+    # The issue asks for 0.1 m; NOT met. Measured (design sec. 7.1, 7.3; this test grid / default
+    # grid): LQ MPC 0.95, stationary discounted value 1.26 / 1.23, finite-horizon value (the LQ MPC's
+    # own undiscounted 9.5 s cost-to-go) 1.18 / 1.17. What remains is mostly the step's neighbour
+    # held at trim over the first step, where the LQ MPC plans its input (design 7.3). The test
+    # holds the measured bounds and both improvements.
     assert abs(e_fv - e_lq) < 0.4, (e_fv, e_lq)
     assert abs(e_fv - e_lq) < abs(e_os - e_lq) - 0.2, (e_fv, e_os, e_lq)
+    assert abs(e_h - e_lq) < 0.3, (e_h, e_lq)
+    assert abs(e_h - e_lq) < abs(e_fv - e_lq) - 0.04, (e_h, e_fv, e_lq)
 
 
 def test_formation_value_table_must_carry_q_plus_n_l(tables):
