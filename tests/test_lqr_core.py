@@ -241,7 +241,8 @@ def test_finite_horizon_table_has_the_finite_riccati_curvature(tmp_path):
             assert tb.spec.horizon == 9.5 and tb.spec.discount == 0.0
             assert man["summary"]["solver_time_s"] == pytest.approx(9.5) and man["summary"]["chunks"] == 5
             c = ReachSetController(tb)
-            c.reset(Setup.for_vehicle(load_scenario(scenario_path("side_by_side")), 0))
+            with pytest.warns(UserWarning, match="omega_max = 0 rad/s"):  # built without the slot's turn
+                c.reset(Setup.for_vehicle(load_scenario(scenario_path("side_by_side")), 0))
             assert c.beta == 1.0
     want = cores["fin"] / cores["inf"]
     assert np.all(want[1:] > 1.1)  # the two values differ by more than the tolerance below
