@@ -111,7 +111,8 @@ class ReachSetController(Controller):
                  velocity_weight_scale: float = 10.0, inner_loop: bool = True, value_tables: tuple = (),
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
-                 speed_tables: tuple = (), table_dtype: str = "float32"):
+                 speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
+                 image_weight: float = 1.0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -145,6 +146,14 @@ class ReachSetController(Controller):
         self._predict = predict_neighbours
         self.local_updates = local_updates
         self.relax_stale = bool(relax_stale)
+        # issue 9 item 6 (docs/design.md 7.1.1): the local value update also carries the obstacle's
+        # images in the slot frames of the vehicle's local formation problem (itself and its
+        # neighbours), so the members value the same rigid-body detour and pick the same side
+        self.formation_obstacles = bool(formation_obstacles)
+        if not (isinstance(image_weight, (int, float)) and not isinstance(image_weight, bool)
+                and math.isfinite(image_weight) and 0 < image_weight <= 1):
+            raise ValueError(f"image_weight: a number in (0, 1] (1: the images as hard as the own obstacle), got {image_weight!r}")
+        self.image_weight = float(image_weight)
 
     @classmethod
     def from_tables(cls, path, **kw) -> "ReachSetController":
@@ -721,7 +730,9 @@ class ReachSetController(Controller):
                 self.updates_skipped += 1
                 info["local_update_skipped"] = info.get("local_update_skipped", 0) + 1
                 continue
-            args = (ob.grown, scenario_slot_pose(self.setup.scenario, self.setup.index), t, e0[:3].copy())
+            sc, i = self.setup.scenario, self.setup.index
+            members = tuple(scenario_slot_pose(sc, j) for j in self._members()) if self.formation_obstacles else ()
+            args = (ob.grown, scenario_slot_pose(sc, i), t, e0[:3].copy(), members, self.image_weight)
             job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
             if self.background_updates:
                 job.future = self._pool().submit(job.run, self.table.local_updater(), args)
@@ -739,9 +750,15 @@ class ReachSetController(Controller):
         up, tb = self.table.local_updater(), self.table
         taus = t + np.arange(0.0, up.horizon_max + 1.0, 1.0)
         xs, _ = self.setup.scenario.reference_states(taus)
-        path = shapely.LineString(xs[:, self.setup.index, :2])
         reach = math.hypot(*(max(abs(tb.lo[a]), abs(tb.lo[a] + tb.dx[a] * (tb.V.shape[a] - 1))) for a in (0, 1)))
-        return bool(ob.grown.distance(path) <= reach + 1.0)
+        who = (self.setup.index,) + (self._members() if self.formation_obstacles else ())
+        # with formation_obstacles the images count too: a member's slot path near the obstacle
+        return any(bool(ob.grown.distance(shapely.LineString(xs[:, j, :2])) <= reach + 1.0) for j in who)
+
+    def _members(self) -> tuple:
+        """The other members of this vehicle's local formation problem (its neighbours, the set
+        the cooperative modes of sec. 7.1 use), whose slot frames carry the obstacle's images."""
+        return tuple(self.setup.scenario.form.neighbours(self.setup.index))
 
     def _latency(self, job) -> float:
         if job.future is None:  # inline: usable at the step that ran it

@@ -292,14 +292,17 @@ class LocalUpdater:
         return self._windows[which][5] if which in self._windows else self.constraint_scale
 
     # -- the update ----------------------------------------------------------------------------
-    def _horizon(self, obstacle, slot_pose, t0) -> tuple[float, bool, np.ndarray, np.ndarray, np.ndarray]:
-        """``H`` (a whole number of chunks), whether it was capped, and the sampled poses."""
+    def _horizon(self, obstacle, slot_poses, t0) -> tuple[float, bool, np.ndarray, list, list]:
+        """``H`` (a whole number of chunks), whether it was capped, and the sampled poses of every
+        member (``slot_poses[0]`` the vehicle's own slot): the obstacle must have left the region
+        behind the slot in every member's slot frame (its images, sec. 7.1.1 of docs/design.md)."""
         verts = np.asarray(shapely.get_coordinates(obstacle), np.float64)
         cap = self.horizon_max if self.horizon == "auto" else min(float(self.horizon), self.horizon_max)
         ds = max(self.chunk / 8.0, 0.05)
         taus = t0 + np.arange(0.0, cap + 0.5 * ds, ds)
-        p, psi = sample_poses(slot_pose, taus)
-        along = points_to_slot(verts, p, psi)[..., 0].max(axis=1)  # frontmost obstacle point per time
+        ps, psis = zip(*(sample_poses(sp, taus) for sp in slot_poses))
+        # frontmost obstacle point per time, over the members' slot frames
+        along = np.max([points_to_slot(verts, p, psi)[..., 0].max(axis=1) for p, psi in zip(ps, psis)], axis=0)
         capped = False
         if self.horizon == "auto":
             behind = np.flatnonzero(along < -self.pass_margin)
@@ -310,11 +313,12 @@ class LocalUpdater:
         else:
             H, capped = cap, float(self.horizon) > self.horizon_max
         n = max(1, int(math.ceil(H / self.chunk - 1e-9)))
-        return n * self.chunk, capped, taus, p, psi
+        return n * self.chunk, capped, taus, list(ps), list(psis)
 
     def _fit(self, obstacle, e0, taus, p, psi, H, t0, which="sub") -> dict:
         """Fit check of ``e0`` and the obstacle's swept region against the updated region of window
-        ``which`` (``"sub"`` or a side window)."""
+        ``which`` (``"sub"`` or a side window); ``p``, ``psi``: lists of the members' sampled slot
+        poses (the swept region is the union over them: the obstacle and its formation images)."""
         rep = {"reasons": []}
         _, g, _, lo, hi, _ = self._windows[which]
         if e0 is not None:
@@ -325,7 +329,7 @@ class LocalUpdater:
                 rep["reasons"].append(f"e0 = {np.round(e0, 3).tolist()} outside the updated region "
                                       f"[{np.round(lo[~per], 2).tolist()}, {np.round(hi[~per], 2).tolist()}]")
         keep = taus <= t0 + H + 1e-9
-        sweep = swept_footprint(obstacle, p[keep], psi[keep])
+        sweep = shapely.union_all([swept_footprint(obstacle, pj[keep], sj[keep]) for pj, sj in zip(p, psi)])
         box = shapely.box(lo[0], lo[1], hi[0], hi[1])
         strip = shapely.box(lo[0], -1e9, hi[0], 1e9)
         part = shapely.intersection(sweep, strip)
@@ -348,34 +352,52 @@ class LocalUpdater:
         rep["fits"] = not rep["reasons"]
         return rep
 
-    def _constraints(self, g: hjb.Grid, obstacle, slot_pose, t0, H, n_chunks, dtype) -> np.ndarray:
-        """``c_k(e)`` (n_chunks, *g.shape): max over chunk k's samples of the penetration depth."""
+    def _constraints(self, g: hjb.Grid, obstacle, slot_poses, t0, H, n_chunks, dtype,
+                     image_weight: float = 1.0) -> np.ndarray:
+        """``c_k(e)`` (n_chunks, *g.shape): max over chunk k's samples of the penetration depth.
+
+        With formation members (``slot_poses[1:]``, docs/design.md sec. 7.1.1) the depth is the
+        largest over the members of the depth of ``p_j + R(psi_j) e`` (member ``j`` displaced by
+        the same slot-frame error: the formation moving as one body), the images' depths weighted
+        ``image_weight``; the own obstacle (``slot_poses[0]``) always enters with weight 1. A single
+        callable is the own slot alone."""
+        if callable(slot_poses):
+            slot_poses = (slot_poses,)
         cv = g.coordinate_vectors
         E = np.stack(np.meshgrid(cv[0], cv[1], indexing="ij"), -1).reshape(-1, 2)
         # slot-frame speed of a world point: |v_s| + |omega_s| |e|, bounded from the sampled poses
         tt = t0 + np.linspace(0.0, H, max(3, int(H / 0.25) + 1))
-        pp, ps = sample_poses(slot_pose, tt)
+        rE = float(np.max(np.linalg.norm(E, axis=1)))
+        speed = 0.0
         dt = np.diff(tt)
-        v = np.linalg.norm(np.diff(pp, axis=0), axis=1) / dt
-        w = np.abs(angle_difference(ps[1:], ps[:-1])) / dt
-        speed = float(np.max(v + w * np.max(np.linalg.norm(E, axis=1)))) if v.size else 0.0
+        for sp in slot_poses:
+            pp, ps = sample_poses(sp, tt)
+            v = np.linalg.norm(np.diff(pp, axis=0), axis=1) / dt
+            w = np.abs(angle_difference(ps[1:], ps[:-1])) / dt
+            speed = max(speed, float(np.max(v + w * rE)) if v.size else 0.0)
         ns = max(2, int(math.ceil(self.chunk * speed * self.samples_per_cell / self.dx_pos)) + 1)
         taus = t0 + (np.arange(n_chunks)[:, None] + np.linspace(0.0, 1.0, ns)[None]) * self.chunk
-        p, psi = sample_poses(slot_pose, taus.ravel())
-        W = points_to_world(E, p, psi)  # (n_chunks * ns, N, 2)
-        depth = (-signed_distance(obstacle, W)).reshape(n_chunks, ns, -1).max(axis=1)
+        depth = None
+        for j, sp in enumerate(slot_poses):
+            p, psi = sample_poses(sp, taus.ravel())
+            W = points_to_world(E, p, psi)  # (n_chunks * ns, N, 2)
+            d = (-signed_distance(obstacle, W)).reshape(n_chunks, ns, -1).max(axis=1)
+            if j == 0:
+                depth = d
+            else:
+                np.maximum(depth, image_weight * d, out=depth)
         shp2 = g.shape[:2]
         c = depth.reshape((n_chunks,) + shp2 + (1,) * (g.ndim - 2))
         return np.ascontiguousarray(np.broadcast_to(c, (n_chunks,) + g.shape), dtype=dtype), ns
 
-    def _march(self, which, obstacle, slot_pose, t0, H, report, wall0) -> LocalValue:
+    def _march(self, which, obstacle, slot_poses, t0, H, report, wall0, image_weight=1.0) -> LocalValue:
         g, V0, mask = self._target(which)
         cscale = self._scale(which)
         if not self._warm[which]:
             self.warmup(full=(which == "full"))
         n_chunks = int(round(H / self.chunk))
         tc = time.perf_counter()
-        C, ns = self._constraints(g, obstacle, slot_pose, t0, H, n_chunks, V0.dtype)  # ns: no shared state (threads)
+        C, ns = self._constraints(g, obstacle, slot_poses, t0, H, n_chunks, V0.dtype, image_weight)  # ns: no shared state (threads)
         t_constraint = time.perf_counter() - tc
         values = np.empty((n_chunks + 1,) + g.shape, V0.dtype)
         values[n_chunks] = V0
@@ -398,15 +420,24 @@ class LocalUpdater:
             "constraint_s": t_constraint, "horizon_s": H, "chunks": n_chunks, "steps": steps,
             "samples_per_chunk": ns, "region_shape": list(g.shape),
             "region_nodes": g.size, "region_fraction": g.size / self.grid.size,
-            "constraint_scale": cscale,
+            "constraint_scale": cscale, "members": len(slot_poses),
         }
         times = t0 + self.chunk * np.arange(n_chunks + 1)
         return LocalValue(times, values, g, window, self.layer, stats, report)
 
-    def _prepare(self, obstacle, slot_pose, t0, e0):
+    def _prepare(self, obstacle, slot_pose, t0, e0, members=(), image_weight=1.0):
         obstacle = check_obstacle(obstacle)
+        if not (isinstance(image_weight, (int, float, np.floating)) and not isinstance(image_weight, bool)
+                and math.isfinite(image_weight) and 0 < image_weight <= 1):
+            raise ValueError(f"image_weight: a number in (0, 1] (1: the images as hard as the own obstacle), "
+                             f"got {image_weight!r}")
         if not callable(slot_pose):
             raise ValueError("slot_pose: expected a callable tau -> (p_s (2,), psi_s)")
+        members = tuple(members or ())
+        for j, m in enumerate(members):
+            if not callable(m):
+                raise ValueError(f"members[{j}]: expected a callable tau -> (p_s (2,), psi_s) (a formation "
+                                 f"member's slot pose, e.g. scenario_slot_pose(scenario, j))")
         if not (isinstance(t0, (int, float, np.floating, np.integer)) and math.isfinite(t0)):
             raise ValueError(f"t0: must be a finite time in s, got {t0!r}")
         if e0 is not None:
@@ -415,14 +446,16 @@ class LocalUpdater:
                 raise ValueError(f"e0: expected the current error state, shape ({self.grid.ndim},), got {e0.shape}")
             if not np.all(np.isfinite(e0)):
                 raise ValueError(f"e0: contains NaN or inf ({e0.tolist()})")
-        H, capped, taus, p, psi = self._horizon(obstacle, slot_pose, float(t0))
+        poses = (slot_pose,) + members
+        H, capped, taus, p, psi = self._horizon(obstacle, poses, float(t0))
         report = self._fit(obstacle, e0, taus, p, psi, H, float(t0))
         report["horizon_capped"] = capped
+        report["members"] = len(poses)
         if capped:
             report["reasons"].append(f"the obstacle is not {self.pass_margin:.1f} m behind the slot within "
                                      f"{self.horizon_max:g} s: horizon capped")
         report["window"] = "sub"
-        return obstacle, e0, H, report, (taus, p, psi)
+        return obstacle, e0, H, report, (taus, p, psi), poses
 
     @staticmethod
     def _fits(report, e0) -> bool:
@@ -436,58 +469,63 @@ class LocalUpdater:
                 continue
             rep = self._fit(obstacle, e0, *poses, H, t0, which)
             if self._fits(rep, e0):
-                rep.update(horizon_capped=report["horizon_capped"], window=which,
+                rep.update(horizon_capped=report["horizon_capped"], window=which, members=report["members"],
                            centre_reasons=list(report["reasons"]))
                 if report["horizon_capped"]:
                     rep["reasons"] += [r for r in report["reasons"] if "horizon capped" in r]
                 return which, rep
         return None, report
 
-    def update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+    def update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
         """:meth:`_update`, with a log line (logger ``reachmpc.local_update``, INFO) when it starts and ends."""
-        _log.info("local value update at t = %.2f s: started (window %s, %d nodes)", float(t0),
-                  "x".join(map(str, self.sub_shape)), self.sub_grid.size)
-        lv = self._update(obstacle, slot_pose, t0, e0)
+        _log.info("local value update at t = %.2f s: started (window %s, %d nodes, %d members)", float(t0),
+                  "x".join(map(str, self.sub_shape)), self.sub_grid.size, 1 + len(tuple(members or ())))
+        lv = self._update(obstacle, slot_pose, t0, e0, members, image_weight)
         _log.info("local value update at t = %.2f s: done in %.2f s (grid %s, %d chunks, horizon %.1f s)",
                   float(t0), lv.stats.get("wall_s", float("nan")), lv.stats.get("grid"), lv.stats.get("chunks", 0),
                   lv.stats.get("horizon_s", float("nan")))
         return lv
 
-    def _update(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+    def _update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
         """Re-solve ``V`` on the window for ``[t0, t0 + H]`` with ``obstacle`` (world frame, grown
-        by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error.
+        by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error;
+        ``members``: the slot poses of the other members of the vehicle's local formation problem,
+        whose slot frames carry the obstacle's *images* (docs/design.md sec. 7.1.1; empty: the
+        vehicle's own obstacle only); ``image_weight`` in (0, 1]: the images' penetration depth
+        enters the constraint times this (1: as hard as the own obstacle, which always has 1).
 
-        ``report["fits"]`` says whether ``e0`` and the swept obstacle fit the window (``report["window"]``:
-        the centred one or the side window used); if none does,
+        ``report["fits"]`` says whether ``e0`` and the swept obstacle (and its images) fit the
+        window (``report["window"]``: the centred one or the side window used); if none does,
         ``on_overflow`` decides (``stats["grid"]`` is ``"full"`` after a fallback).
         """
         wall0 = time.perf_counter()
-        obstacle, e0, H, report, poses = self._prepare(obstacle, slot_pose, t0, e0)
+        obstacle, e0, H, report, poses, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight)
+        w = float(image_weight)
         fits = self._fits(report, e0)
         if not fits:  # an obstacle beside the slot: a side window of the same shape, if one fits
             which, side = self._side_window(obstacle, e0, H, float(t0), report, poses)
             if which is not None:
-                return self._march(which, obstacle, slot_pose, float(t0), H, side, wall0)
+                return self._march(which, obstacle, slots, float(t0), H, side, wall0, w)
         if not fits and self.on_overflow == "raise":
             raise RegionError("local update: " + "; ".join(report["reasons"]))
         if not fits and self.on_overflow == "full":
             report["fallback"] = "full"
-            return self._march("full", obstacle, slot_pose, float(t0), H, report, wall0)
+            return self._march("full", obstacle, slots, float(t0), H, report, wall0, w)
         if not report["touches"]:  # nothing to update: the old V over the window
             times = float(t0) + np.array([0.0, H])
             stats = {"grid": "none", "wall_s": time.perf_counter() - wall0, "solve_s": 0.0, "constraint_s": 0.0,
                      "horizon_s": H, "chunks": 0, "steps": 0, "region_shape": list(self.sub_shape),
                      "region_nodes": self.sub_grid.size, "region_fraction": self.region_fraction,
-                     "constraint_scale": self.constraint_scale}
+                     "constraint_scale": self.constraint_scale, "members": len(slots)}
             return LocalValue(times, np.stack([self.V_sub] * 2), self.sub_grid, self.window, self.layer, stats, report)
-        return self._march("sub", obstacle, slot_pose, float(t0), H, report, wall0)
+        return self._march("sub", obstacle, slots, float(t0), H, report, wall0, w)
 
-    def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None) -> LocalValue:
+    def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
         """The same chunked computation (same horizon, chunks, constraint, held layer) on the whole
         table grid: the reference for the window, and the ``on_overflow="full"`` fallback."""
         wall0 = time.perf_counter()
-        obstacle, e0, H, report, _ = self._prepare(obstacle, slot_pose, t0, e0)
-        return self._march("full", obstacle, slot_pose, float(t0), H, report, wall0)
+        obstacle, e0, H, report, _, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight)
+        return self._march("full", obstacle, slots, float(t0), H, report, wall0, float(image_weight))
 
     def window_of(self, lv: LocalValue) -> np.ndarray:
         """``lv.values`` restricted to this updater's window (for comparing a full re-solve)."""
