@@ -40,17 +40,22 @@ from reachmpc.reachset.precompute import make_setup  # noqa: E402
 BUDGET_S = 10.0
 
 
-def concurrent_updates(up, sc, ob, t0):
+def concurrent_updates(up, sc, ob, t0, images=False):
     """Every vehicle's update of the scenario at once, one thread each (the controllers' worker
-    threads): ``[{vehicle, grid, wall_s, fits}]``."""
+    threads): ``[{vehicle, grid, wall_s, fits}]``. ``images``: each with the obstacle's formation
+    images, its neighbours' slots as ``members`` (``ReachSetController(formation_obstacles=True)``,
+    docs/design.md 7.1.1)."""
     from concurrent.futures import ThreadPoolExecutor
 
     n = len(sc.form.offsets)
+    mem = [tuple(scenario_slot_pose(sc, j) for j in sc.form.neighbours(i)) if images else () for i in range(n)]
     with ThreadPoolExecutor(n) as pool:
-        futs = [pool.submit(up.update, ob.grown, scenario_slot_pose(sc, i), t0, np.zeros(3)) for i in range(n)]
+        futs = [pool.submit(up.update, ob.grown, scenario_slot_pose(sc, i), t0, np.zeros(3), mem[i])
+                for i in range(n)]
         lvs = [f.result() for f in futs]
     return [{"vehicle": i, "grid": lv.stats["grid"], "wall_s": lv.stats["wall_s"], "fits": lv.report["fits"],
-             "chunks": lv.stats["chunks"]} for i, lv in enumerate(lvs)]
+             "chunks": lv.stats["chunks"], "members": lv.stats.get("members", 1),
+             "swept_cross_range": lv.report.get("swept_cross_range")} for i, lv in enumerate(lvs)]
 
 
 def build_table(n_pos, n_psi, extent):
@@ -101,6 +106,7 @@ def main(argv=None):
         wings.append({"vehicle": i, "grid": wl.stats["grid"], "wall_s": wl.stats["wall_s"],
                       "full_s": wf.stats["wall_s"], "centre_reasons": wl.report.get("centre_reasons", [])})
     conc = [concurrent_updates(up, sc, ob, t0) for _ in range(reps)]
+    images = [concurrent_updates(up, sc, ob, t0, images=True) for _ in range(reps)]
     recompiled = hjb.compiled_count() - n_comp
 
     A, B = lv.values.astype(float), up.window_of(fv).astype(float)
@@ -132,11 +138,12 @@ def main(argv=None):
         "diff_interior_outside_obstacle": {"max": float(d_out.max()), "mean": float(d_out.mean())},
         "diff_t0_outside_obstacle": {"max": float(d_t0.max()), "mean": float(d_t0.mean())},
         "V_at_e0_t0": {"local": v_e0[0], "full": v_e0[1], "table": float(hjb.interpolate(setup.grid, V, e0[None])[0][0])},
-        "wings": wings, "concurrent": conc, "budget_s": BUDGET_S, "loadavg_end": os.getloadavg(),
+        "wings": wings, "concurrent": conc, "formation_images": images, "budget_s": BUDGET_S, "loadavg_end": os.getloadavg(),
         "cpus": os.cpu_count(),
         **tinfo,
     }
     worst = max(u["wall_s"] for rnd in conc for u in rnd)
+    worst_img = max(u["wall_s"] for rnd in images for u in rnd)
     res["goals"] = [
         {"goal": "every vehicle's update on a window (centred or side), no full-grid fallback",
          "met": all(u["grid"] != "full" for rnd in conc for u in rnd),
@@ -144,6 +151,10 @@ def main(argv=None):
         {"goal": f"each update below its {BUDGET_S:g} s budget, the three at once (threads)", "met": worst < BUDGET_S,
          "detail": f"worst {worst:.2f} s over {reps} rounds"},
         {"goal": "nothing compiles during the updates", "met": recompiled == 0, "detail": f"{recompiled} programs"},
+        {"goal": f"with the formation images (formation_obstacles=True, off by default) each update below its "
+                 f"{BUDGET_S:g} s budget, the three at once", "met": worst_img < BUDGET_S,
+         "detail": f"worst {worst_img:.2f} s over {reps} rounds; grids "
+                   + ", ".join(f"vehicle {u['vehicle']}: {u['grid']}" for u in images[0])},
     ]
     r = lambda x: f"{x:.3g}"
     print(f"local value update, triangle scenario, vehicle 0, t0 = {t0:g} s ({'quick' if a.quick else 'full'})")
@@ -168,6 +179,9 @@ def main(argv=None):
         print(f"wing {w['vehicle']}: {w['grid']} window {w['wall_s']:.2f} s, full grid {w['full_s']:.2f} s")
     for k, rnd in enumerate(conc):
         print(f"three updates at once, round {k + 1}: " + ", ".join(
+            f"vehicle {u['vehicle']} {u['grid']} {u['wall_s']:.2f} s" for u in rnd))
+    for k, rnd in enumerate(images):
+        print(f"with formation images, round {k + 1}: " + ", ".join(
             f"vehicle {u['vehicle']} {u['grid']} {u['wall_s']:.2f} s" for u in rnd))
     print("goals")
     for g in res["goals"]:

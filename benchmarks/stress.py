@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from compare_controllers import controllers, get_table  # noqa: E402
+from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.faults import PayloadFaults  # noqa: E402
 from reachmpc.sim.results import write_json  # noqa: E402
@@ -154,6 +155,10 @@ def main(argv=None):
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
                     help="reach-set table folder, reused if valid, else built (default: tables/default)")
     ap.add_argument("--json", default=None, help="write every run and the goals here")
+    ap.add_argument("--formation-obstacles", action="store_true",
+                    help="also run the obstacle missions with ReachSetController(formation_obstacles=True) "
+                         "(the obstacle's formation images in the local value update, docs/design.md 7.1.1)")
+    ap.add_argument("--no-channel", action="store_true", help="the obstacle missions only (no channel kinds)")
     args = ap.parse_args(argv)
     runs = args.runs or (2 if args.quick else 20)
     missions = args.missions or (1 if args.quick else 50)
@@ -162,9 +167,14 @@ def main(argv=None):
     ctrls = controllers(get_table(args))
     rng = np.random.default_rng(args.seed)
     cases = [(kind, *channel_case(kind, k, runs, rng, ch_dur)) for kind in CHANNEL_KINDS for k in range(runs)]
+    if args.no_channel:  # the same obstacle missions as a full run (the channel draws consumed first)
+        cases = []
     cases += [("obstacle", *obstacle_case(rng, ob_dur)) for _ in range(missions)]
     tasks = [(kind, cname, make, d, faults, params) for kind, d, faults, params in cases
              for cname, make in ctrls.items()]
+    if args.formation_obstacles:
+        fo = factory("reachset", table=ctrls["reachset"].table, formation_obstacles=True)
+        tasks += [(kind, "rs_formob", fo, d, faults, params) for kind, d, faults, params in cases if kind == "obstacle"]
     from joblib import Parallel, delayed
 
     for _, d, _, params in cases:
