@@ -53,27 +53,30 @@ def depth_shapely(poly, pts):
     return np.where(shapely.contains_xy(poly, pts[:, 0], pts[:, 1]), d, -d)
 
 
-@pytest.mark.parametrize("w", [1.0, 0.3])
-def test_image_constraint_is_the_max_over_members(updater, w):
-    """c_k(e) = max(depth of the own slot + e, w x depth of each member's slot + e) over chunk k's
+@pytest.mark.parametrize("w, r", [(1.0, 0.0), (0.3, 0.0), (1.0, 1.5)])
+def test_image_constraint_is_the_max_over_members(updater, w, r):
+    """c_k(e) = max(depth of the own slot + e, w x (depth of each member's slot + e - r)) over chunk k's
     samples, against shapely's distances computed point by point, where the signed distance is exact
     (within 1 m of the obstacle's box; farther out both are negative)."""
     up = updater
     g = up.grid
     own, members = slot(3.0), (slot(-3.0), slot(8.0))
     H, n = 8.0, 4
-    C, ns = up._constraints(g, OBSTACLE, (own,) + members, 4.0, H, n, np.float64, image_weight=w)
+    C, ns = up._constraints(g, OBSTACLE, (own,) + members, 4.0, H, n, np.float64, image_weight=w, image_margin=r)
     cv = g.coordinate_vectors
     E = np.stack(np.meshgrid(cv[0], cv[1], indexing="ij"), -1).reshape(-1, 2)
     ref = np.full((n, E.shape[0]), -np.inf)
+    raw = np.full((n, E.shape[0]), -np.inf)  # the depth of the term that attains the max
     for k in range(n):
         for tau in 4.0 + (k + np.linspace(0.0, 1.0, ns)) * up.chunk:
             for j, pose in enumerate((own,) + members):
                 p, _ = pose(np.array([tau]))
                 d = depth_shapely(OBSTACLE, E + p[0])  # heading 0: the slot frame is the world's axes
-                ref[k] = np.maximum(ref[k], d if j == 0 else w * d)
+                v = d if j == 0 else w * (d - r)
+                raw[k] = np.where(v > ref[k], d, raw[k])
+                ref[k] = np.maximum(ref[k], v)
     got = C[..., 0].reshape(n, -1)
-    exact = ref > -w * 1.0  # inside, or within the band where every member's distance is exact
+    exact = raw > -1.0  # inside, or within 1 m, where the signed distance is exact (farther: a lower bound)
     assert exact.sum() > 200
     np.testing.assert_allclose(got[exact], ref[exact], atol=1e-9)
     assert np.all((got[~exact] < 0) == (ref[~exact] < 0))
@@ -127,5 +130,7 @@ def test_wings_choose_the_same_side_with_images(updater):
 def test_members_bad_input(updater):
     with pytest.raises(ValueError, match="members\\[0\\]"):
         updater.update(OBSTACLE, slot(3.0), 0.0, np.zeros(3), members=(3.0,))
+    with pytest.raises(ValueError, match="image_margin"):
+        updater.update(OBSTACLE, slot(3.0), 0.0, np.zeros(3), members=(slot(-3.0),), image_margin=-1.0)
     with pytest.raises(ValueError, match="image_weight"):
         updater.update(OBSTACLE, slot(3.0), 0.0, np.zeros(3), members=(slot(-3.0),), image_weight=0.0)

@@ -112,7 +112,7 @@ class ReachSetController(Controller):
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
-                 image_weight: float = 1.0):
+                 image_weight: float = 1.0, image_margin: float = 0.0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -154,6 +154,10 @@ class ReachSetController(Controller):
                 and math.isfinite(image_weight) and 0 < image_weight <= 1):
             raise ValueError(f"image_weight: a number in (0, 1] (1: the images as hard as the own obstacle), got {image_weight!r}")
         self.image_weight = float(image_weight)
+        if not (isinstance(image_margin, (int, float)) and not isinstance(image_margin, bool)
+                and math.isfinite(image_margin) and image_margin >= 0):
+            raise ValueError(f"image_margin: metres >= 0 (0: the whole image), got {image_margin!r}")
+        self.image_margin = float(image_margin)
 
     @classmethod
     def from_tables(cls, path, **kw) -> "ReachSetController":
@@ -732,7 +736,7 @@ class ReachSetController(Controller):
                 continue
             sc, i = self.setup.scenario, self.setup.index
             members = tuple(scenario_slot_pose(sc, j) for j in self._members()) if self.formation_obstacles else ()
-            args = (ob.grown, scenario_slot_pose(sc, i), t, e0[:3].copy(), members, self.image_weight)
+            args = (ob.grown, scenario_slot_pose(sc, i), t, e0[:3].copy(), members, self.image_weight, self.image_margin)
             job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
             if self.background_updates:
                 job.future = self._pool().submit(job.run, self.table.local_updater(), args)

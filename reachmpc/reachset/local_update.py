@@ -353,7 +353,7 @@ class LocalUpdater:
         return rep
 
     def _constraints(self, g: hjb.Grid, obstacle, slot_poses, t0, H, n_chunks, dtype,
-                     image_weight: float = 1.0) -> np.ndarray:
+                     image_weight: float = 1.0, image_margin: float = 0.0) -> np.ndarray:
         """``c_k(e)`` (n_chunks, *g.shape): max over chunk k's samples of the penetration depth.
 
         With formation members (``slot_poses[1:]``, docs/design.md sec. 7.1.1) the depth is the
@@ -385,19 +385,19 @@ class LocalUpdater:
             if j == 0:
                 depth = d
             else:
-                np.maximum(depth, image_weight * d, out=depth)
+                np.maximum(depth, image_weight * (d - image_margin), out=depth)
         shp2 = g.shape[:2]
         c = depth.reshape((n_chunks,) + shp2 + (1,) * (g.ndim - 2))
         return np.ascontiguousarray(np.broadcast_to(c, (n_chunks,) + g.shape), dtype=dtype), ns
 
-    def _march(self, which, obstacle, slot_poses, t0, H, report, wall0, image_weight=1.0) -> LocalValue:
+    def _march(self, which, obstacle, slot_poses, t0, H, report, wall0, image_weight=1.0, image_margin=0.0) -> LocalValue:
         g, V0, mask = self._target(which)
         cscale = self._scale(which)
         if not self._warm[which]:
             self.warmup(full=(which == "full"))
         n_chunks = int(round(H / self.chunk))
         tc = time.perf_counter()
-        C, ns = self._constraints(g, obstacle, slot_poses, t0, H, n_chunks, V0.dtype, image_weight)  # ns: no shared state (threads)
+        C, ns = self._constraints(g, obstacle, slot_poses, t0, H, n_chunks, V0.dtype, image_weight, image_margin)  # ns: no shared state (threads)
         t_constraint = time.perf_counter() - tc
         values = np.empty((n_chunks + 1,) + g.shape, V0.dtype)
         values[n_chunks] = V0
@@ -425,12 +425,15 @@ class LocalUpdater:
         times = t0 + self.chunk * np.arange(n_chunks + 1)
         return LocalValue(times, values, g, window, self.layer, stats, report)
 
-    def _prepare(self, obstacle, slot_pose, t0, e0, members=(), image_weight=1.0):
+    def _prepare(self, obstacle, slot_pose, t0, e0, members=(), image_weight=1.0, image_margin=0.0):
         obstacle = check_obstacle(obstacle)
         if not (isinstance(image_weight, (int, float, np.floating)) and not isinstance(image_weight, bool)
                 and math.isfinite(image_weight) and 0 < image_weight <= 1):
             raise ValueError(f"image_weight: a number in (0, 1] (1: the images as hard as the own obstacle), "
                              f"got {image_weight!r}")
+        if not (isinstance(image_margin, (int, float, np.floating)) and not isinstance(image_margin, bool)
+                and math.isfinite(image_margin) and image_margin >= 0):
+            raise ValueError(f"image_margin: metres >= 0 (0: the whole image), got {image_margin!r}")
         if not callable(slot_pose):
             raise ValueError("slot_pose: expected a callable tau -> (p_s (2,), psi_s)")
         members = tuple(members or ())
@@ -476,41 +479,46 @@ class LocalUpdater:
                 return which, rep
         return None, report
 
-    def update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
+    def update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0,
+               image_margin=0.0) -> LocalValue:
         """:meth:`_update`, with a log line (logger ``reachmpc.local_update``, INFO) when it starts and ends."""
         _log.info("local value update at t = %.2f s: started (window %s, %d nodes, %d members)", float(t0),
                   "x".join(map(str, self.sub_shape)), self.sub_grid.size, 1 + len(tuple(members or ())))
-        lv = self._update(obstacle, slot_pose, t0, e0, members, image_weight)
+        lv = self._update(obstacle, slot_pose, t0, e0, members, image_weight, image_margin)
         _log.info("local value update at t = %.2f s: done in %.2f s (grid %s, %d chunks, horizon %.1f s)",
                   float(t0), lv.stats.get("wall_s", float("nan")), lv.stats.get("grid"), lv.stats.get("chunks", 0),
                   lv.stats.get("horizon_s", float("nan")))
         return lv
 
-    def _update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
+    def _update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0,
+                image_margin=0.0) -> LocalValue:
         """Re-solve ``V`` on the window for ``[t0, t0 + H]`` with ``obstacle`` (world frame, grown
         by the safety radius); ``slot_pose(tau) -> (p_s (2,), psi_s)``; ``e0`` the current error;
         ``members``: the slot poses of the other members of the vehicle's local formation problem,
         whose slot frames carry the obstacle's *images* (docs/design.md sec. 7.1.1; empty: the
         vehicle's own obstacle only); ``image_weight`` in (0, 1]: the images' penetration depth
-        enters the constraint times this (1: as hard as the own obstacle, which always has 1).
+        enters the constraint times this (1: as hard as the own obstacle, which always has 1);
+        ``image_margin`` (m): an image counts only where it is deeper than this (the image of the
+        obstacle eroded by the margin: a member may leave the rigid formation by that much).
 
         ``report["fits"]`` says whether ``e0`` and the swept obstacle (and its images) fit the
         window (``report["window"]``: the centred one or the side window used); if none does,
         ``on_overflow`` decides (``stats["grid"]`` is ``"full"`` after a fallback).
         """
         wall0 = time.perf_counter()
-        obstacle, e0, H, report, poses, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight)
-        w = float(image_weight)
+        obstacle, e0, H, report, poses, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight,
+                                                              image_margin)
+        w = (float(image_weight), float(image_margin))
         fits = self._fits(report, e0)
         if not fits:  # an obstacle beside the slot: a side window of the same shape, if one fits
             which, side = self._side_window(obstacle, e0, H, float(t0), report, poses)
             if which is not None:
-                return self._march(which, obstacle, slots, float(t0), H, side, wall0, w)
+                return self._march(which, obstacle, slots, float(t0), H, side, wall0, *w)
         if not fits and self.on_overflow == "raise":
             raise RegionError("local update: " + "; ".join(report["reasons"]))
         if not fits and self.on_overflow == "full":
             report["fallback"] = "full"
-            return self._march("full", obstacle, slots, float(t0), H, report, wall0, w)
+            return self._march("full", obstacle, slots, float(t0), H, report, wall0, *w)
         if not report["touches"]:  # nothing to update: the old V over the window
             times = float(t0) + np.array([0.0, H])
             stats = {"grid": "none", "wall_s": time.perf_counter() - wall0, "solve_s": 0.0, "constraint_s": 0.0,
@@ -518,14 +526,17 @@ class LocalUpdater:
                      "region_nodes": self.sub_grid.size, "region_fraction": self.region_fraction,
                      "constraint_scale": self.constraint_scale, "members": len(slots)}
             return LocalValue(times, np.stack([self.V_sub] * 2), self.sub_grid, self.window, self.layer, stats, report)
-        return self._march("sub", obstacle, slots, float(t0), H, report, wall0, w)
+        return self._march("sub", obstacle, slots, float(t0), H, report, wall0, *w)
 
-    def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0) -> LocalValue:
+    def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0,
+                     image_margin=0.0) -> LocalValue:
         """The same chunked computation (same horizon, chunks, constraint, held layer) on the whole
         table grid: the reference for the window, and the ``on_overflow="full"`` fallback."""
         wall0 = time.perf_counter()
-        obstacle, e0, H, report, _, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight)
-        return self._march("full", obstacle, slots, float(t0), H, report, wall0, float(image_weight))
+        obstacle, e0, H, report, _, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight,
+                                                          image_margin)
+        return self._march("full", obstacle, slots, float(t0), H, report, wall0, float(image_weight),
+                           float(image_margin))
 
     def window_of(self, lv: LocalValue) -> np.ndarray:
         """``lv.values`` restricted to this updater's window (for comparing a full re-solve)."""
