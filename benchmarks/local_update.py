@@ -8,7 +8,9 @@ is timed against the same chunked computation on the whole table grid (both comp
 Then the mission's case: the three vehicles' updates at once, each in its own thread (as the
 controllers' worker threads run them, reachmpc/reachset/controller.py), the wings on their side
 windows (the obstacle passes beside their slots), against the 10 s latency budget the simulation
-assumes (``update_latency``, docs/design.md sec. 9).
+assumes (``update_latency``, docs/design.md sec. 9), and the same with the obstacle's formation
+images (each vehicle's neighbours as ``members``, ``ReachSetController(formation_obstacles=True)``,
+docs/design.md sec. 7.1.1): their union does not fit the windows, so the updates run on the full grid.
 
     python benchmarks/local_update.py --quick            # 41 x 41 x 24 table, 1 m cells
     python benchmarks/local_update.py                    # 81 x 81 x 48 (precompute/default.toml grid)

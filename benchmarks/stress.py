@@ -13,6 +13,11 @@ obstacle distance, safe-command fallbacks, damaged messages. Goals: 0 collisions
 0 exceptions (printed NOT met where missed).
 
     python benchmarks/stress.py --quick --json out.json
+    python benchmarks/stress.py --no-channel --formation-obstacles --missions 10   # + the images option
+
+``--formation-obstacles`` adds a third controller on the obstacle missions, the reach-set MPC with
+the obstacle's formation images in its local value update (``formation_obstacles=True``,
+docs/design.md 7.1.1); ``--no-channel`` runs the obstacle missions only (the same draws as a full run).
 """
 
 from __future__ import annotations
