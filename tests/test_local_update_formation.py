@@ -134,3 +134,34 @@ def test_members_bad_input(updater):
         updater.update(OBSTACLE, slot(3.0), 0.0, np.zeros(3), members=(slot(-3.0),), image_margin=-1.0)
     with pytest.raises(ValueError, match="image_weight"):
         updater.update(OBSTACLE, slot(3.0), 0.0, np.zeros(3), members=(slot(-3.0),), image_weight=0.0)
+
+
+def test_controller_option_passes_the_neighbours_as_members(tmp_path_factory):
+    """``ReachSetController(formation_obstacles=True)``: each vehicle's update carries its
+    neighbours' slots (the local value's ``stats["members"]``), and a vehicle whose own slot path never comes near
+    the obstacle still updates, because its neighbour's does (its image); off: it skips."""
+    from reachmpc.reachset.controller import ReachSetController
+    from reachmpc.reachset.online_table import OnlineTable
+    from reachmpc.sim.simulate import simulate
+    from small_table import build_small_table
+
+    table = OnlineTable.from_tables(build_small_table(tmp_path_factory.mktemp("tables") / "small"))
+    sc = load_scenario({"duration": 4.0, "reference": {"kind": "line", "speed": 1.0},
+                        "formation": {"offsets": [[0.0, 0.0], [0.0, 60.0]], "edges": [[0, 1]]},
+                        "channel": {"mode": "ideal"},
+                        "obstacles": [{"polygon": [[8.0, -1.0], [10.0, -1.0], [10.0, 1.0], [8.0, 1.0]],
+                                       "appear_time": 1.0, "safety_radius": 1.0}]})
+    runs = {}
+    for on in (False, True):
+        ctrls = [ReachSetController(table, update_latency=0.5, formation_obstacles=on) for _ in range(2)]
+        runs[on] = (simulate(sc, ctrls), ctrls)
+    res, ctrls = runs[False]
+    assert [c.updates_skipped for c in ctrls] == [0, 1] and [r.vehicle for r in res.local_updates] == [0]
+    assert ctrls[0].local_values[0].stats["members"] == 1
+    res, ctrls = runs[True]
+    assert [c.updates_skipped for c in ctrls] == [0, 0]
+    assert sorted(r.vehicle for r in res.local_updates) == [0, 1]
+    assert [c.local_values[0].stats["members"] for c in ctrls] == [2, 2]
+    assert res.collisions == 0
+    with pytest.raises(ValueError, match="image_weight"):
+        ReachSetController(table, formation_obstacles=True, image_weight=2.0)
