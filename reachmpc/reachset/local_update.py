@@ -25,6 +25,13 @@ obstacle is overcome". :class:`LocalUpdater` does exactly that:
   :func:`reachmpc.hjb.solve` call whose arrays (values, constraint, mask, scale) are traced:
   nothing recompiles between chunks or between obstacles.
 
+With ``members`` (the slot poses of the other members of the vehicle's local formation problem,
+``ReachSetController(formation_obstacles=True)``, docs/design.md sec. 7.1.1) the constraint also
+carries the obstacle's *images*, the obstacle in each member's slot frame: in the formation's mean
+mode every member has the same slot-frame error ``e``, and the rigid formation is free of the
+obstacle only if no member's ``p_j + R(psi_j) e`` is inside it, so ``c(e)`` is the max over the
+members of the penetration depth (same array shapes, nothing recompiles).
+
 :class:`LocalValue` holds ``V`` at the chunk boundary times and interpolates it (multilinear in
 space with :func:`reachmpc.reachset.kernels.interp_table`, linear in time); outside its time window or its
 region the caller uses the table ``V`` (:meth:`LocalValue.evaluate` does the blend).
