@@ -431,6 +431,18 @@ def speed_range_section(table, vtabs, seeds, quick, out, jobs=2, sweep=None):
         print(f"  {name:<10} TM {d['TM']:7.2f}  FM {d['FM']:7.2f}  CM {d['CM']:7.2f}  C {d['C']:9.1f}")
 
 
+class _Laps:
+    """Wall time of each section of :func:`main` since the previous lap, into ``store`` (s)."""
+
+    def __init__(self, store):
+        self.store, self.t = store, time.perf_counter()
+
+    def __call__(self, name):
+        now = time.perf_counter()
+        self.store[name] = now - self.t
+        self.t = now
+
+
 def full6_table(arg, quick: bool):
     """The full6 table folder to compare (:func:`full6_section`), or None: ``arg`` (``--full6``) if
     given (``"none"``: skip), else ``tables/full6`` when it holds a table and not ``quick``."""
@@ -572,7 +584,9 @@ def main(argv=None):
     mission_tables = {n: ((_ensure(v[0]), tuple(_ensure(x) for x in v[1])) if v else (table, vtabs))
                       for n, v in NONLINEAR_MISSIONS.items()}
     t0 = time.perf_counter()
-    out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {}}
+    out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {},
+           "section_wall_s": {}}
+    lap = _Laps(out["section_wall_s"])
 
     # --- Table 2.1 cells, both controllers, same seeds ---------------------------------------
     res = {name: run_cells(make, cells, seeds, jobs=args.jobs, duration=duration, progress=False, **sweep)
@@ -593,13 +607,16 @@ def main(argv=None):
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
         wins.append((title, b.mean("C") <= a.mean("C"), b.mean("C"), a.mean("C"), se))
         out["cells"][label] = {"lqmpc": a.to_json(), "reachset": b.to_json(), "seed": seed_vals}
+    lap("cells")
 
     # --- the finite candidate set vs a continuous refinement (issue 9 item 3) ------------------
     refine_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
                    seeds, args.jobs, duration, res["reachset"], out)
+    lap("refinement")
 
     value_read_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
                        seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
+    lap("value_read")
 
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"
@@ -615,8 +632,10 @@ def main(argv=None):
             print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                   f"{r['collisions']:>6d}{min(r['min_obstacle_distance'], 99.0):>7.2f}{r['median_ms']:>8.3f}"
                   f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
+    lap("obstacle_dropouts")
 
     speed_range_section(table, vtabs, seeds, args.quick, out, args.jobs, sweep)
+    lap("speed_range")
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
     nl = run_missions(lambda n: controllers(*mission_tables[n], los=True), list(NONLINEAR_MISSIONS), seeds,
@@ -629,14 +648,17 @@ def main(argv=None):
         for cname, r in per.items():
             print(f"{name:<15}{cname:>9}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                   f"{r['C_track']:>9.1f}{r['C_effort']:>8.1f}{r['C_form']:>9.1f}{r['median_ms']:>8.3f}")
+    lap("nonlinear_missions")
 
     # --- step time and scaling (serial, so the two controllers meet the same machine load) ------
     speed_section(ctrls, args.quick, out)
+    lap("speed")
 
     # --- the full six-state table (issue 15 item 2), when one is available --------------------------
     if full6 is not None:
         full6_section(full6, table, cells, seeds, args.jobs, duration, out, sweep,
                       given={"lqmpc": res["lqmpc"], "kinematic3_fv": res["reachset"]})
+        lap("full6")
 
     # --- goals -----------------------------------------------------------------------------------
     sp = out["speed"][2]
@@ -676,7 +698,8 @@ def main(argv=None):
         m[c]["finite"] for m in nl.values() for c in m)
     out["all_finite"] = finite
     out["wall_s"] = time.perf_counter() - t0
-    print(f"\nall runs finite: {finite}; wall {out['wall_s']:.1f} s")
+    print(f"\nall runs finite: {finite}; wall {out['wall_s']:.1f} s (" + ", ".join(
+        f"{k} {v:.1f}" for k, v in out["section_wall_s"].items()) + ")")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
         print(f"wrote {args.json}")

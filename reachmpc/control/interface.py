@@ -211,10 +211,18 @@ def _valid_command(tau, p) -> np.ndarray | None:
     return np.array([min(max(a, lo0), hi0), min(max(b, lo1), hi1)])
 
 
-@functools.lru_cache(maxsize=64)
+_BOXES: dict = {}
+
+
 def _box(p):
-    """``(tau_lb, tau_ub, tolerance)`` of ``p`` as float pairs."""
-    return tuple(p.tau_lb.tolist()), tuple(p.tau_ub.tolist()), tuple(_box_tol(p).tolist())
+    """``(tau_lb, tau_ub, tolerance)`` of ``p`` as float pairs, cached by identity (``p`` is frozen
+    and kept alive by the cache; hashing the dataclass for an ``lru_cache`` cost more)."""
+    got = _BOXES.get(id(p))
+    if got is None or got[0] is not p:
+        if len(_BOXES) > 256:
+            _BOXES.clear()
+        got = _BOXES[id(p)] = (p, (tuple(p.tau_lb.tolist()), tuple(p.tau_ub.tolist()), tuple(_box_tol(p).tolist())))
+    return got[1]
 
 
 def _guard_inner(fn):

@@ -11,14 +11,14 @@ Every refusal is a :class:`ControllerInputError` of one line with a machine-read
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import numbers
 
 import numpy as np
 
 from reachmpc.vehicle.frames import wrap_angle
-from reachmpc.vehicle.model import NX
+from reachmpc.control.messages import _HEAD, Message
+from reachmpc.vehicle.model import NU, NX
 
 MAX_POSITION = 1e7  # m
 MAX_HEADING = 1e9  # rad
@@ -90,18 +90,34 @@ def check_time(t, T: float, last_t: float | None) -> float:
     return tk
 
 
-@functools.lru_cache(maxsize=64)
+_LIMITS: dict = {}
+
+
 def _limits(p) -> tuple[float, float]:
-    return velocity_limits(p)
+    """:func:`velocity_limits` of ``p``, cached by identity (issue 10: hashing and comparing a
+    parameter dataclass for an ``lru_cache`` cost more than the check; ``p`` is frozen and kept
+    alive by the cache, so its id is not reused)."""
+    got = _LIMITS.get(id(p))
+    if got is None or got[0] is not p:
+        if len(_LIMITS) > 256:
+            _LIMITS.clear()
+        got = _LIMITS[id(p)] = (p, velocity_limits(p))
+    return got[1]
 
 
 def _plausible(x, p, what: str, reason: str):
+    _plausible_values(x.tolist(), p, what, reason)
+
+
+def _plausible_values(vals, p, what: str, reason: str):
+    """:func:`_plausible` of the six numbers ``vals`` (a list)."""
     # scalar fast path (a valid state costs ~2 us, not ~15 us of NumPy reductions on 6 numbers)
-    x0, x1, x2, x3, x4, x5 = x.tolist()
+    x0, x1, x2, x3, x4, x5 = vals
     u_lim, r_lim = _limits(p)
     if (math.isfinite(x0 + x1 + x2 + x3 + x4 + x5) and abs(x0) <= MAX_POSITION and abs(x1) <= MAX_POSITION
             and abs(x2) <= MAX_HEADING and abs(x3) <= u_lim and abs(x4) <= u_lim and abs(x5) <= r_lim):
         return
+    x = np.asarray(vals, float)
     if not np.all(np.isfinite(x)):
         raise ControllerInputError(f"{what}: not finite ({np.array2string(x, precision=3)})", reason)
     if np.any(np.abs(x[:2]) > MAX_POSITION):
@@ -143,17 +159,25 @@ def check_state(state, setup, t: float) -> np.ndarray:
     return _near_heading(x, _slot_heading(setup, t, setup.index))
 
 
+def _senders(setup) -> frozenset:
+    """``setup.neighbours`` as a set, computed once per setup (issue 10: a message check is on
+    the step's path; ``Setup`` is frozen, so its neighbours never change)."""
+    got = setup.__dict__.get("_sender_set")
+    if got is None:
+        got = frozenset(setup.neighbours)
+        object.__setattr__(setup, "_sender_set", got)
+    return got
+
+
 def check_message(msg, setup, t: float):
     """``msg`` if it is a valid neighbour message at ``t`` (heading brought near the sender's slot);
     raises :class:`ControllerInputError` with the drop reason otherwise."""
-    from reachmpc.control.messages import Message, decode_state
-
     if not isinstance(msg, Message):
         raise ControllerInputError(f"inbox: {type(msg).__name__} is not a Message", "not_a_message")
     if msg.receiver != setup.index:
         raise ControllerInputError(f"message for vehicle {msg.receiver!r} delivered to vehicle {setup.index}",
                                    "wrong_receiver")
-    if isinstance(msg.sender, bool) or msg.sender not in setup.neighbours:
+    if isinstance(msg.sender, bool) or msg.sender not in _senders(setup):
         raise ControllerInputError(f"message from {msg.sender!r}, not a formation neighbour of vehicle "
                                    f"{setup.index} ({setup.neighbours})", "unknown_sender")
     try:
@@ -162,25 +186,30 @@ def check_message(msg, setup, t: float):
         raise ControllerInputError("message payload is not numeric", "bad_payload") from None
     if payload.ndim != 1:
         raise ControllerInputError(f"message payload has shape {payload.shape}, expected 1-D", "bad_length")
+    v = payload.tolist()
     # fast path: a finite sum means finite entries; only an overflowing sum needs the exact check
-    if not math.isfinite(float(payload.sum())) and not np.all(np.isfinite(payload)):
+    if not math.isfinite(sum(v)) and not all(map(math.isfinite, v)):
         raise ControllerInputError("message payload is not finite", "non_finite")
-    try:
-        d = decode_state(payload)
-    except ValueError as exc:
-        raise ControllerInputError(first_line(exc), "bad_length") from None
+    # the wire format of reachmpc.control.messages.encode_state, read as scalars (issue 10: the
+    # check is on every step's path; decode_state's arrays cost more than the checks)
+    n = payload.shape[0]
+    if n < _HEAD + NX or (n - _HEAD - NX) % NU:
+        raise ControllerInputError(f"payload of length {n} is not an encoded state", "bad_length")
+    stamp, plan_dt = v[0], v[1]
     tol = GRID_TOL * setup.scenario.mpc.T
-    if d.stamp < -tol:
-        raise ControllerInputError(f"message time stamp {d.stamp:g} s is before the mission start", "absurd_stamp")
-    if d.stamp > t + tol:
-        raise ControllerInputError(f"message time stamp {d.stamp:g} s is in the future (now {t:g} s)", "future_stamp")
-    if d.plan is not None and not 0.0 < d.plan_dt <= MAX_PLAN_PERIOD:
-        raise ControllerInputError(f"message plan period {d.plan_dt:g} s is not in (0, {MAX_PLAN_PERIOD:g}] s",
+    if stamp < -tol:
+        raise ControllerInputError(f"message time stamp {stamp:g} s is before the mission start", "absurd_stamp")
+    if stamp > t + tol:
+        raise ControllerInputError(f"message time stamp {stamp:g} s is in the future (now {t:g} s)", "future_stamp")
+    if n > _HEAD + NX and not 0.0 < plan_dt <= MAX_PLAN_PERIOD:
+        raise ControllerInputError(f"message plan period {plan_dt:g} s is not in (0, {MAX_PLAN_PERIOD:g}] s",
                                    "bad_plan_period")
-    _plausible(d.state, setup.params, f"message state from vehicle {msg.sender}", "implausible_state")
-    x = _near_heading(d.state, _slot_heading(setup, d.stamp, msg.sender))
-    if x is not d.state:
+    _plausible_values(v[_HEAD:_HEAD + NX], setup.params, f"message state from vehicle {msg.sender}",
+                      "implausible_state")
+    psi = v[_HEAD + 2]
+    psi_ref = _slot_heading(setup, stamp, msg.sender)
+    if abs(psi - psi_ref) > math.pi:  # _near_heading
         payload = payload.copy()
-        payload[2 + 2] = x[2]  # header (stamp, plan period), then x, y, psi, ...
+        payload[_HEAD + 2] = psi_ref + float(wrap_angle(psi - psi_ref))  # header (stamp, plan period), x, y, psi
         msg = dataclasses.replace(msg, payload=payload)
     return msg

@@ -35,8 +35,9 @@ from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
-from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table, local_increment, workspace
-from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, no_obstacles, pack_obstacles
+from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
+                                       workspace)
+from reachmpc.reachset.step_kernels import flow_steps, nearest_control, no_obstacles, pack_obstacles
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -312,7 +313,10 @@ class ReachSetController(Controller):
         slot); 0, with the body-frame velocity deviations, while a local obstacle value is active
         (the vehicle is then meant to leave its slot's motion: heading across the track to go
         round the obstacle must not read as a velocity error)."""
-        return 0 if any(lv.active(t + self.T) for lv in self.local_values) else 1
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                return 0
+        return 1
 
     def _cover_reference(self, k):
         """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
@@ -485,14 +489,19 @@ class ReachSetController(Controller):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        k = int(self._kbest)  # the kernel's argmin, valid while nothing below changes J
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
+                k = -1
         if obstacles:
             info["rejected"] = nrej
-            if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out
+            if not (k >= 0 and math.isfinite(J[k])) and not np.isfinite(J).any():
+                # boxed in: take the candidate that ends farthest out
                 J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
-        k = int(np.argmin(J))
+                k = -1
+        if k < 0:
+            k = int(np.argmin(J))
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
@@ -605,24 +614,24 @@ class ReachSetController(Controller):
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
         state = np.asarray(state, float)
-        cnt, clamped = cell3(*self._vax, state[3], state[4], state[5], self._cidx, self._cw)
+        x_ref = self.x_ref
+        s1 = x_ref[k_ref + 1, i]
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
-        shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
+        shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
-        self._speed_group(self.x_ref[k_ref + 1, i])
+        self._speed_group(s1)
         Pu, Pr = self.velocity_weights
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
         self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
-        nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
-                           self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
-                           self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
-                           tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
-                           self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
-                           self._obstacle_rings(obstacles), self._VU3, self._drift,
-                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead,
-                           self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
+        # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
+        nrej, clamped, self._kbest = fused_step(
+            *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
+            tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
+            excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
+            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):

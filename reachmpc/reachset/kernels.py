@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -197,9 +199,54 @@ def blend_cells(arr, corners, weights):
     return out
 
 
-@numba.njit(cache=True)
+_TWO_PI = 2.0 * np.pi
+
+
+@numba.njit(cache=True, inline="always")
 def _wrap_pi(a):
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    """``(a + pi) % (2 pi) - pi`` (Python's floor modulo) without the ``fmod`` call: the same
+    value bit for bit wherever ``|a + pi| < 4 pi`` (there ``fmod`` subtracts at most one ``2 pi``,
+    exactly as the one subtraction here, Sterbenz), and within rounding beyond; branch-free, so
+    the candidate loop it sits in can vectorise."""
+    v = a + np.pi
+    r = v - _TWO_PI * np.floor(v / _TWO_PI)
+    r = r + _TWO_PI if r < 0.0 else r
+    r = r - _TWO_PI if r >= _TWO_PI else r
+    return r - np.pi
+
+
+# sin / cos on |r| <= pi / 4 (minimax coefficients of the classical fdlibm kernels, |error| < 1 ulp
+# there) with Cody-Waite reduction by pi / 2 in two parts (pi / 2 = _PIO2_1 + _PIO2_1T, the first
+# with 33 significant bits, so q _PIO2_1 is exact for |q| < 2^20)
+_PIO2_1 = 1.57079632673412561417e+00
+_PIO2_1T = 6.07710050650619224932e-11
+_INV_PIO2 = 6.36619772367581382433e-01
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
+@numba.njit(cache=True)
+def sincos_many(x, s_out, c_out):
+    """``s_out[k], c_out[k] = sin(x[k]), cos(x[k])`` for ``|x| < 1e5`` in straight-line arithmetic
+    (no libm call: the loop vectorises, about 1 ns a value against 7 ns for each libm call here);
+    within 2 ulp of ``math.sin`` / ``math.cos`` (tested). Issue 10: the linear-regime core's
+    coupling needs both at every candidate's heading error."""
+    for k in range(x.shape[0]):
+        a = x[k]
+        q = np.floor(a * _INV_PIO2 + 0.5)
+        r = (a - q * _PIO2_1) - q * _PIO2_1T
+        z = r * r
+        sn = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+        hz = 0.5 * z
+        w = 1.0 - hz
+        cs = w + (((1.0 - w) - hz) + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6))))))
+        n = np.int64(q) & 3
+        sw = sn if (n & 1) == 0 else cs
+        cw = cs if (n & 1) == 0 else sn
+        s_out[k] = -sw if (n & 2) != 0 else sw
+        c_out[k] = -cw if ((n + 1) & 2) != 0 else cw
 
 
 @numba.njit(cache=True)
@@ -253,6 +300,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z, q1s, E, vsum, wu, wr, zm, val, ex, tmp = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8], ws[9]
+    ang, sne, cse = ws[11][:K], ws[12][:K], ws[13][:K]
     zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
     E[:] = 0.0
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
@@ -280,6 +328,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         z[k, 0] = ea
         z[k, 1] = ec
         z[k, 2] = ep
+        ang[k] = ep
         for a in range(3, d):
             z[k, a] = e[zcols[a]]
     M = Vstack.shape[0]
@@ -314,6 +363,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             for k in range(K):
                 wr[k] += tmp[k]
     if Pq.shape[0] == M:  # the linear-regime core (lqr_core, design 7.2): + a x' P6 x per mode
+        if coupling == 1:  # cos / sin of every heading error at once (vectorised, sincos_many)
+            sincos_many(ang, sne, cse)
         for m in range(M):
             a = mscale[m]
             P = Pq[m]
@@ -325,7 +376,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 x4 = world[k, 4] - s1[4]
                 x5 = world[k, 5] - s1[5]
                 if coupling == 1:  # slot-frame velocity error in the position-velocity coupling
-                    ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
+                    ce, se = cse[k], sne[k]
                     uu, vv = world[k, 3], world[k, 4]
                     y3 = uu * ce - vv * se - s1[3] - cshift[1]
                     y4 = uu * se + vv * ce - s1[3] * x2
@@ -370,9 +421,10 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
 def workspace(K: int, d: int) -> tuple:
     """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
-    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel``."""
+    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos``."""
     return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
-            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64))
+            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64),
+            np.empty(K), np.empty(K), np.empty(K))
 
 
 @numba.njit(cache=True)
@@ -416,6 +468,92 @@ def local_increment(z, Vbase, Va, Vb, wt, shape_t, lo_t, dx_t, per_t, shape, lo,
     return m
 
 
+@numba.njit(cache=True)
+def cell3(ax0, ax1, ax2, q0, q1, q2, idx, w):
+    """Corners (flat indices on the ``(n0, n1, n2)`` velocity grid) and multilinear weights of
+    ``(q0, q1, q2)``, zero-weight corners dropped, as :func:`reachmpc.reachset.kernels.cell_weights`.
+    Writes ``idx`` / ``w`` (8,); returns ``(count, clamped)``."""
+    n1, n2 = ax1.shape[0], ax2.shape[0]
+    k = np.empty(3, np.int64)
+    ws = np.empty(3)
+    clamped = False
+    for a in range(3):
+        ax = ax0 if a == 0 else (ax1 if a == 1 else ax2)
+        x = q0 if a == 0 else (q1 if a == 1 else q2)
+        n = ax.shape[0]
+        if n == 1:
+            k[a] = 0
+            ws[a] = 0.0
+            clamped |= x != ax[0]
+            continue
+        if x < ax[0] or x > ax[n - 1]:
+            clamped = True
+        xc = min(max(x, ax[0]), ax[n - 1])
+        j = np.searchsorted(ax, xc, side="right") - 1
+        j = min(max(j, 0), n - 2)
+        k[a] = j
+        ws[a] = (xc - ax[j]) / (ax[j + 1] - ax[j])
+    cnt = 0
+    lens = (ax0.shape[0], n1, n2)
+    for c in range(8):
+        wt = 1.0
+        i0 = i1 = i2 = 0
+        for a in range(3):
+            bit = (c >> a) & 1
+            if lens[a] == 1:
+                if bit:
+                    wt = 0.0
+                ix = 0
+            else:
+                ix = k[a] + bit
+                wt *= ws[a] if bit else 1.0 - ws[a]
+            if a == 0:
+                i0 = ix
+            elif a == 1:
+                i1 = ix
+            else:
+                i2 = ix
+        if wt > 0.0:
+            idx[cnt] = (i0 * n1 + i1) * n2 + i2
+            w[cnt] = wt
+            cnt += 1
+    return cnt, clamped
+
+
+@numba.njit(cache=True)
+def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
+    """``n`` steps ``Delta`` of the reach-table flow map from the full state ``x`` (6,): candidate
+    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints; ``drift``
+    (2,): the current's displacement per step. Writes the final state to ``out`` (6,) (``x``
+    itself when ``n = 0``)."""
+    idx = np.empty(8, np.int64)
+    w = np.empty(8)
+    for m in range(6):
+        out[m] = x[m]
+    for step in range(n):
+        kk = k_first if step == 0 else k_then
+        cnt, _ = cell3(ax0, ax1, ax2, out[3], out[4], out[5], idx, w)
+        b0 = b1 = b2 = b3 = b4 = b5 = 0.0
+        for c in range(cnt):
+            e = ends_flat[idx[c], kk]
+            wc = w[c]
+            b0 += wc * e[0]
+            b1 += wc * e[1]
+            b2 += wc * e[2]
+            b3 += wc * e[3]
+            b4 += wc * e[4]
+            b5 += wc * e[5]
+        cs, sn = np.cos(out[2]), np.sin(out[2])
+        px, py, pp = out[0], out[1], out[2]
+        out[0] = px + cs * b0 - sn * b1 + drift[0]
+        out[1] = py + sn * b0 + cs * b1 + drift[1]
+        out[2] = pp + b2
+        out[3] = b3
+        out[4] = b4
+        out[5] = b5
+    return out
+
+
 # numba's cache does not follow calls into other modules: the kernels fused_costs calls live here,
 # so editing one recompiles its callers. Packed obstacles: reachmpc.reachset.step_kernels.pack_obstacles.
 @numba.njit(cache=True, inline="always")
@@ -447,10 +585,13 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
     for k in range(world.shape[0]):
         ex, ey = world[k, 0], world[k, 1]
         mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
-        # where the endpoint coasts in `lookahead` seconds (its world velocity held)
-        cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
-        lx = ex + lookahead * (cp * world[k, 3] - sp * world[k, 4])
-        ly = ey + lookahead * (sp * world[k, 3] + cp * world[k, 4])
+        # where the endpoint coasts in `lookahead` seconds (its world velocity held): within
+        # `rad` of the endpoint (margin for rounding), so its cos / sin are computed only for a
+        # candidate whose endpoint comes that near a box (the same decisions, issue 10)
+        u, v = world[k, 3], world[k, 4]
+        rad = lookahead * math.sqrt(u * u + v * v) * (1.0 + 1e-9) + 1e-9
+        trig = False
+        lx = ly = 0.0
         for p in range(P):
             b0, b1, b2, b3 = box[p, 0], box[p, 1], box[p, 2], box[p, 3]
             hit = False
@@ -458,10 +599,33 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
                 hit = _inside(xy, ptr, owner, p, ex, ey)
             if not hit and b0 <= mx <= b2 and b1 <= my <= b3:
                 hit = _inside(xy, ptr, owner, p, mx, my)
-            if not hit and lookahead > 0.0 and b0 <= lx <= b2 and b1 <= ly <= b3:
-                hit = _inside(xy, ptr, owner, p, lx, ly)
+            if (not hit and lookahead > 0.0 and b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad):
+                if not trig:
+                    cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
+                    lx = ex + lookahead * (cp * u - sp * v)
+                    ly = ey + lookahead * (sp * u + cp * v)
+                    trig = True
+                if b0 <= lx <= b2 and b1 <= ly <= b3:
+                    hit = _inside(xy, ptr, owner, p, lx, ly)
             if hit:
                 J[k] = np.inf
                 n += 1
                 break
     return n
+
+
+@numba.njit(cache=True)
+def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+               Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
+               lookahead, Pq, coupling):
+    """The online step's compiled part in one call (issue 10: one dispatch instead of three):
+    the velocity cells of ``state`` (:func:`cell3` on the axes ``ax0..2``, into ``cidx`` /
+    ``cwt``), :func:`fused_costs` over them (the remaining arguments are its own) and the argmin
+    of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k)``."""
+    cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
+    nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
+                       Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                       nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
+                       cshift, lookahead, Pq, coupling)
+    return nrej, clamped, np.argmin(J)

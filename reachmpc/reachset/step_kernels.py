@@ -15,91 +15,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-
-@numba.njit(cache=True)
-def cell3(ax0, ax1, ax2, q0, q1, q2, idx, w):
-    """Corners (flat indices on the ``(n0, n1, n2)`` velocity grid) and multilinear weights of
-    ``(q0, q1, q2)``, zero-weight corners dropped, as :func:`reachmpc.reachset.kernels.cell_weights`.
-    Writes ``idx`` / ``w`` (8,); returns ``(count, clamped)``."""
-    n1, n2 = ax1.shape[0], ax2.shape[0]
-    k = np.empty(3, np.int64)
-    ws = np.empty(3)
-    clamped = False
-    for a in range(3):
-        ax = ax0 if a == 0 else (ax1 if a == 1 else ax2)
-        x = q0 if a == 0 else (q1 if a == 1 else q2)
-        n = ax.shape[0]
-        if n == 1:
-            k[a] = 0
-            ws[a] = 0.0
-            clamped |= x != ax[0]
-            continue
-        if x < ax[0] or x > ax[n - 1]:
-            clamped = True
-        xc = min(max(x, ax[0]), ax[n - 1])
-        j = np.searchsorted(ax, xc, side="right") - 1
-        j = min(max(j, 0), n - 2)
-        k[a] = j
-        ws[a] = (xc - ax[j]) / (ax[j + 1] - ax[j])
-    cnt = 0
-    lens = (ax0.shape[0], n1, n2)
-    for c in range(8):
-        wt = 1.0
-        i0 = i1 = i2 = 0
-        for a in range(3):
-            bit = (c >> a) & 1
-            if lens[a] == 1:
-                if bit:
-                    wt = 0.0
-                ix = 0
-            else:
-                ix = k[a] + bit
-                wt *= ws[a] if bit else 1.0 - ws[a]
-            if a == 0:
-                i0 = ix
-            elif a == 1:
-                i1 = ix
-            else:
-                i2 = ix
-        if wt > 0.0:
-            idx[cnt] = (i0 * n1 + i1) * n2 + i2
-            w[cnt] = wt
-            cnt += 1
-    return cnt, clamped
-
-
-@numba.njit(cache=True)
-def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
-    """``n`` steps ``Delta`` of the reach-table flow map from the full state ``x`` (6,): candidate
-    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints; ``drift``
-    (2,): the current's displacement per step. Writes the final state to ``out`` (6,) (``x``
-    itself when ``n = 0``)."""
-    idx = np.empty(8, np.int64)
-    w = np.empty(8)
-    for m in range(6):
-        out[m] = x[m]
-    for step in range(n):
-        kk = k_first if step == 0 else k_then
-        cnt, _ = cell3(ax0, ax1, ax2, out[3], out[4], out[5], idx, w)
-        b0 = b1 = b2 = b3 = b4 = b5 = 0.0
-        for c in range(cnt):
-            e = ends_flat[idx[c], kk]
-            wc = w[c]
-            b0 += wc * e[0]
-            b1 += wc * e[1]
-            b2 += wc * e[2]
-            b3 += wc * e[3]
-            b4 += wc * e[4]
-            b5 += wc * e[5]
-        cs, sn = np.cos(out[2]), np.sin(out[2])
-        px, py, pp = out[0], out[1], out[2]
-        out[0] = px + cs * b0 - sn * b1 + drift[0]
-        out[1] = py + sn * b0 + cs * b1 + drift[1]
-        out[2] = pp + b2
-        out[3] = b3
-        out[4] = b4
-        out[5] = b5
-    return out
+# cell3 and flow_steps live with the step's kernel (numba's cache does not follow calls into
+# other modules: the step calls both); re-exported here, their documented home
+from reachmpc.reachset.kernels import cell3, flow_steps  # noqa: F401
 
 
 @numba.njit(cache=True)
