@@ -166,6 +166,27 @@ def mission(make, sc, seed=0):
 
 #: Formation sizes of the speed section (fixed neighbour count: two each, line abreast).
 SPEED_NS, SPEED_NS_QUICK = (2, 5, 10, 20, 50), (2, 5)
+#: Warm per-vehicle steps pooled per size, obstacle setting and controller (full run): the p99 is
+#: then the 10th largest of at least 1000. Missions last at most SPEED_MAX_S (the obstacle, 20 m
+#: ahead, is met within it) and at least SPEED_MIN_S; small formations repeat the mission.
+SPEED_SAMPLES, SPEED_MIN_S, SPEED_MAX_S = 1000, 10.0, 40.0
+
+
+def speed_plan(n: int, T: float, quick: bool) -> tuple[float, int]:
+    """``(duration, repeats)`` of the speed section's missions of ``n`` vehicles: at least two
+    rounds (LQ MPC and reach-set interleaved, so both meet the same load) and at least
+    :data:`SPEED_SAMPLES` warm steps (every step but each run's first) in all; ``quick``: one
+    15 s round (CI). Sizes: n = 2: 40 s x 7 (1106 steps), 5: 40 s x 3 (1185), 10: 25.5 s x 2
+    (1000), 20: 13 s x 2 (1000), 50: 10 s x 2 (1900) at T = 0.5 s; before, every size ran 40 s x
+    2 (316 steps at n = 2, 7900 at n = 50; 2.2x the vehicle-seconds)."""
+    import math
+
+    if quick:
+        return 15.0, 1
+    steps = math.ceil(SPEED_SAMPLES / (2 * n)) + 1  # per run, two rounds
+    dur = min(max(steps * T, SPEED_MIN_S), SPEED_MAX_S)
+    repeats = max(2, math.ceil(SPEED_SAMPLES / (n * (round(dur / T) - 1))))
+    return dur, repeats
 #: An 8 m x 8 m box across the middle of the formation, 20 m ahead, in view from the first step.
 SPEED_OBSTACLE = ((20.0, -4.0), (28.0, -4.0), (28.0, 4.0), (20.0, 4.0))
 #: Per-phase keys of the LQ MPC's step info (reachmpc.lqmpc.controller.LQMPC._solve), in ms.
@@ -266,8 +287,10 @@ def speed_section(ctrls, quick, out, repeats=None):
     rs_noupd = factory("reachset", table=ctrls["reachset"].table, local_updates=False)
     makers = {"lqmpc": ctrls["lqmpc"], "reachset": rs_noupd}
     ns = SPEED_NS_QUICK if quick else SPEED_NS
-    dur = 15.0 if quick else 40.0
-    repeats = repeats or (1 if quick else 2)
+    T = load_scenario(scenario_path("side_by_side")).mpc.T
+    plans = {n: speed_plan(n, T, quick) for n in ns}
+    if repeats:  # forced (tests, diagnostics): the same rounds for every size
+        plans = {n: (d, repeats) for n, (d, _) in plans.items()}
     load0, t_start = os.getloadavg(), time.perf_counter()
     warm = {}
     for name, make in makers.items():  # compile / load before any timing (numba, JAX, tables)
@@ -278,13 +301,15 @@ def speed_section(ctrls, quick, out, repeats=None):
     out["speed_hot_loop"] = hot = hot_loop(rs_noupd)
     print("\nreach-set step in a hot loop (pair, one message; median / min us): " + ", ".join(
         f"{k[:-3]} {v['median']:.1f} / {v['min']:.1f}" for k, v in hot.items()))
-    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, {dur:g} s missions x {repeats}, "
-          f"warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
+    print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, missions (s x rounds) "
+          + ", ".join(f"n = {n}: {d:g} x {r}" for n, (d, r) in plans.items())
+          + f", warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
           f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs")
-    print(f"{'n':>4}{'obst':>5}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'OSQP med':>10}{'RS med':>9}{'RS p99':>9}"
-          f"{'RS max':>9}{'RS/LQ':>8}")
+    print(f"{'n':>4}{'obst':>5}{'steps':>7}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'OSQP med':>10}{'RS med':>9}"
+          f"{'RS p99':>9}{'RS max':>9}{'RS/LQ':>8}")
     obst_runs = {}
     for n in ns:
+        dur, repeats = plans[n]
         for obstacle in (False, True):
             runs = {"lqmpc": [], "reachset": []}
             for _ in range(repeats):
@@ -298,11 +323,13 @@ def speed_section(ctrls, quick, out, repeats=None):
             else:
                 out["speed"][n] = row
             osqp = a["phases"]["t_osqp_ms"]["median_ms"]
-            print(f"{n:>4}{'yes' if obstacle else 'no':>5}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
+            print(f"{n:>4}{'yes' if obstacle else 'no':>5}{b['steps']:>7d}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
                   f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
     out["speed_obstacle"] = obst_runs
     out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-                            "repeats": repeats, "duration_s": dur, "wall_s": time.perf_counter() - t_start}
+                            "repeats": {n: r for n, (_, r) in plans.items()},
+                            "duration_s": {n: d for n, (d, _) in plans.items()},
+                            "wall_s": time.perf_counter() - t_start}
     for n in (ns[0], ns[-1]):
         ph = out["speed"][n]["lqmpc"]["phases"]
         print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
@@ -351,12 +378,19 @@ def speed_goals(out, T, wall_s, quick):
                   f"{max((u.get('worker_wall_s') or 0.0 for u in ups), default=0.0):.1f} s against "
                   f"{', '.join(sorted({str(u.get('latency_mode')) for u in ups})) or '-'} s"))
     if not quick:
-        sw = out["speed_machine"]["wall_s"]
-        rw = out.get("refinement", {}).get("wall_s", 0.0)  # the refinement section is new work: not in 334 s
-        goals.append(("full run >= 4x faster than 334 s", wall_s - rw <= 334.0 / 4,
-                      f"{wall_s - rw:.0f} s without the refinement section ({rw:.0f} s), of which the speed section "
-                      f"{sw:.0f} s, load average "
-                      f"{out['speed_machine']['loadavg_start'][0]:.1f}-{out['speed_machine']['loadavg_end'][0]:.1f}"))
+        # like with like: the 334 s run (issue 10's baseline) was the Table 2.1 cells (10 seeds),
+        # triangle + obstacle and dropouts (two controllers) and a speed section of n = 2-20
+        # without obstacle (one 40 s round); the sections added since (refinement, value read,
+        # speed range, nonlinear missions, line of sight, full6) are reported apart
+        sec = out.get("section_wall_s", {})
+        like = sum(sec.get(k, 0.0) for k in ("cells", "obstacle_dropouts", "speed"))
+        rest = ", ".join(f"{k} {v:.0f}" for k, v in sec.items() if k not in ("cells", "obstacle_dropouts", "speed"))
+        goals.append(("full run >= 4x faster than 334 s (the sections the 334 s run had)", like <= 334.0 / 4,
+                      f"{like:.0f} s: cells {sec.get('cells', 0):.0f} + obstacle/dropouts "
+                      f"{sec.get('obstacle_dropouts', 0):.0f} + speed {sec.get('speed', 0):.0f} s (now n = 2-50, with "
+                      f"and without obstacle, >= {SPEED_SAMPLES} steps each); added since: {rest} s; whole run "
+                      f"{wall_s:.0f} s, load average {out['speed_machine']['loadavg_start'][0]:.1f}-"
+                      f"{out['speed_machine']['loadavg_end'][0]:.1f}"))
     return goals
 
 
@@ -621,17 +655,21 @@ def main(argv=None):
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"
           f"{'med ms':>8}{'p99 ms':>8}{'bytes':>7}")
+    # one mission per (scenario, controller), on --jobs processes (issue 10: they ran one after the
+    # other in this process; each record is the same, its step times are taken beside another run)
+    mtasks = []
     for name in ("triangle_obstacle", "dropouts"):
         sc = load_scenario(scenario_path(name))
         if args.quick and name == "dropouts":
             sc = sc.with_(duration=100.0)
-        out["missions"][name] = {}
-        for cname, make in ctrls_m.items():
-            r = mission(make, sc)
-            out["missions"][name][cname] = r
-            print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
-                  f"{r['collisions']:>6d}{min(r['min_obstacle_distance'], 99.0):>7.2f}{r['median_ms']:>8.3f}"
-                  f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
+        mtasks += [(name, cname, make, sc) for cname, make in ctrls_m.items()]
+    recs = run_tasks(mission, [(run_key(name, controller_id(make), 0, sc), (make, sc)) for name, _, make, sc in mtasks],
+                     args.jobs, **{k: v for k, v in sweep.items() if k != "log"})
+    for (name, cname, _, _), r in zip(mtasks, recs):
+        out["missions"].setdefault(name, {})[cname] = r
+        print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
+              f"{r['collisions']:>6d}{min(r['min_obstacle_distance'], 99.0):>7.2f}{r['median_ms']:>8.3f}"
+              f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
     lap("obstacle_dropouts")
 
     speed_range_section(table, vtabs, seeds, args.quick, out, args.jobs, sweep)

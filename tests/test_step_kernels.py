@@ -202,3 +202,46 @@ def test_float32_table_read_equals_float64_to_float32_rounding(table):
         p64 = flow_steps(c64._ends_flat, *c64._vax, x, 5, c64.k_trim, 3, c64._drift, np.empty(6))
         p32 = flow_steps(c32._ends_flat, *c32._vax, x, 5, c32.k_trim, 3, c32._drift, np.empty(6))
         assert np.abs(p32 - p64).max() <= 3 * 4 * eps * max(size, 1.0)
+
+
+def test_sincos_many_agrees_with_libm():
+    """The vectorisable sin / cos of the core's coupling (kernels.sincos_many) against math.sin /
+    math.cos: absolute error within one float64 epsilon of 1, and within 1 ulp wherever the value
+    is not near a zero (range reduction by pi / 2 in two parts)."""
+    import math
+
+    from reachmpc.reachset.kernels import sincos_many
+
+    rng = np.random.default_rng(7)
+    x = np.concatenate([rng.uniform(-10.0, 10.0, 20000), np.linspace(-4 * np.pi, 4 * np.pi, 4001),
+                        [0.0, -0.0, 1e-300, np.pi / 4, -np.pi / 4, np.pi / 2, np.pi, 3 * np.pi / 4]])
+    s, c = np.empty_like(x), np.empty_like(x)
+    sincos_many(x, s, c)
+    rs, rc = np.array([math.sin(v) for v in x]), np.array([math.cos(v) for v in x])
+    assert np.max(np.abs(s - rs)) <= 2.3e-16 and np.max(np.abs(c - rc)) <= 2.3e-16
+    for got, ref in ((s, rs), (c, rc)):
+        m = np.abs(ref) > 1e-2
+        assert np.all(np.abs(got[m] - ref[m]) <= np.spacing(np.abs(ref[m])))
+
+
+def test_wrap_pi_is_pythons_floor_modulo():
+    """The fmod-free heading wrap equals (a + pi) % (2 pi) - pi bit for bit where |a + pi| < 4 pi."""
+    from reachmpc.reachset.kernels import _wrap_pi
+
+    rng = np.random.default_rng(8)
+    a = np.concatenate([rng.uniform(-5 * np.pi, 3 * np.pi - 1e-9, 20000),
+                        [-np.pi, np.pi, 0.0, np.nextafter(np.pi, 0), -3 * np.pi, np.nextafter(-np.pi, 0)]])
+    got = np.array([_wrap_pi(v) for v in a])
+    np.testing.assert_array_equal(got, (a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def test_fused_step_argmin_is_numpy_argmin(table):
+    """The step's one compiled call returns np.argmin of the costs it wrote (first of ties)."""
+    sc, c = pair_controller(table)
+    rng = np.random.default_rng(9)
+    for k in range(5):
+        t = 0.5 * (4 + 5 * k)
+        xr, _ = sc.reference_states(t)
+        x = xr[1] + rng.normal(scale=[0.8, 0.8, 0.2, 0.05, 0.02, 0.02])
+        J, _, _, _, _ = c.fused_costs(t, x)
+        assert int(c._kbest) == int(np.argmin(J))

@@ -196,10 +196,11 @@ def _box_tol(p) -> np.ndarray:
 def _valid_command(tau, p) -> np.ndarray | None:
     """``tau`` as a (2,) float array clipped onto the box if it is finite and inside it (up to
     rounding); ``None`` otherwise."""
-    try:
-        tau = np.asarray(tau, dtype=float)
-    except (TypeError, ValueError):
-        return None
+    if not (type(tau) is np.ndarray and tau.dtype == np.float64):
+        try:
+            tau = np.asarray(tau, dtype=float)
+        except (TypeError, ValueError):
+            return None
     if tau.shape != (2,):
         return None
     a, b = tau.tolist()  # scalar fast path: called at every simulation step
@@ -342,7 +343,8 @@ class Controller(ABC):
         if msg is not None:
             try:
                 arr = np.asarray(msg, dtype=float)
-                ok = arr.ndim == 1 and arr.size > 0 and math.isfinite(float(arr.sum()))
+                # a finite sum of the entries (a Python sum of the list: no NumPy reduction per step)
+                ok = arr.ndim == 1 and arr.size > 0 and math.isfinite(sum(arr.tolist()))
             except (TypeError, ValueError):
                 ok = False
             if not ok or not isinstance(size, (int, np.integer)) or size < 0:

@@ -52,7 +52,9 @@ def _scratch(K: int, d: int) -> tuple:
     scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
     between steps; steps in one thread never overlap). The arrays are valid until the next step
     in the thread."""
-    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None:
+        bufs = _SCRATCH.bufs = {}
     got = bufs.get((K, d))
     if got is None:
         got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
