@@ -245,3 +245,23 @@ def test_fused_step_argmin_is_numpy_argmin(table):
         x = xr[1] + rng.normal(scale=[0.8, 0.8, 0.2, 0.05, 0.02, 0.02])
         J, _, _, _, _ = c.fused_costs(t, x)
         assert int(c._kbest) == int(np.argmin(J))
+
+
+def test_two_pass_read_equals_interp_bit_for_bit():
+    """kernels._interp3_v (the core's two-pass value read) gives kernels._interp's values and
+    squared excess exactly, inside and outside the box, periodic heading axis wrapped."""
+    from reachmpc.reachset.kernels import _interp, _interp3_v
+
+    rng = np.random.default_rng(10)
+    shape = np.array([9, 7, 12], np.int64)
+    V = rng.normal(size=tuple(shape)).astype(np.float32)
+    lo, dx = np.array([-4.0, -3.0, -np.pi]), np.array([1.0, 1.0, 2 * np.pi / 12])
+    per = np.array([False, False, True])
+    pts = rng.uniform([-7, -5, -9], [7, 5, 9], size=(3000, 3))
+    a, ea = np.empty(3000), np.empty(3000)
+    _interp(V.ravel(), shape, lo, dx, per, pts, a, ea)
+    b, eb = np.empty(3000), np.empty(3000)
+    _interp3_v(V.ravel(), shape, lo, dx, per, pts, b, eb, np.empty((6, 3000), np.int64), np.empty((6, 3000)))
+    assert (ea > 0).sum() > 500
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ea, eb)

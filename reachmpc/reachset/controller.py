@@ -254,8 +254,9 @@ class ReachSetController(Controller):
         :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added exactly at
         the endpoint, :meth:`_cores`), the optimal commands ``U = (u*_u, u*_r)`` of the
         velocity-consistency term; on three-axis tables ``VU3`` ``(M, N, 3)`` interleaves the three
-        (read with one set of weights) and ``V`` / ``U`` are ``(M, 0)`` (unread: the kernel takes
-        ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
+        (read with one set of weights), or is ``V`` alone ``(M, N, 1)`` with ``lqr_core`` (no
+        velocity term there: issue 10, a third of the cache lines per read), and ``V`` / ``U`` are
+        ``(M, 0)`` (unread: the kernel takes ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
         tb = self.table
         dt = np.dtype(self.table_dtype)
         key = (tuple(id(t) for t in tables), self.lqr_core, dt.str)
@@ -269,7 +270,11 @@ class ReachSetController(Controller):
             else:
                 V = np.stack([t.V.ravel() for t in tables])
             U = [np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]) for c in (0, 1)]
-            if tb.V.ndim == 3:
+            if tb.V.ndim == 3 and self.lqr_core:  # no velocity term (velocity_weights 0): V alone, (M, N, 1),
+                VU3 = np.ascontiguousarray(V[..., None], dtype=dt)  # a third of the cache lines per read
+                M = V.shape[0]
+                V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
+            elif tb.V.ndim == 3:
                 VU3 = np.ascontiguousarray(np.stack([V, U[0], U[1]], -1), dtype=dt)
                 M = V.shape[0]
                 V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2

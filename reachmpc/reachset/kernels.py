@@ -139,6 +139,68 @@ def _interp3_multi(VU, shape, lo, dx, periodic, pts, out, tmp, excess, acc_u, ac
     return out
 
 
+@numba.njit(cache=True)
+def _axis_pass(pts, a, lo, dx, n, per, stride, ia, ib, w, e):
+    """:func:`_axis` of column ``a`` of every point, structure of arrays: the corner offsets
+    ``ia`` / ``ib`` (times ``stride``), the weight ``w`` and the squared excess ``e`` (branch-free
+    selects, so the loop vectorises; the same arithmetic, so the same values)."""
+    P = pts.shape[0]
+    if per:
+        for p in range(P):
+            x = (pts[p, a] - lo) / dx
+            x = x - n * np.floor(x / n)
+            k = np.int64(np.floor(x))
+            k = n - 1 if k >= n else k
+            w[p] = x - k
+            ia[p] = k * stride
+            ib[p] = (0 if k + 1 >= n else k + 1) * stride
+            e[p] = 0.0
+    else:
+        for p in range(P):
+            x = (pts[p, a] - lo) / dx
+            lo_ = x < 0.0
+            hi_ = x > n - 1
+            ex = (x * dx) ** 2 if lo_ else (((x - (n - 1)) * dx) ** 2 if hi_ else 0.0)
+            x = 0.0 if lo_ else (n - 1.0 if hi_ else x)
+            k = np.int64(np.floor(x))
+            k = n - 2 if k > n - 2 else k
+            w[p] = x - k
+            ia[p] = k * stride
+            ib[p] = (k + 1) * stride
+            e[p] = ex
+
+
+@numba.njit(cache=True)
+def _interp3_v(V, shape, lo, dx, periodic, pts, out, excess, I, W):
+    """:func:`_interp` of the flat three-axis table ``V`` at ``pts`` in two passes (issue 10): the
+    per-axis set-up of every point first (:func:`_axis_pass`, vectorised), then the eight corner
+    gathers; the products and sums in :func:`_interp`'s order, so the values are bit for bit its
+    own (tested). ``I`` (6, P) int64 and ``W`` (6, P): scratch."""
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    P = pts.shape[0]
+    _axis_pass(pts, 0, lo[0], dx[0], n0, periodic[0], n1 * n2, I[0], I[1], W[0], W[3])
+    _axis_pass(pts, 1, lo[1], dx[1], n1, periodic[1], n2, I[2], I[3], W[1], W[4])
+    _axis_pass(pts, 2, lo[2], dx[2], n2, periodic[2], 1, I[4], I[5], W[2], W[5])
+    a0, b0, a1, b1, a2, b2 = I[0], I[1], I[2], I[3], I[4], I[5]
+    w0, w1, w2, e0, e1, e2 = W[0], W[1], W[2], W[3], W[4], W[5]
+    for p in range(P):
+        u0, v0 = 1.0 - w0[p], w0[p]
+        u1, v1 = 1.0 - w1[p], w1[p]
+        u2, v2 = 1.0 - w2[p], w2[p]
+        A0, B0, A1, B1, A2, B2 = a0[p], b0[p], a1[p], b1[p], a2[p], b2[p]
+        s = 0.0
+        s += ((1.0 * u0) * u1) * u2 * V[A0 + A1 + A2]
+        s += ((1.0 * v0) * u1) * u2 * V[B0 + A1 + A2]
+        s += ((1.0 * u0) * v1) * u2 * V[A0 + B1 + A2]
+        s += ((1.0 * v0) * v1) * u2 * V[B0 + B1 + A2]
+        s += ((1.0 * u0) * u1) * v2 * V[A0 + A1 + B2]
+        s += ((1.0 * v0) * u1) * v2 * V[B0 + A1 + B2]
+        s += ((1.0 * u0) * v1) * v2 * V[A0 + B1 + B2]
+        s += ((1.0 * v0) * v1) * v2 * V[B0 + B1 + B2]
+        out[p] = s
+        excess[p] = (0.0 + e0[p]) + e1[p] + e2[p]
+
+
 def interp_table(V, lo, dx, periodic, pts):
     """Multilinear interpolation of ``V`` at ``pts`` (P, d): ``(values, squared_excess)``.
 
@@ -273,7 +335,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
     ``ws``: the workspace of :func:`workspace` (bound once per mission: no allocation per step).
     ``VU3`` ``(M, N, 3)``: ``Vstack``, ``uopt_u`` and ``uopt_r`` interleaved (three-axis tables;
-    read with one set of weights, the same values as three reads); ``(0, 0, 3)`` to read them apart.
+    read with one set of weights, the same values as three reads); ``(M, N, 1)``, ``V`` alone, when
+    ``Pu = Pr = 0`` (the core's read: a third of the memory); ``(0, 0, 3)`` to read them apart.
     ``ends_flat``, ``Vstack``, ``uopt_*`` and ``VU3`` may be stored in float32 (the controller's
     ``table_dtype``, issue 10: half the memory); every sum and product is float64.
     ``drift`` (2,): the water current's displacement over the step, ``(c - c_table) Delta``, added
@@ -346,7 +409,12 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             for b in range(3, d):
                 zm[k, b] = z[k, b]
         if VU3.shape[0] == M and d == 3:  # V, u*_u, u*_r interleaved: one weight set, one gather
-            _interp3_multi(VU3[m], shape, lo, dx, periodic, zm, val, tmp, ex, wu, wr, vel)
+            if vel and VU3.shape[2] < 3:
+                raise ValueError("fused_costs: VU3 holds V alone (M, N, 1) but the velocity term is on")
+            if VU3.shape[2] == 1:  # V alone: the two-pass read
+                _interp3_v(VU3[m].reshape(-1), shape, lo, dx, periodic, zm, val, ex, ws[14], ws[15])
+            else:
+                _interp3_multi(VU3[m], shape, lo, dx, periodic, zm, val, tmp, ex, wu, wr, vel)
             for k in range(K):
                 vsum[k] += (val[k] + outside_weight * ex[k]) / a
                 excess[k] += ex[k]
@@ -421,10 +489,11 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
 def workspace(K: int, d: int) -> tuple:
     """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
-    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos``."""
+    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos`` and the
+    two-pass read's corner offsets (6, K) and weights (6, K)."""
     return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
             np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64),
-            np.empty(K), np.empty(K), np.empty(K))
+            np.empty(K), np.empty(K), np.empty(K), np.empty((6, K), np.int64), np.empty((6, K)))
 
 
 @numba.njit(cache=True)
