@@ -92,7 +92,7 @@ class NeighbourModel:
         p = self.params
         self.stamp = float(msg_time)
         self.state = state
-        self.plan = None if plan is None else np.minimum(np.maximum(plan, p.tau_lb), p.tau_ub)  # np.clip, without its ~4 us wrapper
+        self.plan = None if plan is None else np.clip(plan, p.tau_lb, p.tau_ub)
         self.plan_dt = None if plan is None else float(plan_dt)
         self.n_resets += 1
         self._segments = self._build_segments()

@@ -200,6 +200,7 @@ class ReachSetController(Controller):
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
         self._zero_shifts = np.zeros((len(self.mode_tables), 2))
         self._shifts = np.empty((len(self.mode_tables), 2))
+        self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
         self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
         self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
@@ -414,9 +415,15 @@ class ReachSetController(Controller):
         if not self.formation_value or len(nbr_pos) == 0:
             return self._zero_shifts
         c, s = math.cos(s1[2]), math.sin(s1[2])
-        q = nbr_pos + nbr_d - s1[:2]
-        et = np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
-        return np.matmul(-self.mode_coef, et, out=self._shifts)
+        # e~_j in scalars into a buffer (the arithmetic of the array expression, without its
+        # temporaries: issue 10), then the same matmul
+        sx, sy = float(s1[0]), float(s1[1])
+        et = self._et
+        for a, ((px, py), (dx, dy)) in enumerate(zip(nbr_pos.tolist(), nbr_d.tolist())):
+            qx, qy = px + dx - sx, py + dy - sy
+            et[a, 0] = c * qx + s * qy
+            et[a, 1] = -s * qx + c * qy
+        return np.matmul(self._neg_coef, et, out=self._shifts)
 
     def _neighbour_data(self, k_ref, t):
         """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
