@@ -671,7 +671,7 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t))  # 2: libm trig
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

@@ -346,7 +346,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ``Pq`` ``(M, 6, 6)``: the six-state cores of the linear-regime read (docs/design.md 7.2), added
     per mode as ``mscale[m] x' P x`` at ``x = (z - shift, u - U, v, r - omega)``, with the
     position-velocity block taking the slot-frame velocity error ``R(e_psi) (u, v) - (U, 0)`` in
-    those coordinates when ``coupling`` is 1 (body-frame deviations when 0); ``(0, 6, 6)``: none.
+    those coordinates when ``coupling`` is 1 (body-frame deviations when 0; 2: as 1 with libm's
+    ``cos`` / ``sin`` instead of :func:`sincos_many`, for the few plans of the refinement, whose
+    central differences would amplify the last-bit differences); ``(0, 6, 6)``: none.
     ``obstacles``: the packed grown obstacles of :func:`reachmpc.reachset.step_kernels.pack_obstacles`;
     a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
     number of candidates so rejected.
@@ -443,8 +445,11 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 x3 = world[k, 3] - s1[3] - cshift[1]
                 x4 = world[k, 4] - s1[4]
                 x5 = world[k, 5] - s1[5]
-                if coupling == 1:  # slot-frame velocity error in the position-velocity coupling
-                    ce, se = cse[k], sne[k]
+                if coupling >= 1:  # slot-frame velocity error in the position-velocity coupling
+                    if coupling == 1:
+                        ce, se = cse[k], sne[k]
+                    else:
+                        ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
                     uu, vv = world[k, 3], world[k, 4]
                     y3 = uu * ce - vv * se - s1[3] - cshift[1]
                     y4 = uu * se + vv * ce - s1[3] * x2
