@@ -280,7 +280,8 @@ def hot_loop(make, calls=2000):
 
 def speed_section(ctrls, quick, out, repeats=None):
     """Both controllers, the same missions, serial and interleaved (per n and obstacle setting,
-    ``repeats`` rounds of LQ MPC then reach-set, times pooled) so they meet the same machine load.
+    rounds of LQ MPC then reach-set, times pooled) so they meet the same machine load; durations
+    and rounds per n from :func:`speed_plan` (``repeats``: the same rounds for every n instead).
     The reach-set MPC runs with ``local_updates=False`` here: with an obstacle in view its step is
     the obstacle-rejecting step it takes while a local value update is pending (issue 10 item 3);
     the update itself is timed by the missions section."""
