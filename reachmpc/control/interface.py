@@ -196,10 +196,11 @@ def _box_tol(p) -> np.ndarray:
 def _valid_command(tau, p) -> np.ndarray | None:
     """``tau`` as a (2,) float array clipped onto the box if it is finite and inside it (up to
     rounding); ``None`` otherwise."""
-    try:
-        tau = np.asarray(tau, dtype=float)
-    except (TypeError, ValueError):
-        return None
+    if not (type(tau) is np.ndarray and tau.dtype == np.float64):
+        try:
+            tau = np.asarray(tau, dtype=float)
+        except (TypeError, ValueError):
+            return None
     if tau.shape != (2,):
         return None
     a, b = tau.tolist()  # scalar fast path: called at every simulation step
@@ -211,10 +212,18 @@ def _valid_command(tau, p) -> np.ndarray | None:
     return np.array([min(max(a, lo0), hi0), min(max(b, lo1), hi1)])
 
 
-@functools.lru_cache(maxsize=64)
+_BOXES: dict = {}
+
+
 def _box(p):
-    """``(tau_lb, tau_ub, tolerance)`` of ``p`` as float pairs."""
-    return tuple(p.tau_lb.tolist()), tuple(p.tau_ub.tolist()), tuple(_box_tol(p).tolist())
+    """``(tau_lb, tau_ub, tolerance)`` of ``p`` as float pairs, cached by identity (``p`` is frozen
+    and kept alive by the cache; hashing the dataclass for an ``lru_cache`` cost more)."""
+    got = _BOXES.get(id(p))
+    if got is None or got[0] is not p:
+        if len(_BOXES) > 256:
+            _BOXES.clear()
+        got = _BOXES[id(p)] = (p, (tuple(p.tau_lb.tolist()), tuple(p.tau_ub.tolist()), tuple(_box_tol(p).tolist())))
+    return got[1]
 
 
 def _guard_inner(fn):
@@ -334,7 +343,8 @@ class Controller(ABC):
         if msg is not None:
             try:
                 arr = np.asarray(msg, dtype=float)
-                ok = arr.ndim == 1 and arr.size > 0 and math.isfinite(float(arr.sum()))
+                # a finite sum of the entries (a Python sum of the list: no NumPy reduction per step)
+                ok = arr.ndim == 1 and arr.size > 0 and math.isfinite(sum(arr.tolist()))
             except (TypeError, ValueError):
                 ok = False
             if not ok or not isinstance(size, (int, np.integer)) or size < 0:

@@ -35,8 +35,9 @@ from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
-from reachmpc.reachset.kernels import blend_cells, cell_weights, fused_costs, interp_table, local_increment, workspace
-from reachmpc.reachset.step_kernels import cell3, flow_steps, nearest_control, no_obstacles, pack_obstacles
+from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
+                                       workspace)
+from reachmpc.reachset.step_kernels import flow_steps, nearest_control, no_obstacles, pack_obstacles
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -51,7 +52,9 @@ def _scratch(K: int, d: int) -> tuple:
     scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
     between steps; steps in one thread never overlap). The arrays are valid until the next step
     in the thread."""
-    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None:
+        bufs = _SCRATCH.bufs = {}
     got = bufs.get((K, d))
     if got is None:
         got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
@@ -210,6 +213,7 @@ class ReachSetController(Controller):
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
         self._zero_shifts = np.zeros((len(self.mode_tables), 2))
         self._shifts = np.empty((len(self.mode_tables), 2))
+        self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
         self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
         self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
@@ -264,8 +268,9 @@ class ReachSetController(Controller):
         :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added exactly at
         the endpoint, :meth:`_cores`), the optimal commands ``U = (u*_u, u*_r)`` of the
         velocity-consistency term; on three-axis tables ``VU3`` ``(M, N, 3)`` interleaves the three
-        (read with one set of weights) and ``V`` / ``U`` are ``(M, 0)`` (unread: the kernel takes
-        ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
+        (read with one set of weights), or is ``V`` alone ``(M, N, 1)`` with ``lqr_core`` (no
+        velocity term there: issue 10, a third of the cache lines per read), and ``V`` / ``U`` are
+        ``(M, 0)`` (unread: the kernel takes ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
         tb = self.table
         dt = np.dtype(self.table_dtype)
         key = (tuple(id(t) for t in tables), self.lqr_core, dt.str)
@@ -279,7 +284,11 @@ class ReachSetController(Controller):
             else:
                 V = np.stack([t.V.ravel() for t in tables])
             U = [np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]) for c in (0, 1)]
-            if tb.V.ndim == 3:
+            if tb.V.ndim == 3 and self.lqr_core:  # no velocity term (velocity_weights 0): V alone, (M, N, 1),
+                VU3 = np.ascontiguousarray(V[..., None], dtype=dt)  # a third of the cache lines per read
+                M = V.shape[0]
+                V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
+            elif tb.V.ndim == 3:
                 VU3 = np.ascontiguousarray(np.stack([V, U[0], U[1]], -1), dtype=dt)
                 M = V.shape[0]
                 V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
@@ -325,7 +334,10 @@ class ReachSetController(Controller):
         slot); 0, with the body-frame velocity deviations, while a local obstacle value is active
         (the vehicle is then meant to leave its slot's motion: heading across the track to go
         round the obstacle must not read as a velocity error)."""
-        return 0 if any(lv.active(t + self.T) for lv in self.local_values) else 1
+        for lv in self.local_values:
+            if lv.active(t + self.T):
+                return 0
+        return 1
 
     def _cover_reference(self, k):
         """Extend ``ref_times, x_ref, tau_ref, d_ref`` past step ``k + 1`` on demand (issue 14
@@ -416,9 +428,15 @@ class ReachSetController(Controller):
         if not self.formation_value or len(nbr_pos) == 0:
             return self._zero_shifts
         c, s = math.cos(s1[2]), math.sin(s1[2])
-        q = nbr_pos + nbr_d - s1[:2]
-        et = np.stack([c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1]], 1)
-        return np.matmul(-self.mode_coef, et, out=self._shifts)
+        # e~_j in scalars into a buffer (the arithmetic of the array expression, without its
+        # temporaries: issue 10), then the same matmul
+        sx, sy = float(s1[0]), float(s1[1])
+        et = self._et
+        for a, ((px, py), (dx, dy)) in enumerate(zip(nbr_pos.tolist(), nbr_d.tolist())):
+            qx, qy = px + dx - sx, py + dy - sy
+            et[a, 0] = c * qx + s * qy
+            et[a, 1] = -s * qx + c * qy
+        return np.matmul(self._neg_coef, et, out=self._shifts)
 
     def _neighbour_data(self, k_ref, t):
         """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
@@ -500,14 +518,19 @@ class ReachSetController(Controller):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        k = int(self._kbest)  # the kernel's argmin, valid while nothing below changes J
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
+                k = -1
         if obstacles:
             info["rejected"] = nrej
-            if not np.isfinite(J).any():  # boxed in: take the candidate that ends farthest out
+            if not (k >= 0 and math.isfinite(J[k])) and not np.isfinite(J).any():
+                # boxed in: take the candidate that ends farthest out
                 J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
-        k = int(np.argmin(J))
+                k = -1
+        if k < 0:
+            k = int(np.argmin(J))
         self.plan = tb.controls[k]
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
@@ -620,24 +643,24 @@ class ReachSetController(Controller):
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
         state = np.asarray(state, float)
-        cnt, clamped = cell3(*self._vax, state[3], state[4], state[5], self._cidx, self._cw)
+        x_ref = self.x_ref
+        s1 = x_ref[k_ref + 1, i]
         nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
-        shifts = self._mode_shifts(self.x_ref[k_ref + 1, i], nbr_pos, nbr_d)
+        shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
-        self._speed_group(self.x_ref[k_ref + 1, i])
+        self._speed_group(s1)
         Pu, Pr = self.velocity_weights
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
         self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
-        nrej = fused_costs(self._ends_flat, self._cidx[:cnt], self._cw[:cnt], state,
-                           self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], tb.controls,
-                           self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
-                           tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
-                           self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws,
-                           self._obstacle_rings(obstacles), self._VU3, self._drift,
-                           self._current_shift(self.x_ref[k_ref + 1, i]), self.lookahead,
-                           self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
+        # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
+        nrej, clamped, self._kbest = fused_step(
+            *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
+            tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
+            excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
+            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -663,7 +686,7 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), self._coupling(t))
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t))  # 2: libm trig
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -137,6 +139,68 @@ def _interp3_multi(VU, shape, lo, dx, periodic, pts, out, tmp, excess, acc_u, ac
     return out
 
 
+@numba.njit(cache=True)
+def _axis_pass(pts, a, lo, dx, n, per, stride, ia, ib, w, e):
+    """:func:`_axis` of column ``a`` of every point, structure of arrays: the corner offsets
+    ``ia`` / ``ib`` (times ``stride``), the weight ``w`` and the squared excess ``e`` (branch-free
+    selects, so the loop vectorises; the same arithmetic, so the same values)."""
+    P = pts.shape[0]
+    if per:
+        for p in range(P):
+            x = (pts[p, a] - lo) / dx
+            x = x - n * np.floor(x / n)
+            k = np.int64(np.floor(x))
+            k = n - 1 if k >= n else k
+            w[p] = x - k
+            ia[p] = k * stride
+            ib[p] = (0 if k + 1 >= n else k + 1) * stride
+            e[p] = 0.0
+    else:
+        for p in range(P):
+            x = (pts[p, a] - lo) / dx
+            lo_ = x < 0.0
+            hi_ = x > n - 1
+            ex = (x * dx) ** 2 if lo_ else (((x - (n - 1)) * dx) ** 2 if hi_ else 0.0)
+            x = 0.0 if lo_ else (n - 1.0 if hi_ else x)
+            k = np.int64(np.floor(x))
+            k = n - 2 if k > n - 2 else k
+            w[p] = x - k
+            ia[p] = k * stride
+            ib[p] = (k + 1) * stride
+            e[p] = ex
+
+
+@numba.njit(cache=True)
+def _interp3_v(V, shape, lo, dx, periodic, pts, out, excess, I, W):
+    """:func:`_interp` of the flat three-axis table ``V`` at ``pts`` in two passes (issue 10): the
+    per-axis set-up of every point first (:func:`_axis_pass`, vectorised), then the eight corner
+    gathers; the products and sums in :func:`_interp`'s order, so the values are bit for bit its
+    own (tested). ``I`` (6, P) int64 and ``W`` (6, P): scratch."""
+    n0, n1, n2 = shape[0], shape[1], shape[2]
+    P = pts.shape[0]
+    _axis_pass(pts, 0, lo[0], dx[0], n0, periodic[0], n1 * n2, I[0], I[1], W[0], W[3])
+    _axis_pass(pts, 1, lo[1], dx[1], n1, periodic[1], n2, I[2], I[3], W[1], W[4])
+    _axis_pass(pts, 2, lo[2], dx[2], n2, periodic[2], 1, I[4], I[5], W[2], W[5])
+    a0, b0, a1, b1, a2, b2 = I[0], I[1], I[2], I[3], I[4], I[5]
+    w0, w1, w2, e0, e1, e2 = W[0], W[1], W[2], W[3], W[4], W[5]
+    for p in range(P):
+        u0, v0 = 1.0 - w0[p], w0[p]
+        u1, v1 = 1.0 - w1[p], w1[p]
+        u2, v2 = 1.0 - w2[p], w2[p]
+        A0, B0, A1, B1, A2, B2 = a0[p], b0[p], a1[p], b1[p], a2[p], b2[p]
+        s = 0.0
+        s += ((1.0 * u0) * u1) * u2 * V[A0 + A1 + A2]
+        s += ((1.0 * v0) * u1) * u2 * V[B0 + A1 + A2]
+        s += ((1.0 * u0) * v1) * u2 * V[A0 + B1 + A2]
+        s += ((1.0 * v0) * v1) * u2 * V[B0 + B1 + A2]
+        s += ((1.0 * u0) * u1) * v2 * V[A0 + A1 + B2]
+        s += ((1.0 * v0) * u1) * v2 * V[B0 + A1 + B2]
+        s += ((1.0 * u0) * v1) * v2 * V[A0 + B1 + B2]
+        s += ((1.0 * v0) * v1) * v2 * V[B0 + B1 + B2]
+        out[p] = s
+        excess[p] = (0.0 + e0[p]) + e1[p] + e2[p]
+
+
 def interp_table(V, lo, dx, periodic, pts):
     """Multilinear interpolation of ``V`` at ``pts`` (P, d): ``(values, squared_excess)``.
 
@@ -197,9 +261,54 @@ def blend_cells(arr, corners, weights):
     return out
 
 
-@numba.njit(cache=True)
+_TWO_PI = 2.0 * np.pi
+
+
+@numba.njit(cache=True, inline="always")
 def _wrap_pi(a):
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    """``(a + pi) % (2 pi) - pi`` (Python's floor modulo) without the ``fmod`` call: the same
+    value bit for bit wherever ``|a + pi| < 4 pi`` (there ``fmod`` subtracts at most one ``2 pi``,
+    exactly as the one subtraction here, Sterbenz), and within rounding beyond; branch-free, so
+    the candidate loop it sits in can vectorise."""
+    v = a + np.pi
+    r = v - _TWO_PI * np.floor(v / _TWO_PI)
+    r = r + _TWO_PI if r < 0.0 else r
+    r = r - _TWO_PI if r >= _TWO_PI else r
+    return r - np.pi
+
+
+# sin / cos on |r| <= pi / 4 (minimax coefficients of the classical fdlibm kernels, |error| < 1 ulp
+# there) with Cody-Waite reduction by pi / 2 in two parts (pi / 2 = _PIO2_1 + _PIO2_1T, the first
+# with 33 significant bits, so q _PIO2_1 is exact for |q| < 2^20)
+_PIO2_1 = 1.57079632673412561417e+00
+_PIO2_1T = 6.07710050650619224932e-11
+_INV_PIO2 = 6.36619772367581382433e-01
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
+@numba.njit(cache=True)
+def sincos_many(x, s_out, c_out):
+    """``s_out[k], c_out[k] = sin(x[k]), cos(x[k])`` for ``|x| < 1e5`` in straight-line arithmetic
+    (no libm call: the loop vectorises, about 1 ns a value against 7 ns for each libm call here);
+    within 2 ulp of ``math.sin`` / ``math.cos`` (tested). Issue 10: the linear-regime core's
+    coupling needs both at every candidate's heading error."""
+    for k in range(x.shape[0]):
+        a = x[k]
+        q = np.floor(a * _INV_PIO2 + 0.5)
+        r = (a - q * _PIO2_1) - q * _PIO2_1T
+        z = r * r
+        sn = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+        hz = 0.5 * z
+        w = 1.0 - hz
+        cs = w + (((1.0 - w) - hz) + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6))))))
+        n = np.int64(q) & 3
+        sw = sn if (n & 1) == 0 else cs
+        cw = cs if (n & 1) == 0 else sn
+        s_out[k] = -sw if (n & 2) != 0 else sw
+        c_out[k] = -cw if ((n + 1) & 2) != 0 else cw
 
 
 @numba.njit(cache=True)
@@ -226,7 +335,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
     ``ws``: the workspace of :func:`workspace` (bound once per mission: no allocation per step).
     ``VU3`` ``(M, N, 3)``: ``Vstack``, ``uopt_u`` and ``uopt_r`` interleaved (three-axis tables;
-    read with one set of weights, the same values as three reads); ``(0, 0, 3)`` to read them apart.
+    read with one set of weights, the same values as three reads); ``(M, N, 1)``, ``V`` alone, when
+    ``Pu = Pr = 0`` (the core's read: a third of the memory); ``(0, 0, 3)`` to read them apart.
     ``ends_flat``, ``Vstack``, ``uopt_*`` and ``VU3`` may be stored in float32 (the controller's
     ``table_dtype``, issue 10: half the memory); every sum and product is float64.
     ``drift`` (2,): the water current's displacement over the step, ``(c - c_table) Delta``, added
@@ -236,7 +346,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ``Pq`` ``(M, 6, 6)``: the six-state cores of the linear-regime read (docs/design.md 7.2), added
     per mode as ``mscale[m] x' P x`` at ``x = (z - shift, u - U, v, r - omega)``, with the
     position-velocity block taking the slot-frame velocity error ``R(e_psi) (u, v) - (U, 0)`` in
-    those coordinates when ``coupling`` is 1 (body-frame deviations when 0); ``(0, 6, 6)``: none.
+    those coordinates when ``coupling`` is 1 (body-frame deviations when 0; 2: as 1 with libm's
+    ``cos`` / ``sin`` instead of :func:`sincos_many`, for the few plans of the refinement, whose
+    central differences would amplify the last-bit differences); ``(0, 6, 6)``: none.
     ``obstacles``: the packed grown obstacles of :func:`reachmpc.reachset.step_kernels.pack_obstacles`;
     a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
     number of candidates so rejected.
@@ -253,6 +365,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ep0 = _wrap_pi(state[2] - s0[2])
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z, q1s, E, vsum, wu, wr, zm, val, ex, tmp = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8], ws[9]
+    ang, sne, cse = ws[11][:K], ws[12][:K], ws[13][:K]
     zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
     E[:] = 0.0
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
@@ -280,6 +393,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         z[k, 0] = ea
         z[k, 1] = ec
         z[k, 2] = ep
+        ang[k] = ep
         for a in range(3, d):
             z[k, a] = e[zcols[a]]
     M = Vstack.shape[0]
@@ -297,7 +411,12 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             for b in range(3, d):
                 zm[k, b] = z[k, b]
         if VU3.shape[0] == M and d == 3:  # V, u*_u, u*_r interleaved: one weight set, one gather
-            _interp3_multi(VU3[m], shape, lo, dx, periodic, zm, val, tmp, ex, wu, wr, vel)
+            if vel and VU3.shape[2] < 3:
+                raise ValueError("fused_costs: VU3 holds V alone (M, N, 1) but the velocity term is on")
+            if VU3.shape[2] == 1:  # V alone: the two-pass read
+                _interp3_v(VU3[m].reshape(-1), shape, lo, dx, periodic, zm, val, ex, ws[14], ws[15])
+            else:
+                _interp3_multi(VU3[m], shape, lo, dx, periodic, zm, val, tmp, ex, wu, wr, vel)
             for k in range(K):
                 vsum[k] += (val[k] + outside_weight * ex[k]) / a
                 excess[k] += ex[k]
@@ -314,6 +433,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             for k in range(K):
                 wr[k] += tmp[k]
     if Pq.shape[0] == M:  # the linear-regime core (lqr_core, design 7.2): + a x' P6 x per mode
+        if coupling == 1:  # cos / sin of every heading error at once (vectorised, sincos_many)
+            sincos_many(ang, sne, cse)
         for m in range(M):
             a = mscale[m]
             P = Pq[m]
@@ -324,8 +445,11 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 x3 = world[k, 3] - s1[3] - cshift[1]
                 x4 = world[k, 4] - s1[4]
                 x5 = world[k, 5] - s1[5]
-                if coupling == 1:  # slot-frame velocity error in the position-velocity coupling
-                    ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
+                if coupling >= 1:  # slot-frame velocity error in the position-velocity coupling
+                    if coupling == 1:
+                        ce, se = cse[k], sne[k]
+                    else:
+                        ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
                     uu, vv = world[k, 3], world[k, 4]
                     y3 = uu * ce - vv * se - s1[3] - cshift[1]
                     y4 = uu * se + vv * ce - s1[3] * x2
@@ -370,9 +494,11 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
 def workspace(K: int, d: int) -> tuple:
     """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
-    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel``."""
+    a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos`` and the
+    two-pass read's corner offsets (6, K) and weights (6, K)."""
     return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
-            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64))
+            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64),
+            np.empty(K), np.empty(K), np.empty(K), np.empty((6, K), np.int64), np.empty((6, K)))
 
 
 @numba.njit(cache=True)
@@ -416,6 +542,92 @@ def local_increment(z, Vbase, Va, Vb, wt, shape_t, lo_t, dx_t, per_t, shape, lo,
     return m
 
 
+@numba.njit(cache=True)
+def cell3(ax0, ax1, ax2, q0, q1, q2, idx, w):
+    """Corners (flat indices on the ``(n0, n1, n2)`` velocity grid) and multilinear weights of
+    ``(q0, q1, q2)``, zero-weight corners dropped, as :func:`reachmpc.reachset.kernels.cell_weights`.
+    Writes ``idx`` / ``w`` (8,); returns ``(count, clamped)``."""
+    n1, n2 = ax1.shape[0], ax2.shape[0]
+    k = np.empty(3, np.int64)
+    ws = np.empty(3)
+    clamped = False
+    for a in range(3):
+        ax = ax0 if a == 0 else (ax1 if a == 1 else ax2)
+        x = q0 if a == 0 else (q1 if a == 1 else q2)
+        n = ax.shape[0]
+        if n == 1:
+            k[a] = 0
+            ws[a] = 0.0
+            clamped |= x != ax[0]
+            continue
+        if x < ax[0] or x > ax[n - 1]:
+            clamped = True
+        xc = min(max(x, ax[0]), ax[n - 1])
+        j = np.searchsorted(ax, xc, side="right") - 1
+        j = min(max(j, 0), n - 2)
+        k[a] = j
+        ws[a] = (xc - ax[j]) / (ax[j + 1] - ax[j])
+    cnt = 0
+    lens = (ax0.shape[0], n1, n2)
+    for c in range(8):
+        wt = 1.0
+        i0 = i1 = i2 = 0
+        for a in range(3):
+            bit = (c >> a) & 1
+            if lens[a] == 1:
+                if bit:
+                    wt = 0.0
+                ix = 0
+            else:
+                ix = k[a] + bit
+                wt *= ws[a] if bit else 1.0 - ws[a]
+            if a == 0:
+                i0 = ix
+            elif a == 1:
+                i1 = ix
+            else:
+                i2 = ix
+        if wt > 0.0:
+            idx[cnt] = (i0 * n1 + i1) * n2 + i2
+            w[cnt] = wt
+            cnt += 1
+    return cnt, clamped
+
+
+@numba.njit(cache=True)
+def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
+    """``n`` steps ``Delta`` of the reach-table flow map from the full state ``x`` (6,): candidate
+    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints; ``drift``
+    (2,): the current's displacement per step. Writes the final state to ``out`` (6,) (``x``
+    itself when ``n = 0``)."""
+    idx = np.empty(8, np.int64)
+    w = np.empty(8)
+    for m in range(6):
+        out[m] = x[m]
+    for step in range(n):
+        kk = k_first if step == 0 else k_then
+        cnt, _ = cell3(ax0, ax1, ax2, out[3], out[4], out[5], idx, w)
+        b0 = b1 = b2 = b3 = b4 = b5 = 0.0
+        for c in range(cnt):
+            e = ends_flat[idx[c], kk]
+            wc = w[c]
+            b0 += wc * e[0]
+            b1 += wc * e[1]
+            b2 += wc * e[2]
+            b3 += wc * e[3]
+            b4 += wc * e[4]
+            b5 += wc * e[5]
+        cs, sn = np.cos(out[2]), np.sin(out[2])
+        px, py, pp = out[0], out[1], out[2]
+        out[0] = px + cs * b0 - sn * b1 + drift[0]
+        out[1] = py + sn * b0 + cs * b1 + drift[1]
+        out[2] = pp + b2
+        out[3] = b3
+        out[4] = b4
+        out[5] = b5
+    return out
+
+
 # numba's cache does not follow calls into other modules: the kernels fused_costs calls live here,
 # so editing one recompiles its callers. Packed obstacles: reachmpc.reachset.step_kernels.pack_obstacles.
 @numba.njit(cache=True, inline="always")
@@ -447,10 +659,13 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
     for k in range(world.shape[0]):
         ex, ey = world[k, 0], world[k, 1]
         mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
-        # where the endpoint coasts in `lookahead` seconds (its world velocity held)
-        cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
-        lx = ex + lookahead * (cp * world[k, 3] - sp * world[k, 4])
-        ly = ey + lookahead * (sp * world[k, 3] + cp * world[k, 4])
+        # where the endpoint coasts in `lookahead` seconds (its world velocity held): within
+        # `rad` of the endpoint (margin for rounding), so its cos / sin are computed only for a
+        # candidate whose endpoint comes that near a box (the same decisions, issue 10)
+        u, v = world[k, 3], world[k, 4]
+        rad = lookahead * math.sqrt(u * u + v * v) * (1.0 + 1e-9) + 1e-9
+        trig = False
+        lx = ly = 0.0
         for p in range(P):
             b0, b1, b2, b3 = box[p, 0], box[p, 1], box[p, 2], box[p, 3]
             hit = False
@@ -458,10 +673,33 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
                 hit = _inside(xy, ptr, owner, p, ex, ey)
             if not hit and b0 <= mx <= b2 and b1 <= my <= b3:
                 hit = _inside(xy, ptr, owner, p, mx, my)
-            if not hit and lookahead > 0.0 and b0 <= lx <= b2 and b1 <= ly <= b3:
-                hit = _inside(xy, ptr, owner, p, lx, ly)
+            if (not hit and lookahead > 0.0 and b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad):
+                if not trig:
+                    cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
+                    lx = ex + lookahead * (cp * u - sp * v)
+                    ly = ey + lookahead * (sp * u + cp * v)
+                    trig = True
+                if b0 <= lx <= b2 and b1 <= ly <= b3:
+                    hit = _inside(xy, ptr, owner, p, lx, ly)
             if hit:
                 J[k] = np.inf
                 n += 1
                 break
     return n
+
+
+@numba.njit(cache=True)
+def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+               Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
+               lookahead, Pq, coupling):
+    """The online step's compiled part in one call (issue 10: one dispatch instead of three):
+    the velocity cells of ``state`` (:func:`cell3` on the axes ``ax0..2``, into ``cidx`` /
+    ``cwt``), :func:`fused_costs` over them (the remaining arguments are its own) and the argmin
+    of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k)``."""
+    cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
+    nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
+                       Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                       nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
+                       cshift, lookahead, Pq, coupling)
+    return nrej, clamped, np.argmin(J)
