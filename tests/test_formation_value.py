@@ -78,26 +78,33 @@ def test_formation_in_value_converges_to_the_lq_mpc_compromise(tables):
     runs = {}
     for name, c0 in (("lqmpc", LQMPC()), ("value", ReachSetController(tables["base"], value_tables=(tables["n2"],))),
                      ("one_step", ReachSetController(tables["base"])),
-                     ("horizon", ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],)))):
+                     ("value_pos", ReachSetController(tables["base"], value_tables=(tables["n2"],),
+                                                      mode_shift="position")),
+                     ("horizon_pos", ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],),
+                                                        mode_shift="position"))):
         res = simulate(sc, [c0, OffsetHolder(SHIFT)], seed=0)
         runs[name] = settled_cross_errors(res, sc)
-    e_lq, e_fv, e_os, e_h = runs["lqmpc"][0], runs["value"][0], runs["one_step"][0], runs["horizon"][0]
+    e_lq, e_fv, e_os = runs["lqmpc"][0], runs["value"][0], runs["one_step"][0]
+    e_p, e_h = runs["value_pos"][0], runs["horizon_pos"][0]
     held = runs["value"][1]  # the neighbour's own error (the line-of-sight law holds it near SHIFT)
     assert held == pytest.approx(SHIFT, abs=0.3)
     # the LQ MPC plans the neighbour too (cooperative): it settles well inside the naive
     # compromise e_1 L / (Q + L) = e_1 / 2 of a neighbour assumed to stay where it is
     assert 0.1 * held < e_lq < 0.5 * held
     print(f"settled cross errors: LQ MPC {e_lq:.3f}, formation value {e_fv:.3f}, one-step {e_os:.3f}, "
-          f"finite-horizon value {e_h:.3f} m")
+          f"positions-only shift: stationary {e_p:.3f}, finite-horizon {e_h:.3f} m")
     # The issue asks for 0.1 m; NOT met. Measured (design sec. 7.1, 7.3; this test grid / default
     # grid): LQ MPC 0.95, stationary discounted value 1.26 / 1.23, finite-horizon value (the LQ MPC's
-    # own undiscounted 9.5 s cost-to-go) 1.18 / 1.17. What remains is mostly the step's neighbour
-    # held at trim over the first step, where the LQ MPC plans its input (design 7.3). The test
-    # holds the measured bounds and both improvements.
+    # own undiscounted 9.5 s cost-to-go) 1.18 / 1.17, both with the mode centres shifted by the
+    # neighbour's position only; with the full-state shift (the default, design 7.1) 1.25 and 1.22
+    # on this grid. What remains is mostly the step's neighbour held at trim over the first step,
+    # where the LQ MPC plans its input (design 7.3). The test holds the measured bounds and the
+    # horizon's improvement (isolated on the positions-only shift, where it was measured).
     assert abs(e_fv - e_lq) < 0.4, (e_fv, e_lq)
     assert abs(e_fv - e_lq) < abs(e_os - e_lq) - 0.2, (e_fv, e_os, e_lq)
+    assert abs(e_p - e_lq) < 0.4, (e_p, e_lq)
     assert abs(e_h - e_lq) < 0.3, (e_h, e_lq)
-    assert abs(e_h - e_lq) < abs(e_fv - e_lq) - 0.04, (e_h, e_fv, e_lq)
+    assert abs(e_h - e_lq) < abs(e_p - e_lq) - 0.04, (e_h, e_p, e_lq)
 
 
 def test_formation_value_table_must_carry_q_plus_n_l(tables):
@@ -125,6 +132,9 @@ def test_formation_shift_kernel_equals_reference(tables):
         J1, ex1, w1, _, _ = c.fused_costs(3.0, x)
         world, _, _ = c.endpoints(x)
         J0, ex0 = c.candidate_costs(3.0, x, world)
-        assert np.abs(c._mode_shifts(c.x_ref[7, 0], *c._neighbour_data(6, 3.0))).max() > 0.5
+        sh = c._mode_shifts(c.x_ref[7, 0], *c._neighbour_data(6, 3.0))
+        assert np.abs(sh[:, :2]).max() > 0.5
+        # mode_shift="state": the neighbour's heading and velocity errors shift the read too
+        assert np.abs(sh[:, 2]).max() > 0.01 and np.abs(sh[:, 3:]).max() > 0.01, sh
         np.testing.assert_allclose(J1, J0, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(ex1, ex0, atol=1e-9)

@@ -115,7 +115,7 @@ class ReachSetController(Controller):
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
-                 image_weight: float = 1.0, image_margin: float = 0.0):
+                 image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state"):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -134,6 +134,12 @@ class ReachSetController(Controller):
         self.table_dtype = table_dtype
         self.obstacle_lookahead = bool(obstacle_lookahead)
         self.lqr_core = bool(lqr_core)
+        # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
+        # slot-frame errors: "state" (position, heading and velocities: the derivation's full
+        # error), "position" (positions only, neighbours at their slots' heading and speed: before)
+        if mode_shift not in ("state", "position"):
+            raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
+        self.mode_shift = mode_shift
         self.background_updates = bool(background_updates)
         self.update_latency = update_latency
         self._worker = None
@@ -211,8 +217,9 @@ class ReachSetController(Controller):
         # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
         nn = len(self.nbrs)
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
-        self._zero_shifts = np.zeros((len(self.mode_tables), 2))
-        self._shifts = np.empty((len(self.mode_tables), 2))
+        self._nbr_err = np.zeros((nn, 4))  # predicted heading and velocity errors (mode_shift)
+        self._zero_shifts = np.zeros((len(self.mode_tables), 6))
+        self._shifts = np.zeros((len(self.mode_tables), 6))
         self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
         self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
         self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
@@ -423,8 +430,10 @@ class ReachSetController(Controller):
         return base
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
-        """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 2)``, slot frame at ``t + Delta``:
-        ``e~_j`` is neighbour ``j``'s predicted position plus ``d^ij`` in this vehicle's slot frame."""
+        """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 6)``, slot frame at ``t + Delta``:
+        ``e~_j`` is neighbour ``j``'s predicted position plus ``d^ij`` in this vehicle's slot frame
+        (columns 0-1) and, with ``mode_shift="state"``, its predicted heading and velocity errors
+        about its own slot (columns 2-5, :meth:`_neighbour_data`; zero with ``"position"``)."""
         if not self.formation_value or len(nbr_pos) == 0:
             return self._zero_shifts
         c, s = math.cos(s1[2]), math.sin(s1[2])
@@ -436,36 +445,66 @@ class ReachSetController(Controller):
             qx, qy = px + dx - sx, py + dy - sy
             et[a, 0] = c * qx + s * qy
             et[a, 1] = -s * qx + c * qy
-        return np.matmul(self._neg_coef, et, out=self._shifts)
+        np.matmul(self._neg_coef, et, out=self._shifts[:, :2])
+        if self.mode_shift == "state":
+            np.matmul(self._neg_coef, self._nbr_err, out=self._shifts[:, 2:])
+        return self._shifts
 
     def _neighbour_data(self, k_ref, t):
         """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
-        ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step)."""
+        ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step); with
+        ``mode_shift="state"`` also its predicted heading and velocity errors about its slot into
+        ``_nbr_err`` ``(n_nbrs, 4)`` (relaxed like the position, :meth:`_relax`)."""
         pos, dd = self._nbr_pos, self._nbr_d
+        full = self.mode_shift == "state" and self.formation_value
         for a, j in enumerate(self.nbrs):
-            pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T)
+            pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
             dd[a] = self.d_ref[j][k_ref + 1]
         return pos, dd
 
-    def _neighbour_position(self, j, k_ref, t_target):
+    def _neighbour_position(self, j, k_ref, t_target, err=None):
         """Predicted position of neighbour ``j`` at ``t_target`` (seed sec. 2.3, step 3).
 
         With data: the neighbour's last state, run forward by its shared plan for one step and by
         trim afterwards, through the same reach-table flow map the controller uses (exact for the
         table's candidates; :func:`reachmpc.reachset.step_kernels.flow_steps`, compiled). Without
-        prediction: the stale position. Without any data: its slot.
+        prediction: the stale state. Without any data: its slot. ``err`` (4,), when given, receives
+        the predicted heading and velocity errors about the slot ``x_ref[k_ref, j]`` (zero without
+        data), relaxed like the position when stale (:meth:`_relax`).
         """
         m = self.models[j]
         if not (self.comm and m.stamp is not None):
+            if err is not None:
+                err[:] = 0.0
             return self.x_ref[k_ref, j, :2]
         if not self.predict:
-            return m.state[:2]
-        n = int(round((t_target - m.stamp) / self.T))
-        if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
-            return self._relax(m.predict(t_target)[:2], k_ref, j, t_target - m.stamp)  # another period (LQ MPC)
-        k0 = self._nbr_k.get(j, self.k_trim)
-        x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
-        return self._relax(x[:2], k_ref, j, t_target - m.stamp)  # copied into the caller's buffer
+            x, age = m.state, 0.0
+        else:
+            n = int(round((t_target - m.stamp) / self.T))
+            if m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
+                x = m.predict(t_target)  # another period (LQ MPC)
+            else:
+                k0 = self._nbr_k.get(j, self.k_trim)
+                x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
+            age = t_target - m.stamp
+        if err is not None:
+            slot = self.x_ref[k_ref, j]
+            f = self._relax_factor(age)
+            err[0] = f * (((x[2] - slot[2]) + math.pi) % (2.0 * math.pi) - math.pi)
+            err[1] = f * (x[3] - slot[3])
+            err[2] = f * (x[4] - slot[4])
+            err[3] = f * (x[5] - slot[5])
+        if not self.predict:
+            return x[:2]
+        return self._relax(x[:2], k_ref, j, age)  # copied into the caller's buffer
+
+    def _relax_factor(self, age) -> float:
+        """The factor :meth:`_relax` applies to a predicted error of data ``age`` seconds old."""
+        grace = 2.0 * self.T
+        if not self.relax_stale or age <= grace + 1e-9:
+            return 1.0
+        lam = self.table.discount or 1.0 / (self.table.spec.N_p * self.T)
+        return math.exp(-lam * (age - grace))
 
     def _relax(self, pos, k_ref, j, age):
         """Stale data (older than the shared plan's step plus one period, e.g. a dropout): the
@@ -474,12 +513,11 @@ class ReachSetController(Controller):
         is relaxed toward the slot as ``exp(-lambda (age - 2 T))``, ``lambda`` the value's discount
         rate (its horizon ``1 / lambda = N_p T``): derived from the table, not tuned. An undiscounted
         finite-horizon table (design 7.3) uses the same ``1 / (N_p T)``."""
-        grace = 2.0 * self.T
-        if not self.relax_stale or age <= grace + 1e-9:
+        f = self._relax_factor(age)
+        if f == 1.0:
             return pos
         slot = self.x_ref[k_ref, j, :2]
-        lam = self.table.discount or 1.0 / (self.table.spec.N_p * self.T)
-        return slot + (pos - slot) * math.exp(-lam * (age - grace))
+        return slot + (pos - slot) * f
 
     def _read_inbox(self, inbox):
         for msg in inbox:
@@ -587,8 +625,9 @@ class ReachSetController(Controller):
         self._speed_group(s1)
         for m, (tm, a) in enumerate(zip(self._cur_tables, self.mode_scale)):
             zl = z.copy()  # where mode m's value is read: P_ii (e - c_mu) (design sec. 7.1)
-            zl[:, :2] -= shifts[m]
-            zl[:, 2] -= cshift[0]  # the current's crab angle (_current_shift)
+            zl[:, :2] -= shifts[m, :2]
+            zl[:, 2] -= cshift[0] + shifts[m, 2]  # the current's crab angle (_current_shift)
+            zl[:, 3:] -= shifts[m, list(tb.state_cols)[3:]]  # full6 / yaw4: the velocity axes
             zl[:, :3] *= a
             if self.lqr_core:  # residual read plus the six-state core (design 7.2)
                 from reachmpc.reachset.lqr_core import residual_table
@@ -597,13 +636,15 @@ class ReachSetController(Controller):
                 P6 = self._cores(s1)[m]
                 v, ex = interp_table(D, tm.lo, tm.dx, tm.periodic, zl)
                 v = v + tm.outside_weight * ex
-                x = np.column_stack([z[:, 0] - shifts[m, 0], z[:, 1] - shifts[m, 1], z[:, 2] - cshift[0],
-                                     world[:, 3] - s1[3] - cshift[1], world[:, 4] - s1[4], world[:, 5] - s1[5]])
+                sh = shifts[m]
+                x = np.column_stack([z[:, 0] - sh[0], z[:, 1] - sh[1], z[:, 2] - cshift[0] - sh[2],
+                                     world[:, 3] - s1[3] - cshift[1] - sh[3], world[:, 4] - s1[4] - sh[4],
+                                     world[:, 5] - s1[5] - sh[5]])
                 y = x.copy()  # the position-velocity coupling's velocity error (_coupling)
                 if self._coupling(t):
                     ce, se = np.cos(z[:, 2]), np.sin(z[:, 2])
-                    y[:, 3] = world[:, 3] * ce - world[:, 4] * se - s1[3] - cshift[1]
-                    y[:, 4] = world[:, 3] * se + world[:, 4] * ce - s1[3] * x[:, 2]
+                    y[:, 3] = world[:, 3] * ce - world[:, 4] * se - s1[3] - cshift[1] - sh[3]
+                    y[:, 4] = world[:, 3] * se + world[:, 4] * ce - s1[3] * x[:, 2] - sh[4]
                 p, n = x[:, :3], x[:, 3:]
                 q = (np.einsum("ki,ij,kj->k", p, P6[:3, :3], p) + 2.0 * np.einsum("ki,ij,kj->k", p, P6[:3, 3:], y[:, 3:])
                      + np.einsum("ki,ij,kj->k", n, P6[3:, 3:], n))

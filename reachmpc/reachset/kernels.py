@@ -328,7 +328,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     columns of the 6-state slot-frame error that are the table's axes (first three always
     ``0, 1, 2``; ``3, 4, 5`` full6, ``5`` yaw4). ``Vstack`` / ``uopt_u`` / ``uopt_r`` ``(M, N)``:
     one flattened table per cooperative mode (docs/design.md sec. 7.1), mode ``m`` read at
-    ``mscale[m] (z - mshift[m])`` (position shift ``(M, 2)``, scale on the first three axes) and
+    ``mscale[m] (z - mshift[m])`` (``mshift`` ``(M, 6)``: the mode centre's position, heading and
+    velocity errors, the last three on the velocity axes of a full6 / yaw4 table; scale on the first
+    three axes) and
     weighted ``1 / mscale[m]``; one mode with scale 1 and no shift is the plain table; the
     tracking term at ``z``; ``Tf`` weighs the endpoint formation term (``T``, or ``T / 2`` when
     the value carries the formation term: the trapezoid, like the tracking term).
@@ -407,9 +409,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         for k in range(K):
             zm[k, 0] = a * (z[k, 0] - mshift[m, 0])
             zm[k, 1] = a * (z[k, 1] - mshift[m, 1])
-            zm[k, 2] = a * (z[k, 2] - cshift[0])
+            zm[k, 2] = a * (z[k, 2] - (cshift[0] + mshift[m, 2]))
             for b in range(3, d):
-                zm[k, b] = z[k, b]
+                zm[k, b] = z[k, b] - mshift[m, zcols[b]]
         if VU3.shape[0] == M and d == 3:  # V, u*_u, u*_r interleaved: one weight set, one gather
             if vel and VU3.shape[2] < 3:
                 raise ValueError("fused_costs: VU3 holds V alone (M, N, 1) but the velocity term is on")
@@ -441,18 +443,18 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
             for k in range(K):
                 x0 = z[k, 0] - mshift[m, 0]
                 x1 = z[k, 1] - mshift[m, 1]
-                x2 = z[k, 2] - cshift[0]
-                x3 = world[k, 3] - s1[3] - cshift[1]
-                x4 = world[k, 4] - s1[4]
-                x5 = world[k, 5] - s1[5]
+                x2 = z[k, 2] - cshift[0] - mshift[m, 2]
+                x3 = world[k, 3] - s1[3] - cshift[1] - mshift[m, 3]
+                x4 = world[k, 4] - s1[4] - mshift[m, 4]
+                x5 = world[k, 5] - s1[5] - mshift[m, 5]
                 if coupling >= 1:  # slot-frame velocity error in the position-velocity coupling
                     if coupling == 1:
                         ce, se = cse[k], sne[k]
                     else:
                         ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
                     uu, vv = world[k, 3], world[k, 4]
-                    y3 = uu * ce - vv * se - s1[3] - cshift[1]
-                    y4 = uu * se + vv * ce - s1[3] * x2
+                    y3 = uu * ce - vv * se - s1[3] - cshift[1] - mshift[m, 3]
+                    y4 = uu * se + vv * ce - s1[3] * x2 - mshift[m, 4]
                     q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2
                          + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2) + x1 * P[1, 2] * x2)
                          + 2.0 * (x0 * (P[0, 3] * y3 + P[0, 4] * y4 + P[0, 5] * x5)
