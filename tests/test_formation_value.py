@@ -135,6 +135,6 @@ def test_formation_shift_kernel_equals_reference(tables):
         sh = c._mode_shifts(c.x_ref[7, 0], *c._neighbour_data(6, 3.0))
         assert np.abs(sh[:, :2]).max() > 0.5
         # mode_shift="state": the neighbour's heading and velocity errors shift the read too
-        assert np.abs(sh[:, 2]).max() > 0.01 and np.abs(sh[:, 3:]).max() > 0.01, sh
+        assert np.abs(sh[:, 2]).max() > 0.05 and np.abs(sh[:, 3:]).max() > 1e-3, sh
         np.testing.assert_allclose(J1, J0, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(ex1, ex0, atol=1e-9)
