@@ -187,17 +187,19 @@ def coupled_lqr(d, lam, ubound):
     return dyn, P, B, R
 
 
-def lqr_errors(d, n, lam, ubound, hamiltonian, tol=1e-2):
-    """Mean and max of |V - x'Px| / x'Px on the inner half-box [-0.5, 0.5]^d of [-1, 1]^d (nodes
-    where x'Px is at least 5 % of its largest value there: at the origin both vanish)."""
+def lqr_errors(d, n, lam, ubound, hamiltonian, tol=1e-2, boundary="linear", half=0.5, dtype="float32"):
+    """Mean and max of |V - x'Px| / x'Px on the inner box [-half, half]^d of [-1, 1]^d (nodes
+    where x'Px is at least 5 % of its largest value there: at the origin both vanish).
+    ``boundary="quadratic"``: ghost cells that follow the Riccati quadratic itself."""
     dyn, P, B, R = coupled_lqr(d, lam, ubound)
-    grid = hjb.Grid.from_bounds([-1.0] * d, [1.0] * d, [n] * d)
+    far = (P, np.zeros(d)) if boundary == "quadratic" else None
+    grid = hjb.Grid.from_bounds([-1.0] * d, [1.0] * d, [n] * d, boundary=boundary, far_field=far)
     X = grid.states()
     exact = np.einsum("...i,ij,...j->...", X, P, X)
-    inner = np.all(np.abs(X) <= 0.5, axis=-1)
+    inner = np.all(np.abs(X) <= half, axis=-1)
     # the unconstrained LQR input never reaches the bound on the box (the exact solution holds)
     assert np.max(np.abs(X.reshape(-1, d) @ (B.T @ P).T / R)) < ubound
-    s = hjb.SolverSettings(scheme="eno2", rk_order=2, hamiltonian=hamiltonian)
+    s = hjb.SolverSettings(scheme="eno2", rk_order=2, hamiltonian=hamiltonian, dtype=dtype)
     sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -60.0], settings=s, discount=lam, converge_tol=tol)
     assert sol.converged
     sel = inner & (exact >= 0.05 * np.max(exact[inner]))
@@ -209,6 +211,62 @@ def test_lqr_4_state_local_local_lf_small_grid():
     # Default-run check of the 4-state path on 11^4; the 21^4 goal is the slow test below.
     mean, mx = lqr_errors(4, 11, lam=0.5, ubound=8.0, hamiltonian="local_local_lf")
     assert mean < 0.01 and mx < 0.01, (mean, mx)  # measured 8e-4, 2.3e-3 (local_lf: 0.90, 2.8)
+
+
+def test_lqr_4_state_quadratic_boundary_is_exact():
+    # Ghost cells that continue V with the shape of x'Px (V - x'Px constant across the ends): V = x'Px
+    # is then a fixed point of the discrete scheme (ENO2 is exact on quadratics, so p^- = p^+ and the
+    # LF dissipation vanishes), and the solve reproduces the Riccati value on the WHOLE box, even
+    # with the dissipative local LF that is off by 90 % with linear ghosts (test above).
+    # (float64, stopped at |dV/dt| <= 1e-8: the error left is the stopping rule's)
+    mean, mx = lqr_errors(4, 11, lam=0.5, ubound=8.0, hamiltonian="local_lf", boundary="quadratic", half=1.0,
+                          tol=1e-8, dtype="float64")
+    assert mx < 1e-6, (mean, mx)
+
+
+def _bounded_double_integrator(boundary, n=41, lam=0.1, chunks=100):
+    """``x1' = x2, x2' = u, |u| <= 1``, ``l = x1^2 + 0.1 x2^2 + 0.5 u^2`` on [-2, 2] x [-1, 1]:
+    the actuator bound binds near the box, so V is not quadratic there, and at the ends the flow
+    leaves the box. Returns the relative residual of each 2 s chunk (precompute's definition) and
+    the last chunks' change at the node that moves most."""
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    P = scipy.linalg.solve_continuous_are(A - 0.5 * lam * np.eye(2), B, np.diag([1.0, 0.1]), np.diag([0.5]))
+    grid = hjb.Grid.from_bounds([-2.0, -1.0], [2.0, 1.0], [n, n], boundary=boundary,
+                                far_field=(P, [0.0, 0.0]) if boundary == "quadratic" else None)
+    dyn = hjb.ControlAffineDynamics(lambda x: jnp.stack([x[..., 1], 0 * x[..., 0]], -1), B, [-1.0], [1.0], R=[0.5],
+                                    running_cost=lambda x: x[..., 0] ** 2 + 0.1 * x[..., 1] ** 2)
+    s = hjb.SolverSettings(scheme="minmod2", rk_order=2, hamiltonian="local_lf")
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape, np.float32), np.linspace(0.0, -2.0 * chunks, chunks + 1),
+                    settings=s, discount=lam)
+    V = np.asarray(sol.values, np.float64)
+    dV = np.diff(V, axis=0)
+    res = np.abs(dV).max(axis=(1, 2)) / (2.0 * lam * np.abs(V[1:]).max(axis=(1, 2)))
+    k = np.unravel_index(np.argmax(np.abs(dV[-1])), grid.shape)
+    return res, dV[-10:, k[0], k[1]]
+
+
+def test_quadratic_boundary_converges_where_linear_limit_cycles():
+    # Linear extrapolation at an end where the flow leaves: the end node's left and right
+    # derivatives coincide (no LF dissipation there) and its update is neutrally stable, damped by
+    # the discount alone; with the control switching it keeps a limit cycle (measured: residual
+    # 3.8e-4 .. 5.1e-4 from 16 s to 200 s, the node next to the corner (x1, x2) = (2, -1) changing
+    # sign chunk to chunk). V - x'Px held constant across the end: no ghost value depends on an
+    # interior node, the end update is damped, and the same solve settles to float32 round-off.
+    res_lin, osc = _bounded_double_integrator("linear")
+    res_q, _ = _bounded_double_integrator("quadratic")
+    assert res_lin[-40:].min() > 1e-4, res_lin[-40:]  # stalled for the last 80 s
+    assert np.sum(np.diff(np.sign(osc)) != 0) >= 3, osc  # oscillating, not a slow approach
+    assert res_q[-10:].max() < 1e-8, res_q[-10:]
+
+
+def test_quadratic_boundary_bad_input():
+    with pytest.raises(ValueError, match="far_field: a 'quadratic' boundary needs"):
+        hjb.Grid.from_bounds([0, 0], [1, 1], [5, 5], boundary="quadratic")
+    with pytest.raises(ValueError, match="far_field: expected a finite"):
+        hjb.Grid.from_bounds([0, 0], [1, 1], [5, 5], boundary="quadratic", far_field=(np.eye(3), [0, 0, 0]))
+    with pytest.raises(ValueError, match="pad_axis"):
+        hjb.pad_axis(jnp.zeros((4, 4)), 0, 2, hjb.BoundaryCondition.QUADRATIC)
 
 
 @pytest.mark.slow

@@ -31,12 +31,20 @@ class BoundaryCondition(enum.Enum):
         outside the domain (useful for reachable sets whose boundary must not leak in from outside).
     ``CONSTANT``
         Copy the end value (zero normal derivative).
+    ``QUADRATIC``
+        Continue ``V`` beyond the end with the shape of a known quadratic far field
+        ``q(x) = (x - c)' P (x - c)`` (the grid's ``far_field``): ``v[-k] = v[0] + q(x_{-k}) - q(x_0)``,
+        i.e. ``V - q`` is held constant across the end. Exact wherever ``V = q`` (a linear-quadratic
+        problem's Riccati value), and, unlike ``LINEAR``, a monotone boundary for the Lax-Friedrichs
+        scheme: no ghost value depends on an interior neighbour (docs/design.md 8.7). Applied by the
+        solver (:func:`reachmpc.hjb.schemes.differences`), which knows the node coordinates.
     """
 
     PERIODIC = "periodic"
     LINEAR = "linear"
     AWAY_FROM_ZERO = "away_from_zero"
     CONSTANT = "constant"
+    QUADRATIC = "quadratic"
 
     @classmethod
     def parse(cls, value, field: str = "boundary") -> "BoundaryCondition":
@@ -48,6 +56,9 @@ def pad_axis(v, axis: int, width: int, bc: BoundaryCondition):
     n = v.shape[axis]
     if width == 0:
         return v
+    if bc is BoundaryCondition.QUADRATIC:
+        raise ValueError("boundary: 'quadratic' ghost cells need the node coordinates and the grid's far field; "
+                         "they are applied inside hjb.solve, not by pad_axis")
     if bc is BoundaryCondition.PERIODIC:
         lo = lax.slice_in_dim(v, n - width, n, axis=axis)
         hi = lax.slice_in_dim(v, 0, width, axis=axis)

@@ -25,12 +25,17 @@ class Grid:
 
     Build it with :meth:`from_bounds`; the dataclass is frozen and hashable, so it can key JAX's
     compilation cache.
+
+    ``far_field``: ``(P, c)`` as nested tuples, the quadratic ``q(x) = (x - c)' P (x - c)`` whose
+    shape the ``QUADRATIC`` ghost cells continue (periodic coordinates of ``x - c`` wrapped into
+    ``[-period/2, period/2)``); required when an axis is ``QUADRATIC``, else ``None``.
     """
 
     lo: tuple[float, ...]
     hi: tuple[float, ...]
     shape: tuple[int, ...]
     boundary: tuple[BoundaryCondition, ...]
+    far_field: tuple | None = None
 
     def __post_init__(self):
         nd = len(self.shape)
@@ -48,6 +53,19 @@ class Grid:
                 raise ValueError(f"boundary: axis {i} entry {bc!r} is not a BoundaryCondition")
             if not isinstance(n, (int, np.integer)) or n < (2 if bc is BoundaryCondition.PERIODIC else 3):
                 raise ValueError(f"shape: axis {i} needs an integer node count >= 3 (>= 2 periodic), got {n!r}")
+        quad = any(bc is BoundaryCondition.QUADRATIC for bc in self.boundary)
+        if quad and self.far_field is None:
+            raise ValueError("far_field: a 'quadratic' boundary needs far_field=(P, c), the quadratic "
+                             "(x - c)' P (x - c) the ghost cells follow")
+        if self.far_field is not None:
+            try:
+                P = np.asarray(self.far_field[0], dtype=np.float64)
+                c = np.asarray(self.far_field[1], dtype=np.float64)
+            except (TypeError, ValueError, IndexError):
+                raise ValueError("far_field: expected (P, c), an (n, n) matrix and an n-vector") from None
+            if P.shape != (nd, nd) or c.shape != (nd,) or not (np.all(np.isfinite(P)) and np.all(np.isfinite(c))):
+                raise ValueError(f"far_field: expected a finite ({nd}, {nd}) matrix P and a {nd}-vector c, "
+                                 f"got shapes {P.shape} and {c.shape}")
 
     @classmethod
     def from_bounds(
@@ -57,12 +75,14 @@ class Grid:
         shape: Sequence[int],
         periodic: Sequence[int] = (),
         boundary: str | BoundaryCondition | Sequence = BoundaryCondition.LINEAR,
+        far_field=None,
     ) -> "Grid":
         """Grid on the box ``[lo, hi]`` with ``shape`` nodes.
 
         ``periodic`` lists the periodic axes (their upper bound is excluded). ``boundary`` is the
         condition for the other axes: one value for all, or one per axis (``"linear"``,
-        ``"away_from_zero"``, ``"constant"``, ``"periodic"``).
+        ``"away_from_zero"``, ``"constant"``, ``"quadratic"``, ``"periodic"``). ``far_field``:
+        ``(P, c)``, the quadratic the ``"quadratic"`` ghost cells follow (see the class docstring).
         """
         lo = tuple(float(v) for v in np.ravel(lo))
         hi = tuple(float(v) for v in np.ravel(hi))
@@ -79,7 +99,38 @@ class Grid:
             raise ValueError(f"boundary: give one condition or {nd} (one per axis), got {len(boundary)}")
         for p in periodic:
             boundary[p] = BoundaryCondition.PERIODIC
-        return cls(lo, hi, shape, tuple(boundary))
+        if far_field is not None:
+            try:
+                P = np.asarray(far_field[0], dtype=np.float64)
+                c = np.asarray(far_field[1], dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError, IndexError):
+                raise ValueError("far_field: expected (P, c), an (n, n) matrix and an n-vector") from None
+            far_field = (tuple(tuple(float(x) for x in row) for row in np.atleast_2d(P)), tuple(float(x) for x in c))
+        return cls(lo, hi, shape, tuple(boundary), far_field)
+
+    def far_field_slopes(self, states, xp=np):
+        """``(g, s)`` per axis for the ``QUADRATIC`` ghost cells at nodes ``states`` (shape
+        ``batch + (ndim,)``): along axis ``a`` with spacing ``h`` the far field's difference between
+        the points ``j + 1`` and ``j`` steps from a node ``x`` is ``g_a(x) + (2 j + 1) s_a``, with
+        ``g_a = h ((P + P') (x - c))_a`` and ``s_a = h^2 P_aa``. ``None`` for the other axes."""
+        P = np.asarray(self.far_field[0])
+        c = np.asarray(self.far_field[1])
+        z = []
+        for a in range(self.ndim):
+            d = states[..., a] - c[a]
+            if self.periodic[a]:
+                per = self.hi[a] - self.lo[a]
+                d = (d + 0.5 * per) % per - 0.5 * per
+            z.append(d)
+        out = []
+        for a, (h, bc) in enumerate(zip(self.spacings, self.boundary)):
+            if bc is not BoundaryCondition.QUADRATIC:
+                out.append(None)
+                continue
+            g = sum(h * float(P[a, b] + P[b, a]) * z[b] for b in range(self.ndim) if P[a, b] + P[b, a] != 0.0)
+            g = g if not isinstance(g, int) else xp.zeros_like(states[..., 0])
+            out.append((g, h * h * float(P[a, a])))
+        return out
 
     # ------------------------------------------------------------------ geometry
     @property

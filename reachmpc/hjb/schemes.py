@@ -56,7 +56,8 @@ def _minmod(a, b):
     return 0.5 * (jnp.sign(a) + jnp.sign(b)) * jnp.minimum(jnp.abs(a), jnp.abs(b))
 
 
-def differences(ext, base: int, size: int, stride: int, n: int, idx, bc, width: int, wrapped: bool = False):
+def differences(ext, base: int, size: int, stride: int, n: int, idx, bc, width: int, wrapped: bool = False,
+                ghost=None):
     """Undivided differences ``D[j] = v[node + j + 1] - v[node + j]``, ``j = -width..width-1``,
     along one axis, for the ``size`` entries of a row-major flattened table stored at
     ``ext[base : base + size]``.
@@ -68,9 +69,11 @@ def differences(ext, base: int, size: int, stride: int, n: int, idx, bc, width: 
     copy per axis). Beyond an axis end the ghost cells of :func:`~reachmpc.hjb.boundary.pad_axis`
     enter only through their differences, which are put in by selects among the ``D[j]``
     themselves: ``LINEAR`` repeats the end difference, ``CONSTANT`` gives 0, ``AWAY_FROM_ZERO``
-    the end difference's magnitude with the sign that moves away from zero, ``PERIODIC`` wraps
-    the neighbour values. ``wrapped``: the extra entries already hold the right neighbours (the
-    periodic wrap or another block's rows), no select.
+    the end difference's magnitude with the sign that moves away from zero, ``QUADRATIC`` the far
+    field's difference ``g + (2 j + 1) s`` (``ghost = (g, s)`` from :meth:`Grid.far_field_slopes`:
+    ``V - q`` constant beyond the end), ``PERIODIC`` wraps the neighbour values. ``wrapped``: the
+    extra entries already hold the right neighbours (the periodic wrap or another block's rows),
+    no select.
     """
     def sh(o):  # v[i + o]
         return lax.slice_in_dim(ext, base + o, base + o + size)
@@ -91,7 +94,16 @@ def differences(ext, base: int, size: int, stride: int, n: int, idx, bc, width: 
         hi_end = {b: jnp.sign(sh((n - 1 - b) * stride)) * jnp.abs(d) for b, d in hi_end.items()}
         lo_end = {b: -jnp.sign(sh(-b * stride)) * jnp.abs(d) for b, d in lo_end.items()}
     out = {}
+    if bc is BoundaryCondition.QUADRATIC:
+        if ghost is None:
+            raise ValueError("boundary: 'quadratic' needs the far field's slopes (ghost=(g, s))")
+        g0, s0 = ghost
     for j, d in D.items():
+        if bc is BoundaryCondition.QUADRATIC:
+            # both ends: the far field's own difference between the points j + 1 and j steps away
+            far = g0 + (2 * j + 1) * s0
+            out[j] = jnp.where((idx > n - 2 - j) | (idx < -j), far, d)
+            continue
         for b in range(n - 1 - j, n):  # i + j > n - 2
             if 0 <= b < n:
                 g = 0.0 if bc is BoundaryCondition.CONSTANT else hi_end[b]
@@ -169,6 +181,8 @@ def one_sided_derivatives(values, axis: int, dx: float, bc, scheme: Scheme):
     flat = values.reshape(-1)
     idx = (lax.iota(jnp.int32, flat.size) // stride) % shape[axis]
     floor = 1e-99 if values.dtype == jnp.float64 else 1e-18
+    if bc is BoundaryCondition.QUADRATIC:
+        raise ValueError("boundary: 'quadratic' ghost cells need the grid's far field; use hjb.solve")
     cut = max(scheme.half_width, shape[axis]) * stride  # room for the periodic wrap's shifts
     ext = jnp.pad(flat, (cut, cut))
     D = differences(ext, cut, flat.size, stride, shape[axis], idx, bc, scheme.half_width)

@@ -331,7 +331,11 @@ def _program(v0, times, target, constraint, fixed_mask, cscale, tol, block: _Blo
     """The whole solve on one block (flat arrays of ``block.size``)."""
     dtype = v0.dtype
     shape = (block.rows,) + grid.shape[1:]
-    coef = dynamics.coefficients(block.states(dtype))
+    states = block.states(dtype)
+    coef = dynamics.coefficients(states)
+    # QUADRATIC ghost cells: the far field's slope tables, once (docs/design.md 8.7)
+    ghosts = (tuple(None if gs is None else (gs[0].reshape(-1), gs[1]) for gs in grid.far_field_slopes(states, jnp))
+              if grid.far_field is not None else (None,) * grid.ndim)
     box = [jnp.broadcast_to(jnp.asarray(a, dtype), shape).reshape(-1) for a in dynamics.dissipation(coef)]
     coef = _flat_leaves(coef, shape)
     valid = block.valid() if block.padded else None
@@ -346,7 +350,7 @@ def _program(v0, times, target, constraint, fixed_mask, cscale, tol, block: _Blo
         alphas = None if lf is Dissipation.LOCAL_LOCAL_LF else tuple(box)
     # The coefficient tables are computed once, outside the time loop: without the barrier XLA
     # fuses their (cheap) formulas into every stage and recomputes them (2x in 6-D, measured).
-    coef, alphas = jax.lax.optimization_barrier((coef, alphas))
+    coef, alphas, ghosts = jax.lax.optimization_barrier((coef, alphas, ghosts))
     bound = bound + discount
     dt_max = jnp.where(bound > 0, settings.cfl / jnp.maximum(bound, 1e-300 if dtype == jnp.float64 else 1e-30), jnp.inf)
     w_half = settings.scheme.half_width
@@ -364,7 +368,7 @@ def _program(v0, times, target, constraint, fixed_mask, cscale, tol, block: _Blo
         lefts, rights = [], []
         for ax in range(grid.ndim):
             D = differences(ext, base, block.size, strides[ax], grid.shape[ax], idx[ax], grid.boundary[ax],
-                            w_half, wrapped=wrapped0 and ax == 0)
+                            w_half, wrapped=wrapped0 and ax == 0, ghost=ghosts[ax])
             lo, hi = derivatives_from_differences(D, grid.spacings[ax], settings.scheme, floor)
             lefts.append(lo)
             rights.append(hi)

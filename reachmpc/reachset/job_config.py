@@ -17,6 +17,8 @@ from typing import Optional
 from reachmpc.mission.config import ConfigError, build, check, read_toml
 
 Range = tuple[float, float, int]
+#: values of ``[solver] boundary``
+BOUNDARIES = ("linear", "riccati")
 
 
 def _check_range(r, name):
@@ -76,6 +78,10 @@ class SolverSection:
     # numerical Hamiltonian (hjb.Dissipation): None = "local_lf" (kept out of the config digest, so
     # tables built before the key existed stay valid); "local_local_lf" for the full6 table (design 8.7)
     hamiltonian: Optional[str] = None
+    # ghost cells at the non-periodic ends (docs/design.md 8.7): None = "linear" (linear extrapolation
+    # of V; kept out of the config digest, so older tables stay valid); "riccati": V continued with the
+    # shape of the problem's discounted-Riccati quadratic x'Px (hjb BoundaryCondition.QUADRATIC)
+    boundary: Optional[str] = None
     discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario
     omega_max: Optional[float] = None  # rad/s; default: the scenario's largest slot turn rate
     speed: Optional[float] = None  # m/s: the slot speed U_s of the table; default the scenario's reference.speed
@@ -85,6 +91,9 @@ class SolverSection:
 
     def __post_init__(self):
         _solver_settings(self)  # scheme, rk_order, cfl, dtype: the solver's own checks and names
+        check(self.boundary in (None,) + BOUNDARIES, "boundary",
+              f"unknown ghost-cell treatment {self.boundary!r}; use 'linear' (extrapolate V) or 'riccati' "
+              "(continue V with the linearised problem's x'Px)")
         check(self.discount is None or self.discount > 0, "discount", "must be > 0 1/s")
         check(self.omega_max is None or self.omega_max >= 0, "omega_max", "must be >= 0 rad/s")
         check(self.speed is None or (isinstance(self.speed, (int, float)) and not isinstance(self.speed, bool)

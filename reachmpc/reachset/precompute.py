@@ -91,8 +91,31 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
                       sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()
     spec = make_spec(cfg, sc, problem, settings, float(discount), digest)
-    grid = spec.grid()
+    grid = solver_grid(spec.grid(), problem, float(discount), s.boundary)
     return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec)
+
+
+def solver_grid(grid, problem, discount: float, boundary):
+    """The grid the value is solved on: ``grid`` with the ghost cells of ``[solver] boundary``.
+
+    ``None`` / ``"linear"``: linear extrapolation of V (the tables built before the key existed).
+    ``"riccati"``: every non-periodic end continues V with the shape of ``x'Px``, ``P`` the
+    discounted Riccati solution of the problem linearised at its equilibrium
+    (:func:`reachmpc.reachset.lqr_core.problem_core`), i.e. ``V - x'Px`` is held constant across
+    the end (:class:`reachmpc.hjb.BoundaryCondition` ``QUADRATIC``; why: docs/design.md 8.7).
+    """
+    if boundary in (None, "linear"):
+        return grid
+    from reachmpc import hjb
+    from reachmpc.reachset.lqr_core import _equilibrium, problem_core
+
+    try:
+        P = problem_core(problem, discount)
+    except ValueError as exc:
+        raise ConfigError(f"solver.boundary: 'riccati' needs the linearised problem's Riccati solution ({exc}); "
+                          "use boundary = 'linear'") from None
+    return hjb.Grid.from_bounds(grid.lo, grid.hi, grid.shape, periodic=[i for i, p in enumerate(grid.periodic) if p],
+                                boundary="quadratic", far_field=(P, _equilibrium(problem)))
 
 
 def checkpoint_path(out) -> Path:
@@ -432,7 +455,8 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
                     "discount": setup.discount, "tau_trim": list(pr.tau_trim),
                     "value_definition": "V(e) = min_w max_omega int_0^inf exp(-discount t) l dt"},
         "scheme": {"spatial": cfg.solver.scheme, "rk_order": cfg.solver.rk_order, "cfl": cfg.solver.cfl,
-                   "hamiltonian": setup.settings.hamiltonian.value, "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
+                   "hamiltonian": setup.settings.hamiltonian.value, "boundary": cfg.solver.boundary or "linear",
+                   "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
                    "converge_tol": cfg.solver.converge_tol, "residual": info["residual"],
                    "residual_definition": "max |V(chunk end) - V(chunk start)| / (chunk_time * discount * max |V|)",
                    "converged": info["converged"]},
