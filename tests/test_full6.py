@@ -54,8 +54,29 @@ def test_hamiltonian_key_leaves_older_digests_alone():
         load_config("precompute/default.toml", {"solver.hamiltonian": "central"})
 
 
-@pytest.mark.parametrize("hamiltonian,mean_tol,max_tol", [("local_lf", 0.06, 0.16), ("local_local_lf", 0.03, 0.1)])
-def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path, hamiltonian, mean_tol, max_tol):
+def test_boundary_key_leaves_older_digests_alone():
+    """``solver.boundary`` absent (None) is ``linear`` ghost cells and not part of the config data;
+    ``riccati`` changes the digest and makes every non-periodic end of the solver's grid
+    ``QUADRATIC`` with the problem's own Riccati quadratic; a bad value is one ConfigError line."""
+    from reachmpc import hjb
+
+    base = load_config("precompute/default.toml")
+    assert "boundary" not in as_dict(base)["solver"]
+    st, lin = make_setup(base), make_setup(load_config("precompute/default.toml", {"solver.boundary": "linear"}))
+    ric = make_setup(load_config("precompute/default.toml", {"solver.boundary": "riccati"}))
+    assert st.grid == lin.grid and st.grid.far_field is None
+    assert set(st.grid.boundary) == {hjb.BoundaryCondition.LINEAR, hjb.BoundaryCondition.PERIODIC}
+    assert ric.digest != st.digest and ric.grid.shape == st.grid.shape
+    assert ric.grid.boundary == tuple(hjb.BoundaryCondition.PERIODIC if p else hjb.BoundaryCondition.QUADRATIC
+                                      for p in st.grid.periodic)
+    np.testing.assert_allclose(np.array(ric.grid.far_field[0]), lc.problem_core(ric.problem, ric.discount))
+    with pytest.raises(ConfigError, match="^solver.boundary: unknown ghost-cell treatment 'mirror'"):
+        load_config("precompute/default.toml", {"solver.boundary": "mirror"})
+
+
+@pytest.mark.parametrize("hamiltonian,boundary,mean_tol,max_tol", [
+    ("local_lf", "linear", 0.06, 0.16), ("local_local_lf", "linear", 0.03, 0.1), ("local_lf", "riccati", 0.025, 0.1)])
+def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path, hamiltonian, boundary, mean_tol, max_tol):
     """Independent check of the 6-D solve (the shipped scheme, minmod2 + RK2, float32, with both
     LF variants): near the straight cruise the value is the discounted LQR cost-to-go ``x' P6 x``
     of the linearised vehicle (:func:`reachmpc.reachset.lqr_core.cores`, scipy's CARE; velocities
@@ -65,8 +86,10 @@ def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path, h
     relative error 3.9 %, max 11.7 % with ``local_lf`` (the shipped full6 setting, biased high by
     its dissipation), 1.5 % / 6.3 % with ``local_local_lf`` (ENO2: the same to 0.1 %); with the
     headings +-30 deg as well 9.2 % / 7.6 % mean (the heading nonlinearity, sin and 1 - cos, and
-    the 30 deg spacing)."""
-    cfg = load_config("precompute/full6.toml", {**TINY, "solver.hamiltonian": hamiltonian})
+    the 30 deg spacing). With the ``riccati`` ghost cells (``local_lf``): 1.6 % / 6.9 % at zero heading
+    error, 6.9 % / 23 % within +-30 deg (the linear ghosts' 1 m boundary error no longer reaches the
+    centre of this 7-node box)."""
+    cfg = load_config("precompute/full6.toml", {**TINY, "solver.hamiltonian": hamiltonian, "solver.boundary": boundary})
     s = run_precompute(cfg, tmp_path / "t", progress=False, log=lambda *a: None)
     assert s["converged"] and s["residual"] < 1e-3
     tb = OnlineTable.from_tables(tmp_path / "t")
