@@ -43,6 +43,15 @@ for ham in ("local_lf", "local_local_lf"):
     (v1, n1, dt1), (v2, n2, dt2) = res[1], res[2]
     out[ham] = {"rel": float(np.max(np.abs(v1 - v2)) / np.max(np.abs(v1))), "steps": [n1, n2], "dt": [dt1, dt2],
                 "vmax": float(np.max(np.abs(v1)))}
+# The same problem with QUADRATIC ghost cells (they need the block's own node coordinates).
+gq = hjb.Grid.from_bounds(grid.lo, grid.hi, grid.shape, periodic=[2], boundary="quadratic",
+                          far_field=(np.diag([1.5, 1.0, 0.5]), [0.0, 0.0, 0.0]))
+res = {}
+for d in (1, 2):
+    s = hjb.SolverSettings(scheme="minmod2", rk_order=2, devices=d)
+    sol = hjb.solve(gq, dyn, np.zeros(gq.shape), [0.0, -1.5], settings=s, discount=0.2)
+    res[d] = np.asarray(sol.final)
+out["quadratic"] = {"rel": float(np.max(np.abs(res[1] - res[2])) / np.max(np.abs(res[1]))), "vmax": float(np.max(res[1]))}
 # A 4-axis value problem with an even split, WENO5 + RK3 (halo of 3 rows), backward reach tube.
 g4 = hjb.Grid.from_bounds([-1.0] * 4, [1.0] * 4, [12, 9, 9, 9])
 d4 = hjb.ControlAffineDynamics(lambda x: jnp.stack([x[..., 1], -x[..., 0], x[..., 3], -x[..., 2]], -1),
@@ -75,6 +84,7 @@ def test_two_device_solve_equals_one_device():
         assert r["steps"][0] == r["steps"][1] and abs(r["dt"][0] - r["dt"][1]) <= 1e-6 * r["dt"][0]
         assert r["rel"] <= 1e-5, r
     assert out["weno5_tube"]["rel"] <= 1e-5, out
+    assert out["quadratic"]["vmax"] > 0.5 and out["quadratic"]["rel"] <= 1e-5, out
 
 
 def test_devices_setting_errors():
