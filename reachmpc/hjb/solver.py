@@ -39,6 +39,10 @@ a local re-solve on a sub-box with the boundary taken from an old V).
 **Discount** (``discount=lam > 0``): ``W_tau = H - lam W``: run with ``converge_tol`` to reach the
 stationary, infinite-horizon value ``lam V = H(x, grad V)``.
 
+**Ghost cells** beyond the non-periodic ends come from ``grid.boundary`` (:mod:`.boundary`);
+``QUADRATIC`` continues V with the grid's ``far_field`` quadratic (``V - q`` constant across the
+end: monotone at the end node and exact where ``V = q``; docs/design.md 8.7).
+
 The time step is the CFL step ``dt = cfl / max_x (sum_i alpha_i(x) / dx_i + lam)``; it is computed
 once per solve (the dissipation bounds depend on ``x`` only) and each requested interval is cut
 into equal steps no longer than it, so every requested time is hit exactly.
