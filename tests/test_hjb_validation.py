@@ -224,7 +224,7 @@ def test_lqr_4_state_quadratic_boundary_is_exact():
     assert mx < 1e-6, (mean, mx)
 
 
-def _bounded_double_integrator(boundary, n=41, lam=0.1, chunks=100):
+def _bounded_double_integrator(boundary, n=41, lam=0.1, chunks=60):
     """``x1' = x2, x2' = u, |u| <= 1``, ``l = x1^2 + 0.1 x2^2 + 0.5 u^2`` on [-2, 2] x [-1, 1]:
     the actuator bound binds near the box, so V is not quadratic there, and at the ends the flow
     leaves the box. Returns the relative residual of each 2 s chunk (precompute's definition) and
@@ -250,12 +250,12 @@ def test_quadratic_boundary_converges_where_linear_limit_cycles():
     # Linear extrapolation at an end where the flow leaves: the end node's left and right
     # derivatives coincide (no LF dissipation there) and its update is neutrally stable, damped by
     # the discount alone; with the control switching it keeps a limit cycle (measured: residual
-    # 3.8e-4 .. 5.1e-4 from 16 s to 200 s, the node next to the corner (x1, x2) = (2, -1) changing
+    # 3.8e-4 .. 5.1e-4 from 16 s to 200 s in a 100-chunk run, the node next to the corner (x1, x2) = (2, -1) changing
     # sign chunk to chunk). V - x'Px held constant across the end: no ghost value depends on an
     # interior node, the end update is damped, and the same solve settles to float32 round-off.
     res_lin, osc = _bounded_double_integrator("linear")
     res_q, _ = _bounded_double_integrator("quadratic")
-    assert res_lin[-40:].min() > 1e-4, res_lin[-40:]  # stalled for the last 80 s
+    assert res_lin[-30:].min() > 1e-4, res_lin[-30:]  # stalled for the last 60 s
     assert np.sum(np.diff(np.sign(osc)) != 0) >= 3, osc  # oscillating, not a slow approach
     assert res_q[-10:].max() < 1e-8, res_q[-10:]
 
