@@ -250,9 +250,10 @@ def test_quadratic_boundary_converges_where_linear_limit_cycles():
     # Linear extrapolation at an end where the flow leaves: the end node's left and right
     # derivatives coincide (no LF dissipation there) and its update is neutrally stable, damped by
     # the discount alone; with the control switching it keeps a limit cycle (measured: residual
-    # 3.8e-4 .. 5.1e-4 from 16 s to 200 s in a 100-chunk run, the node next to the corner (x1, x2) = (2, -1) changing
-    # sign chunk to chunk). V - x'Px held constant across the end: no ghost value depends on an
-    # interior node, the end update is damped, and the same solve settles to float32 round-off.
+    # 3.8e-4 .. 5.1e-4 from 16 s to 200 s in a 100-chunk run, the node next to the corner
+    # (x1, x2) = (2, -1) changing sign chunk to chunk). V - x'Px held constant across the end: no
+    # ghost value depends on an interior node, the end update is damped, and the same solve settles
+    # to float32 round-off.
     res_lin, osc = _bounded_double_integrator("linear")
     res_q, _ = _bounded_double_integrator("quadratic")
     assert res_lin[-30:].min() > 1e-4, res_lin[-30:]  # stalled for the last 60 s
