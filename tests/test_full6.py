@@ -64,12 +64,13 @@ def test_boundary_key_leaves_older_digests_alone():
     assert "boundary" not in as_dict(base)["solver"]
     st, lin = make_setup(base), make_setup(load_config("precompute/default.toml", {"solver.boundary": "linear"}))
     ric = make_setup(load_config("precompute/default.toml", {"solver.boundary": "riccati"}))
-    assert st.grid == lin.grid and st.grid.far_field is None
-    assert set(st.grid.boundary) == {hjb.BoundaryCondition.LINEAR, hjb.BoundaryCondition.PERIODIC}
-    assert ric.digest != st.digest and ric.grid.shape == st.grid.shape
-    assert ric.grid.boundary == tuple(hjb.BoundaryCondition.PERIODIC if p else hjb.BoundaryCondition.QUADRATIC
-                                      for p in st.grid.periodic)
-    np.testing.assert_allclose(np.array(ric.grid.far_field[0]), lc.problem_core(ric.problem, ric.discount))
+    assert st.hjb_grid == lin.hjb_grid == st.grid and st.hjb_grid.far_field is None
+    assert set(st.hjb_grid.boundary) == {hjb.BoundaryCondition.LINEAR, hjb.BoundaryCondition.PERIODIC}
+    # the table's grid (spec.grid()) is the same; only the solve's ghost cells differ
+    assert ric.digest != st.digest and ric.grid == st.grid and ric.hjb_grid.shape == st.grid.shape
+    assert ric.hjb_grid.boundary == tuple(hjb.BoundaryCondition.PERIODIC if p else hjb.BoundaryCondition.QUADRATIC
+                                          for p in st.grid.periodic)
+    np.testing.assert_allclose(np.array(ric.hjb_grid.far_field[0]), lc.problem_core(ric.problem, ric.discount))
     with pytest.raises(ConfigError, match="^solver.boundary: unknown ghost-cell treatment 'mirror'"):
         load_config("precompute/default.toml", {"solver.boundary": "mirror"})
 

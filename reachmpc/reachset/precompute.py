@@ -54,6 +54,13 @@ class Setup:
     discount: float
     digest: str
     spec: TableSpec
+    #: the grid the value is solved on: ``grid`` (the table's, ``spec.grid()``) with the ghost cells of
+    #: ``[solver] boundary`` (:func:`solver_grid`); None: ``grid`` itself
+    solve_grid: object = None
+
+    @property
+    def hjb_grid(self):
+        return self.grid if self.solve_grid is None else self.solve_grid
 
 
 def make_spec(cfg: PrecomputeConfig, sc, problem, settings, discount: float, digest: str) -> TableSpec:
@@ -91,8 +98,9 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
                       sort_keys=True, default=str)
     digest = hashlib.sha256(blob.encode()).hexdigest()
     spec = make_spec(cfg, sc, problem, settings, float(discount), digest)
-    grid = solver_grid(spec.grid(), problem, float(discount), s.boundary)
-    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec)
+    grid = spec.grid()
+    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec,
+                 solver_grid(grid, problem, float(discount), s.boundary))
 
 
 def solver_grid(grid, problem, discount: float, boundary):
@@ -180,7 +188,7 @@ def estimate_cost(setup: Setup) -> dict:
     from reachmpc.hjb.solver import tabulate
 
     s = setup.cfg.solver
-    _, _, bound = tabulate(setup.grid, setup.dynamics, setup.settings, jnp.float64 if setup.settings.dtype ==
+    _, _, bound = tabulate(setup.hjb_grid, setup.dynamics, setup.settings, jnp.float64 if setup.settings.dtype ==
                            "float64" else jnp.float32)
     rate = float(bound) + setup.discount
     dt = setup.settings.cfl / rate if rate > 0 and math.isfinite(rate) else (0.0 if rate > 0 else math.inf)
@@ -244,7 +252,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     since_ck, this_call, dt = 0, 0, float("nan")
     try:
         while not converged and chunks < max_total:
-            sol = hjb.solve(setup.grid, setup.dynamics, V, [0.0, -s.chunk_time], settings=setup.settings,
+            sol = hjb.solve(setup.hjb_grid, setup.dynamics, V, [0.0, -s.chunk_time], settings=setup.settings,
                             discount=setup.discount)
             Vn = np.asarray(sol.final)
             res = relative_residual(V, Vn, s.chunk_time, setup.discount)
