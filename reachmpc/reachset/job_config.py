@@ -18,6 +18,8 @@ from typing import Optional
 from reachmpc.mission.config import ConfigError, build, check, read_toml
 
 Range = tuple[float, float, int]
+#: values of ``[solver] boundary``
+BOUNDARIES = ("linear", "riccati")
 
 
 def _check_range(r, name):
@@ -78,6 +80,10 @@ class SolverSection:
     # numerical Hamiltonian (hjb.Dissipation): None = "local_lf" (kept out of the config digest, so
     # tables built before the key existed stay valid); "local_local_lf" for the full6 table (design 8.7)
     hamiltonian: Optional[str] = None
+    # ghost cells at the non-periodic ends (docs/design.md 8.7): None = "linear" (linear extrapolation
+    # of V; kept out of the config digest, so older tables stay valid); "riccati": V continued with the
+    # shape of the problem's discounted-Riccati quadratic x'Px (hjb BoundaryCondition.QUADRATIC)
+    boundary: Optional[str] = None
     discount: Optional[float] = None  # 1/s; default 1 / (N_p T) of the scenario (0 with horizon)
     # s: finite time-to-go of the value (docs/design.md 7.3): march (2.8) from V = 0 for exactly this
     # long and stop (no convergence test), V(e) = min int_0^horizon exp(-discount t) l dt; None: the
@@ -91,6 +97,9 @@ class SolverSection:
 
     def __post_init__(self):
         _solver_settings(self)  # scheme, rk_order, cfl, dtype: the solver's own checks and names
+        check(self.boundary in (None,) + BOUNDARIES, "boundary",
+              f"unknown ghost-cell treatment {self.boundary!r}; use 'linear' (extrapolate V) or 'riccati' "
+              "(continue V with the linearised problem's x'Px)")
         for k, v in (("discount", self.discount), ("horizon", self.horizon)):
             check(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)),
                   k, f"expected a number, got {v!r}")

@@ -54,6 +54,13 @@ class Setup:
     discount: float
     digest: str
     spec: TableSpec
+    #: the grid the value is solved on: ``grid`` (the table's, ``spec.grid()``) with the ghost cells of
+    #: ``[solver] boundary`` (:func:`solver_grid`); None: ``grid`` itself
+    solve_grid: object = None
+
+    @property
+    def hjb_grid(self):
+        return self.grid if self.solve_grid is None else self.solve_grid
 
 
 def make_spec(cfg: PrecomputeConfig, sc, problem, settings, discount: float, digest: str) -> TableSpec:
@@ -94,7 +101,31 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
     digest = hashlib.sha256(blob.encode()).hexdigest()
     spec = make_spec(cfg, sc, problem, settings, float(discount), digest)
     grid = spec.grid()
-    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec)
+    return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec,
+                 solver_grid(grid, problem, float(discount), s.boundary))
+
+
+def solver_grid(grid, problem, discount: float, boundary):
+    """The grid the value is solved on: ``grid`` with the ghost cells of ``[solver] boundary``.
+
+    ``None`` / ``"linear"``: linear extrapolation of V (the tables built before the key existed).
+    ``"riccati"``: every non-periodic end continues V with the shape of ``x'Px``, ``P`` the
+    discounted Riccati solution of the problem linearised at its equilibrium
+    (:func:`reachmpc.reachset.lqr_core.problem_core`), i.e. ``V - x'Px`` is held constant across
+    the end (:class:`reachmpc.hjb.BoundaryCondition` ``QUADRATIC``; why: docs/design.md 8.7).
+    """
+    if boundary in (None, "linear"):
+        return grid
+    from reachmpc import hjb
+    from reachmpc.reachset.lqr_core import _equilibrium, problem_core
+
+    try:
+        P = problem_core(problem, discount)
+    except ValueError as exc:
+        raise ConfigError(f"solver.boundary: 'riccati' needs the linearised problem's Riccati solution ({exc}); "
+                          "use boundary = 'linear'") from None
+    return hjb.Grid.from_bounds(grid.lo, grid.hi, grid.shape, periodic=[i for i, p in enumerate(grid.periodic) if p],
+                                boundary="quadratic", far_field=(P, _equilibrium(problem)))
 
 
 def checkpoint_path(out) -> Path:
@@ -159,7 +190,7 @@ def estimate_cost(setup: Setup) -> dict:
     from reachmpc.hjb.solver import tabulate
 
     s = setup.cfg.solver
-    _, _, bound = tabulate(setup.grid, setup.dynamics, setup.settings, jnp.float64 if setup.settings.dtype ==
+    _, _, bound = tabulate(setup.hjb_grid, setup.dynamics, setup.settings, jnp.float64 if setup.settings.dtype ==
                            "float64" else jnp.float32)
     rate = float(bound) + setup.discount
     dt = setup.settings.cfl / rate if rate > 0 and math.isfinite(rate) else (0.0 if rate > 0 else math.inf)
@@ -234,7 +265,7 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     try:
         while not converged and chunks < max_total:
             span = min(s.chunk_time, stop_t - chunks * s.chunk_time) if finite else s.chunk_time
-            sol = hjb.solve(setup.grid, setup.dynamics, V, [0.0, -span], settings=setup.settings,
+            sol = hjb.solve(setup.hjb_grid, setup.dynamics, V, [0.0, -span], settings=setup.settings,
                             discount=setup.discount)
             Vn = np.asarray(sol.final)
             res = relative_residual(V, Vn, span, rate_ref)
@@ -448,7 +479,8 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
                                          if cfg.solver.horizon is None else
                                          "V(e) = min_w max_omega int_0^horizon exp(-discount t) l dt, V = 0 at the horizon")},
         "scheme": {"spatial": cfg.solver.scheme, "rk_order": cfg.solver.rk_order, "cfl": cfg.solver.cfl,
-                   "hamiltonian": setup.settings.hamiltonian.value, "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
+                   "hamiltonian": setup.settings.hamiltonian.value, "boundary": cfg.solver.boundary or "linear",
+                   "dtype": cfg.solver.dtype, "chunk_time_s": cfg.solver.chunk_time,
                    "converge_tol": cfg.solver.converge_tol, "residual": info["residual"],
                    "residual_definition": "max |V(chunk end) - V(chunk start)| / (chunk_time * discount * max |V|)",
                    "converged": info["converged"]},
