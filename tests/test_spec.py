@@ -59,3 +59,26 @@ def test_relative_scenario_table_works_online_from_another_directory(tmp_path, m
     up = tb.local_updater()
     assert up.grid == tb.spec.grid() and up.discount == tb.spec.discount
     assert up.problem == tb.spec.problem() and tb.spec.scenario == "triangle_obstacle"
+
+
+def test_finite_horizon_table_refuses_a_scenario_with_another_time_to_go():
+    """A finite-horizon table (docs/design.md 7.3) holds the cost-to-go over ``N_p T - Delta``; the
+    embedded side_by_side mission (N_p = 20, T = 0.5 s) needs 9.5 s: accepted at 9.5 s, refused in
+    one line naming ``solver.horizon`` and the rebuild command for any other horizon (stationary
+    tables, horizon None, are not affected)."""
+    import pytest
+
+    from reachmpc.mission.config import ConfigError
+    from reachmpc.mission.scenario import load_scenario
+
+    sc = load_scenario(scenario_path("side_by_side"))
+    assert sc.mpc.horizon * sc.mpc.T - sc.mpc.T == 9.5
+    d = make_setup(load_config("precompute/default.toml", SMALL)).spec.to_dict()
+    TableSpec.from_dict(d).check_scenario(sc, "tables/x")  # stationary: no horizon to compare
+    TableSpec.from_dict({**d, "discount": 0.0, "horizon": 9.5}).check_scenario(sc, "tables/x")
+    for h in (10.0, 5.0):
+        with pytest.raises(ConfigError) as exc:
+            TableSpec.from_dict({**d, "discount": 0.0, "horizon": h}).check_scenario(sc, "tables/x")
+        msg = str(exc.value)
+        assert msg.startswith(f"solver.horizon: the table tables/x holds the value over a {h:g} s time-to-go")
+        assert "--set solver.horizon=9.5 --out tables/x" in msg and "\n" not in msg

@@ -207,7 +207,10 @@ class TableSpec:
         they are not the scenario's ``cost.Q`` (formation-in-value tables carry ``Q + mu L``,
         docs/design.md 7.1); ``turn_rate=False`` skips the turn-rate bound; ``speed``: the slot speed
         the table must have been built for when it is not the scenario's (a member of a speed family,
-        :class:`reachmpc.reachset.controller.ReachSetController` ``speed_tables``). A water current that
+        :class:`reachmpc.reachset.controller.ReachSetController` ``speed_tables``). A finite-horizon
+        table (``horizon`` set, docs/design.md 7.3) must hold the LQ MPC's own time-to-go
+        ``N_p T - Delta`` of the scenario (``solver.horizon``; with ``N_p`` and ``T`` compared above,
+        this refuses a table marched for any other horizon). A water current that
         differs from the table's is not refused: the online step adds its displacement over the
         step to every endpoint, exactly (docs/design.md sec. 9).
         """
@@ -245,6 +248,14 @@ class TableSpec:
         for field, have, want in checks:
             if not same(have, want):
                 refuse(field, have, want)
+        if self.horizon is not None:  # finite-horizon value (docs/design.md 7.3): the LQ MPC's time-to-go
+            togo = float(scenario.mpc.horizon) * float(scenario.mpc.T) - float(scenario.mpc.T)
+            if not same(float(self.horizon), togo):
+                raise ConfigError(
+                    f"solver.horizon: {where} holds the value over a {self.horizon:g} s time-to-go, the scenario's "
+                    f"N_p T - T is {togo:g} s (mpc.horizon {scenario.mpc.horizon} x mpc.T {scenario.mpc.T:g} s, "
+                    f"less the reach step); rebuild it: reachmpc precompute CONFIG.toml --set solver.horizon={togo:g} "
+                    f"--out {folder if folder is not None else 'DIR'}")
         omega = scenario_turn_rate(scenario) if turn_rate else 0.0
         if omega > self.omega_max * (1 + 1e-6) + 1e-12:
             raise ConfigError(f"reference: the scenario's largest slot turn rate {omega:.4g} rad/s exceeds the "
