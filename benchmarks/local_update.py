@@ -3,7 +3,8 @@
 The triangle scenario (reachmpc/data/triangle_obstacle.toml): straight line at 1 m/s, obstacle
 square 70..78 x -4..4 m appearing at t = 40 s, safety radius 2 m; slot of vehicle 0. The
 kinematic 3-state table is solved here with the precompute pipeline's problem, grid and settings
-(reachmpc.reachset.precompute.make_setup; eno2 + RK2, discount 1 / (N_p T)), then the update at t0 = 40 s
+(reachmpc.reachset.precompute.make_setup; eno2 + RK2; the default config: the finite-horizon value
+over N_p T - Delta = 9.5 s, undiscounted, docs/design.md 7.3), then the update at t0 = 40 s
 is timed against the same chunked computation on the whole table grid (both compiled beforehand).
 Then the mission's case: the three vehicles' updates at once, each in its own thread (as the
 controllers' worker threads run them, reachmpc/reachset/controller.py), the wings on their side
@@ -68,8 +69,11 @@ def build_table(n_pos, n_psi, extent):
     })
     setup = make_setup(cfg)
     t = time.perf_counter()
-    sol = hjb.solve(setup.grid, setup.dynamics, np.zeros(setup.grid.shape), [0.0, -cfg.solver.max_time],
-                    settings=setup.settings, discount=setup.discount, converge_tol=0.05)
+    # the default config's value: the finite-horizon march over its time-to-go (design 7.3), else the
+    # stationary discounted one until it converges
+    h = cfg.solver.horizon
+    sol = hjb.solve(setup.grid, setup.dynamics, np.zeros(setup.grid.shape), [0.0, -(h or cfg.solver.max_time)],
+                    settings=setup.settings, discount=setup.discount, converge_tol=None if h else 0.05)
     return setup, np.asarray(sol.final), {"table_solve_s": time.perf_counter() - t, "table_steps": sol.steps,
                                           "table_converged": sol.converged, "table_solver_time_s": -sol.stop_time}
 

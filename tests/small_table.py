@@ -14,11 +14,13 @@ SMALL = {
 }
 
 
-def build_small_table(out, **more):
-    """Precompute the small table into ``out`` (overrides ``more`` on top of :data:`SMALL`)."""
+def build_small_table(out, config="precompute/default.toml", **more):
+    """Precompute the small table into ``out`` (overrides ``more`` on top of :data:`SMALL`) from
+    ``config`` (default: the shipped default, the finite-horizon value of docs/design.md 7.3;
+    ``precompute/default_stationary.toml``: the stationary discounted one)."""
     from reachmpc.reachset.job_config import load_config
     from reachmpc.reachset.precompute import run_precompute
 
-    run_precompute(load_config(ROOT / "precompute/default.toml", {**SMALL, **more}), out, progress=False,
+    run_precompute(load_config(ROOT / config, {**SMALL, **more}), out, progress=False,
                    log=lambda *a: None)
     return Path(out)

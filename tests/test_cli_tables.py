@@ -55,7 +55,7 @@ def test_shipped_configs_resolve_by_name_and_ship_in_the_package():
 def test_rebuild_commands_name_configs_that_exist():
     """Every generated rebuild command names a shipped config whose name is the table's."""
     names = shipped_config_names()
-    assert names["nauv3"] == "default" and names["nauv6"] == "full6"
+    assert names["nauv3_h"] == "default" and names["nauv3"] == "default_stationary" and names["nauv6"] == "full6"
     for cfg_name, stem in names.items():
         cmd = rebuild_command("tables/x", {"config": {"name": cfg_name}})
         assert cmd == f"reachmpc precompute {stem} --out tables/x"
@@ -67,7 +67,7 @@ def test_precompute_by_name_on_the_command_line(tmp_path, capsys):
     over = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
     assert main(["precompute", "default", "--out", str(tmp_path / "t"), "--quiet", *over]) == 0
     m = json.loads((tmp_path / "t/manifest.json").read_text())
-    assert m["config"]["name"] == "nauv3" and m["command"].startswith("reachmpc precompute default --out ")
+    assert m["config"]["name"] == "nauv3_h" and m["command"].startswith("reachmpc precompute default --out ")
     capsys.readouterr()
     assert main(["precompute", "nosuch", "--out", str(tmp_path / "u"), "--quiet"]) == 2
     assert "one of ['default'," in _one_line_error(capsys) and not (tmp_path / "u").exists()
@@ -153,7 +153,7 @@ def test_run_names_its_progress_bars_and_their_totals_stay(tmp_path, capsys):
 
 def test_the_hjb_bar_keeps_its_total_until_it_finishes(tmp_path, capsys):
     few_cells = {"reach.u0": [0.8, 1.2, 3], "reach.v0": [-0.1, 0.1, 3], "reach.r0": [-0.1, 0.1, 3]}
-    pc.run_precompute(jc.load_config(ROOT / "precompute/default.toml", {**SMALL, **few_cells}), tmp_path / "t",
+    pc.run_precompute(jc.load_config(ROOT / "precompute/default_stationary.toml", {**SMALL, **few_cells}), tmp_path / "t",
                       progress=True, log=lambda *a: None)
     counts = _bar_counts(capsys.readouterr().err, "value function: HJB solve")
     max_total = int(np.ceil(SMALL["solver.max_time"] / SMALL["solver.chunk_time"]))

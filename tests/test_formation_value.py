@@ -30,11 +30,13 @@ SHIFT = 4.0  # m: the neighbour holds its slot + 4 m cross-track
 @pytest.fixture(scope="module")
 def tables(tmp_path_factory):
     out = {}
-    # *_h: the finite-horizon value (design 7.3: 9.5 s time-to-go, undiscounted, from V = 0)
+    # *_h: the finite-horizon value (design 7.3: 9.5 s time-to-go, undiscounted, from V = 0; the default
+    # configs), the others the stationary discounted value (the *_stationary configs)
     horizon = {k: v for k, v in SMALL.items() if k != "solver.max_time"}
-    for name, cfg, over in (("base", "precompute/default.toml", SMALL), ("n2", "precompute/formation_n2.toml", SMALL),
-                            ("base_h", "precompute/default_h.toml", horizon),
-                            ("n2_h", "precompute/formation_n2_h.toml", horizon)):
+    for name, cfg, over in (("base", "precompute/default_stationary.toml", SMALL),
+                            ("n2", "precompute/formation_n2_stationary.toml", SMALL),
+                            ("base_h", "precompute/default.toml", horizon),
+                            ("n2_h", "precompute/formation_n2.toml", horizon)):
         d = tmp_path_factory.mktemp("tables") / name
         run_precompute(load_config(cfg, over), d, progress=False, log=lambda *a: None)
         out[name] = OnlineTable.from_tables(d)

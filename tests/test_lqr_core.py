@@ -225,9 +225,10 @@ def test_finite_horizon_table_has_the_finite_riccati_curvature(tmp_path):
 
     grid = {"grid.e_along": [-6.0, 6.0, 25], "grid.e_cross": [-6.0, 6.0, 25], "grid.e_psi": 32, "solver.omega_max": 0.0}
     fits, cores = {}, {}
-    for tag, more in (("fin", {"solver.horizon": 9.5, "solver.discount": 0.0, "solver.chunk_time": 2.0}),
-                      ("inf", {"solver.max_time": 300.0})):
-        folder = build_small_table(tmp_path / tag, **grid, **more)
+    for tag, cfg, more in (("fin", "precompute/default.toml", {"solver.horizon": 9.5, "solver.discount": 0.0,
+                                                               "solver.chunk_time": 2.0}),
+                           ("inf", "precompute/default_stationary.toml", {"solver.max_time": 300.0})):
+        folder = build_small_table(tmp_path / tag, config=cfg, **grid, **more)
         tb = OnlineTable.from_tables(folder)
         P3, _ = lc.cores(tb.spec)
         ea, ec, ep = (g.ravel() for g in np.meshgrid(*tb.grid.coordinate_vectors, indexing="ij"))
@@ -259,13 +260,15 @@ def test_horizon_config_and_spec_refuse_bad_values(table):
                       ({"solver.horizon": "long"}, r"^solver\.horizon: expected a number"),
                       ({"solver.discount": 0.0}, r"^solver\.discount: must be > 0 1/s \(0 only with solver\.horizon")):
         with pytest.raises(ConfigError, match=msg):
-            load_config("precompute/default.toml", over)
-    cfg = load_config("precompute/default_h.toml")
+            load_config("precompute/default_stationary.toml", over)
+    cfg = load_config("precompute/default.toml")
     assert cfg.solver.horizon == 9.5 and cfg.solver.discount == 0.0
     # the config digest of a stationary table does not see the new key (tables built before stay valid)
-    assert "horizon" not in as_dict(load_config("precompute/default.toml").solver)
+    assert "horizon" not in as_dict(load_config("precompute/default_stationary.toml").solver)
     spec = table.spec.to_dict()
-    assert spec["horizon"] is None
+    assert spec["horizon"] == 9.5 and spec["discount"] == 0.0  # the default table is the finite-horizon one
+    spec = {**spec, "horizon": None, "discount": 0.1}  # as a stationary table records itself
+    assert TableSpec.from_dict(spec).horizon is None
     with pytest.raises(ValueError, match=r"spec\.discount: must be a finite number > 0"):
         TableSpec.from_dict({**spec, "discount": 0.0})
     assert TableSpec.from_dict({**spec, "discount": 0.0, "horizon": 9.5}).horizon == 9.5

@@ -1,6 +1,7 @@
 """The batch job: reduced configs, resume determinism, CLI, and V against brute-force rollouts."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -32,7 +33,8 @@ def test_resume_after_interrupt_is_bit_identical(tmp_path):
     assert checkpoint_path(tmp_path / "cut").is_file() and not (tmp_path / "cut").exists()
     _run(tmp_path / "cut", resume=True)
     a, b = (json.loads((tmp_path / n / "manifest.json").read_text()) for n in ("full", "cut"))
-    assert a["summary"]["chunks"] == b["summary"]["chunks"] == 6
+    # the default job marches its finite horizon (design 7.3) in chunks of chunk_time, the last one cut
+    assert a["summary"]["chunks"] == b["summary"]["chunks"] == math.ceil(9.5 / SMALL["solver.chunk_time"])
     # the value-solve wall time of the resumed table counts the interrupted run's chunks too
     wa, wb = a["summary"]["wall_s"], b["summary"]["wall_s"]
     assert wa["value_all_runs"] == wa["value_this_run"] and wb["value_all_runs"] > wb["value_this_run"] > 0
@@ -148,11 +150,19 @@ def test_value_matches_brute_force_rollouts(tmp_path):
     assert not np.all(np.abs(V[::-1] - J.min(1)) <= tol)
 
 
-def test_builtin_defaults_equal_precompute_default_toml():
-    # `reachmpc run` uses the built-in defaults (no file needed after `pip install .`);
-    # precompute/default.toml spells out the same job.
+def test_default_job_is_the_finite_horizon_value_over_the_lq_mpc_time_to_go():
+    # `reachmpc run` and the benchmarks use load_config(None): the shipped precompute/default.toml
+    # (package data, no clone needed after `pip install .`), the finite-horizon value of docs/design.md
+    # 7.3 over its scenario's N_p T - Delta, undiscounted; the stationary job is default_stationary.toml.
     from reachmpc.mission.config import as_dict
+    from reachmpc.mission.scenario import load_scenario, scenario_path
 
     a, b = (as_dict(load_config(p)) for p in (None, "precompute/default.toml"))
     a.pop("base_dir"), b.pop("base_dir")
     assert a == b
+    cfg = load_config(None)
+    sc = load_scenario(scenario_path(cfg.scenario))
+    assert cfg.solver.horizon == pytest.approx(sc.mpc.horizon * sc.mpc.T - sc.mpc.T)
+    assert make_setup(cfg).discount == 0.0
+    st = load_config("precompute/default_stationary.toml")
+    assert st.solver.horizon is None and make_setup(st).discount == pytest.approx(1.0 / (sc.mpc.horizon * sc.mpc.T))

@@ -38,7 +38,7 @@ def test_a_table_refuses_a_scenario_it_was_not_built_for(small, change, field):
 
 
 def test_files_swapped_in_from_another_table_are_refused(small, tmp_path):
-    other = build_small_table(tmp_path / "other", **{"solver.max_time": 20.0})
+    other = build_small_table(tmp_path / "other", **{"solver.horizon": 6.0})  # another time-to-go (design 7.3)
     mixed = tmp_path / "mixed"
     shutil.copytree(small, mixed)
     shutil.copy(other / "value.h5", mixed / "value.h5")
@@ -86,7 +86,7 @@ def test_run_reverifies_a_table_before_reuse(tmp_path, capsys, monkeypatch):
     assert pc.ensure_table(cfg, out, progress=False, log=lambda *a: None) == (out, False)
     assert pc.ensure_table(cfg, out, progress=False, log=lambda *a: None) == (out, True)
     m = json.loads((out / "manifest.json").read_text())
-    m["spec"]["discount"] *= 2
+    m["spec"]["discount"] += 0.05  # (the default table is undiscounted, design 7.3: doubling 0 edits nothing)
     (out / "manifest.json").write_text(json.dumps(m))
     logs = []
     assert pc.ensure_table(cfg, out, progress=False, log=logs.append) == (out, False)

@@ -272,11 +272,13 @@ def resolve_config(arg) -> Path:
 
 
 def load_config(path=None, overrides=None) -> PrecomputeConfig:
-    """Read a precompute TOML (``None``: the built-in defaults; a bare name: a shipped config,
-    :func:`resolve_config`) with dotted ``overrides``."""
-    if path is not None:
-        path = resolve_config(path)
-    data = {} if path is None else read_toml(path)
+    """Read a precompute TOML (``None``: the shipped ``default`` config, ``precompute/default.toml``,
+    the finite-horizon value of docs/design.md 7.3, the table ``reachmpc run`` and the benchmarks
+    build; a bare name: a shipped config, :func:`resolve_config`) with dotted ``overrides``. The
+    dataclass defaults of the sections are the stationary discounted job (what a config that leaves
+    ``solver.horizon`` out gets)."""
+    path = resolve_config("default" if path is None else path)
+    data = read_toml(path)
     for key, value in (overrides.items() if isinstance(overrides, dict) else (overrides or [])):
         _set_dotted(data, key, value)
     if "base_dir" in data:
