@@ -220,7 +220,8 @@ def test_bad_manifests_are_one_line_table_errors(small, tmp_path, capsys, edit, 
 def test_an_edited_manifest_breaks_the_table_digest(small, tmp_path):
     shutil.copytree(small, tmp_path / "t")
     m = json.loads((tmp_path / "t/manifest.json").read_text())
-    m["spec"]["discount"] *= 2  # consistent with every file checksum, but not with the digest
+    m["spec"]["discount"] += 0.05  # consistent with every file checksum, but not with the digest (the
+    # default table is undiscounted, design 7.3: doubling 0 would edit nothing)
     (tmp_path / "t/manifest.json").write_text(json.dumps(m))
     with pytest.raises(TableError, match="table_digest does not match"):
         load_table(tmp_path / "t")
