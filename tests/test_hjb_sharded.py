@@ -111,3 +111,52 @@ except ValueError as e:
 """
     out = run_two_devices(script)
     assert out["error"].startswith("devices: the solve is split along grid axis 0, which is periodic")
+
+
+CHECKPOINT_SCRIPT = r"""
+import json, sys
+from pathlib import Path
+import numpy as np
+sys.path.insert(0, "tests")
+from test_precompute import SMALL
+from reachmpc.reachset.job_config import load_config
+from reachmpc.reachset.precompute import Interrupted, checkpoint_path, run_precompute, shard_checkpoint_path
+from reachmpc.reachset.tables import load_table
+tmp = Path(sys.argv[1])
+def run(out, devices, **kw):
+    # 18 rows on axis 0: an even split (an uneven one is padded inside the solve and its result
+    # comes back replicated, so its checkpoint is one file: docs/design.md 8.6)
+    over = dict(SMALL, **{"job.devices": devices, "grid.e_along": [-8.5, 8.5, 18]})
+    return run_precompute(load_config("precompute/default.toml", over), out, progress=False, log=lambda *a: None, **kw)
+run(tmp / "one", 1)
+try:
+    run(tmp / "two", 2, max_chunks=2)
+    cut = False
+except Interrupted:
+    cut = True
+ck = shard_checkpoint_path(tmp / "two")
+meta = json.loads((ck / "meta.json").read_text())
+files = sorted(p.name for p in ck.iterdir())
+npz = checkpoint_path(tmp / "two").exists()
+run(tmp / "two", 2, resume=True)
+a, b = load_table(tmp / "one").V, load_table(tmp / "two").V
+print(json.dumps({"cut": cut, "files": files, "index": [s["index"] for s in meta["shards"]], "chunks": meta["chunks"],
+                  "npz": npz, "left": shard_checkpoint_path(tmp / "two").exists(), "shape": list(a.shape),
+                  "rel": float(np.max(np.abs(a - b)) / np.max(np.abs(a)))}))
+"""
+
+
+def test_sharded_checkpoint_is_written_per_shard_and_resumes_to_the_one_device_table(tmp_path):
+    """Issue 15 item 3: a solve on 2 devices checkpoints each device's block of V in its own file
+    (no npz of the whole V), resumes from them, and ends at the one-device table."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    res = subprocess.run([sys.executable, "-c", CHECKPOINT_SCRIPT, str(tmp_path)], capture_output=True, text=True,
+                         env=env, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["cut"] and out["chunks"] == 2 and not out["npz"], out
+    assert out["files"] == ["meta.json", "shard_0.npy", "shard_1.npy"], out
+    rows = sorted(tuple(ix[0]) for ix in out["index"])  # two disjoint blocks of axis-0 rows covering it
+    assert rows[0][0] == 0 and rows[0][1] == rows[1][0] and rows[1][1] == out["shape"][0], out
+    assert not out["left"] and out["rel"] <= 1e-5, out

@@ -15,7 +15,7 @@ devices, and the whole time loop runs inside :func:`jax.shard_map`:
 
 The result is the one-device table up to the rounding of the same operations
 (``tests/test_hjb_sharded.py``: 2 forced host devices against 1). Checkpoints are written by the
-caller from the returned (gathered) V, see docs/design.md 8.6.
+caller: on several devices block by block from the sharded V (reachset.precompute, docs/design.md 8.6).
 """
 
 from __future__ import annotations

@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import resource
 import sys
 import tempfile
@@ -141,6 +142,64 @@ def _save_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: 
     os.replace(tmp, path)
 
 
+def shard_checkpoint_path(out) -> Path:
+    """The checkpoint of a solve on several devices (``[job] devices > 1``): a folder with one
+    ``.npy`` file per shard of V (its block of axis-0 rows) and ``meta.json`` (issue 15 item 3)."""
+    out = Path(out)
+    return out.parent / f"{out.name}.checkpoint.shards"
+
+
+def _save_shard_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: str, wall_s: float = 0.0):
+    """Write each device's block of the sharded ``V`` (a ``jax.Array``) to its own file, from that
+    device's buffer (``addressable_shards``): no process assembles the whole V for a checkpoint. The
+    folder is written beside the old one and swapped in (the old one kept until the new is complete)."""
+    shape = tuple(int(n) for n in V.shape)
+    tmp = path.with_name(f".{path.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    shards = []
+    for sh in V.addressable_shards:
+        if sh.replica_id != 0:  # a replicated block is written once
+            continue
+        index = [[0 if sl.start is None else int(sl.start), n if sl.stop is None else int(sl.stop)]
+                 for sl, n in zip(sh.index, shape)]
+        name = f"shard_{len(shards)}.npy"
+        np.save(tmp / name, np.asarray(sh.data))
+        shards.append({"file": name, "index": index})
+    meta = {"shape": list(shape), "dtype": str(V.dtype), "shards": shards, "chunks": int(chunks),
+            "steps": int(steps), "residuals": [float(r) for r in residuals], "digest": digest, "wall_s": float(wall_s)}
+    (tmp / "meta.json").write_text(json.dumps(meta))
+    old = path.with_name(f".{path.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if path.exists():
+        os.replace(path, old)
+    os.replace(tmp, path)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_shard_checkpoint(path: Path, digest: str, shape):
+    """The V of a shard checkpoint as one array (the blocks placed at their rows), with the same
+    checks and return value as :func:`_load_checkpoint`."""
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+        V = np.empty(meta["shape"], dtype=meta["dtype"])
+        covered = np.zeros(meta["shape"][0], bool)
+        for sh in meta["shards"]:
+            sl = tuple(slice(a, b) for a, b in sh["index"])
+            V[sl] = np.load(path / sh["file"])
+            covered[sl[0]] = True
+    except Exception as exc:  # missing or truncated files
+        raise ConfigError(f"{path}: unreadable checkpoint ({exc.__class__.__name__}); delete it and "
+                          "run without --resume") from None
+    if meta["digest"] != digest:
+        raise ConfigError(f"{path}: checkpoint was made with a different config or scenario; "
+                          "run without --resume to start over")
+    if tuple(V.shape) != tuple(shape) or not covered.all():
+        raise ConfigError(f"{path}: checkpoint grid {V.shape} (rows covered: {int(covered.sum())}) differs from "
+                          f"{tuple(shape)}; run without --resume")
+    return V, int(meta["chunks"]), int(meta["steps"]), list(meta["residuals"]), float(meta["wall_s"])
+
+
 def _load_checkpoint(path: Path, digest: str, shape):
     try:
         with np.load(path) as z:
@@ -157,6 +216,16 @@ def _load_checkpoint(path: Path, digest: str, shape):
     # wall_s: value-solve seconds of the runs before (absent in checkpoints of older versions)
     return (data["V"], int(data["chunks"]), int(data["steps"]), list(data["residuals"]),
             float(data["wall_s"]) if "wall_s" in data else 0.0)
+
+
+def _device_residual(V_old, V_new, chunk_time: float, discount: float):
+    """:func:`relative_residual` and the finiteness check of a sharded ``V_new``, reduced on the
+    devices (only scalars reach the host)."""
+    import jax.numpy as jnp
+
+    d = float(jnp.max(jnp.abs(V_new - V_old)))
+    scale = chunk_time * discount * max(float(jnp.max(jnp.abs(V_new))), 1e-12)
+    return d / scale, bool(jnp.all(jnp.isfinite(V_new)))
 
 
 def relative_residual(V_old, V_new, chunk_time: float, discount: float) -> float:
@@ -239,13 +308,18 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
     from reachmpc import hjb
 
     s = setup.cfg.solver
-    ck = checkpoint_path(out)
+    # several devices: V stays a sharded jax.Array between chunks, the residual is reduced on the
+    # devices and each checkpoint is written shard by shard (issue 15 item 3); one gather at the end
+    # for the table
+    sharded = setup.settings.devices > 1
+    ck = shard_checkpoint_path(out) if sharded else checkpoint_path(out)
     V = np.zeros(setup.grid.shape, dtype=setup.settings.dtype)
     chunks = steps = 0
     residuals: list = []
     wall_before = 0.0  # value-solve wall seconds of earlier (interrupted) runs, from the checkpoint
-    if resume and ck.is_file():
-        V, chunks, steps, residuals, wall_before = _load_checkpoint(ck, setup.digest, setup.grid.shape)
+    if resume and ck.exists():
+        load = _load_shard_checkpoint if sharded else _load_checkpoint
+        V, chunks, steps, residuals, wall_before = load(ck, setup.digest, setup.grid.shape)
         log(f"resuming from {ck}: {chunks} chunks done, t = {chunks * s.chunk_time:g} s")
     elif resume:
         log(f"no checkpoint at {ck}: starting from V = 0")
@@ -267,9 +341,13 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             span = min(s.chunk_time, stop_t - chunks * s.chunk_time) if finite else s.chunk_time
             sol = hjb.solve(setup.hjb_grid, setup.dynamics, V, [0.0, -span], settings=setup.settings,
                             discount=setup.discount)
-            Vn = np.asarray(sol.final)
-            res = relative_residual(V, Vn, span, rate_ref)
-            if not np.all(np.isfinite(Vn)):
+            if sharded:
+                Vn = sol.final
+                res, finite_ok = _device_residual(V, Vn, span, rate_ref)
+            else:
+                Vn = np.asarray(sol.final)
+                res, finite_ok = relative_residual(V, Vn, span, rate_ref), bool(np.all(np.isfinite(Vn)))
+            if not finite_ok:
                 raise RuntimeError("HJB solve produced NaN/inf: reduce solver.cfl or refine the grid")
             V, chunks, steps, dt = Vn, chunks + 1, steps + sol.steps, sol.dt
             residuals.append(res)
@@ -290,14 +368,15 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             stop = max_chunks is not None and this_call >= max_chunks
             if (since_ck >= setup.cfg.job.checkpoint_chunks or now - last_ck >= setup.cfg.job.checkpoint_seconds
                     or stop) and not converged:
-                _save_checkpoint(ck, V, chunks, steps, residuals, setup.digest,
-                                 wall_before + time.perf_counter() - t_wall)
+                (_save_shard_checkpoint if sharded else _save_checkpoint)(
+                    ck, V, chunks, steps, residuals, setup.digest, wall_before + time.perf_counter() - t_wall)
                 since_ck, last_ck = 0, now
             if stop and not converged:
                 raise Interrupted(f"stopped after {this_call} chunks (checkpoint {ck})")
     finally:
         bar.close()
     wall = time.perf_counter() - t_wall
+    V = np.asarray(V)  # the table is one array (value.h5)
     info = {"chunks": chunks, "steps": steps, "solver_time_s": min(chunks * s.chunk_time, stop_t), "dt": dt,
             "residual": residuals[-1] if residuals else float("nan"), "residuals": residuals,
             "converged": converged, "wall_s_this_run": wall, "wall_s_all_runs": wall_before + wall}
@@ -491,6 +570,7 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
     ck = checkpoint_path(out)
     if ck.exists():
         ck.unlink()
+    shutil.rmtree(shard_checkpoint_path(out), ignore_errors=True)
     return summary
 
 
