@@ -122,11 +122,10 @@ from test_precompute import SMALL
 from reachmpc.reachset.job_config import load_config
 from reachmpc.reachset.precompute import Interrupted, checkpoint_path, run_precompute, shard_checkpoint_path
 from reachmpc.reachset.tables import load_table
-tmp = Path(sys.argv[1])
+tmp, n_rows = Path(sys.argv[1]), int(sys.argv[2])
 def run(out, devices, **kw):
-    # 18 rows on axis 0: an even split (an uneven one is padded inside the solve and its result
-    # comes back replicated, so its checkpoint is one file: docs/design.md 8.6)
-    over = dict(SMALL, **{"job.devices": devices, "grid.e_along": [-8.5, 8.5, 18]})
+    # n_rows on axis 0: 18 split evenly, 17 into blocks of 9 and 8 (the solver pads the last one)
+    over = dict(SMALL, **{"job.devices": devices, "grid.e_along": [-8.0, 8.0, n_rows]})
     return run_precompute(load_config("precompute/default.toml", over), out, progress=False, log=lambda *a: None, **kw)
 run(tmp / "one", 1)
 try:
@@ -146,17 +145,19 @@ print(json.dumps({"cut": cut, "files": files, "index": [s["index"] for s in meta
 """
 
 
-def test_sharded_checkpoint_is_written_per_shard_and_resumes_to_the_one_device_table(tmp_path):
+@pytest.mark.parametrize("n_rows", [18, 17])
+def test_sharded_checkpoint_is_written_per_shard_and_resumes_to_the_one_device_table(tmp_path, n_rows):
     """Issue 15 item 3: a solve on 2 devices checkpoints each device's block of V in its own file
-    (no npz of the whole V), resumes from them, and ends at the one-device table."""
+    (no npz of the whole V), resumes from them, and ends at the one-device table; also when axis 0
+    does not split evenly (the last block's padding rows are not stored)."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    res = subprocess.run([sys.executable, "-c", CHECKPOINT_SCRIPT, str(tmp_path)], capture_output=True, text=True,
+    res = subprocess.run([sys.executable, "-c", CHECKPOINT_SCRIPT, str(tmp_path), str(n_rows)], capture_output=True, text=True,
                          env=env, timeout=600, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["cut"] and out["chunks"] == 2 and not out["npz"], out
     assert out["files"] == ["meta.json", "shard_0.npy", "shard_1.npy"], out
     rows = sorted(tuple(ix[0]) for ix in out["index"])  # two disjoint blocks of axis-0 rows covering it
-    assert rows[0][0] == 0 and rows[0][1] == rows[1][0] and rows[1][1] == out["shape"][0], out
+    assert rows[0][0] == 0 and rows[0][1] == rows[1][0] and rows[1][1] == out["shape"][0] == n_rows, out
     assert not out["left"] and out["rel"] <= 1e-5, out

@@ -125,7 +125,11 @@ class Solution:
     times : the requested times (NumPy); values : V at those times, shape ``(len(times),) +
     grid.shape`` (only the requested times are stored); steps : time steps taken; converged :
     whether ``converge_tol`` stopped the run (then later entries repeat the stationary V);
-    stop_time : the time reached; dt : the CFL step bound used.
+    stop_time : the time reached; dt : the CFL step bound used. blocks : on several devices, V at
+    the last time in the solver's own layout: axis 0 padded to ``devices`` equal blocks of rows
+    (zero rows after ``grid.shape[0]``), sharded one block per device (``final`` is the unpadded
+    array, which JAX must replicate when the blocks are unequal); ``solve`` accepts it back as
+    ``values``, so a chunked solve never leaves the devices (``reachset.precompute``). None on one device.
     """
 
     times: np.ndarray
@@ -134,6 +138,7 @@ class Solution:
     converged: bool
     stop_time: float
     dt: float
+    blocks: Optional[jax.Array] = None
 
     @property
     def final(self) -> jax.Array:
@@ -187,7 +192,10 @@ def solve(
     if tube not in _TUBES:
         raise ValueError(f"tube: must be one of {_TUBES}, got {tube!r}")
     t, forward = _check_times(times)
-    grid.check_table(values, "values")
+    blocks_in = (settings.devices > 1 and isinstance(values, jax.Array)
+                 and tuple(values.shape) == (_rows(grid, settings.devices)[0] * settings.devices,) + tuple(grid.shape[1:]))
+    if not blocks_in:  # Solution.blocks of an earlier chunk is accepted as it is
+        grid.check_table(values, "values")
     for name, arr in (("target", target), ("constraint", constraint)):
         if arr is not None:
             grid.check_table(arr, name)
@@ -213,6 +221,8 @@ def solve(
         rows, pad = _rows(grid, settings.devices)
 
         def flat(a, dtype, fill=0):
+            if pad and getattr(a, "shape", (None,))[0] == rows * settings.devices:
+                return jnp.asarray(a, dtype).reshape(-1)  # already in the padded layout (Solution.blocks)
             a = jnp.asarray(a, dtype).reshape(grid.shape[0], -1)
             if pad:
                 a = jnp.concatenate([a, jnp.full((pad, a.shape[1]), fill, dtype)], axis=0)
@@ -238,9 +248,10 @@ def solve(
             check_convergence=converge_tol is not None,
         )
         out = out.reshape((len(t), rows * settings.devices) + grid.shape[1:])
+        blocks = out[-1] if settings.devices > 1 else None
         if pad:
             out = out[:, : grid.shape[0]]
-        return Solution(t, out, int(steps), bool(conv), float(stop), float(dt))
+        return Solution(t, out, int(steps), bool(conv), float(stop), float(dt), blocks)
 
 
 def _rows(grid: Grid, devices: int):

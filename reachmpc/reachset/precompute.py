@@ -149,11 +149,13 @@ def shard_checkpoint_path(out) -> Path:
     return out.parent / f"{out.name}.checkpoint.shards"
 
 
-def _save_shard_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: str, wall_s: float = 0.0):
+def _save_shard_checkpoint(path: Path, V, chunks: int, steps: int, residuals, digest: str, wall_s: float = 0.0,
+                           rows=None):
     """Write each device's block of the sharded ``V`` (a ``jax.Array``) to its own file, from that
     device's buffer (``addressable_shards``): no process assembles the whole V for a checkpoint. The
     folder is written beside the old one and swapped in (the old one kept until the new is complete)."""
-    shape = tuple(int(n) for n in V.shape)
+    shape = tuple(int(n) for n in V.shape[1:])
+    shape = (int(rows if rows is not None else V.shape[0]),) + shape  # the grid's rows (blocks may be padded)
     tmp = path.with_name(f".{path.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -162,9 +164,13 @@ def _save_shard_checkpoint(path: Path, V, chunks: int, steps: int, residuals, di
         if sh.replica_id != 0:  # a replicated block is written once
             continue
         index = [[0 if sl.start is None else int(sl.start), n if sl.stop is None else int(sl.stop)]
-                 for sl, n in zip(sh.index, shape)]
+                 for sl, n in zip(sh.index, V.shape)]
+        a, b = index[0][0], min(index[0][1], shape[0])  # padding rows past the grid are not stored
+        if b <= a:
+            continue
+        index[0] = [a, b]
         name = f"shard_{len(shards)}.npy"
-        np.save(tmp / name, np.asarray(sh.data))
+        np.save(tmp / name, np.asarray(sh.data)[: b - a])
         shards.append({"file": name, "index": index})
     meta = {"shape": list(shape), "dtype": str(V.dtype), "shards": shards, "chunks": int(chunks),
             "steps": int(steps), "residuals": [float(r) for r in residuals], "digest": digest, "wall_s": float(wall_s)}
@@ -341,9 +347,9 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             span = min(s.chunk_time, stop_t - chunks * s.chunk_time) if finite else s.chunk_time
             sol = hjb.solve(setup.hjb_grid, setup.dynamics, V, [0.0, -span], settings=setup.settings,
                             discount=setup.discount)
-            if sharded:
-                Vn = sol.final
-                res, finite_ok = _device_residual(V, Vn, span, rate_ref)
+            if sharded:  # the solver's block layout (axis 0 padded to equal blocks), kept on the devices
+                Vn = sol.blocks
+                res, finite_ok = _device_residual(V, Vn if V.shape == Vn.shape else sol.final, span, rate_ref)
             else:
                 Vn = np.asarray(sol.final)
                 res, finite_ok = relative_residual(V, Vn, span, rate_ref), bool(np.all(np.isfinite(Vn)))
@@ -368,15 +374,19 @@ def solve_value(setup: Setup, out, resume=False, max_chunks=None, progress=True,
             stop = max_chunks is not None and this_call >= max_chunks
             if (since_ck >= setup.cfg.job.checkpoint_chunks or now - last_ck >= setup.cfg.job.checkpoint_seconds
                     or stop) and not converged:
-                (_save_shard_checkpoint if sharded else _save_checkpoint)(
-                    ck, V, chunks, steps, residuals, setup.digest, wall_before + time.perf_counter() - t_wall)
+                if sharded:
+                    _save_shard_checkpoint(ck, V, chunks, steps, residuals, setup.digest,
+                                           wall_before + time.perf_counter() - t_wall, rows=setup.grid.shape[0])
+                else:
+                    _save_checkpoint(ck, V, chunks, steps, residuals, setup.digest,
+                                     wall_before + time.perf_counter() - t_wall)
                 since_ck, last_ck = 0, now
             if stop and not converged:
                 raise Interrupted(f"stopped after {this_call} chunks (checkpoint {ck})")
     finally:
         bar.close()
     wall = time.perf_counter() - t_wall
-    V = np.asarray(V)  # the table is one array (value.h5)
+    V = np.asarray(V)[: setup.grid.shape[0]]  # the table is one array (value.h5); the blocks' padding dropped
     info = {"chunks": chunks, "steps": steps, "solver_time_s": min(chunks * s.chunk_time, stop_t), "dt": dt,
             "residual": residuals[-1] if residuals else float("nan"), "residuals": residuals,
             "converged": converged, "wall_s_this_run": wall, "wall_s_all_runs": wall_before + wall}
