@@ -24,3 +24,28 @@ def build_small_table(out, config="precompute/default.toml", **more):
     run_precompute(load_config(ROOT / config, {**SMALL, **more}), out, progress=False,
                    log=lambda *a: None)
     return Path(out)
+
+
+def triangle_local_updater(on_overflow: str):
+    """The triangle mission's kinematic3 value on a coarse 31 x 31 x 16 grid (stationary, discount
+    0.1, ENO2 + RK2) and a warmed-up :class:`LocalUpdater` on a 19 x 19 window of it, shared by the
+    local-update tests. Returns ``(scenario, problem, grid, V, updater)``."""
+    import numpy as np
+
+    from reachmpc import hjb
+    from reachmpc.mission.scenario import load_scenario, scenario_path
+    from reachmpc.reachset.local_update import LocalUpdater
+    from reachmpc.reachset.problems import make_problem
+
+    settings, discount = hjb.SolverSettings(scheme="eno2", rk_order=2), 0.1
+    sc = load_scenario(scenario_path("triangle_obstacle"))
+    problem = make_problem("kinematic3", sc, 0.0)
+    grid = hjb.Grid.from_bounds([-15, -15, -np.pi], [15, 15, np.pi], [31, 31, 16], periodic=[2])
+    dyn = problem.hjb_dynamics()
+    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -200.0], settings=settings, discount=discount,
+                    converge_tol=0.05)
+    V = np.asarray(sol.final)
+    up = LocalUpdater(problem, grid, V, discount=discount, sub_shape=(19, 19, None), settings=settings,
+                      dynamics=dyn, on_overflow=on_overflow)
+    up.warmup(full=True)
+    return sc, problem, grid, V, up

@@ -12,8 +12,8 @@ import shapely
 from reachmpc import hjb
 from reachmpc.reachset.geometry import scenario_slot_pose, signed_distance
 from reachmpc.reachset.local_update import LocalUpdater, RegionError
-from reachmpc.reachset.problems import make_problem
 from reachmpc.mission.scenario import load_scenario, scenario_path
+from small_table import triangle_local_updater
 
 SETTINGS = hjb.SolverSettings(scheme="eno2", rk_order=2)
 DISCOUNT = 0.1
@@ -30,17 +30,7 @@ def box(x0, y0, x1, y1, grow=1.0):
 
 @pytest.fixture(scope="module")
 def setup():
-    sc = load_scenario(scenario_path("triangle_obstacle"))
-    problem = make_problem("kinematic3", sc, 0.0)
-    grid = hjb.Grid.from_bounds([-15, -15, -np.pi], [15, 15, np.pi], [31, 31, 16], periodic=[2])
-    dyn = problem.hjb_dynamics()
-    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -200.0], settings=SETTINGS, discount=DISCOUNT,
-                    converge_tol=0.05)
-    V = np.asarray(sol.final)
-    up = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
-                      dynamics=dyn, on_overflow="report")
-    up.warmup(full=True)
-    return sc, problem, grid, V, up
+    return triangle_local_updater("report")
 
 
 @pytest.fixture(scope="module")

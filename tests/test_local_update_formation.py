@@ -11,13 +11,9 @@ import numpy as np
 import pytest
 import shapely
 
-from reachmpc import hjb
-from reachmpc.reachset.local_update import LocalUpdater
-from reachmpc.reachset.problems import make_problem
-from reachmpc.mission.scenario import load_scenario, scenario_path
+from reachmpc.mission.scenario import load_scenario
+from small_table import triangle_local_updater
 
-SETTINGS = hjb.SolverSettings(scheme="eno2", rk_order=2)
-DISCOUNT = 0.1
 U = 1.0
 
 
@@ -34,16 +30,7 @@ OBSTACLE = shapely.box(12.0, -3.0, 15.0, 4.0).buffer(1.0, quad_segs=4)  # grown:
 
 @pytest.fixture(scope="module")
 def updater():
-    sc = load_scenario(scenario_path("triangle_obstacle"))
-    problem = make_problem("kinematic3", sc, 0.0)
-    grid = hjb.Grid.from_bounds([-15, -15, -np.pi], [15, 15, np.pi], [31, 31, 16], periodic=[2])
-    dyn = problem.hjb_dynamics()
-    sol = hjb.solve(grid, dyn, np.zeros(grid.shape), [0.0, -200.0], settings=SETTINGS, discount=DISCOUNT,
-                    converge_tol=0.05)
-    up = LocalUpdater(problem, grid, np.asarray(sol.final), discount=DISCOUNT, sub_shape=(19, 19, None),
-                      settings=SETTINGS, dynamics=dyn, on_overflow="full")
-    up.warmup(full=True)
-    return up
+    return triangle_local_updater("full")[-1]
 
 
 def depth_shapely(poly, pts):
