@@ -109,6 +109,12 @@ class LQMPC(Controller):
         OSQP's starting point: the previous solution shifted by the periods since it (primal
         and dual), or the nominal (``dz = 0``) with the last dual iterate (the path before
         issue 10).
+    polish : {"obstacles", "always", "never"}
+        When OSQP's solve is the polished one (:data:`reachmpc.lqmpc.qp.POLISH_STAGES`: loose
+        ADMM, then the exact solve on the active set, the plain ADMM solve if that is not
+        accepted): with an obstacle in view (default; the plain solve needs hundreds of
+        iterations there), at every step, or never (the path before, plain ADMM to
+        ``osqp_settings``' tolerance). docs/lqmpc.md, "The obstacle QP".
     """
 
     name = "lqmpc"
@@ -117,7 +123,7 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted"):
+                 warm_start="shifted", polish="obstacles"):
         if not (len(u_bounds) == 2 and u_bounds[0] < u_bounds[1]):
             raise ValueError(f"u_bounds must be (low, high) with low < high, got {u_bounds!r}")
         for nm, val in (("v_max", v_max), ("slack_weight", slack_weight),
@@ -140,7 +146,9 @@ class LQMPC(Controller):
             raise ValueError(f"rollout must be 'compiled' or 'reference', got {rollout!r}")
         if warm_start not in ("shifted", "zero"):
             raise ValueError(f"warm_start must be 'shifted' or 'zero', got {warm_start!r}")
-        self.rollout, self.warm_start = rollout, warm_start
+        if polish not in ("obstacles", "always", "never"):
+            raise ValueError(f"polish must be 'obstacles', 'always' or 'never', got {polish!r}")
+        self.rollout, self.warm_start, self.polish = rollout, warm_start, polish
         self.osqp_settings = dict(OSQP_SETTINGS)
         self.osqp_settings.update(osqp_settings or {})
 
@@ -349,8 +357,10 @@ class LQMPC(Controller):
             z0, y0 = self.qp.shifted(self._z, since), self.qp.shifted(self._y, since)
             z0[self.X] = 0.0
             z0[self.U] = 0.0
+        polish = self.polish == "always" or (self.polish == "obstacles"
+                                             and any(ob is not None for ob in self.obstacles))
         t2 = time.perf_counter()
-        z, y, inf = self.qp.solve(z0, y0)
+        z, y, inf = self.qp.solve(z0, y0, polish=polish)
         t3 = time.perf_counter()
         self.n_solves += 1
         solved = inf.status_val == osqp.SolverStatus.OSQP_SOLVED
@@ -368,7 +378,9 @@ class LQMPC(Controller):
         fallback = None if ok else "qp_" + (KKT_FAILED if not self.qp.update_ok else "non_finite" if solved
                                             else str(inf.status)).replace(" ", "_")
         kkt_ok = self.qp.update_ok
-        return fallback, {"status": inf.status if kkt_ok else KKT_FAILED, "iters": int(inf.iter) if kkt_ok else 0, "t_osqp_ms": 1e3 * inf.solve_time,
+        return fallback, {"status": inf.status if kkt_ok else KKT_FAILED, "iters": self.qp.last_iters,
+                          "t_osqp_ms": 1e3 * self.qp.last_time, "polished": self.qp.last_polished,
+                          "osqp_stage": self.qp.last_stage,
                           "t_osqp_update_ms": 1e3 * inf.update_time,
                           "t_linearise_ms": 1e3 * (t1 - t0), "t_update_ms": 1e3 * (t2 - t1),
                           "t_solve_ms": 1e3 * (t3 - t2), "osqp_statuses": dict(self.qp.statuses)}

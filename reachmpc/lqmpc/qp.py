@@ -32,6 +32,16 @@ NB = 3  # bounded states per step: u, v, r
 #: OSQP settings of the LQ MPC (justified in docs/lqmpc.md, "Solver settings").
 OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False, warm_starting=True,
                      verbose=False, adaptive_rho=True, check_termination=5, adaptive_rho_interval=25, scaling=3)
+#: The polished solve (docs/lqmpc.md, "The obstacle QP"): stages tried in turn on the same
+#: iterates, each ADMM to a loose tolerance, then OSQP's polishing (the active set read off the
+#: ADMM iterate, the reduced KKT system solved exactly and refined). A stage is accepted when the
+#: polish succeeds and its residuals meet :data:`OSQP_SETTINGS`' tolerance as an absolute bound
+#: (primal, dual residual and duality gap <= ``eps_abs``); otherwise the next stage continues
+#: the ADMM iterates, and the last resort is the plain ADMM solve of :data:`OSQP_SETTINGS`.
+#: ``check_dualgap`` is off in the loose stages: the gap test only delays the polish, whose
+#: result is checked against the full criterion anyway.
+POLISH_STAGES = (dict(eps_abs=1e-2, eps_rel=1e-2, polishing=True, check_dualgap=False),
+                 dict(eps_abs=1e-3, eps_rel=1e-3, polishing=True, check_dualgap=False))
 #: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
 #: wall-clock rule): the reference path of the tests.
 OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
@@ -190,6 +200,15 @@ class SparseQP:
         #: False after a matrix update OSQP refused (the next solve is not trusted)
         self.update_ok = True
         self._quiet = quiet_osqp()
+        # the settings object of the compiled solver, and the values the polished stages change
+        self._settings = self.solver.settings
+        keys = sorted({k for st in POLISH_STAGES for k in st})
+        self._base = {k: getattr(self._settings, k) for k in keys}
+        self._eps = float(self._settings.eps_abs)
+        #: of the last :meth:`solve`: OSQP iterations and solve + polish time summed over its
+        #: stages (s), the stage that gave the solution (0-based; ``len(POLISH_STAGES)`` for the
+        #: plain solve of a polished call, 0 for a plain call) and whether a polish was accepted
+        self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
 
     def _layout(self):
         N, nO, nV = self.N, self.nO, self.nV
@@ -250,24 +269,52 @@ class SparseQP:
         k = np.minimum(self._step_of + s, self.N - 1)
         return v[self._shift_base + k * self._shift_width]
 
-    def solve(self, x0=None, y0=None):
-        """Warm-start and solve: primal at ``x0`` (zeros if None: the nominal), dual at ``y0``
-        (None: OSQP keeps its last dual iterate). Returns ``(x, y, info)``, OSQP's solution and
-        info object read from the compiled solver; after a refused matrix update (``update_ok``
-        False) no solve runs and ``x, y`` are None."""
-        if not self.update_ok:  # OSQP refused the matrix (counted in update): nothing to solve;
-            # the next solve starts from zero duals, not from this data's iterates
-            self._ext.warm_start(np.zeros(self.nz), np.zeros(self.nz))
-            return None, None, self._ext.info
-        self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
+    def _apply(self, values):
+        for k, v in values.items():
+            setattr(self._settings, k, v)
+        self._ext.update_settings(self._settings)
+
+    def _run(self):
         saved, sys.stdout = sys.stdout, self._quiet.sink
         try:
             self._ext.solve()
         finally:
             sys.stdout = saved
+        return self._ext.info
+
+    def solve(self, x0=None, y0=None, polish=False):
+        """Warm-start and solve: primal at ``x0`` (zeros if None: the nominal), dual at ``y0``
+        (None: OSQP keeps its last dual iterate). ``polish``: the stages of
+        :data:`POLISH_STAGES` first, the plain solve only if none is accepted (else the plain
+        solve alone). Returns ``(x, y, info)``, OSQP's solution and info object read from the
+        compiled solver (iterations and times of all stages in :attr:`last_iters`,
+        :attr:`last_time`); after a refused matrix update (``update_ok`` False) no solve runs
+        and ``x, y`` are None."""
+        self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
+        if not self.update_ok:  # OSQP refused the matrix (counted in update): nothing to solve;
+            # the next solve starts from zero duals, not from this data's iterates
+            self._ext.warm_start(np.zeros(self.nz), np.zeros(self.nz))
+            return None, None, self._ext.info
+        self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
+        eps, info = self._eps, None
+        if polish:
+            for j, stage in enumerate(POLISH_STAGES):
+                self._apply(stage)
+                info = self._run()
+                self.last_iters += info.iter
+                self.last_time += info.solve_time + info.polish_time
+                if (info.status_val == osqp.SolverStatus.OSQP_SOLVED and info.status_polish == 1
+                        and info.prim_res <= eps and info.dual_res <= eps and abs(info.duality_gap) <= eps):
+                    self.last_stage, self.last_polished = j, True
+                    break
+            self._apply(self._base)  # the plain settings again (the next step's default)
+        if not self.last_polished:  # plain ADMM to OSQP_SETTINGS' tolerance, from the same iterates
+            info = self._run()
+            self.last_iters += info.iter
+            self.last_time += info.solve_time
+            self.last_stage = len(POLISH_STAGES) if polish else 0
         sol = self._ext.solution
         self._z, self._y = np.array(sol.x), np.array(sol.y)
-        info = self._ext.info
         self.statuses[info.status] += 1
         return self._z, self._y, info
 
