@@ -112,9 +112,10 @@ class LQMPC(Controller):
     polish : {"obstacles", "always", "never"}
         When OSQP's solve is the polished one (:data:`reachmpc.lqmpc.qp.POLISH_STAGES`: loose
         ADMM, then the exact solve on the active set, the plain ADMM solve if that is not
-        accepted): with an obstacle in view (default; the plain solve needs hundreds of
-        iterations there), at every step, or never (the path before, plain ADMM to
-        ``osqp_settings``' tolerance). docs/lqmpc.md, "The obstacle QP".
+        accepted): when the nominal trajectory lies inside an obstacle half-plane (default;
+        the plain solve needs hundreds of iterations there and 5-15 elsewhere), at every step,
+        or never (the path before: plain ADMM to ``osqp_settings``' tolerance). docs/lqmpc.md,
+        "The obstacle QP".
     """
 
     name = "lqmpc"
@@ -357,8 +358,9 @@ class LQMPC(Controller):
             z0, y0 = self.qp.shifted(self._z, since), self.qp.shifted(self._y, since)
             z0[self.X] = 0.0
             z0[self.U] = 0.0
-        polish = self.polish == "always" or (self.polish == "obstacles"
-                                             and any(ob is not None for ob in self.obstacles))
+        # polished when the nominal is inside an obstacle half-plane (the slack is needed there:
+        # the plain solve then takes hundreds of iterations; docs/lqmpc.md, "The obstacle QP")
+        polish = self.polish == "always" or (self.polish == "obstacles" and bool(np.any(l[self.So] > 0.0)))
         t2 = time.perf_counter()
         z, y, inf = self.qp.solve(z0, y0, polish=polish)
         t3 = time.perf_counter()
@@ -443,6 +445,11 @@ class LQMPC(Controller):
     # ---------------------------------------------------------------------------------------
     # Introspection (tests)
     # ---------------------------------------------------------------------------------------
+
+    def qp_dual(self):
+        """OSQP's dual solution ``y`` of the last QP (rows of :meth:`qp_data`'s ``A``; ``y > 0``
+        at an active upper bound, ``y < 0`` at an active lower bound)."""
+        return self.qp._y.copy()
 
     def qp_data(self):
         """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and

@@ -40,8 +40,8 @@ OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
 #: the ADMM iterates, and the last resort is the plain ADMM solve of :data:`OSQP_SETTINGS`.
 #: ``check_dualgap`` is off in the loose stages: the gap test only delays the polish, whose
 #: result is checked against the full criterion anyway.
-POLISH_STAGES = (dict(eps_abs=1e-2, eps_rel=1e-2, polishing=True, check_dualgap=False),
-                 dict(eps_abs=1e-3, eps_rel=1e-3, polishing=True, check_dualgap=False))
+POLISH_STAGES = tuple(dict(eps_abs=e, eps_rel=e, polishing=True, check_dualgap=False)
+                      for e in (1e-2, 1e-3, 1e-4, 1e-5))
 #: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
 #: wall-clock rule): the reference path of the tests.
 OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,

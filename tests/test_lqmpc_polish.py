@@ -1,0 +1,87 @@
+"""The LQ MPC's polished obstacle solve (docs/lqmpc.md, "The obstacle QP"): every accepted
+solution satisfies the QP's KKT conditions, checked densely in NumPy (independent of OSQP's own
+residuals), and the closed loop equals the plain ADMM path's within the QP tolerance."""
+
+import numpy as np
+import pytest
+
+from reachmpc.lqmpc.controller import LQMPC
+from reachmpc.lqmpc.qp import POLISH_STAGES
+from reachmpc.mission.scenario import load_scenario, scenario_path
+from reachmpc.sim.metrics import metrics
+from reachmpc.sim.simulate import simulate
+
+#: the triangle meets its obstacle (appears at 40 s) and is past it by 75 s
+DURATION = 75.0
+
+
+def kkt_residuals(P, q, A, l, u, z, y):
+    """Max-norm residuals of the KKT conditions of ``min 0.5 z'Pz + q'z, l <= Az <= u``:
+    stationarity ``Pz + q + A'y = 0``, primal feasibility, and complementarity with the sign
+    convention ``y_i > 0`` only at an active upper bound, ``y_i < 0`` only at an active lower
+    one (each dual times the distance to its bound)."""
+    Az = A @ z
+    stat = np.max(np.abs(P @ z + q + A.T @ y))
+    prim = np.max(np.maximum(np.maximum(l - Az, Az - u), 0.0))
+    gap_u = np.where(np.isfinite(u), u - Az, np.inf)
+    gap_l = np.where(np.isfinite(l), Az - l, np.inf)
+    comp = np.max(np.concatenate([np.maximum(y, 0) * np.minimum(gap_u, 1e30),
+                                  np.maximum(-y, 0) * np.minimum(gap_l, 1e30)]))
+    return stat, prim, comp
+
+
+class Recording(LQMPC):
+    """Keeps the dense QP, OSQP's primal and dual and the info of every solve."""
+
+    def reset(self, setup):
+        super().reset(setup)
+        self.log = []
+
+    def _solve(self, t, m, x0, tau_nom):
+        fallback, info = super()._solve(t, m, x0, tau_nom)
+        if info.get("polished"):
+            self.log.append((self.qp_data(), self.qp_dual(), info))
+        return fallback, info
+
+
+@pytest.fixture(scope="module")
+def triangle():
+    return load_scenario(scenario_path("triangle_obstacle")).with_(duration=DURATION)
+
+
+def test_polished_solutions_satisfy_kkt(triangle):
+    ctrls = {}
+    res = simulate(triangle, lambda i: ctrls.setdefault(i, Recording() if i == 0 else LQMPC()), seed=0)
+    assert res.fallback_count == 0 and res.collisions == 0
+    log = ctrls[0].log
+    assert len(log) >= 20  # the leader's nominal cut the grown obstacle for at least 10 s
+    stages = np.bincount([info["osqp_stage"] for _, _, info in log], minlength=len(POLISH_STAGES) + 1)
+    assert stages[0] > 0 and stages[-1] == 0  # the loosest stage does most, none needed the plain solve
+    worst = np.zeros(3)
+    for (P, q, A, l, u, z), y, info in log:
+        assert info["status"] == "solved"
+        r = kkt_residuals(P, q, A, l, u, z, y)
+        worst = np.maximum(worst, r)
+    assert np.all(worst < 1e-8), worst  # the plain ADMM path's 1e-4 solutions are at ~1e-4
+
+
+def test_polished_closed_loop_equals_plain_within_qp_tolerance(triangle):
+    new = simulate(triangle, lambda i: LQMPC(), seed=0)
+    old = simulate(triangle, lambda i: LQMPC(polish="never"), seed=0)
+    assert new.fallback_count == old.fallback_count == 0
+    assert new.collisions == old.collisions == 0
+    assert np.max(np.abs(new.x[..., :2] - old.x[..., :2])) < 1e-2
+    assert np.max(np.abs(new.x[..., 2] - old.x[..., 2])) < 1e-3
+    assert abs(new.min_obstacle_distance - old.min_obstacle_distance) < 1e-2
+    mn, mo = metrics(new), metrics(old)
+    for k in mn:
+        assert abs(mn[k] - mo[k]) <= 1e-3 * abs(mo[k]) + 1e-9, (k, mn[k], mo[k])
+    # and the plain path really was the slow one: the same obstacle steps, far fewer iterations
+    it_new = [i["iters"] for row in new.infos for i in row if i.get("polished")]
+    it_old = [i["iters"] for row, rn in zip(old.infos, new.infos) for i, j in zip(row, rn) if j.get("polished")]
+    assert np.median(it_new) * 5 < np.median(it_old)
+
+
+def test_polish_option_checked():
+    with pytest.raises(ValueError, match="polish"):
+        LQMPC(polish="sometimes")
