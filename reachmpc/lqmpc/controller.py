@@ -74,7 +74,8 @@ from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
 from reachmpc.vehicle.model import NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
-from reachmpc.lqmpc.qp import KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, SparseQP  # noqa: F401 (re-export)
+from reachmpc.lqmpc.qp import (KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, PLAIN_FIRST_ITERS,  # noqa: F401
+                               SparseQP)
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
 from reachmpc.mission.paths import as_state, sample_index
 
@@ -112,10 +113,11 @@ class LQMPC(Controller):
     polish : {"obstacles", "always", "never"}
         When OSQP's solve is the polished one (:data:`reachmpc.lqmpc.qp.POLISH_STAGES`: loose
         ADMM, then the exact solve on the active set, the plain ADMM solve if that is not
-        accepted): when the nominal trajectory lies inside an obstacle half-plane (default;
-        the plain solve needs hundreds of iterations there and 5-15 elsewhere), at every step,
-        or never (the path before: plain ADMM to ``osqp_settings``' tolerance). docs/lqmpc.md,
-        "The obstacle QP".
+        accepted): with an obstacle in view (default; at once when the nominal trajectory lies
+        inside a half-plane, where the plain solve needs hundreds of iterations, else only if
+        the plain solve has not converged in :data:`reachmpc.lqmpc.qp.PLAIN_FIRST_ITERS`
+        iterations), at every step, or never (the path before: plain ADMM to
+        ``osqp_settings``' tolerance). docs/lqmpc.md, "The obstacle QP".
     """
 
     name = "lqmpc"
@@ -358,11 +360,15 @@ class LQMPC(Controller):
             z0, y0 = self.qp.shifted(self._z, since), self.qp.shifted(self._y, since)
             z0[self.X] = 0.0
             z0[self.U] = 0.0
-        # polished when the nominal is inside an obstacle half-plane (the slack is needed there:
-        # the plain solve then takes hundreds of iterations; docs/lqmpc.md, "The obstacle QP")
-        polish = self.polish == "always" or (self.polish == "obstacles" and bool(np.any(l[self.So] > 0.0)))
+        # with an obstacle in view: polished at once when the nominal is inside a half-plane (the
+        # plain solve then takes hundreds of iterations), else after PLAIN_FIRST_ITERS plain ones
+        # (docs/lqmpc.md, "The obstacle QP")
+        live = any(ob is not None for ob in self.obstacles)
+        cuts = live and bool(np.any(l[self.So] > 0.0))
+        polish = self.polish == "always" or (self.polish == "obstacles" and live)
+        first = 0 if (cuts or self.polish == "always") else PLAIN_FIRST_ITERS
         t2 = time.perf_counter()
-        z, y, inf = self.qp.solve(z0, y0, polish=polish)
+        z, y, inf = self.qp.solve(z0, y0, polish=polish, first_plain=first)
         t3 = time.perf_counter()
         self.n_solves += 1
         solved = inf.status_val == osqp.SolverStatus.OSQP_SOLVED

@@ -42,6 +42,10 @@ OSQP_SETTINGS = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
 #: result is checked against the full criterion anyway.
 POLISH_STAGES = tuple(dict(eps_abs=e, eps_rel=e, polishing=True, check_dualgap=False)
                       for e in (1e-2, 1e-3, 1e-4, 1e-5))
+#: ADMM iterations of the plain solve tried before the polished stages when the nominal is
+#: clear of every half-plane (:meth:`SparseQP.solve` ``first_plain``): such a QP converges in
+#: 5-55 iterations unless its solution reaches a half-plane (p99 572 of them without the cap).
+PLAIN_FIRST_ITERS = 50
 #: The settings before issue 10 (termination checked every 25 iterations, rho adapted on a
 #: wall-clock rule): the reference path of the tests.
 OSQP_SETTINGS_BEFORE = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, polishing=False,
@@ -202,12 +206,13 @@ class SparseQP:
         self._quiet = quiet_osqp()
         # the settings object of the compiled solver, and the values the polished stages change
         self._settings = self.solver.settings
-        keys = sorted({k for st in POLISH_STAGES for k in st})
+        keys = sorted({k for st in POLISH_STAGES for k in st} | {"max_iter"})
         self._base = {k: getattr(self._settings, k) for k in keys}
         self._eps = float(self._settings.eps_abs)
         #: of the last :meth:`solve`: OSQP iterations and solve + polish time summed over its
-        #: stages (s), the stage that gave the solution (0-based; ``len(POLISH_STAGES)`` for the
-        #: plain solve of a polished call, 0 for a plain call) and whether a polish was accepted
+        #: stages (s), the stage that gave the solution (index into :data:`POLISH_STAGES`; -1
+        #: the capped plain solve, ``len(POLISH_STAGES)`` the plain solve after the stages, 0 for
+        #: a plain call) and whether a polish was accepted
         self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
 
     def _layout(self):
@@ -282,33 +287,48 @@ class SparseQP:
             sys.stdout = saved
         return self._ext.info
 
-    def solve(self, x0=None, y0=None, polish=False):
+    def _accepted(self, info):
+        """A polished solution that meets the plain tolerance as an absolute bound."""
+        eps = self._eps
+        return (info.status_val == osqp.SolverStatus.OSQP_SOLVED and info.status_polish == 1
+                and info.prim_res <= eps and info.dual_res <= eps and abs(info.duality_gap) <= eps)
+
+    def solve(self, x0=None, y0=None, polish=False, first_plain=0):
         """Warm-start and solve: primal at ``x0`` (zeros if None: the nominal), dual at ``y0``
         (None: OSQP keeps its last dual iterate). ``polish``: the stages of
-        :data:`POLISH_STAGES` first, the plain solve only if none is accepted (else the plain
-        solve alone). Returns ``(x, y, info)``, OSQP's solution and info object read from the
-        compiled solver (iterations and times of all stages in :attr:`last_iters`,
-        :attr:`last_time`); after a refused matrix update (``update_ok`` False) no solve runs
-        and ``x, y`` are None."""
+        :data:`POLISH_STAGES`, after at most ``first_plain`` iterations of the plain solve
+        (0: none; a plain solve that converges within them is the answer), and the plain solve
+        to its end only if no polish is accepted; else the plain solve alone. Every stage
+        continues the iterates of the one before. Returns ``(x, y, info)``, OSQP's solution and
+        info object read from the compiled solver (iterations and times of all stages in
+        :attr:`last_iters`, :attr:`last_time`); after a refused matrix update (``update_ok``
+        False) no solve runs and ``x, y`` are None."""
         self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
         if not self.update_ok:  # OSQP refused the matrix (counted in update): nothing to solve;
             # the next solve starts from zero duals, not from this data's iterates
             self._ext.warm_start(np.zeros(self.nz), np.zeros(self.nz))
             return None, None, self._ext.info
         self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
-        eps, info = self._eps, None
-        if polish:
+        info, done = None, False
+        if polish and first_plain > 0:
+            self._apply({"max_iter": int(first_plain)})
+            info = self._run()
+            self.last_iters += info.iter
+            self.last_time += info.solve_time
+            done = info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            self.last_stage = -1
+            self._apply(self._base)
+        if polish and not done:
             for j, stage in enumerate(POLISH_STAGES):
                 self._apply(stage)
                 info = self._run()
                 self.last_iters += info.iter
                 self.last_time += info.solve_time + info.polish_time
-                if (info.status_val == osqp.SolverStatus.OSQP_SOLVED and info.status_polish == 1
-                        and info.prim_res <= eps and info.dual_res <= eps and abs(info.duality_gap) <= eps):
-                    self.last_stage, self.last_polished = j, True
+                if self._accepted(info):
+                    self.last_stage, self.last_polished, done = j, True, True
                     break
             self._apply(self._base)  # the plain settings again (the next step's default)
-        if not self.last_polished:  # plain ADMM to OSQP_SETTINGS' tolerance, from the same iterates
+        if not done:  # plain ADMM to OSQP_SETTINGS' tolerance, from the same iterates
             info = self._run()
             self.last_iters += info.iter
             self.last_time += info.solve_time
