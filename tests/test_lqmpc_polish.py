@@ -85,3 +85,24 @@ def test_polished_closed_loop_equals_plain_within_qp_tolerance(triangle):
 def test_polish_option_checked():
     with pytest.raises(ValueError, match="polish"):
         LQMPC(polish="sometimes")
+
+
+def test_polish_always_is_the_exact_solution_of_the_plain_qp():
+    """Without an obstacle the default solve is the plain ADMM one; ``polish="always"`` solves the
+    same QP exactly: the two agree within the plain tolerance's effect on the inputs, and only
+    the polished solution satisfies the KKT conditions to round-off."""
+    from reachmpc.control.interface import Setup
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(initial_error=(0.0, 6.0, 0.8))
+    out = {}
+    for mode in ("obstacles", "always"):
+        c = LQMPC(polish=mode)
+        c.reset(Setup.for_vehicle(sc, 0))
+        d = c.step(0.0, sc.initial_states()[0], [])
+        assert d.fallback is None
+        P, q, A, l, u, z = c.qp_data()
+        out[mode] = (z, kkt_residuals(P, q, A, l, u, z, c.qp_dual()), d.info)
+    (z0, r0, i0), (z1, r1, i1) = out["obstacles"], out["always"]
+    assert not i0["polished"] and i1["polished"]
+    assert max(r1) < 1e-8 < max(r0)
+    assert np.max(np.abs(z1 - z0)) < 0.05
