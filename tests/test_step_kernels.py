@@ -265,3 +265,55 @@ def test_two_pass_read_equals_interp_bit_for_bit():
     assert (ea > 0).sum() > 500
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(ea, eb)
+
+
+@pytest.mark.parametrize("predict, mode_shift", [(True, "state"), (False, "state"), (True, "position")])
+def test_neighbour_data_equals_the_python_prediction(table, predict, mode_shift):
+    """The compiled prediction of every neighbour (kernels.neighbour_data) equals the per-neighbour
+    Python of _neighbour_position bit for bit: no data (the slot), the flow map over 1-6 steps with
+    and without a shared plan (stale data relaxed toward the slot), a plan of another period (the
+    LQ MPC's, integrated by the model) and predict=False (the stale state)."""
+    from reachmpc.control.messages import Message, encode_state
+
+    from reachmpc.mission.reference import Formation
+    from reachmpc.mission.scenario import FormationSection
+
+    line = Formation.line_abreast(3, spacing=10.0, neighbours=2)
+    sc = load_scenario(scenario_path("side_by_side"))
+    sc = sc.with_(formation=FormationSection(offsets=line.offsets, edges=line.edges))
+    c = ReachSetController(table, table_dtype="float64", predict_neighbours=predict, mode_shift=mode_shift)
+    c.reset(Setup.for_vehicle(sc, 1))
+    c.formation_value = True  # the heading / velocity errors are computed too (mode_shift "state")
+    c._nb_full = mode_shift == "state"
+    rng = np.random.default_rng(4)
+    checked = 0
+    for step in range(12):
+        t = step * c.T
+        k_ref = int(round(t / c.T))
+        inbox = []
+        for j in c.nbrs:
+            if rng.uniform() < 0.3 or t == 0:
+                continue  # no message this step (the data age; some neighbours have none yet)
+            stamp = max(0.0, t - c.T * int(rng.integers(1, 7)))
+            x = c.x_ref[int(round(stamp / c.T)), j] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+            kind = rng.integers(3)
+            if kind == 0:
+                plan, dt = c.table.controls[int(rng.integers(len(c.table.controls)))], c.T / c.S
+            elif kind == 1:
+                plan, dt = rng.uniform(-1, 1, size=(5, 2)), c.T  # the LQ MPC's period
+            else:
+                plan, dt = None, None
+            payload, size = encode_state(stamp, x, plan, dt)
+            inbox.append(Message(j, 1, stamp, payload, size, stamp + 0.1))
+        c._read_inbox(inbox)
+        c._nbr_err[:] = np.nan
+        pos, dd = (a.copy() for a in c._neighbour_data(k_ref, t))
+        err = c._nbr_err.copy()
+        c._nbr_err[:] = np.nan
+        pos_r, dd_r = c._neighbour_data_ref(k_ref, t)
+        np.testing.assert_array_equal(pos, pos_r)
+        np.testing.assert_array_equal(dd, dd_r)
+        if mode_shift == "state":
+            np.testing.assert_array_equal(err, c._nbr_err)
+        checked += 1
+    assert checked == 12 and c._nb_kind.max() >= 1

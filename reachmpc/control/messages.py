@@ -104,11 +104,13 @@ def encode_state(t: float, x, plan=None, plan_dt: float | None = None) -> tuple[
     return out, _HEADER_BYTES + _STATE_BYTES + _PLAN_STEP_BYTES * n_plan
 
 
-def decode_state(payload) -> StateMessage:
-    """Inverse of :func:`encode_state`."""
+def decode_state(payload, copy: bool = True) -> StateMessage:
+    """Inverse of :func:`encode_state`. ``copy=False``: the state and plan are views of the
+    payload (for a caller that copies them itself, e.g. :meth:`NeighbourModel.reset`)."""
     payload = np.asarray(payload, dtype=float)
     if payload.size < _HEAD + NX or (payload.size - _HEAD - NX) % NU:
         raise ValueError(f"payload of length {payload.size} is not an encoded state")
     plan = payload[_HEAD + NX:].reshape(-1, NU) if payload.size > _HEAD + NX else None
     plan_dt = float(payload[1]) if plan is not None else None
-    return StateMessage(float(payload[0]), payload[_HEAD:_HEAD + NX].copy(), plan, plan_dt)
+    state = payload[_HEAD:_HEAD + NX]
+    return StateMessage(float(payload[0]), state.copy() if copy else state, plan, plan_dt)

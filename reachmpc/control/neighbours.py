@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from reachmpc.control.messages import Message, decode_state
+from reachmpc.control.messages import _HEAD, Message, decode_state
 from reachmpc.vehicle.model import NU, NX, VehicleParams
 from reachmpc.vehicle.model import rk4_step_compiled as rk4_step  # bit-identical to model.rk4_step
 
@@ -53,7 +53,7 @@ class NeighbourModel:
         self.plan: np.ndarray | None = None
         self.plan_dt: float | None = None
         self.n_resets = 0
-        self._segments: list = []
+        self._segments: list | None = None
         self._cache = None  # (segment index, node index, state)
 
     # -- updates ---------------------------------------------------------------------------
@@ -80,30 +80,54 @@ class NeighbourModel:
         """
         if self.stamp is not None and msg_time < self.stamp:
             return False
-        state = np.array(state, dtype=float)
+        state = state.copy() if type(state) is np.ndarray and state.dtype == np.float64 else np.array(state, dtype=float)
         if state.shape != (NX,) or not math.isfinite(sum(state.tolist())) and not np.all(np.isfinite(state)):
             raise ValueError(f"state must be a finite array of shape ({NX},), got {state!r}")
         if plan is not None:
-            plan = np.array(plan, dtype=float).reshape(-1, NU)
+            plan = (plan.copy() if type(plan) is np.ndarray and plan.dtype == np.float64 and plan.ndim == 2
+                    and plan.shape[1] == NU else np.array(plan, dtype=float).reshape(-1, NU))
             if plan.shape[0] == 0:
                 plan = None
             elif plan_dt is None or not plan_dt > 0:
                 raise ValueError("a plan needs plan_dt > 0")
-        p = self.params
+            else:  # np.clip onto the actuator box, in place on the copy (the same values; issue 10)
+                lb, ub = self._box()
+                np.maximum(plan, lb, out=plan)
+                np.minimum(plan, ub, out=plan)
         self.stamp = float(msg_time)
         self.state = state
-        self.plan = None if plan is None else np.clip(plan, p.tau_lb, p.tau_ub)
+        self.plan = plan
         self.plan_dt = None if plan is None else float(plan_dt)
         self.n_resets += 1
-        self._segments = self._build_segments()
-        self._cache = (0, 0, state.copy())
+        # the integration segments and the node cache are built at the first query (issue 10: a
+        # reset is on the receiver's step path; a controller that reads only the state and plan,
+        # like the reach-set MPC's flow map, never builds them)
+        self._segments = None
+        self._cache = None
         return True
 
     def reset_from_message(self, msg: Message) -> bool:
         """Decode a :func:`reachmpc.control.messages.encode_state` payload and :meth:`reset` to
         it (the plan's period travels in the payload)."""
-        d = decode_state(msg.payload)
+        pl = msg.payload
+        if type(pl) is np.ndarray and pl.dtype == np.float64 and pl.ndim == 1:
+            # the wire format read in place (issue 10: on every receiver's step): what decode_state
+            # returns, as views that reset copies
+            n = pl.shape[0]
+            if n >= _HEAD + NX and (n - _HEAD - NX) % NU == 0:
+                if n > _HEAD + NX:
+                    return self.reset(float(pl[0]), pl[_HEAD:_HEAD + NX], pl[_HEAD + NX:].reshape(-1, NU),
+                                      float(pl[1]))
+                return self.reset(float(pl[0]), pl[_HEAD:_HEAD + NX])
+        d = decode_state(pl, copy=False)  # reset copies the state and the plan
         return self.reset(d.stamp, d.state, d.plan, d.plan_dt)
+
+    def _box(self):
+        box = self.__dict__.get("_tau_box")
+        if box is None:
+            p = self.params
+            box = self._tau_box = (np.asarray(p.tau_lb, float), np.asarray(p.tau_ub, float))
+        return box
 
     # -- queries ---------------------------------------------------------------------------
 
@@ -114,7 +138,7 @@ class NeighbourModel:
     def control_at(self, t: float) -> np.ndarray:
         """The input the model assumes the neighbour applies at time ``t``."""
         self._require()
-        return self._segments[self._segment_of(t)][3].copy()
+        return self._segs()[self._segment_of(t)][3].copy()
 
     def predict(self, t: float) -> np.ndarray:
         """Predicted neighbour state at time ``t >= stamp``.
@@ -129,15 +153,16 @@ class NeighbourModel:
         self._require()
         if t < self.stamp - _TIME_TOL:
             raise ValueError(f"cannot predict backwards: t={t} < stamp={self.stamp}")
+        segs = self._segs()
         k_t = self._segment_of(t)
-        t0, h, n, tau = self._segments[k_t]
+        t0, h, n, tau = segs[k_t]
         j_t = min(int(math.floor((t - t0 + _TIME_TOL) / h)), n)
-        k, j, x = self._cache
+        k, j, x = self._cache if self._cache is not None else (0, 0, self.state.copy())
         if (k, j) > (k_t, j_t):  # query behind the cache: restart from the stamp
             k, j, x = 0, 0, self.state.copy()
         p, c = self.params, self.current
         while (k, j) < (k_t, j_t):
-            t0k, hk, nk, tauk = self._segments[k]
+            t0k, hk, nk, tauk = segs[k]
             if j >= nk:
                 k, j = k + 1, 0
                 continue
@@ -154,6 +179,12 @@ class NeighbourModel:
     def _require(self):
         if self.stamp is None:
             raise RuntimeError("NeighbourModel has no data yet: call reset() first")
+
+    def _segs(self):
+        """The segments of :meth:`_build_segments`, built at the first query after a reset."""
+        if self._segments is None:
+            self._segments = self._build_segments()
+        return self._segments
 
     def _build_segments(self):
         """``(t_start, substep, n_substeps, tau)`` per plan period, then an open-ended tail."""
@@ -174,12 +205,13 @@ class NeighbourModel:
 
     def _segment_of(self, t: float) -> int:
         """Index of the segment containing ``t`` (nodes within the tolerance go right)."""
+        segs = self._segs()
         k = 0
         # plan segments are few (N ~ 10); a linear scan from the plan period index is enough
         if self.plan_dt is not None:
-            k = min(max(int((t - self.stamp) / self.plan_dt), 0), len(self._segments) - 1)
-        while k + 1 < len(self._segments) and t >= self._segments[k + 1][0] - _TIME_TOL:
+            k = min(max(int((t - self.stamp) / self.plan_dt), 0), len(segs) - 1)
+        while k + 1 < len(segs) and t >= segs[k + 1][0] - _TIME_TOL:
             k += 1
-        while k > 0 and t < self._segments[k][0] - _TIME_TOL:
+        while k > 0 and t < segs[k][0] - _TIME_TOL:
             k -= 1
         return k

@@ -36,7 +36,7 @@ from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
-                                       workspace)
+                                       neighbour_data, workspace)
 from reachmpc.reachset.step_kernels import flow_steps, nearest_control, no_obstacles, pack_obstacles
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
@@ -195,12 +195,21 @@ class ReachSetController(Controller):
         self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
         self.plan = tb.controls[self.k_trim]
         self.t_plan = 0.0
+        # the message of each candidate's plan (encode_state's wire format, issue 10): the plan's
+        # float16 rounding done once here, the state's float32 rounding at each step (_decision)
+        K = tb.controls.shape[0]
+        self._plan16 = np.ascontiguousarray(
+            np.asarray(tb.controls, float).reshape(K, -1).astype(np.float16).astype(float))
+        self._msg_probe = encode_state(0.0, np.zeros(6), tb.controls[0], self.T / self.S)
+        self._msg_len, self._msg_size = len(self._msg_probe[0]), self._msg_probe[1]
+        self._msg_dt = float(self._msg_probe[0][1])
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._core_cache = {}
+        self._core_last = (None, math.nan, math.nan, None)  # (group, speed, turn rate, cores) of the last step
         self._groups = [self._online_reads(tabs) for _, tabs in self.speed_groups]
         self._group_speeds = np.asarray([U for U, _ in self.speed_groups], float)
         self._use_group(int(np.argmin(np.abs(self._group_speeds - float(sc.reference.speed)))))
@@ -218,6 +227,15 @@ class ReachSetController(Controller):
         nn = len(self.nbrs)
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
         self._nbr_err = np.zeros((nn, 4))  # predicted heading and velocity errors (mode_shift)
+        # the neighbours' message data for the compiled prediction (_neighbour_data), refreshed per message
+        self._nb_models = [self.models[j] for j in self.nbrs]
+        self._nb_ids = np.asarray(self.nbrs, np.int64).reshape(nn)
+        self._nb_kind, self._nb_k0 = np.zeros(nn, np.int64), np.zeros(nn, np.int64)
+        self._nb_seen = [-1] * nn
+        self._nb_x, self._nb_stamp = np.zeros((nn, 6)), np.zeros(nn)
+        self._nb_full = self.mode_shift == "state" and self.formation_value
+        self._nb_lam = (tb.discount or 1.0 / (tb.spec.N_p * self.T)) if (tb.discount or tb.spec is not None) else None
+        self._stack_dref()
         self._zero_shifts = np.zeros((len(self.mode_tables), 6))
         self._shifts = np.zeros((len(self.mode_tables), 6))
         self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
@@ -232,7 +250,9 @@ class ReachSetController(Controller):
         # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
         self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
+        self._nearest_memo = self.table.__dict__.setdefault("_nearest_memo", {})
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
+        self._no_obstacles = no_obstacles()
         if self.refine_iters:
             from reachmpc.vehicle.model import packed_params
 
@@ -325,13 +345,18 @@ class ReachSetController(Controller):
         rounded motion; ``(0, 6, 6)`` without ``lqr_core``."""
         if not self.lqr_core:
             return self._Pq
+        u, w = float(s1[3]), float(s1[5])
+        last = self._core_last
+        if last[0] == self._g and last[1] == u and last[2] == w:  # the slot's motion unchanged (a line)
+            return last[3]
         from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, core_at
 
-        key = (self._g, round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
+        key = (self._g, round(u / SPEED_STEP), round(w / TURN_STEP))
         P = self._core_cache.get(key)
         if P is None:
             P = self._core_cache[key] = np.ascontiguousarray(
                 np.stack([core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]))
+        self._core_last = (self._g, u, w, P)
         return P
 
     def _coupling(self, t) -> int:
@@ -355,6 +380,13 @@ class ReachSetController(Controller):
         self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
         self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
+        self._stack_dref()
+
+    def _stack_dref(self):
+        """``d_ref`` as one ``(steps, n_nbrs, 2)`` array (a step's ``nbr_d`` is a view of one row)."""
+        nn = len(self.nbrs)
+        self._dref = (np.ascontiguousarray(np.stack([self.d_ref[j] for j in self.nbrs], 1), dtype=float) if nn
+                      else np.zeros((len(self.ref_times), 0, 2)))
 
     def _select_table(self, sc, setup) -> OnlineTable:
         """The value tables of this vehicle, one per cooperative mode (docs/design.md sec. 7.1), per
@@ -454,8 +486,44 @@ class ReachSetController(Controller):
         """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
         ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step); with
         ``mode_shift="state"`` also its predicted heading and velocity errors about its slot into
-        ``_nbr_err`` ``(n_nbrs, 4)`` (relaxed like the position, :meth:`_relax`)."""
-        pos, dd = self._nbr_pos, self._nbr_d
+        ``_nbr_err`` ``(n_nbrs, 4)`` (relaxed like the position, :meth:`_relax`). Every neighbour in
+        one compiled call (:func:`reachmpc.reachset.kernels.neighbour_data`, issue 10: the
+        arithmetic of :meth:`_neighbour_data_ref`, tested equal); a neighbour's message data are
+        copied into the call's arrays once per message (:meth:`_nb_refresh`)."""
+        if self._nb_lam is None:
+            return self._neighbour_data_ref(k_ref, t)
+        kind, xs, seen = self._nb_kind, self._nb_x, self._nb_seen
+        t_target = t + self.T
+        for a, m in enumerate(self._nb_models):
+            if m.n_resets != seen[a]:
+                self._nb_refresh(a, m)
+            if kind[a] == 3:  # another plan period (LQ MPC): the model's own integration
+                xs[a] = m.predict(t_target)
+        neighbour_data(self._ends_flat, *self._vax, kind, xs, self._nb_stamp, self._nb_k0, self.k_trim, t_target,
+                       self.T, self._drift, self.x_ref[k_ref + 1], self._nb_ids, self.relax_stale, 2.0 * self.T,
+                       self._nb_lam, self._nb_full, self._nbr_pos, self._nbr_err, self._nbr_buf)
+        return self._nbr_pos, self._dref[k_ref + 1]
+
+    def _nb_refresh(self, a, m):
+        """Copy neighbour ``a``'s model data (after a reset) into the arrays of :meth:`_neighbour_data`."""
+        self._nb_seen[a] = m.n_resets
+        if not (self.comm and m.stamp is not None):
+            self._nb_kind[a] = 0
+            return
+        self._nb_x[a] = m.state
+        self._nb_stamp[a] = m.stamp
+        if not self.predict:
+            self._nb_kind[a] = 2
+        elif m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
+            self._nb_kind[a] = 3
+        else:
+            self._nb_kind[a] = 1
+            self._nb_k0[a] = self._nbr_k.get(self.nbrs[a], self.k_trim)
+
+    def _neighbour_data_ref(self, k_ref, t):
+        """:meth:`_neighbour_data` neighbour by neighbour in Python (:meth:`_neighbour_position`):
+        the reference the compiled call is tested against."""
+        pos, dd = np.empty((len(self.nbrs), 2)), np.empty((len(self.nbrs), 2))
         full = self.mode_shift == "state" and self.formation_value
         for a, j in enumerate(self.nbrs):
             pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
@@ -520,14 +588,29 @@ class ReachSetController(Controller):
         return slot + (pos - slot) * f
 
     def _read_inbox(self, inbox):
+        models, S = self.models, self.S
         for msg in inbox:
             j = msg.sender
-            if j in self.models and self.models[j].reset_from_message(msg):
-                m = self.models[j]
-                if m.plan is not None and len(m.plan) >= self.S:
-                    self._nbr_k[j] = nearest_control(self.table.controls, m.plan)
+            m = models.get(j)
+            if m is not None and m.reset_from_message(msg):
+                plan = m.plan
+                if plan is not None and len(plan) >= S:
+                    self._nbr_k[j] = self._nearest(plan)
                 else:
                     self._nbr_k.pop(j, None)
+
+    def _nearest(self, plan):
+        """:func:`reachmpc.reachset.step_kernels.nearest_control` of ``plan``, memoised on its first
+        ``S`` entries (a neighbour on the same table sends one of its candidates: a few distinct
+        plans recur; the memo is shared by the controllers on the table, bounded)."""
+        key = plan[:self.S].tobytes()
+        memo = self._nearest_memo
+        k = memo.get(key)
+        if k is None:
+            if len(memo) > 4096:
+                memo.clear()
+            k = memo[key] = nearest_control(self.table.controls, plan)
+        return k
 
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
@@ -573,9 +656,11 @@ class ReachSetController(Controller):
         info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
                     endpoint_outside=bool(excess[k] > 0))
         planned = world[k]
+        kp = k
         if self.refine_iters and np.isfinite(J[k]):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
-        d = self._decision(t, state, self.plan[0], info)
+            kp = -1  # a refined plan is not a candidate's: encoded in full
+        d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
 
@@ -617,7 +702,7 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
-        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        nbr_pos, nbr_d = self._neighbour_data_ref(k_ref, t)
         shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
         cshift = self._current_shift(s1)
         Vk, excess = np.zeros(len(z)), np.zeros(len(z))
@@ -761,9 +846,11 @@ class ReachSetController(Controller):
     def _obstacle_rings(self, obstacles):
         """The visible obstacles' grown polygons packed for the kernel (re-packed only when the
         set of visible obstacles changes)."""
+        if not obstacles:
+            return self._no_obstacles
         key = tuple(id(ob) for ob in obstacles)
         if key != self._packed[0]:
-            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]) if obstacles else no_obstacles())
+            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]))
         return self._packed[1]
 
     def _add_local(self, lv, t, J, ws=None):
@@ -922,16 +1009,28 @@ class ReachSetController(Controller):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""
         return to_slot(X, slot)
 
-    def _decision(self, t, state, tau, info):
+    def _decision(self, t, state, tau, info, k=-1):
+        """The step's :class:`Decision`; ``k >= 0``: the plan is candidate ``k``, whose message is
+        :func:`encode_state`'s payload built from the candidates' float16 rows rounded in
+        :meth:`reset` (the same values, without encoding the plan again; issue 10)."""
         self.t_plan = t
         self.low.plan(t, state, self.plan)
         l0, h0, l1, h1 = self._tau_box
-        tau = np.array((min(max(float(tau[0]), l0), h0), min(max(float(tau[1]), l1), h1)))
-        typed = dict(fallback=self._fallback, local_update=self._local_update)
+        a, b = tau.tolist()
+        tau = np.array((min(max(a, l0), h0), min(max(b, l1), h1)))
         if not self.comm:
-            return Decision(tau=tau, info=info, **typed)
-        payload, size = encode_state(t, state, self.plan, self.T / self.S)
-        return Decision(tau=tau, message=payload, size_bytes=size, info=info, **typed)
+            return Decision(tau=tau, info=info, fallback=self._fallback, local_update=self._local_update)
+        if k >= 0:
+            payload = np.empty(self._msg_len)
+            payload[0] = round(t * 1000.0) / 1000.0
+            payload[1] = self._msg_dt
+            payload[2:8] = state.astype(np.float32)
+            payload[8:] = self._plan16[k]
+            size = self._msg_size
+        else:
+            payload, size = encode_state(t, state, self.plan, self.T / self.S)
+        return Decision(tau=tau, message=payload, size_bytes=size, info=info, fallback=self._fallback,
+                        local_update=self._local_update)
 
     def inner(self, t, state, tau):
         """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""

@@ -630,6 +630,53 @@ def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
     return out
 
 
+@numba.njit(cache=True)
+def neighbour_data(ends_flat, ax0, ax1, ax2, kind, xs, stamps, k0, k_then, t_target, T, drift, slots, ids, relax,
+                   grace, lam, full, pos, err, buf):
+    """Every neighbour's predicted position at ``t_target`` in one call (issue 10: the arithmetic of
+    :meth:`reachmpc.reachset.controller.ReachSetController._neighbour_position`, per neighbour
+    ``a`` by ``kind[a]``): 0, no data: its slot ``slots[ids[a], :2]`` (errors 0); 1, the flow map
+    (:func:`flow_steps`) from the message's state ``xs[a]`` over ``round((t_target - stamps[a]) / T)``
+    steps, candidate ``k0[a]`` first, then ``k_then``; 2, no prediction: ``xs[a]`` as it is (never
+    relaxed); 3, ``xs[a]`` already predicted to ``t_target`` (another plan period). Kinds 1 and 3
+    are relaxed toward the slot by ``exp(-lam (age - grace))`` when ``relax`` and the data are older
+    than ``grace`` (:meth:`_relax_factor`). Writes ``pos`` (A, 2) and, when ``full``, the predicted
+    heading and velocity errors about the slot ``err`` (A, 4); ``buf`` (6,): scratch."""
+    for a in range(kind.shape[0]):
+        kd = kind[a]
+        if kd == 0:
+            if full:
+                for c in range(4):
+                    err[a, c] = 0.0
+            pos[a, 0] = slots[ids[a], 0]
+            pos[a, 1] = slots[ids[a], 1]
+            continue
+        age = 0.0
+        if kd == 1:
+            n = int(np.rint((t_target - stamps[a]) / T))
+            flow_steps(ends_flat, ax0, ax1, ax2, xs[a], k0[a], k_then, n, drift, buf)
+            age = t_target - stamps[a]
+        else:
+            for c in range(6):
+                buf[c] = xs[a, c]
+            if kd == 3:
+                age = t_target - stamps[a]
+        f = 1.0
+        if kd != 2 and relax and not age <= grace + 1e-9:
+            f = math.exp(-lam * (age - grace))
+        if full:
+            err[a, 0] = f * (((buf[2] - slots[ids[a], 2]) + np.pi) % (2.0 * np.pi) - np.pi)
+            err[a, 1] = f * (buf[3] - slots[ids[a], 3])
+            err[a, 2] = f * (buf[4] - slots[ids[a], 4])
+            err[a, 3] = f * (buf[5] - slots[ids[a], 5])
+        if f == 1.0:
+            pos[a, 0] = buf[0]
+            pos[a, 1] = buf[1]
+        else:
+            pos[a, 0] = slots[ids[a], 0] + (buf[0] - slots[ids[a], 0]) * f
+            pos[a, 1] = slots[ids[a], 1] + (buf[1] - slots[ids[a], 1]) * f
+
+
 # numba's cache does not follow calls into other modules: the kernels fused_costs calls live here,
 # so editing one recompiles its callers. Packed obstacles: reachmpc.reachset.step_kernels.pack_obstacles.
 @numba.njit(cache=True, inline="always")
