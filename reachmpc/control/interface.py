@@ -297,8 +297,8 @@ class Controller(ABC):
         self._last_t = t  # a valid time is the controller's "now", whatever else the call holds
         try:
             state = check_state(state, setup, t)
-            obstacles = tuple(obstacles or ())
-            if not all(hasattr(ob, "polygon") and hasattr(ob, "grown") for ob in obstacles):
+            obstacles = tuple(obstacles) if obstacles else ()
+            if obstacles and not all(hasattr(ob, "polygon") and hasattr(ob, "grown") for ob in obstacles):
                 raise ControllerInputError("obstacles: expected reachmpc.mission.scenario.Obstacle objects",
                                            reason="invalid_obstacles")
         except ControllerInputError as exc:

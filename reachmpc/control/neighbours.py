@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from reachmpc.control.messages import _HEAD, Message, decode_state
@@ -13,6 +14,19 @@ from reachmpc.vehicle.model import NU, NX, VehicleParams
 from reachmpc.vehicle.model import rk4_step_compiled as rk4_step  # bit-identical to model.rk4_step
 
 _TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
+
+
+@numba.njit(cache=True)
+def _clip_rows(a, lb, ub):
+    """``a[...] = np.clip(a, lb, ub)`` in place for ``a`` (N, 2) (NaN stays NaN, as in np.clip);
+    a compiled loop: NumPy's broadcast ufuncs cost about 4 us on a plan of a few rows (issue 10)."""
+    for i in range(a.shape[0]):
+        for c in range(a.shape[1]):
+            x = a[i, c]
+            if x < lb[c]:
+                a[i, c] = lb[c]
+            elif x > ub[c]:
+                a[i, c] = ub[c]
 
 
 
@@ -91,9 +105,7 @@ class NeighbourModel:
             elif plan_dt is None or not plan_dt > 0:
                 raise ValueError("a plan needs plan_dt > 0")
             else:  # np.clip onto the actuator box, in place on the copy (the same values; issue 10)
-                lb, ub = self._box()
-                np.maximum(plan, lb, out=plan)
-                np.minimum(plan, ub, out=plan)
+                _clip_rows(plan, *self._box())
         self.stamp = float(msg_time)
         self.state = state
         self.plan = plan

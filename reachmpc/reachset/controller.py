@@ -222,6 +222,8 @@ class ReachSetController(Controller):
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
+        # the candidates' effort about tau_ref, kept while tau_ref is unchanged (kernels.fused_costs)
+        self._effort, self._eff_key = np.empty(tb.controls.shape[0]), np.zeros(3)
         self._nbr_buf = np.empty(6)
         # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
         nn = len(self.nbrs)
@@ -639,25 +641,27 @@ class ReachSetController(Controller):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
-        k = int(self._kbest)  # the kernel's argmin, valid while nothing below changes J
+        k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
                 k = -1
         if obstacles:
             info["rejected"] = nrej
-            if not (k >= 0 and math.isfinite(J[k])) and not np.isfinite(J).any():
+            if not (k >= 0 and math.isfinite(Jk)) and not np.isfinite(J).any():
                 # boxed in: take the candidate that ends farthest out
                 J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
                 k = -1
         if k < 0:
             k = int(np.argmin(J))
+            Jk, out_k = float(J[k]), bool(excess[k] > 0)
+        else:
+            out_k = self._out_best
         self.plan = tb.controls[k]
-        info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
-                    endpoint_outside=bool(excess[k] > 0))
+        info["vertex"], info["predicted_cost"], info["velocity_clamped"], info["endpoint_outside"] = k, Jk, clamped, out_k
         planned = world[k]
         kp = k
-        if self.refine_iters and np.isfinite(J[k]):
+        if self.refine_iters and math.isfinite(Jk):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
             kp = -1  # a refined plan is not a candidate's: encoded in full
         d = self._decision(t, state, self.plan[0], info, kp)
@@ -781,12 +785,13 @@ class ReachSetController(Controller):
         self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
-        nrej, clamped, self._kbest = fused_step(
+        nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
             *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
             tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
             tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
             excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
-            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t))
+            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t), self._effort,
+            self._eff_key)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -812,7 +817,8 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t))  # 2: libm trig
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t),  # 2: libm trig
+                    np.empty(B), np.full(3, -1.0))  # the plans' effort is not kept
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)
@@ -889,7 +895,7 @@ class ReachSetController(Controller):
                 continue
             sc, i = self.setup.scenario, self.setup.index
             members = tuple(scenario_slot_pose(sc, j) for j in self._members()) if self.formation_obstacles else ()
-            args = (ob.grown, scenario_slot_pose(sc, i), t, e0[:3].copy(), members, self.image_weight, self.image_margin)
+            args = (ob.grown, scenario_slot_pose(sc, i), t, np.array(e0[:3]), members, self.image_weight, self.image_margin)
             job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
             if self.background_updates:
                 job.future = self._pool().submit(job.run, self.table.local_updater(), args)
@@ -998,12 +1004,12 @@ class ReachSetController(Controller):
 
     @staticmethod
     def _error0(x, slot):
-        """:meth:`_error` of one state, in scalar arithmetic (``(6,)``)."""
+        """:meth:`_error` of one state, in scalar arithmetic: a tuple of six floats."""
         x0, x1, x2, x3, x4, x5 = x.tolist()
-        s0, s1, s2 = float(slot[0]), float(slot[1]), float(slot[2])
+        s0, s1, s2 = slot[:3].tolist()
         c, s = math.cos(s2), math.sin(s2)
         dx, dy = x0 - s0, x1 - s1
-        return np.array([c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5])
+        return (c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5)
 
     def _error(self, X, slot):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""

@@ -311,11 +311,81 @@ def sincos_many(x, s_out, c_out):
         c_out[k] = -cw if ((n + 1) & 2) != 0 else cw
 
 
+@numba.njit(cache=True, inline="always")
+def _core_add(za, zc, zp, bu, bv, br, sne, cse, P, a, m0, m1, m2, m3, m4, m5, U, V, W, c0, c1, coupling, vsum):
+    """``vsum[k] += a x' P x`` of :func:`fused_costs`'s linear-regime core for one mode, over the
+    structure-of-arrays rows (slot-frame position and heading errors ``za, zc, zp``, body
+    velocities ``bu, bv, br``); ``coupling`` 1 / 2: the position-velocity block takes the
+    slot-frame velocity error (``cse, sne``: its cos / sin; 2: libm's), 0: body-frame deviations.
+    Each mode's constants are hoisted out of the loop (the same arithmetic, in the same order)."""
+    p00, p01, p02, p03, p04, p05 = P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[0, 4], P[0, 5]
+    p11, p12, p13, p14, p15 = P[1, 1], P[1, 2], P[1, 3], P[1, 4], P[1, 5]
+    p22, p23, p24, p25 = P[2, 2], P[2, 3], P[2, 4], P[2, 5]
+    p33, p34, p35, p44, p45, p55 = P[3, 3], P[3, 4], P[3, 5], P[4, 4], P[4, 5], P[5, 5]
+    K = za.shape[0]
+    if coupling == 1:  # slot-frame velocity error in the position-velocity coupling, sincos_many's trig
+        for k in range(K):
+            ce, se = cse[k], sne[k]
+            x0 = za[k] - m0
+            x1 = zc[k] - m1
+            x2 = zp[k] - c0 - m2
+            x3 = bu[k] - U - c1 - m3
+            x4 = bv[k] - V - m4
+            x5 = br[k] - W - m5
+            uu, vv = bu[k], bv[k]
+            y3 = uu * ce - vv * se - U - c1 - m3
+            y4 = uu * se + vv * ce - U * x2 - m4
+            q = (p00 * x0 * x0 + p11 * x1 * x1 + p22 * x2 * x2
+                 + 2.0 * (x0 * (p01 * x1 + p02 * x2) + x1 * p12 * x2)
+                 + 2.0 * (x0 * (p03 * y3 + p04 * y4 + p05 * x5)
+                          + x1 * (p13 * y3 + p14 * y4 + p15 * x5)
+                          + x2 * (p23 * y3 + p24 * y4 + p25 * x5))
+                 + p33 * x3 * x3 + p44 * x4 * x4 + p55 * x5 * x5
+                 + 2.0 * (x3 * (p34 * x4 + p35 * x5) + x4 * p45 * x5))
+            vsum[k] += a * q
+        return
+    if coupling == 2:  # the same with libm's cos / sin
+        for k in range(K):
+            ce, se = np.cos(zp[k]), np.sin(zp[k])
+            x0 = za[k] - m0
+            x1 = zc[k] - m1
+            x2 = zp[k] - c0 - m2
+            x3 = bu[k] - U - c1 - m3
+            x4 = bv[k] - V - m4
+            x5 = br[k] - W - m5
+            uu, vv = bu[k], bv[k]
+            y3 = uu * ce - vv * se - U - c1 - m3
+            y4 = uu * se + vv * ce - U * x2 - m4
+            q = (p00 * x0 * x0 + p11 * x1 * x1 + p22 * x2 * x2
+                 + 2.0 * (x0 * (p01 * x1 + p02 * x2) + x1 * p12 * x2)
+                 + 2.0 * (x0 * (p03 * y3 + p04 * y4 + p05 * x5)
+                          + x1 * (p13 * y3 + p14 * y4 + p15 * x5)
+                          + x2 * (p23 * y3 + p24 * y4 + p25 * x5))
+                 + p33 * x3 * x3 + p44 * x4 * x4 + p55 * x5 * x5
+                 + 2.0 * (x3 * (p34 * x4 + p35 * x5) + x4 * p45 * x5))
+            vsum[k] += a * q
+        return
+    for k in range(K):
+        x0 = za[k] - m0
+        x1 = zc[k] - m1
+        x2 = zp[k] - c0 - m2
+        x3 = bu[k] - U - c1 - m3
+        x4 = bv[k] - V - m4
+        x5 = br[k] - W - m5
+        q = (p00 * x0 * x0 + p11 * x1 * x1 + p22 * x2 * x2 + p33 * x3 * x3
+             + p44 * x4 * x4 + p55 * x5 * x5
+             + 2.0 * (x0 * (p01 * x1 + p02 * x2 + p03 * x3 + p04 * x4 + p05 * x5)
+                      + x1 * (p12 * x2 + p13 * x3 + p14 * x4 + p15 * x5)
+                      + x2 * (p23 * x3 + p24 * x4 + p25 * x5)
+                      + x3 * (p34 * x4 + p35 * x5) + x4 * p45 * x5))
+        vsum[k] += a * q
+
+
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                 nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-                lookahead, Pq, coupling=1):
+                lookahead, Pq, coupling, effort, eff_key):
     """One pass of the reach-set step's cost (2.7) over all candidates (numba).
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
@@ -368,6 +438,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     q0 = Q[0] * ea0 * ea0 + Q[1] * ec0 * ec0 + Q[2] * ep0 * ep0
     z, q1s, E, vsum, wu, wr, zm, val, ex, tmp = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8], ws[9]
     ang, sne, cse = ws[11][:K], ws[12][:K], ws[13][:K]
+    soa = ws[16]
     zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
     E[:] = 0.0
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
@@ -396,6 +467,14 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         z[k, 1] = ec
         z[k, 2] = ep
         ang[k] = ep
+        soa[0, k] = ea
+        soa[1, k] = ec
+        soa[2, k] = ep
+        soa[3, k] = e[3]
+        soa[4, k] = e[4]
+        soa[5, k] = e[5]
+        soa[6, k] = wx
+        soa[7, k] = wy
         for a in range(3, d):
             z[k, a] = e[zcols[a]]
     M = Vstack.shape[0]
@@ -437,70 +516,60 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     if Pq.shape[0] == M:  # the linear-regime core (lqr_core, design 7.2): + a x' P6 x per mode
         if coupling == 1:  # cos / sin of every heading error at once (vectorised, sincos_many)
             sincos_many(ang, sne, cse)
+        # structure-of-arrays rows of the first loop (issue 10: contiguous loads, so the loop
+        # vectorises); the same values as z[k, 0..2] and world[k, 3..5]
+        za, zc, zp, bu, bv, br = soa[0, :K], soa[1, :K], soa[2, :K], soa[3, :K], soa[4, :K], soa[5, :K]
         for m in range(M):
-            a = mscale[m]
-            P = Pq[m]
-            for k in range(K):
-                x0 = z[k, 0] - mshift[m, 0]
-                x1 = z[k, 1] - mshift[m, 1]
-                x2 = z[k, 2] - cshift[0] - mshift[m, 2]
-                x3 = world[k, 3] - s1[3] - cshift[1] - mshift[m, 3]
-                x4 = world[k, 4] - s1[4] - mshift[m, 4]
-                x5 = world[k, 5] - s1[5] - mshift[m, 5]
-                if coupling >= 1:  # slot-frame velocity error in the position-velocity coupling
-                    if coupling == 1:
-                        ce, se = cse[k], sne[k]
-                    else:
-                        ce, se = np.cos(z[k, 2]), np.sin(z[k, 2])
-                    uu, vv = world[k, 3], world[k, 4]
-                    y3 = uu * ce - vv * se - s1[3] - cshift[1] - mshift[m, 3]
-                    y4 = uu * se + vv * ce - s1[3] * x2 - mshift[m, 4]
-                    q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2
-                         + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2) + x1 * P[1, 2] * x2)
-                         + 2.0 * (x0 * (P[0, 3] * y3 + P[0, 4] * y4 + P[0, 5] * x5)
-                                  + x1 * (P[1, 3] * y3 + P[1, 4] * y4 + P[1, 5] * x5)
-                                  + x2 * (P[2, 3] * y3 + P[2, 4] * y4 + P[2, 5] * x5))
-                         + P[3, 3] * x3 * x3 + P[4, 4] * x4 * x4 + P[5, 5] * x5 * x5
-                         + 2.0 * (x3 * (P[3, 4] * x4 + P[3, 5] * x5) + x4 * P[4, 5] * x5))
-                    vsum[k] += a * q
-                    continue
-                q = (P[0, 0] * x0 * x0 + P[1, 1] * x1 * x1 + P[2, 2] * x2 * x2 + P[3, 3] * x3 * x3
-                     + P[4, 4] * x4 * x4 + P[5, 5] * x5 * x5
-                     + 2.0 * (x0 * (P[0, 1] * x1 + P[0, 2] * x2 + P[0, 3] * x3 + P[0, 4] * x4 + P[0, 5] * x5)
-                              + x1 * (P[1, 2] * x2 + P[1, 3] * x3 + P[1, 4] * x4 + P[1, 5] * x5)
-                              + x2 * (P[2, 3] * x3 + P[2, 4] * x4 + P[2, 5] * x5)
-                              + x3 * (P[3, 4] * x4 + P[3, 5] * x5) + x4 * P[4, 5] * x5))
-                vsum[k] += a * q
-    for k in range(K):
-        wx, wy = world[k, 0], world[k, 1]
-        v = vsum[k]
-        if vel:
+            _core_add(za, zc, zp, bu, bv, br, sne, cse, Pq[m], mscale[m], mshift[m, 0], mshift[m, 1],
+                      mshift[m, 2], mshift[m, 3], mshift[m, 4], mshift[m, 5], s1[3], s1[4], s1[5], cshift[0],
+                      cshift[1], coupling, vsum)
+    # the effort term depends on the step only through tau_ref: kept per controller (eff_key
+    # [valid, tau_ref]; valid < 0: not kept, e.g. the refinement's plans) and reused while tau_ref
+    # is unchanged (a straight slot), the same values
+    eff_keep = eff_key[0] >= 0.0
+    eff_hit = eff_key[0] == 1.0 and eff_key[1] == tau_ref[0] and eff_key[2] == tau_ref[1]
+    if not eff_hit:
+        for k in range(K):
+            eff = 0.0
+            for sg in range(S):
+                a0 = controls[k, sg, 0] - tau_ref[0]
+                a1 = controls[k, sg, 1] - tau_ref[1]
+                eff += R[0] * a0 * a0 + R[1] * a1 * a1
+            effort[k] = eff * (T / S)
+    # the remaining terms in separate contiguous loops (issue 10: they vectorise), each sum in the
+    # order of the one-loop form: v = vsum + (P_u du^2 + P_r dr^2), form = sum over j in order,
+    # J = beta v + effort + T / 2 (q0 + q1) + Tf form
+    if vel:
+        for k in range(K):
             du = world[k, 3] - s1[3] - cshift[1] - wu[k]
             dr = world[k, 5] - s1[5] - wr[k]
-            v += Pu * du * du + Pr * dr * dr
-        eff = 0.0
-        for sg in range(S):
-            a0 = controls[k, sg, 0] - tau_ref[0]
-            a1 = controls[k, sg, 1] - tau_ref[1]
-            eff += R[0] * a0 * a0 + R[1] * a1 * a1
-        eff *= T / S
-        q1 = q1s[k]
-        form = 0.0
-        for j in range(nbr_pos.shape[0]):
-            fx = wx - nbr_pos[j, 0] - nbr_d[j, 0]
-            fy = wy - nbr_pos[j, 1] - nbr_d[j, 1]
-            form += L[0] * fx * fx + L[1] * fy * fy
-        J[k] = beta * v + eff + 0.5 * T * (q0 + q1) + Tf * form
+            vsum[k] += Pu * du * du + Pr * dr * dr
+    wxs, wys, form = soa[6, :K], soa[7, :K], tmp[:K]
+    form[:] = 0.0
+    L0, L1 = L[0], L[1]
+    for j in range(nbr_pos.shape[0]):
+        p0, p1, d0, d1 = nbr_pos[j, 0], nbr_pos[j, 1], nbr_d[j, 0], nbr_d[j, 1]
+        for k in range(K):
+            fx = wxs[k] - p0 - d0
+            fy = wys[k] - p1 - d1
+            form[k] += L0 * fx * fx + L1 * fy * fy
+    hT = 0.5 * T
+    for k in range(K):
+        J[k] = beta * vsum[k] + effort[k] + hT * (q0 + q1s[k]) + Tf * form[k]
+    if eff_keep and not eff_hit:
+        eff_key[0], eff_key[1], eff_key[2] = 1.0, tau_ref[0], tau_ref[1]
     return reject_inside(obstacles, state, world, J, lookahead)
 
 
 def workspace(K: int, d: int) -> tuple:
     """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
     a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos`` and the
-    two-pass read's corner offsets (6, K) and weights (6, K)."""
+    two-pass read's corner offsets (6, K) and weights (6, K), and the first loop's
+    structure-of-arrays rows (8, K) (slot-frame errors and body velocities, read by the core)."""
     return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
             np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64),
-            np.empty(K), np.empty(K), np.empty(K), np.empty((6, K), np.int64), np.empty((6, K)))
+            np.empty(K), np.empty(K), np.empty(K), np.empty((6, K), np.int64), np.empty((6, K)),
+            np.empty((8, K)))
 
 
 @numba.njit(cache=True)
@@ -741,14 +810,16 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
 def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-               lookahead, Pq, coupling):
+               lookahead, Pq, coupling, effort, eff_key):
     """The online step's compiled part in one call (issue 10: one dispatch instead of three):
     the velocity cells of ``state`` (:func:`cell3` on the axes ``ax0..2``, into ``cidx`` /
     ``cwt``), :func:`fused_costs` over them (the remaining arguments are its own) and the argmin
-    of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k)``."""
+    of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k, J[k],
+    excess[k] > 0)``."""
     cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
     nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
                        Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                        nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
-                       cshift, lookahead, Pq, coupling)
-    return nrej, clamped, np.argmin(J)
+                       cshift, lookahead, Pq, coupling, effort, eff_key)
+    k = np.argmin(J)
+    return nrej, clamped, k, J[k], excess[k] > 0.0
