@@ -317,3 +317,35 @@ def test_neighbour_data_equals_the_python_prediction(table, predict, mode_shift)
             np.testing.assert_array_equal(err, c._nbr_err)
         checked += 1
     assert checked == 12 and c._nb_kind.max() >= 1
+
+
+def test_neg_polygon_distance_is_shapelys():
+    """The boxed-in rule's compiled distance equals -shapely.distance (points inside, on the
+    boundary and outside; a polygon with a hole; the grown, rounded obstacle of the missions)."""
+    from reachmpc.reachset.step_kernels import neg_polygon_distance
+
+    rng = np.random.default_rng(7)
+    box = shapely.Polygon([(20, -4), (28, -4), (28, 4), (20, 4)])
+    holed = shapely.Polygon([(0, 0), (10, 0), (10, 10), (0, 10)], [[(3, 3), (6, 3), (6, 7), (3, 7)]])
+    for poly in (box, box.buffer(2.0, quad_segs=4), holed):
+        lo, hi = np.array(poly.bounds[:2]) - 6, np.array(poly.bounds[2:]) + 6
+        pts = np.vstack([rng.uniform(lo, hi, size=(2000, 2)), np.asarray(poly.exterior.coords)[:, :2]])
+        world = np.zeros((len(pts), 6))
+        world[:, :2] = pts
+        got = neg_polygon_distance(pack_obstacles([poly]), world, np.empty(len(pts)))
+        ref = -shapely.distance(poly, shapely.points(pts[:, 0], pts[:, 1]))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+        assert (got == 0).sum() > 100 and (got < -1).sum() > 100  # inside and well outside both met
+
+
+def test_clip_rows_is_np_clip():
+    from reachmpc.control.neighbours import _clip_rows
+
+    rng = np.random.default_rng(8)
+    lb, ub = np.array([-10.0, -2.0]), np.array([10.0, 2.0])
+    for _ in range(200):
+        a = rng.normal(scale=12.0, size=(int(rng.integers(1, 25)), 2))
+        a[rng.uniform(size=a.shape) < 0.05] = np.nan
+        b = a.copy()
+        _clip_rows(b, lb, ub)
+        np.testing.assert_array_equal(b, np.clip(a, lb, ub))

@@ -37,7 +37,8 @@ from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
                                        neighbour_data, workspace)
-from reachmpc.reachset.step_kernels import flow_steps, nearest_control, no_obstacles, pack_obstacles
+from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
+                                            pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -255,6 +256,7 @@ class ReachSetController(Controller):
         self._nearest_memo = self.table.__dict__.setdefault("_nearest_memo", {})
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
         self._no_obstacles = no_obstacles()
+        self._packed_first = (None, None)
         if self.refine_iters:
             from reachmpc.vehicle.model import packed_params
 
@@ -649,8 +651,9 @@ class ReachSetController(Controller):
         if obstacles:
             info["rejected"] = nrej
             if not (k >= 0 and math.isfinite(Jk)) and not np.isfinite(J).any():
-                # boxed in: take the candidate that ends farthest out
-                J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
+                # boxed in: take the candidate that ends farthest out (compiled: the values of
+                # -shapely.distance(obstacles[0].polygon, points), tested)
+                J = neg_polygon_distance(self._first_polygon(obstacles), world, J)
                 k = -1
         if k < 0:
             k = int(np.argmin(J))
@@ -858,6 +861,13 @@ class ReachSetController(Controller):
         if key != self._packed[0]:
             self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]))
         return self._packed[1]
+
+    def _first_polygon(self, obstacles):
+        """The first visible obstacle's own polygon packed for the boxed-in rule (cached per obstacle)."""
+        ob = obstacles[0]
+        if self._packed_first[0] is not ob:
+            self._packed_first = (ob, pack_obstacles([ob.polygon]))
+        return self._packed_first[1]
 
     def _add_local(self, lv, t, J, ws=None):
         """Add the active local value ``lv``'s increment over the table at time ``t`` to ``J``
