@@ -89,3 +89,34 @@ def test_failed_update_is_counted_and_survived(table, monkeypatch):
     assert ctrls[0].updates_failed == 1 and not res.local_updates
     assert sum(f == "local_update_failed" for step in res.fallbacks for f in step) == 1
     assert res.collisions == 0 and np.all(np.isfinite(res.x))
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="per-thread nice is Linux's")
+def test_update_runs_at_lower_priority_and_xla_threads_are_restored(table, monkeypatch):
+    """issue 10 item 3: the worker thread runs the update update_nice steps of nice below the
+    control loop, XLA's pool threads too while it runs, and they are restored afterwards."""
+    import os
+    import threading
+
+    from reachmpc.reachset import controller as rc
+    from reachmpc.reachset.local_update import LocalUpdater
+
+    real, seen = LocalUpdater.update, {}
+    main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    def probe(self, *a, **k):
+        seen["worker"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        seen["xla"] = {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in rc._xla_threads()}
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(LocalUpdater, "update", probe)
+    xla_before = {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in rc._xla_threads()}
+    res, _ = run(table, update_latency=0.5, update_nice=7)
+    assert len(res.local_updates) == 1
+    assert seen["worker"] == min(19, main_nice + 7)
+    if rc._PRIO["restore_ok"]:
+        assert all(seen["xla"][tid] == min(19, n + 7) for tid, n in xla_before.items() if tid in seen["xla"])
+        assert {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in xla_before} == xla_before
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == main_nice  # the control loop's own
+    with pytest.raises(ValueError, match="update_nice"):
+        ReachSetController(table, update_nice=25)

@@ -83,6 +83,87 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+#: Niceness added to the threads that run a background local value update (issue 10 item 3): the
+#: worker thread and, while an update runs, XLA's CPU pool threads (``tf_XLA*``, which JAX creates
+#: at its first use and which inherit the creating thread's nice, not the worker's), so the update
+#: takes the cores the control loop leaves. Linux threads carry their own nice value.
+UPDATE_NICE = 10
+_PRIO = {"lowered": set(), "held": 0, "saved": {}, "restore_ok": True}
+_PRIO_LOCK = threading.Lock()
+
+
+def _xla_threads() -> list:
+    import os
+
+    out = []
+    try:
+        names = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for name in names:
+        try:
+            with open(f"/proc/self/task/{name}/comm") as f:
+                if f.read().startswith("tf_XLA"):
+                    out.append(int(name))
+        except OSError:
+            continue
+    return out
+
+
+class update_priority:
+    """Context of one background update (Linux; elsewhere nothing): the calling worker thread's nice
+    raised by ``delta`` (once: the thread serves only updates), XLA's pool threads raised by
+    ``delta`` while any update runs and restored when the last one ends (where the restore is not
+    permitted, e.g. without CAP_SYS_NICE, they are left alone from then on)."""
+
+    def __init__(self, delta: int = UPDATE_NICE):
+        import sys
+
+        self.delta = delta if sys.platform.startswith("linux") else 0
+
+    def __enter__(self):
+        import os
+
+        if self.delta <= 0:
+            return self
+        me = threading.get_native_id()
+        with _PRIO_LOCK:
+            if me not in _PRIO["lowered"]:
+                try:
+                    os.setpriority(os.PRIO_PROCESS, me, min(19, os.getpriority(os.PRIO_PROCESS, me) + self.delta))
+                    _PRIO["lowered"].add(me)
+                except OSError:
+                    pass
+            if _PRIO["held"] == 0 and _PRIO["restore_ok"]:
+                for tid in _xla_threads():
+                    try:
+                        n = os.getpriority(os.PRIO_PROCESS, tid)
+                        os.setpriority(os.PRIO_PROCESS, tid, min(19, n + self.delta))
+                        _PRIO["saved"][tid] = n
+                    except OSError:
+                        continue
+            _PRIO["held"] += 1
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        if self.delta <= 0:
+            return False
+        with _PRIO_LOCK:
+            _PRIO["held"] -= 1
+            if _PRIO["held"] == 0:
+                for tid, n in _PRIO["saved"].items():
+                    try:
+                        os.setpriority(os.PRIO_PROCESS, tid, n)
+                    except PermissionError:
+                        _PRIO["restore_ok"] = False
+                    except OSError:
+                        continue
+                _PRIO["saved"].clear()
+        return False
+
+
 @dataclass(eq=False)
 class BackgroundUpdate:
     """A local value update started at simulated time ``t_start`` (wall clock ``wall_start``):
@@ -97,9 +178,10 @@ class BackgroundUpdate:
     error: BaseException | None = None
     wall_s: float = math.nan
 
-    def run(self, updater, args):
+    def run(self, updater, args, nice=0):
         try:
-            self.value = updater.update(*args)
+            with update_priority(nice):  # the worker and XLA's threads yield to the control loop
+                self.value = updater.update(*args)
         except Exception as exc:  # reported by the step that would have swapped it in
             self.error = exc
         self.wall_s = time.perf_counter() - self.wall_start
@@ -116,7 +198,8 @@ class ReachSetController(Controller):
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
-                 image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state"):
+                 image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
+                 update_nice: int = UPDATE_NICE):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -142,6 +225,11 @@ class ReachSetController(Controller):
             raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
         self.mode_shift = mode_shift
         self.background_updates = bool(background_updates)
+        # issue 10 item 3: the background update's threads run at this much lower priority (nice)
+        if not (isinstance(update_nice, int) and not isinstance(update_nice, bool) and 0 <= update_nice <= 19):
+            raise ValueError(f"update_nice: an integer in 0..19 (0: the update at the control loop's priority), "
+                             f"got {update_nice!r}")
+        self.update_nice = update_nice
         self.update_latency = update_latency
         self._worker = None
         self.base_table = self.table = table
@@ -908,7 +996,7 @@ class ReachSetController(Controller):
             args = (ob.grown, scenario_slot_pose(sc, i), t, np.array(e0[:3]), members, self.image_weight, self.image_margin)
             job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
             if self.background_updates:
-                job.future = self._pool().submit(job.run, self.table.local_updater(), args)
+                job.future = self._pool().submit(job.run, self.table.local_updater(), args, self.update_nice)
             else:  # inline (the step that sees the obstacle takes the update's wall time)
                 job.run(self.table.local_updater(), args)
             self._pending.append(job)
