@@ -283,8 +283,11 @@ def test_neighbour_data_equals_the_python_prediction(table, predict, mode_shift)
     sc = sc.with_(formation=FormationSection(offsets=line.offsets, edges=line.edges))
     c = ReachSetController(table, table_dtype="float64", predict_neighbours=predict, mode_shift=mode_shift)
     c.reset(Setup.for_vehicle(sc, 1))
+    c2 = ReachSetController(table, table_dtype="float64", predict_neighbours=predict, mode_shift=mode_shift)
+    c2.reset(Setup.for_vehicle(sc, 1))  # the prediction inside the step's one compiled call (fused_step)
+    assert c2._nb_fused
     c.formation_value = True  # the heading / velocity errors are computed too (mode_shift "state")
-    c._nb_full = mode_shift == "state"
+    c._nb_par[5] = float(mode_shift == "state")
     rng = np.random.default_rng(4)
     checked = 0
     for step in range(12):
@@ -306,17 +309,21 @@ def test_neighbour_data_equals_the_python_prediction(table, predict, mode_shift)
             payload, size = encode_state(stamp, x, plan, dt)
             inbox.append(Message(j, 1, stamp, payload, size, stamp + 0.1))
         c._read_inbox(inbox)
+        c2._read_inbox(inbox)
+        c2._nbr_pos[:] = np.nan
+        c2.fused_costs(t, c.x_ref[k_ref, 1] + 0.1)
         c._nbr_err[:] = np.nan
         pos, dd = (a.copy() for a in c._neighbour_data(k_ref, t))
         err = c._nbr_err.copy()
         c._nbr_err[:] = np.nan
         pos_r, dd_r = c._neighbour_data_ref(k_ref, t)
         np.testing.assert_array_equal(pos, pos_r)
+        np.testing.assert_array_equal(c2._nbr_pos, pos_r)
         np.testing.assert_array_equal(dd, dd_r)
         if mode_shift == "state":
             np.testing.assert_array_equal(err, c._nbr_err)
         checked += 1
-    assert checked == 12 and c._nb_kind.max() >= 1
+    assert checked == 12 and c._nb_int[0].max() >= 1
 
 
 def test_neg_polygon_distance_is_shapelys():

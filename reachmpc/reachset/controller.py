@@ -320,12 +320,16 @@ class ReachSetController(Controller):
         self._nbr_err = np.zeros((nn, 4))  # predicted heading and velocity errors (mode_shift)
         # the neighbours' message data for the compiled prediction (_neighbour_data), refreshed per message
         self._nb_models = [self.models[j] for j in self.nbrs]
-        self._nb_ids = np.asarray(self.nbrs, np.int64).reshape(nn)
-        self._nb_kind, self._nb_k0 = np.zeros(nn, np.int64), np.zeros(nn, np.int64)
+        self._nb_int = np.zeros((3, nn), np.int64)  # kind, first candidate, vehicle id (kernels.neighbour_data)
+        self._nb_int[2] = self.nbrs
+        self._nb_flt = np.zeros((nn, 7))  # message state, stamp
         self._nb_seen = [-1] * nn
-        self._nb_x, self._nb_stamp = np.zeros((nn, 6)), np.zeros(nn)
-        self._nb_full = self.mode_shift == "state" and self.formation_value
-        self._nb_lam = (tb.discount or 1.0 / (tb.spec.N_p * self.T)) if (tb.discount or tb.spec is not None) else None
+        lam = (tb.discount or 1.0 / (tb.spec.N_p * self.T)) if (tb.discount or tb.spec is not None) else None
+        self._nb_lam = lam
+        self._nb_par = np.array([0.0, self.T, 2.0 * self.T, lam or 0.0, float(self.relax_stale),
+                                 float(self.mode_shift == "state" and self.formation_value), float(self.k_trim)])
+        # the prediction runs inside the step's compiled call when the mode shifts do not need it first
+        self._nb_fused = lam is not None and not (self.formation_value and nn)
         self._stack_dref()
         self._zero_shifts = np.zeros((len(self.mode_tables), 6))
         self._shifts = np.zeros((len(self.mode_tables), 6))
@@ -584,33 +588,39 @@ class ReachSetController(Controller):
         copied into the call's arrays once per message (:meth:`_nb_refresh`)."""
         if self._nb_lam is None:
             return self._neighbour_data_ref(k_ref, t)
-        kind, xs, seen = self._nb_kind, self._nb_x, self._nb_seen
+        self._nb_prepare(t)
+        neighbour_data(self._ends_flat, *self._vax, self._nb_int, self._nb_flt, self._nb_par, self._drift,
+                       self.x_ref[k_ref + 1], self._nbr_pos, self._nbr_err, self._nbr_buf)
+        return self._nbr_pos, self._dref[k_ref + 1]
+
+    def _nb_prepare(self, t):
+        """The compiled prediction's inputs at step ``t``: each neighbour's data refreshed after a
+        new message, a plan of another period integrated by its model, the target time."""
+        kind, seen = self._nb_int[0], self._nb_seen
         t_target = t + self.T
         for a, m in enumerate(self._nb_models):
             if m.n_resets != seen[a]:
                 self._nb_refresh(a, m)
             if kind[a] == 3:  # another plan period (LQ MPC): the model's own integration
-                xs[a] = m.predict(t_target)
-        neighbour_data(self._ends_flat, *self._vax, kind, xs, self._nb_stamp, self._nb_k0, self.k_trim, t_target,
-                       self.T, self._drift, self.x_ref[k_ref + 1], self._nb_ids, self.relax_stale, 2.0 * self.T,
-                       self._nb_lam, self._nb_full, self._nbr_pos, self._nbr_err, self._nbr_buf)
-        return self._nbr_pos, self._dref[k_ref + 1]
+                self._nb_flt[a, :6] = m.predict(t_target)
+        self._nb_par[0] = t_target
 
     def _nb_refresh(self, a, m):
         """Copy neighbour ``a``'s model data (after a reset) into the arrays of :meth:`_neighbour_data`."""
         self._nb_seen[a] = m.n_resets
+        kind = self._nb_int[0]
         if not (self.comm and m.stamp is not None):
-            self._nb_kind[a] = 0
+            kind[a] = 0
             return
-        self._nb_x[a] = m.state
-        self._nb_stamp[a] = m.stamp
+        self._nb_flt[a, :6] = m.state
+        self._nb_flt[a, 6] = m.stamp
         if not self.predict:
-            self._nb_kind[a] = 2
+            kind[a] = 2
         elif m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
-            self._nb_kind[a] = 3
+            kind[a] = 3
         else:
-            self._nb_kind[a] = 1
-            self._nb_k0[a] = self._nbr_k.get(self.nbrs[a], self.k_trim)
+            kind[a] = 1
+            self._nb_int[1, a] = self._nbr_k.get(self.nbrs[a], self.k_trim)
 
     def _neighbour_data_ref(self, k_ref, t):
         """:meth:`_neighbour_data` neighbour by neighbour in Python (:meth:`_neighbour_position`):
@@ -866,7 +876,12 @@ class ReachSetController(Controller):
         state = np.asarray(state, float)
         x_ref = self.x_ref
         s1 = x_ref[k_ref + 1, i]
-        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        nb_on = self._nb_fused
+        if nb_on:  # predicted inside the compiled call below; the shifts do not depend on them
+            self._nb_prepare(t)
+            nbr_pos, nbr_d = self._nbr_pos, self._dref[k_ref + 1]
+        else:
+            nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
         shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
         self._speed_group(s1)
@@ -882,7 +897,8 @@ class ReachSetController(Controller):
             tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
             excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
             self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t), self._effort,
-            self._eff_key)
+            self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
+            self._nbr_buf)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):

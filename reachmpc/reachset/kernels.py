@@ -700,50 +700,54 @@ def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
 
 
 @numba.njit(cache=True)
-def neighbour_data(ends_flat, ax0, ax1, ax2, kind, xs, stamps, k0, k_then, t_target, T, drift, slots, ids, relax,
-                   grace, lam, full, pos, err, buf):
+def neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, pos, err, buf):
     """Every neighbour's predicted position at ``t_target`` in one call (issue 10: the arithmetic of
-    :meth:`reachmpc.reachset.controller.ReachSetController._neighbour_position`, per neighbour
-    ``a`` by ``kind[a]``): 0, no data: its slot ``slots[ids[a], :2]`` (errors 0); 1, the flow map
-    (:func:`flow_steps`) from the message's state ``xs[a]`` over ``round((t_target - stamps[a]) / T)``
-    steps, candidate ``k0[a]`` first, then ``k_then``; 2, no prediction: ``xs[a]`` as it is (never
-    relaxed); 3, ``xs[a]`` already predicted to ``t_target`` (another plan period). Kinds 1 and 3
+    :meth:`reachmpc.reachset.controller.ReachSetController._neighbour_position`, tested equal).
+    Neighbour ``a``: ``nb_int[:, a] = (kind, k0, id)``, ``nb_flt[a] = (state (6), stamp)``;
+    ``nb_par = (t_target, T, grace, lam, relax, full, k_then)``. By kind: 0, no data: its slot
+    ``slots[id, :2]`` (``slots``: every vehicle's slot at ``t_target``; errors 0); 1, the flow map
+    (:func:`flow_steps`) from the message's state over ``round((t_target - stamp) / T)`` steps,
+    candidate ``k0`` first, then ``k_then``; 2, no prediction: the message's state as it is (never
+    relaxed); 3, the state already predicted to ``t_target`` (another plan period). Kinds 1 and 3
     are relaxed toward the slot by ``exp(-lam (age - grace))`` when ``relax`` and the data are older
     than ``grace`` (:meth:`_relax_factor`). Writes ``pos`` (A, 2) and, when ``full``, the predicted
     heading and velocity errors about the slot ``err`` (A, 4); ``buf`` (6,): scratch."""
-    for a in range(kind.shape[0]):
-        kd = kind[a]
+    t_target, T, grace, lam = nb_par[0], nb_par[1], nb_par[2], nb_par[3]
+    relax, full, k_then = nb_par[4] != 0.0, nb_par[5] != 0.0, np.int64(nb_par[6])
+    for a in range(nb_int.shape[1]):
+        kd, j = nb_int[0, a], nb_int[2, a]
         if kd == 0:
             if full:
                 for c in range(4):
                     err[a, c] = 0.0
-            pos[a, 0] = slots[ids[a], 0]
-            pos[a, 1] = slots[ids[a], 1]
+            pos[a, 0] = slots[j, 0]
+            pos[a, 1] = slots[j, 1]
             continue
         age = 0.0
+        stamp = nb_flt[a, 6]
         if kd == 1:
-            n = int(np.rint((t_target - stamps[a]) / T))
-            flow_steps(ends_flat, ax0, ax1, ax2, xs[a], k0[a], k_then, n, drift, buf)
-            age = t_target - stamps[a]
+            n = int(np.rint((t_target - stamp) / T))
+            flow_steps(ends_flat, ax0, ax1, ax2, nb_flt[a, :6], nb_int[1, a], k_then, n, drift, buf)
+            age = t_target - stamp
         else:
             for c in range(6):
-                buf[c] = xs[a, c]
+                buf[c] = nb_flt[a, c]
             if kd == 3:
-                age = t_target - stamps[a]
+                age = t_target - stamp
         f = 1.0
         if kd != 2 and relax and not age <= grace + 1e-9:
             f = math.exp(-lam * (age - grace))
         if full:
-            err[a, 0] = f * (((buf[2] - slots[ids[a], 2]) + np.pi) % (2.0 * np.pi) - np.pi)
-            err[a, 1] = f * (buf[3] - slots[ids[a], 3])
-            err[a, 2] = f * (buf[4] - slots[ids[a], 4])
-            err[a, 3] = f * (buf[5] - slots[ids[a], 5])
+            err[a, 0] = f * (((buf[2] - slots[j, 2]) + np.pi) % (2.0 * np.pi) - np.pi)
+            err[a, 1] = f * (buf[3] - slots[j, 3])
+            err[a, 2] = f * (buf[4] - slots[j, 4])
+            err[a, 3] = f * (buf[5] - slots[j, 5])
         if f == 1.0:
             pos[a, 0] = buf[0]
             pos[a, 1] = buf[1]
         else:
-            pos[a, 0] = slots[ids[a], 0] + (buf[0] - slots[ids[a], 0]) * f
-            pos[a, 1] = slots[ids[a], 1] + (buf[1] - slots[ids[a], 1]) * f
+            pos[a, 0] = slots[j, 0] + (buf[0] - slots[j, 0]) * f
+            pos[a, 1] = slots[j, 1] + (buf[1] - slots[j, 1]) * f
 
 
 # numba's cache does not follow calls into other modules: the kernels fused_costs calls live here,
@@ -810,12 +814,17 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
 def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-               lookahead, Pq, coupling, effort, eff_key):
-    """The online step's compiled part in one call (issue 10: one dispatch instead of three):
+               lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf):
+    """The online step's compiled part in one call (issue 10: one dispatch instead of four):
+    with ``nb_on``, first the neighbours' predictions into ``nbr_pos`` (:func:`neighbour_data` with
+    ``nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf``; only where the mode shifts ``mshift`` do
+    not depend on them, i.e. without the formation in the value), then
     the velocity cells of ``state`` (:func:`cell3` on the axes ``ax0..2``, into ``cidx`` /
     ``cwt``), :func:`fused_costs` over them (the remaining arguments are its own) and the argmin
     of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k, J[k],
     excess[k] > 0)``."""
+    if nb_on:
+        neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
     cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
     nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
                        Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
