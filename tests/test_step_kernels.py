@@ -356,3 +356,25 @@ def test_clip_rows_is_np_clip():
         b = a.copy()
         _clip_rows(b, lb, ub)
         np.testing.assert_array_equal(b, np.clip(a, lb, ub))
+
+
+def test_kept_effort_and_the_candidate_payload_equal_a_fresh_computation(table):
+    """The effort kept while tau_ref is unchanged gives the J of a controller that computes it
+    afresh (the same tau_ref twice, then another; the sine's feed-forward varies), and the step's
+    message built from the candidates' pre-rounded plans is encode_state's payload bit for bit."""
+    from reachmpc.control.messages import encode_state
+
+    sc, c = pair_controller(table)
+    rng = np.random.default_rng(9)
+    for t in (2.0, 2.0, 2.5, 7.0, 7.0):
+        k = int(round(t / c.T))
+        x = c.x_ref[k, 1] + rng.normal(scale=[1.0, 1.0, 0.1, 0.1, 0.02, 0.02])
+        J = c.fused_costs(t, x)[0].copy()
+        hit = c._eff_key[0] == 1.0 and c._eff_key[1] == c.tau_ref[k, 1, 0]
+        _, fresh = pair_controller(table)
+        np.testing.assert_array_equal(J, fresh.fused_costs(t, x)[0])
+        assert hit
+        d = c.step(t, x, [])
+        ref, size = encode_state(t, x, c.plan, c.T / c.S)
+        np.testing.assert_array_equal(d.message, ref)
+        assert d.size_bytes == size
