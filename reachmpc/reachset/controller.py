@@ -292,6 +292,11 @@ class ReachSetController(Controller):
         self._msg_probe = encode_state(0.0, np.zeros(6), tb.controls[0], self.T / self.S)
         self._msg_len, self._msg_size = len(self._msg_probe[0]), self._msg_probe[1]
         self._msg_dt = float(self._msg_probe[0][1])
+        # the kernel writes the chosen candidate's message here (kernels.fused_step); empty: not at all
+        self._msg_buf = np.zeros(self._msg_len if self.comm else 0)
+        if self.comm:
+            self._msg_buf[1] = self._msg_dt
+        self._msg_t = None
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
@@ -891,6 +896,7 @@ class ReachSetController(Controller):
         self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
+        self._msg_t = t_step = k_ref * self.T  # the message in _msg_buf is of this step's state
         nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
             *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
             tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
@@ -898,7 +904,7 @@ class ReachSetController(Controller):
             excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
             self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t), self._effort,
             self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
-            self._nbr_buf)
+            self._nbr_buf, t_step, self._plan16, self._msg_buf)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -1140,7 +1146,9 @@ class ReachSetController(Controller):
         tau = np.array((min(max(a, l0), h0), min(max(b, l1), h1)))
         if not self.comm:
             return Decision(tau=tau, info=info, fallback=self._fallback, local_update=self._local_update)
-        if k >= 0:
+        if k >= 0 and k == self._kbest and self._msg_t == t:  # the kernel's message of its argmin
+            payload, size = self._msg_buf.copy(), self._msg_size
+        elif k >= 0:
             payload = np.empty(self._msg_len)
             payload[0] = round(t * 1000.0) / 1000.0
             payload[1] = self._msg_dt

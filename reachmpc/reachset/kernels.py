@@ -814,15 +814,19 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
 def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
-               lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf):
+               lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
+               t, plan16, msg):
     """The online step's compiled part in one call (issue 10: one dispatch instead of four):
     with ``nb_on``, first the neighbours' predictions into ``nbr_pos`` (:func:`neighbour_data` with
     ``nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf``; only where the mode shifts ``mshift`` do
     not depend on them, i.e. without the formation in the value), then
     the velocity cells of ``state`` (:func:`cell3` on the axes ``ax0..2``, into ``cidx`` /
     ``cwt``), :func:`fused_costs` over them (the remaining arguments are its own) and the argmin
-    of ``J`` (``np.argmin``'s: the first minimum). Returns ``(n_rejected, velocity_clamped, k, J[k],
-    excess[k] > 0)``."""
+    of ``J`` (``np.argmin``'s: the first minimum), and, where ``msg`` is not empty, the message of
+    candidate ``k`` at ``t`` into ``msg`` (:func:`reachmpc.control.messages.encode_state`'s values:
+    the stamp rounded to ms, ``msg[1]`` the plan period as preset, the state rounded to float32,
+    the plan ``plan16[k]``, pre-rounded to float16). Returns ``(n_rejected, velocity_clamped, k,
+    J[k], excess[k] > 0)``."""
     if nb_on:
         neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
     cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
@@ -831,4 +835,10 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
                        nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
                        cshift, lookahead, Pq, coupling, effort, eff_key)
     k = np.argmin(J)
+    if msg.shape[0] > 0:  # encode_state's payload of candidate k: stamp, period (preset), float32 state, plan
+        msg[0] = np.rint(t * 1000.0) / 1000.0
+        for c in range(6):
+            msg[2 + c] = np.float64(np.float32(state[c]))
+        for c in range(plan16.shape[1]):
+            msg[8 + c] = plan16[k, c]
     return nrej, clamped, k, J[k], excess[k] > 0.0
