@@ -36,7 +36,7 @@ from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
-                                       neighbour_data, workspace)
+                                       neighbour_data, workspace, workspace_buffers, workspace_views)
 from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
                                             pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
@@ -48,17 +48,19 @@ _SCRATCH = threading.local()
 
 
 def _scratch(K: int, d: int) -> tuple:
-    """``(workspace, J, excess, world)`` of the compiled step for ``K`` candidates on a ``d``-axis
-    table, one set per thread, shared by every controller that steps in it (issue 10: the step's
-    scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
-    between steps; steps in one thread never overlap). The arrays are valid until the next step
-    in the thread."""
+    """``(workspace, J, excess, world, (F, I))`` of the compiled step for ``K`` candidates on a
+    ``d``-axis table, one set per thread, shared by every controller that steps in it (issue 10:
+    the step's scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's
+    1 MB L2 between steps; steps in one thread never overlap); ``workspace`` is the tuple of views
+    of the two buffers ``(F, I)`` (:func:`reachmpc.reachset.kernels.workspace_buffers`). The arrays
+    are valid until the next step in the thread."""
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None:
         bufs = _SCRATCH.bufs = {}
     got = bufs.get((K, d))
     if got is None:
-        got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
+        F, I = workspace_buffers(K, d)
+        got = bufs[(K, d)] = (workspace_views(F, I, K, d), np.empty(K), np.empty(K), np.empty((K, 6)), (F, I))
     return got
 
 
@@ -312,7 +314,7 @@ class ReachSetController(Controller):
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
-        self._ws, self._J, self._excess, self._world = _scratch(tb.controls.shape[0], tb.V.ndim)
+        self._ws, self._J, self._excess, self._world, self._wsb = _scratch(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
@@ -887,13 +889,18 @@ class ReachSetController(Controller):
             nbr_pos, nbr_d = self._nbr_pos, self._dref[k_ref + 1]
         else:
             nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
-        shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        # the trivial cases inline (issue 10: a method call each): no formation in the value, one
+        # speed set, no current, no local value
+        shifts = self._zero_shifts if nb_on else self._mode_shifts(s1, nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
-        self._speed_group(s1)
+        if len(self._groups) > 1:
+            self._speed_group(s1)
+        cshift = self._current_shift(s1) if self._has_drift else self._zero2
+        coupling = self._coupling(t) if self.local_values else 1
         Pu, Pr = self.velocity_weights
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
-        self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
+        self._ws, self._J, self._excess, self._world, wsb = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
         self._msg_t = t_step = k_ref * self.T  # the message in _msg_buf is of this step's state
@@ -901,8 +908,8 @@ class ReachSetController(Controller):
             *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
             tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
             tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
-            excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
-            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t), self._effort,
+            excess, world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1], self._obstacle_rings(obstacles), self._VU3,
+            self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
             self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
             self._nbr_buf, t_step, self._plan16, self._msg_buf)
         return J, excess, world, bool(clamped), int(nrej)

@@ -565,11 +565,45 @@ def workspace(K: int, d: int) -> tuple:
     """Scratch arrays of :func:`fused_costs` (and :func:`local_increment`) for ``K`` candidates on
     a ``d``-axis table: ``z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, sel, ang, sin, cos`` and the
     two-pass read's corner offsets (6, K) and weights (6, K), and the first loop's
-    structure-of-arrays rows (8, K) (slot-frame errors and body velocities, read by the core)."""
-    return (np.empty((K, d)), np.empty(K), np.empty((K, 6)), np.empty(K), np.empty(K), np.empty(K),
-            np.empty((K, d)), np.empty(K), np.empty(K), np.empty(K), np.empty(K, np.int64),
-            np.empty(K), np.empty(K), np.empty(K), np.empty((6, K), np.int64), np.empty((6, K)),
-            np.empty((8, K)))
+    structure-of-arrays rows (8, K) (slot-frame errors and body velocities, read by the core):
+    views (:func:`workspace_views`) of the two flat buffers of :func:`workspace_buffers`."""
+    return workspace_views(*workspace_buffers(K, d), K, d)
+
+
+def workspace_buffers(K: int, d: int) -> tuple:
+    """The float64 and int64 buffers behind :func:`workspace` (``K (2 d + 30)`` and ``7 K``
+    entries): :func:`fused_step` takes these two and makes the views itself (issue 10: two
+    arrays to unbox per call instead of seventeen)."""
+    return np.empty(K * (2 * d + 30)), np.empty(7 * K, np.int64)
+
+
+@numba.njit(cache=True)
+def workspace_views(F, I, K, d):
+    """The tuple of :func:`workspace` as views of ``F`` / ``I`` (:func:`workspace_buffers`)."""
+    o = 0
+    z = F[o:o + K * d].reshape((K, d))
+    o += K * d
+    q1s = F[o:o + K]
+    o += K
+    E = F[o:o + 6 * K].reshape((K, 6))
+    o += 6 * K
+    vsum = F[o:o + K]
+    wu = F[o + K:o + 2 * K]
+    wr = F[o + 2 * K:o + 3 * K]
+    o += 3 * K
+    zm = F[o:o + K * d].reshape((K, d))
+    o += K * d
+    val = F[o:o + K]
+    ex = F[o + K:o + 2 * K]
+    tmp = F[o + 2 * K:o + 3 * K]
+    ang = F[o + 3 * K:o + 4 * K]
+    sn = F[o + 4 * K:o + 5 * K]
+    cs = F[o + 5 * K:o + 6 * K]
+    o += 6 * K
+    W = F[o:o + 6 * K].reshape((6, K))
+    o += 6 * K
+    soa = F[o:o + 8 * K].reshape((8, K))
+    return (z, q1s, E, vsum, wu, wr, zm, val, ex, tmp, I[:K], ang, sn, cs, I[K:7 * K].reshape((6, K)), W, soa)
 
 
 @numba.njit(cache=True)
@@ -813,7 +847,7 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
 @numba.njit(cache=True)
 def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
+               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift, cshift,
                lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
                t, plan16, msg):
     """The online step's compiled part in one call (issue 10: one dispatch instead of four):
@@ -827,6 +861,7 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
     the stamp rounded to ms, ``msg[1]`` the plan period as preset, the state rounded to float32,
     the plan ``plan16[k]``, pre-rounded to float16). Returns ``(n_rejected, velocity_clamped, k,
     J[k], excess[k] > 0)``."""
+    ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])  # the workspace (workspace_buffers)
     if nb_on:
         neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
     cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
