@@ -265,3 +265,116 @@ def test_two_pass_read_equals_interp_bit_for_bit():
     assert (ea > 0).sum() > 500
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(ea, eb)
+
+
+@pytest.mark.parametrize("predict, mode_shift", [(True, "state"), (False, "state"), (True, "position")])
+def test_neighbour_data_equals_the_python_prediction(table, predict, mode_shift):
+    """The compiled prediction of every neighbour (kernels.neighbour_data) equals the per-neighbour
+    Python of _neighbour_position bit for bit: no data (the slot), the flow map over 1-6 steps with
+    and without a shared plan (stale data relaxed toward the slot), a plan of another period (the
+    LQ MPC's, integrated by the model) and predict=False (the stale state)."""
+    from reachmpc.control.messages import Message, encode_state
+
+    from reachmpc.mission.reference import Formation
+    from reachmpc.mission.scenario import FormationSection
+
+    line = Formation.line_abreast(3, spacing=10.0, neighbours=2)
+    sc = load_scenario(scenario_path("side_by_side"))
+    sc = sc.with_(formation=FormationSection(offsets=line.offsets, edges=line.edges))
+    c = ReachSetController(table, table_dtype="float64", predict_neighbours=predict, mode_shift=mode_shift)
+    c.reset(Setup.for_vehicle(sc, 1))
+    c2 = ReachSetController(table, table_dtype="float64", predict_neighbours=predict, mode_shift=mode_shift)
+    c2.reset(Setup.for_vehicle(sc, 1))  # the prediction inside the step's one compiled call (fused_step)
+    assert c2._nb_fused
+    c.formation_value = True  # the heading / velocity errors are computed too (mode_shift "state")
+    c._nb_par[5] = float(mode_shift == "state")
+    rng = np.random.default_rng(4)
+    checked = 0
+    for step in range(12):
+        t = step * c.T
+        k_ref = int(round(t / c.T))
+        inbox = []
+        for j in c.nbrs:
+            if rng.uniform() < 0.3 or t == 0:
+                continue  # no message this step (the data age; some neighbours have none yet)
+            stamp = max(0.0, t - c.T * int(rng.integers(1, 7)))
+            x = c.x_ref[int(round(stamp / c.T)), j] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+            kind = rng.integers(3)
+            if kind == 0:
+                plan, dt = c.table.controls[int(rng.integers(len(c.table.controls)))], c.T / c.S
+            elif kind == 1:
+                plan, dt = rng.uniform(-1, 1, size=(5, 2)), c.T  # the LQ MPC's period
+            else:
+                plan, dt = None, None
+            payload, size = encode_state(stamp, x, plan, dt)
+            inbox.append(Message(j, 1, stamp, payload, size, stamp + 0.1))
+        c._read_inbox(inbox)
+        c2._read_inbox(inbox)
+        c2._nbr_pos[:] = np.nan
+        c2.fused_costs(t, c.x_ref[k_ref, 1] + 0.1)
+        c._nbr_err[:] = np.nan
+        pos, dd = (a.copy() for a in c._neighbour_data(k_ref, t))
+        err = c._nbr_err.copy()
+        c._nbr_err[:] = np.nan
+        pos_r, dd_r = c._neighbour_data_ref(k_ref, t)
+        np.testing.assert_array_equal(pos, pos_r)
+        np.testing.assert_array_equal(c2._nbr_pos, pos_r)
+        np.testing.assert_array_equal(dd, dd_r)
+        if mode_shift == "state":
+            np.testing.assert_array_equal(err, c._nbr_err)
+        checked += 1
+    assert checked == 12 and c._nb_int[0].max() >= 1
+
+
+def test_neg_polygon_distance_is_shapelys():
+    """The boxed-in rule's compiled distance equals -shapely.distance (points inside, on the
+    boundary and outside; a polygon with a hole; the grown, rounded obstacle of the missions)."""
+    from reachmpc.reachset.step_kernels import neg_polygon_distance
+
+    rng = np.random.default_rng(7)
+    box = shapely.Polygon([(20, -4), (28, -4), (28, 4), (20, 4)])
+    holed = shapely.Polygon([(0, 0), (10, 0), (10, 10), (0, 10)], [[(3, 3), (6, 3), (6, 7), (3, 7)]])
+    for poly in (box, box.buffer(2.0, quad_segs=4), holed):
+        lo, hi = np.array(poly.bounds[:2]) - 6, np.array(poly.bounds[2:]) + 6
+        pts = np.vstack([rng.uniform(lo, hi, size=(2000, 2)), np.asarray(poly.exterior.coords)[:, :2]])
+        world = np.zeros((len(pts), 6))
+        world[:, :2] = pts
+        got = neg_polygon_distance(pack_obstacles([poly]), world, np.empty(len(pts)))
+        ref = -shapely.distance(poly, shapely.points(pts[:, 0], pts[:, 1]))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+        assert (got == 0).sum() > 100 and (got < -1).sum() > 100  # inside and well outside both met
+
+
+def test_clip_rows_is_np_clip():
+    from reachmpc.control.neighbours import _clip_rows
+
+    rng = np.random.default_rng(8)
+    lb, ub = np.array([-10.0, -2.0]), np.array([10.0, 2.0])
+    for _ in range(200):
+        a = rng.normal(scale=12.0, size=(int(rng.integers(1, 25)), 2))
+        a[rng.uniform(size=a.shape) < 0.05] = np.nan
+        b = a.copy()
+        _clip_rows(b, lb, ub)
+        np.testing.assert_array_equal(b, np.clip(a, lb, ub))
+
+
+def test_kept_effort_and_the_candidate_payload_equal_a_fresh_computation(table):
+    """The effort kept while tau_ref is unchanged gives the J of a controller that computes it
+    afresh (the same tau_ref twice, then another; the sine's feed-forward varies), and the step's
+    message built from the candidates' pre-rounded plans is encode_state's payload bit for bit."""
+    from reachmpc.control.messages import encode_state
+
+    sc, c = pair_controller(table)
+    rng = np.random.default_rng(9)
+    for t in (2.0, 2.0, 2.5, 7.0, 7.0):
+        k = int(round(t / c.T))
+        x = c.x_ref[k, 1] + rng.normal(scale=[1.0, 1.0, 0.1, 0.1, 0.02, 0.02])
+        J = c.fused_costs(t, x)[0].copy()
+        hit = c._eff_key[0] == 1.0 and c._eff_key[1] == c.tau_ref[k, 1, 0]
+        _, fresh = pair_controller(table)
+        np.testing.assert_array_equal(J, fresh.fused_costs(t, x)[0])
+        assert hit
+        d = c.step(t, x, [])
+        ref, size = encode_state(t, x, c.plan, c.T / c.S)
+        np.testing.assert_array_equal(d.message, ref)
+        assert d.size_bytes == size

@@ -36,8 +36,9 @@ from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
-                                       workspace)
-from reachmpc.reachset.step_kernels import flow_steps, nearest_control, no_obstacles, pack_obstacles
+                                       neighbour_data, workspace, workspace_buffers, workspace_views)
+from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
+                                            pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
@@ -47,17 +48,19 @@ _SCRATCH = threading.local()
 
 
 def _scratch(K: int, d: int) -> tuple:
-    """``(workspace, J, excess, world)`` of the compiled step for ``K`` candidates on a ``d``-axis
-    table, one set per thread, shared by every controller that steps in it (issue 10: the step's
-    scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's 1 MB L2
-    between steps; steps in one thread never overlap). The arrays are valid until the next step
-    in the thread."""
+    """``(workspace, J, excess, world, (F, I))`` of the compiled step for ``K`` candidates on a
+    ``d``-axis table, one set per thread, shared by every controller that steps in it (issue 10:
+    the step's scratch is about 0.2 MB, so 50 vehicles with their own would not stay in the core's
+    1 MB L2 between steps; steps in one thread never overlap); ``workspace`` is the tuple of views
+    of the two buffers ``(F, I)`` (:func:`reachmpc.reachset.kernels.workspace_buffers`). The arrays
+    are valid until the next step in the thread."""
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None:
         bufs = _SCRATCH.bufs = {}
     got = bufs.get((K, d))
     if got is None:
-        got = bufs[(K, d)] = (workspace(K, d), np.empty(K), np.empty(K), np.empty((K, 6)))
+        F, I = workspace_buffers(K, d)
+        got = bufs[(K, d)] = (workspace_views(F, I, K, d), np.empty(K), np.empty(K), np.empty((K, 6)), (F, I))
     return got
 
 
@@ -82,6 +85,87 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+#: Niceness added to the threads that run a background local value update (issue 10 item 3): the
+#: worker thread and, while an update runs, XLA's CPU pool threads (``tf_XLA*``, which JAX creates
+#: at its first use and which inherit the creating thread's nice, not the worker's), so the update
+#: takes the cores the control loop leaves. Linux threads carry their own nice value.
+UPDATE_NICE = 10
+_PRIO = {"lowered": set(), "held": 0, "saved": {}, "restore_ok": True}
+_PRIO_LOCK = threading.Lock()
+
+
+def _xla_threads() -> list:
+    import os
+
+    out = []
+    try:
+        names = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for name in names:
+        try:
+            with open(f"/proc/self/task/{name}/comm") as f:
+                if f.read().startswith("tf_XLA"):
+                    out.append(int(name))
+        except OSError:
+            continue
+    return out
+
+
+class update_priority:
+    """Context of one background update (Linux; elsewhere nothing): the calling worker thread's nice
+    raised by ``delta`` (once: the thread serves only updates), XLA's pool threads raised by
+    ``delta`` while any update runs and restored when the last one ends (where the restore is not
+    permitted, e.g. without CAP_SYS_NICE, they are left alone from then on)."""
+
+    def __init__(self, delta: int = UPDATE_NICE):
+        import sys
+
+        self.delta = delta if sys.platform.startswith("linux") else 0
+
+    def __enter__(self):
+        import os
+
+        if self.delta <= 0:
+            return self
+        me = threading.get_native_id()
+        with _PRIO_LOCK:
+            if me not in _PRIO["lowered"]:
+                try:
+                    os.setpriority(os.PRIO_PROCESS, me, min(19, os.getpriority(os.PRIO_PROCESS, me) + self.delta))
+                    _PRIO["lowered"].add(me)
+                except OSError:
+                    pass
+            if _PRIO["held"] == 0 and _PRIO["restore_ok"]:
+                for tid in _xla_threads():
+                    try:
+                        n = os.getpriority(os.PRIO_PROCESS, tid)
+                        os.setpriority(os.PRIO_PROCESS, tid, min(19, n + self.delta))
+                        _PRIO["saved"][tid] = n
+                    except OSError:
+                        continue
+            _PRIO["held"] += 1
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        if self.delta <= 0:
+            return False
+        with _PRIO_LOCK:
+            _PRIO["held"] -= 1
+            if _PRIO["held"] == 0:
+                for tid, n in _PRIO["saved"].items():
+                    try:
+                        os.setpriority(os.PRIO_PROCESS, tid, n)
+                    except PermissionError:
+                        _PRIO["restore_ok"] = False
+                    except OSError:
+                        continue
+                _PRIO["saved"].clear()
+        return False
+
+
 @dataclass(eq=False)
 class BackgroundUpdate:
     """A local value update started at simulated time ``t_start`` (wall clock ``wall_start``):
@@ -96,9 +180,10 @@ class BackgroundUpdate:
     error: BaseException | None = None
     wall_s: float = math.nan
 
-    def run(self, updater, args):
+    def run(self, updater, args, nice=0):
         try:
-            self.value = updater.update(*args)
+            with update_priority(nice):  # the worker and XLA's threads yield to the control loop
+                self.value = updater.update(*args)
         except Exception as exc:  # reported by the step that would have swapped it in
             self.error = exc
         self.wall_s = time.perf_counter() - self.wall_start
@@ -115,7 +200,8 @@ class ReachSetController(Controller):
                  relax_stale: bool = True, background_updates: bool = True, update_latency=10.0,
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
-                 image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state"):
+                 image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
+                 update_nice: int = UPDATE_NICE):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -141,6 +227,11 @@ class ReachSetController(Controller):
             raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
         self.mode_shift = mode_shift
         self.background_updates = bool(background_updates)
+        # issue 10 item 3: the background update's threads run at this much lower priority (nice)
+        if not (isinstance(update_nice, int) and not isinstance(update_nice, bool) and 0 <= update_nice <= 19):
+            raise ValueError(f"update_nice: an integer in 0..19 (0: the update at the control loop's priority), "
+                             f"got {update_nice!r}")
+        self.update_nice = update_nice
         self.update_latency = update_latency
         self._worker = None
         self.base_table = self.table = table
@@ -195,12 +286,26 @@ class ReachSetController(Controller):
         self.k_trim = int(np.argmin(((tb.controls - trim) ** 2).sum((1, 2))))
         self.plan = tb.controls[self.k_trim]
         self.t_plan = 0.0
+        # the message of each candidate's plan (encode_state's wire format, issue 10): the plan's
+        # float16 rounding done once here, the state's float32 rounding at each step (_decision)
+        K = tb.controls.shape[0]
+        self._plan16 = np.ascontiguousarray(
+            np.asarray(tb.controls, float).reshape(K, -1).astype(np.float16).astype(float))
+        self._msg_probe = encode_state(0.0, np.zeros(6), tb.controls[0], self.T / self.S)
+        self._msg_len, self._msg_size = len(self._msg_probe[0]), self._msg_probe[1]
+        self._msg_dt = float(self._msg_probe[0][1])
+        # the kernel writes the chosen candidate's message here (kernels.fused_step); empty: not at all
+        self._msg_buf = np.zeros(self._msg_len if self.comm else 0)
+        if self.comm:
+            self._msg_buf[1] = self._msg_dt
+        self._msg_t = None
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._core_cache = {}
+        self._core_last = (None, math.nan, math.nan, None)  # (group, speed, turn rate, cores) of the last step
         self._groups = [self._online_reads(tabs) for _, tabs in self.speed_groups]
         self._group_speeds = np.asarray([U for U, _ in self.speed_groups], float)
         self._use_group(int(np.argmin(np.abs(self._group_speeds - float(sc.reference.speed)))))
@@ -209,15 +314,30 @@ class ReachSetController(Controller):
         self._shape = np.asarray(tb.V.shape, np.int64)
         self._zcols = np.asarray(tb.state_cols, np.int64)
         # mission-constant arguments and scratch of the compiled step, bound once (issue 10 item 2)
-        self._ws, self._J, self._excess, self._world = _scratch(tb.controls.shape[0], tb.V.ndim)
+        self._ws, self._J, self._excess, self._world, self._wsb = _scratch(tb.controls.shape[0], tb.V.ndim)
         self._Vbase = np.ascontiguousarray(tb.V.ravel())
         self._vax = tuple(np.ascontiguousarray(a, dtype=np.float64) for a in tb.vel_axes)
         self._cidx, self._cw = np.empty(8, np.int64), np.empty(8)
+        # the candidates' effort about tau_ref, kept while tau_ref is unchanged (kernels.fused_costs)
+        self._effort, self._eff_key = np.empty(tb.controls.shape[0]), np.zeros(3)
         self._nbr_buf = np.empty(6)
         # per-step small arrays, filled in place (issue 10: no per-step allocation in the step's Python)
         nn = len(self.nbrs)
         self._nbr_pos, self._nbr_d = np.empty((nn, 2)), np.empty((nn, 2))
         self._nbr_err = np.zeros((nn, 4))  # predicted heading and velocity errors (mode_shift)
+        # the neighbours' message data for the compiled prediction (_neighbour_data), refreshed per message
+        self._nb_models = [self.models[j] for j in self.nbrs]
+        self._nb_int = np.zeros((3, nn), np.int64)  # kind, first candidate, vehicle id (kernels.neighbour_data)
+        self._nb_int[2] = self.nbrs
+        self._nb_flt = np.zeros((nn, 7))  # message state, stamp
+        self._nb_seen = [-1] * nn
+        lam = (tb.discount or 1.0 / (tb.spec.N_p * self.T)) if (tb.discount or tb.spec is not None) else None
+        self._nb_lam = lam
+        self._nb_par = np.array([0.0, self.T, 2.0 * self.T, lam or 0.0, float(self.relax_stale),
+                                 float(self.mode_shift == "state" and self.formation_value), float(self.k_trim)])
+        # the prediction runs inside the step's compiled call when the mode shifts do not need it first
+        self._nb_fused = lam is not None and not (self.formation_value and nn)
+        self._stack_dref()
         self._zero_shifts = np.zeros((len(self.mode_tables), 6))
         self._shifts = np.zeros((len(self.mode_tables), 6))
         self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
@@ -232,7 +352,10 @@ class ReachSetController(Controller):
         # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
         self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
+        self._nearest_memo = self.table.__dict__.setdefault("_nearest_memo", {})
         self._packed = (None, no_obstacles())  # (ids of the visible obstacles, their packed rings)
+        self._no_obstacles = no_obstacles()
+        self._packed_first = (None, None)
         if self.refine_iters:
             from reachmpc.vehicle.model import packed_params
 
@@ -325,13 +448,18 @@ class ReachSetController(Controller):
         rounded motion; ``(0, 6, 6)`` without ``lqr_core``."""
         if not self.lqr_core:
             return self._Pq
+        u, w = float(s1[3]), float(s1[5])
+        last = self._core_last
+        if last[0] == self._g and last[1] == u and last[2] == w:  # the slot's motion unchanged (a line)
+            return last[3]
         from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, core_at
 
-        key = (self._g, round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
+        key = (self._g, round(u / SPEED_STEP), round(w / TURN_STEP))
         P = self._core_cache.get(key)
         if P is None:
             P = self._core_cache[key] = np.ascontiguousarray(
                 np.stack([core_at(t.spec, s1[3], s1[5]) for t in self._cur_tables]))
+        self._core_last = (self._g, u, w, P)
         return P
 
     def _coupling(self, t) -> int:
@@ -355,6 +483,13 @@ class ReachSetController(Controller):
         self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
         self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
+        self._stack_dref()
+
+    def _stack_dref(self):
+        """``d_ref`` as one ``(steps, n_nbrs, 2)`` array (a step's ``nbr_d`` is a view of one row)."""
+        nn = len(self.nbrs)
+        self._dref = (np.ascontiguousarray(np.stack([self.d_ref[j] for j in self.nbrs], 1), dtype=float) if nn
+                      else np.zeros((len(self.ref_times), 0, 2)))
 
     def _select_table(self, sc, setup) -> OnlineTable:
         """The value tables of this vehicle, one per cooperative mode (docs/design.md sec. 7.1), per
@@ -454,8 +589,50 @@ class ReachSetController(Controller):
         """``(nbr_pos, nbr_d)`` ``(n_nbrs, 2)``: each neighbour's predicted position at ``t + T`` and
         ``d^ij`` there (buffers bound in :meth:`reset`, valid until the next step); with
         ``mode_shift="state"`` also its predicted heading and velocity errors about its slot into
-        ``_nbr_err`` ``(n_nbrs, 4)`` (relaxed like the position, :meth:`_relax`)."""
-        pos, dd = self._nbr_pos, self._nbr_d
+        ``_nbr_err`` ``(n_nbrs, 4)`` (relaxed like the position, :meth:`_relax`). Every neighbour in
+        one compiled call (:func:`reachmpc.reachset.kernels.neighbour_data`, issue 10: the
+        arithmetic of :meth:`_neighbour_data_ref`, tested equal); a neighbour's message data are
+        copied into the call's arrays once per message (:meth:`_nb_refresh`)."""
+        if self._nb_lam is None:
+            return self._neighbour_data_ref(k_ref, t)
+        self._nb_prepare(t)
+        neighbour_data(self._ends_flat, *self._vax, self._nb_int, self._nb_flt, self._nb_par, self._drift,
+                       self.x_ref[k_ref + 1], self._nbr_pos, self._nbr_err, self._nbr_buf)
+        return self._nbr_pos, self._dref[k_ref + 1]
+
+    def _nb_prepare(self, t):
+        """The compiled prediction's inputs at step ``t``: each neighbour's data refreshed after a
+        new message, a plan of another period integrated by its model, the target time."""
+        kind, seen = self._nb_int[0], self._nb_seen
+        t_target = t + self.T
+        for a, m in enumerate(self._nb_models):
+            if m.n_resets != seen[a]:
+                self._nb_refresh(a, m)
+            if kind[a] == 3:  # another plan period (LQ MPC): the model's own integration
+                self._nb_flt[a, :6] = m.predict(t_target)
+        self._nb_par[0] = t_target
+
+    def _nb_refresh(self, a, m):
+        """Copy neighbour ``a``'s model data (after a reset) into the arrays of :meth:`_neighbour_data`."""
+        self._nb_seen[a] = m.n_resets
+        kind = self._nb_int[0]
+        if not (self.comm and m.stamp is not None):
+            kind[a] = 0
+            return
+        self._nb_flt[a, :6] = m.state
+        self._nb_flt[a, 6] = m.stamp
+        if not self.predict:
+            kind[a] = 2
+        elif m.plan is not None and abs(m.plan_dt - self.T / self.S) > 1e-9:
+            kind[a] = 3
+        else:
+            kind[a] = 1
+            self._nb_int[1, a] = self._nbr_k.get(self.nbrs[a], self.k_trim)
+
+    def _neighbour_data_ref(self, k_ref, t):
+        """:meth:`_neighbour_data` neighbour by neighbour in Python (:meth:`_neighbour_position`):
+        the reference the compiled call is tested against."""
+        pos, dd = np.empty((len(self.nbrs), 2)), np.empty((len(self.nbrs), 2))
         full = self.mode_shift == "state" and self.formation_value
         for a, j in enumerate(self.nbrs):
             pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
@@ -520,14 +697,29 @@ class ReachSetController(Controller):
         return slot + (pos - slot) * f
 
     def _read_inbox(self, inbox):
+        models, S = self.models, self.S
         for msg in inbox:
             j = msg.sender
-            if j in self.models and self.models[j].reset_from_message(msg):
-                m = self.models[j]
-                if m.plan is not None and len(m.plan) >= self.S:
-                    self._nbr_k[j] = nearest_control(self.table.controls, m.plan)
+            m = models.get(j)
+            if m is not None and m.reset_from_message(msg):
+                plan = m.plan
+                if plan is not None and len(plan) >= S:
+                    self._nbr_k[j] = self._nearest(plan)
                 else:
                     self._nbr_k.pop(j, None)
+
+    def _nearest(self, plan):
+        """:func:`reachmpc.reachset.step_kernels.nearest_control` of ``plan``, memoised on its first
+        ``S`` entries (a neighbour on the same table sends one of its candidates: a few distinct
+        plans recur; the memo is shared by the controllers on the table, bounded)."""
+        key = plan[:self.S].tobytes()
+        memo = self._nearest_memo
+        k = memo.get(key)
+        if k is None:
+            if len(memo) > 4096:
+                memo.clear()
+            k = memo[key] = nearest_control(self.table.controls, plan)
+        return k
 
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
@@ -556,26 +748,31 @@ class ReachSetController(Controller):
             self._update_for_obstacles(t, obstacles, e0, info)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
-        k = int(self._kbest)  # the kernel's argmin, valid while nothing below changes J
+        k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
                 k = -1
         if obstacles:
             info["rejected"] = nrej
-            if not (k >= 0 and math.isfinite(J[k])) and not np.isfinite(J).any():
-                # boxed in: take the candidate that ends farthest out
-                J = -shapely.distance(obstacles[0].polygon, shapely.points(world[:, 0], world[:, 1]))
+            if not (k >= 0 and math.isfinite(Jk)) and not np.isfinite(J).any():
+                # boxed in: take the candidate that ends farthest out (compiled: the values of
+                # -shapely.distance(obstacles[0].polygon, points), tested)
+                J = neg_polygon_distance(self._first_polygon(obstacles), world, J)
                 k = -1
         if k < 0:
             k = int(np.argmin(J))
+            Jk, out_k = float(J[k]), bool(excess[k] > 0)
+        else:
+            out_k = self._out_best
         self.plan = tb.controls[k]
-        info.update(vertex=k, predicted_cost=float(J[k]), velocity_clamped=clamped,
-                    endpoint_outside=bool(excess[k] > 0))
+        info["vertex"], info["predicted_cost"], info["velocity_clamped"], info["endpoint_outside"] = k, Jk, clamped, out_k
         planned = world[k]
-        if self.refine_iters and np.isfinite(J[k]):
+        kp = k
+        if self.refine_iters and math.isfinite(Jk):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
-        d = self._decision(t, state, self.plan[0], info)
+            kp = -1  # a refined plan is not a candidate's: encoded in full
+        d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
 
@@ -617,7 +814,7 @@ class ReachSetController(Controller):
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
         z = np.ascontiguousarray(e1[:, list(tb.state_cols)])
-        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        nbr_pos, nbr_d = self._neighbour_data_ref(k_ref, t)
         shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
         cshift = self._current_shift(s1)
         Vk, excess = np.zeros(len(z)), np.zeros(len(z))
@@ -686,22 +883,35 @@ class ReachSetController(Controller):
         state = np.asarray(state, float)
         x_ref = self.x_ref
         s1 = x_ref[k_ref + 1, i]
-        nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
-        shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        nb_on = self._nb_fused
+        if nb_on:  # predicted inside the compiled call below; the shifts do not depend on them
+            self._nb_prepare(t)
+            nbr_pos, nbr_d = self._nbr_pos, self._dref[k_ref + 1]
+        else:
+            nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
+        # the trivial cases inline (issue 10: a method call each): no formation in the value, one
+        # speed set, no current, no local value
+        shifts = self._zero_shifts if nb_on else self._mode_shifts(s1, nbr_pos, nbr_d)
         self._step_data = (nbr_pos, nbr_d, shifts)
-        self._speed_group(s1)
+        if len(self._groups) > 1:
+            self._speed_group(s1)
+        cshift = self._current_shift(s1) if self._has_drift else self._zero2
+        coupling = self._coupling(t) if self.local_values else 1
         Pu, Pr = self.velocity_weights
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
-        self._ws, self._J, self._excess, self._world = _scratch(len(tb.controls), len(self._shape))
+        self._ws, self._J, self._excess, self._world, wsb = _scratch(len(tb.controls), len(self._shape))
         J, excess, world = self._J, self._excess, self._world
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
-        nrej, clamped, self._kbest = fused_step(
+        self._msg_t = t_step = k_ref * self.T  # the message in _msg_buf is of this step's state
+        nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
             *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
             tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
             tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
-            excess, world, self._zcols, shifts, self.mode_scale, self._ws, self._obstacle_rings(obstacles), self._VU3,
-            self._drift, self._current_shift(s1), self.lookahead, self._cores(s1), self._coupling(t))
+            excess, world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1], self._obstacle_rings(obstacles), self._VU3,
+            self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
+            self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
+            self._nbr_buf, t_step, self._plan16, self._msg_buf)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -727,7 +937,8 @@ class ReachSetController(Controller):
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,
                     self._form_T, J, excess, world, self._zcols, shifts, self.mode_scale, self._ws_ref,
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
-                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t))  # 2: libm trig
+                    self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t),  # 2: libm trig
+                    np.empty(B), np.full(3, -1.0))  # the plans' effort is not kept
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)
@@ -761,10 +972,19 @@ class ReachSetController(Controller):
     def _obstacle_rings(self, obstacles):
         """The visible obstacles' grown polygons packed for the kernel (re-packed only when the
         set of visible obstacles changes)."""
+        if not obstacles:
+            return self._no_obstacles
         key = tuple(id(ob) for ob in obstacles)
         if key != self._packed[0]:
-            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]) if obstacles else no_obstacles())
+            self._packed = (key, pack_obstacles([ob.grown for ob in obstacles]))
         return self._packed[1]
+
+    def _first_polygon(self, obstacles):
+        """The first visible obstacle's own polygon packed for the boxed-in rule (cached per obstacle)."""
+        ob = obstacles[0]
+        if self._packed_first[0] is not ob:
+            self._packed_first = (ob, pack_obstacles([ob.polygon]))
+        return self._packed_first[1]
 
     def _add_local(self, lv, t, J, ws=None):
         """Add the active local value ``lv``'s increment over the table at time ``t`` to ``J``
@@ -802,10 +1022,10 @@ class ReachSetController(Controller):
                 continue
             sc, i = self.setup.scenario, self.setup.index
             members = tuple(scenario_slot_pose(sc, j) for j in self._members()) if self.formation_obstacles else ()
-            args = (ob.grown, scenario_slot_pose(sc, i), t, e0[:3].copy(), members, self.image_weight, self.image_margin)
+            args = (ob.grown, scenario_slot_pose(sc, i), t, np.array(e0[:3]), members, self.image_weight, self.image_margin)
             job = BackgroundUpdate(t_start=t, wall_start=time.perf_counter())
             if self.background_updates:
-                job.future = self._pool().submit(job.run, self.table.local_updater(), args)
+                job.future = self._pool().submit(job.run, self.table.local_updater(), args, self.update_nice)
             else:  # inline (the step that sees the obstacle takes the update's wall time)
                 job.run(self.table.local_updater(), args)
             self._pending.append(job)
@@ -911,27 +1131,41 @@ class ReachSetController(Controller):
 
     @staticmethod
     def _error0(x, slot):
-        """:meth:`_error` of one state, in scalar arithmetic (``(6,)``)."""
+        """:meth:`_error` of one state, in scalar arithmetic: a tuple of six floats."""
         x0, x1, x2, x3, x4, x5 = x.tolist()
-        s0, s1, s2 = float(slot[0]), float(slot[1]), float(slot[2])
+        s0, s1, s2 = slot[:3].tolist()
         c, s = math.cos(s2), math.sin(s2)
         dx, dy = x0 - s0, x1 - s1
-        return np.array([c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5])
+        return (c * dx + s * dy, -s * dx + c * dy, (x2 - s2 + math.pi) % (2.0 * math.pi) - math.pi, x3, x4, x5)
 
     def _error(self, X, slot):
         """Slot-frame error ``(e_along, e_cross, e_psi, u, v, r)`` of states ``X`` (P, 6)."""
         return to_slot(X, slot)
 
-    def _decision(self, t, state, tau, info):
+    def _decision(self, t, state, tau, info, k=-1):
+        """The step's :class:`Decision`; ``k >= 0``: the plan is candidate ``k``, whose message is
+        :func:`encode_state`'s payload built from the candidates' float16 rows rounded in
+        :meth:`reset` (the same values, without encoding the plan again; issue 10)."""
         self.t_plan = t
         self.low.plan(t, state, self.plan)
         l0, h0, l1, h1 = self._tau_box
-        tau = np.array((min(max(float(tau[0]), l0), h0), min(max(float(tau[1]), l1), h1)))
-        typed = dict(fallback=self._fallback, local_update=self._local_update)
+        a, b = tau.tolist()
+        tau = np.array((min(max(a, l0), h0), min(max(b, l1), h1)))
         if not self.comm:
-            return Decision(tau=tau, info=info, **typed)
-        payload, size = encode_state(t, state, self.plan, self.T / self.S)
-        return Decision(tau=tau, message=payload, size_bytes=size, info=info, **typed)
+            return Decision(tau=tau, info=info, fallback=self._fallback, local_update=self._local_update)
+        if k >= 0 and k == self._kbest and self._msg_t == t:  # the kernel's message of its argmin
+            payload, size = self._msg_buf.copy(), self._msg_size
+        elif k >= 0:
+            payload = np.empty(self._msg_len)
+            payload[0] = round(t * 1000.0) / 1000.0
+            payload[1] = self._msg_dt
+            payload[2:8] = state.astype(np.float32)
+            payload[8:] = self._plan16[k]
+            size = self._msg_size
+        else:
+            payload, size = encode_state(t, state, self.plan, self.T / self.S)
+        return Decision(tau=tau, message=payload, size_bytes=size, info=info, fallback=self._fallback,
+                        local_update=self._local_update)
 
     def inner(self, t, state, tau):
         """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""
