@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,10 +42,26 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+
+def _jax_compilation_cache() -> None:
+    """JAX's persistent compilation cache for this run and its worker processes (inherited
+    through the environment; set before anything imports JAX; a user's own setting wins):
+    ``$XDG_CACHE_HOME/reachmpc/jax`` (default ``~/.cache/reachmpc/jax``), every compilation kept.
+    The reach-set MPC's local value update compiles in every process that meets an obstacle
+    (about 5 s of the 13.7 s of a cold triangle + obstacle run on the 2-core box, 8.5 s with
+    the cache); a cached executable is the same XLA program, so no result changes."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(base, "reachmpc", "jax"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+
+_jax_compilation_cache()
+
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.experiments import (  # noqa: E402
-    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, add_sweep_arguments, controller_id, run_cells, run_key,
-    run_tasks, sweep_options, table_cells)
+    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, add_sweep_arguments, controller_id, expected_run_s,
+    run_cells, run_cells_many, run_key, run_tasks, sweep_options, table_cells)
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
 from reachmpc.mission.reference import Formation  # noqa: E402
@@ -112,7 +129,7 @@ def run_missions(ctrls_of, names, seeds, jobs, quick, sweep=None):
         for cname, make in ctrls_of(name).items():
             tasks += [(name, cname, s, make, sc) for s in seeds]
     runs = run_tasks(_mission_run, [(run_key(name, controller_id(make), s, sc), (make, sc, s))
-                                    for name, _, s, make, sc in tasks], jobs, **(sweep or {}))
+                                    for name, _, s, make, sc in tasks], jobs, cost=expected_run_s, **(sweep or {}))
     out = {}
     for (name, cname, s, _, _), r in zip(tasks, runs):
         out.setdefault(name, {}).setdefault(cname, []).append(r)
@@ -455,7 +472,7 @@ def speed_range_section(table, vtabs, seeds, quick, out, jobs=2, sweep=None):
     ctrls = {"lqmpc": factory("lqmpc"),
              "reachset": factory("reachset", table=table, value_tables=vtabs, speed_tables=fam)}
     tasks = [(run_key(sc.name, controller_id(make), s, sc), (make, sc, s)) for make in ctrls.values() for s in seeds]
-    runs = run_tasks(_mission_run, tasks, jobs, **(sweep or {}))
+    runs = run_tasks(_mission_run, tasks, jobs, cost=expected_run_s, **(sweep or {}))
     k = len(seeds)
     res = {name: runs[i * k:(i + 1) * k] for i, name in enumerate(ctrls)}
     print(f"\nspeed range: side_by_side at {FAST_SPEED:g} m/s, reach-set tables at 1.0 and {FAST_SPEED:g} m/s "
@@ -528,8 +545,7 @@ def full6_section(full6, table, cells, seeds, jobs, duration, out, sweep=None, g
             make = factory("lqmpc") if name == "lqmpc" else factory("reachset", table=table,
                                                                      value_tables=get_value_tables(None))
             given[name] = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
-    runs = {name: run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
-            for name, make in makers.items()}
+    runs = run_cells_many(makers, cells, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
     runs.update(given)
     names = FULL6_CONTROLLERS + ("kinematic3_fv", "lqmpc")
     sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
@@ -626,8 +642,8 @@ def main(argv=None):
     lap = _Laps(out["section_wall_s"])
 
     # --- Table 2.1 cells, both controllers, same seeds ---------------------------------------
-    res = {name: run_cells(make, cells, seeds, jobs=args.jobs, duration=duration, progress=False, **sweep)
-           for name, make in ctrls_fv.items()}
+    # one sweep for both controllers (no barrier between them), longest runs first (issue 10)
+    res = run_cells_many(ctrls_fv, cells, seeds, jobs=args.jobs, duration=duration, progress=False, **sweep)
     print("\nTable 2.1 cells: mean over seeds (seed's numbers from the chapter's Table 2.1)")
     head = "cell".ljust(44) + "".join(f"{c + ' ' + k:>11}" for c in ("LQ", "RS") for k in METRICS) + f"{'seed C':>9}"
     print(head)
@@ -667,7 +683,7 @@ def main(argv=None):
             sc = sc.with_(duration=100.0)
         mtasks += [(name, cname, make, sc) for cname, make in ctrls_m.items()]
     recs = run_tasks(mission, [(run_key(name, controller_id(make), 0, sc), (make, sc)) for name, _, make, sc in mtasks],
-                     args.jobs, **{k: v for k, v in sweep.items() if k != "log"})
+                     args.jobs, cost=expected_run_s, **{k: v for k, v in sweep.items() if k != "log"})
     for (name, cname, _, _), r in zip(mtasks, recs):
         out["missions"].setdefault(name, {})[cname] = r
         print(f"{name:<23}{cname:>10}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"

@@ -21,7 +21,7 @@ from scipy.linalg import solve_discrete_are
 
 from reachmpc.vehicle.discretize import linearize, zoh, zoh_single
 from reachmpc.vehicle.frames import wrap_angle
-from reachmpc.vehicle.model import NX, VehicleParams
+from reachmpc.vehicle.model import NX, VehicleParams, dynamics_into, jacobians_into, packed_params
 
 DEFAULT_Q_INNER = (1.0, 1.0, 10.0, 5.0, 1.0, 1.0)
 
@@ -64,12 +64,46 @@ def _plan_states(Phi, Psi, gamma, x0, taus, xs):
         xs[k + 1] = x
 
 
+@nb.njit(cache=True, nogil=True)
+def _lin_parts(x0, tau0, prm, cx, cy, A, B, f):
+    """``A, B`` (:func:`reachmpc.vehicle.model.jacobians`) and ``f`` (``dynamics``) of one
+    vehicle through their compiled twins (bit-identical to the NumPy definitions, tested in
+    tests/test_model_compiled.py); :func:`_linearize` forms ``c`` as :func:`linearize` does."""
+    jacobians_into(x0, prm, A, B)
+    dynamics_into(x0, tau0, prm, cx, cy, f)
+
+
+def _linearize(x0, tau0, prm, current):
+    """:func:`reachmpc.vehicle.discretize.linearize` of one vehicle, bit for bit: the Jacobians
+    and ``f`` compiled, ``c = f - A x0 - B tau0`` with the same two ``einsum`` calls (their
+    summation order is NumPy's), about 8 us against 41 us."""
+    A, B, f = np.empty((NX, NX)), np.empty((NX, 2)), np.empty(NX)
+    _lin_parts(x0, tau0, prm, float(current[0]), float(current[1]), A, B, f)
+    c = f - np.einsum("...ij,...j->...i", A, x0) - np.einsum("...ij,...j->...i", B, tau0)
+    return A, B, c
+
+
 #: Discount of the fallback LQR design for vehicles whose cruise linearisation has an
 #: uncontrollable mode on the unit circle (see :func:`cruise_lqr_gain`).
 FALLBACK_DISCOUNT = 0.999
 
 
+_GAINS: dict = {}  # per-process cache of cruise_lqr_gain: (p, dt, R, Q) -> K (read-only)
+
+
 def cruise_lqr_gain(p: VehicleParams, dt: float, R, Q=DEFAULT_Q_INNER) -> np.ndarray:
+    """:func:`cruise_lqr_gain_uncached` once per process and ``(p, dt, R, Q)`` (a DARE is about
+    8 ms, and every controller of every run asked for the same gain); a fresh copy each call."""
+    key = (p, float(dt), tuple(float(r) for r in np.ravel(R)), tuple(float(q) for q in np.ravel(Q)))
+    K = _GAINS.get(key)
+    if K is None:
+        if len(_GAINS) > 256:
+            _GAINS.clear()
+        K = _GAINS[key] = cruise_lqr_gain_uncached(p, dt, R, Q)
+    return K.copy()
+
+
+def cruise_lqr_gain_uncached(p: VehicleParams, dt: float, R, Q=DEFAULT_Q_INNER) -> np.ndarray:
     """Discrete LQR gain ``K`` (2 x 6) of (2.1) linearised about straight cruise at ``u_cruise``.
 
     A vehicle with quadratic drag only (REMUS 100: ``Y_v = N_r = 0``) linearises about straight
@@ -105,6 +139,7 @@ class PlanTracker:
         self.n = int(round(T / dt))
         self.K = np.ascontiguousarray(cruise_lqr_gain(p, dt, R, Q_inner) if enabled else np.zeros((2, NX)))
         self._lb, self._ub = p.tau_lb, p.tau_ub
+        self._prm = packed_params(p)
         self.t0 = 0.0
         self.taus = np.zeros((self.n, 2))
         self._stale = False
@@ -129,9 +164,8 @@ class PlanTracker:
     def _predict(self, reference: bool = False):
         # (2.1) is affine in tau, so one linearisation about the period's start state serves
         # every planned input: x+ = Phi x + Psi tau + gamma (exact ZOH at dt, eq. 2.4).
-        lin = linearize(self._state0, self.taus[0], self.p, self.current)
         if reference:  # the NumPy definitions (tests): batched zoh, Python loop
-            d = zoh(*lin, self.dt)
+            d = zoh(*linearize(self._state0, self.taus[0], self.p, self.current), self.dt)
             xs = np.empty((self.n + 1, NX))
             xs[0] = x = self._state0
             for k in range(self.n):
@@ -139,7 +173,8 @@ class PlanTracker:
                 xs[k + 1] = x
             self.xs = xs
         else:  # compiled, bit-identical (tests/test_lowlevel.py)
-            d = zoh_single(*lin, self.dt)
+            d = zoh_single(*_linearize(self._state0, np.ascontiguousarray(self.taus[0]), self._prm, self.current),
+                           self.dt)
             self.xs = np.empty((self.n + 1, NX))
             _plan_states(np.ascontiguousarray(d.Phi), np.ascontiguousarray(d.Psi), d.gamma,
                          self._state0, np.ascontiguousarray(self.taus), self.xs)

@@ -351,6 +351,15 @@ class AcousticChannel:
             return len(self._queues.get(int(receiver), ()))
         return sum(len(q) for q in self._queues.values())
 
+    def quiet_until(self) -> float:
+        """A time before which no :meth:`receive`, for any receiver, returns a message or changes
+        the channel: the earliest arrival on the way, or -inf while a frame waits for a modem
+        (its start draws losses in start order). A caller polling every simulation step may skip
+        the receives while ``t`` is before it: the result is the same."""
+        if any(self._tx.values()):
+            return -math.inf
+        return min((q[0][0] for q in self._queues.values() if q), default=math.inf)
+
     def next_arrival(self, receiver: int) -> float:
         """Arrival time of the next message on the way to ``receiver`` (inf if none)."""
         q = self._queues.get(int(receiver))

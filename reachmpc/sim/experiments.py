@@ -321,7 +321,12 @@ def parallel_backend(backend: str = "loky", jobs: int = 2, scheduler: str | None
     if backend == "loky":
         if scheduler:
             raise ConfigError("--scheduler: only with --backend dask")
-        yield jobs
+        from joblib import parallel_config
+
+        # the same initializer every call: joblib then reuses one executor (its workers, with
+        # their loaded tables and compiled kernels) for every sweep of a process
+        with parallel_config(backend="loky", initializer=_worker_init):
+            yield jobs
         return
     try:
         from dask.distributed import Client, LocalCluster
@@ -366,24 +371,75 @@ def sweep_options(args) -> dict:
     return {"log": log, "backend": args.backend, "scheduler": args.scheduler}
 
 
+#: RSS growth (bytes) a loky worker may show over its size after its first task before loky
+#: takes it for a leak and restarts it (loky's own default is 300 MB).
+WORKER_MEMORY_ALLOWANCE = int(8e9)
+
+
+def _worker_init() -> None:
+    """Initializer of the loky workers of :func:`run_tasks`.
+
+    Loky measures a worker's RSS after its first task and restarts the worker once it has grown
+    by more than 300 MB since, taking that for a leak. Here the growth is the per-process caches
+    by design (the reach-set tables, :func:`reachmpc.control.registry.online_table`, about 330 MB
+    for a default table and its formation tables; JAX and its compiled local update, about
+    180 MB): a worker whose first task was an LQ MPC run was restarted at its first reach-set
+    run, and again at each new table family, and the new worker paid the start, the imports, the
+    kernels and the tables again (1.5-7 s each on the 2-core box). The allowance is raised in the
+    worker's own copy of loky's module (:data:`WORKER_MEMORY_ALLOWANCE`); nothing else changes.
+    """
+    try:
+        from joblib.externals.loky import process_executor
+    except ImportError:  # pragma: no cover - a joblib without the vendored loky
+        return
+    if getattr(process_executor, "_MAX_MEMORY_LEAK_SIZE", None) is not None:
+        process_executor._MAX_MEMORY_LEAK_SIZE = max(process_executor._MAX_MEMORY_LEAK_SIZE,
+                                                     WORKER_MEMORY_ALLOWANCE)
+
+
+#: Warm run time per vehicle and simulated second, by controller (ms; 200 s side-by-side runs
+#: of the Table 2.1 cells, 2-core dev box, docs/design.md sec. 4), and the extra seconds of the
+#: reach-set MPC's local value update per obstacle: only the order of a sweep's runs reads them.
+RUN_MS_PER_VEHICLE_S = {"lqmpc": 2.4, "reachset": 1.2, "los": 0.35}
+LOCAL_UPDATE_S = 4.0
+
+
+def expected_run_s(make, sc, *rest) -> float:
+    """The expected wall time of one run of controller factory ``make`` on scenario ``sc`` (s),
+    from :data:`RUN_MS_PER_VEHICLE_S`: the ``cost`` of :func:`run_tasks` for the benchmarks'
+    sweeps (argument tuples ``(make, sc, ...)``)."""
+    name = getattr(make, "name", "")
+    est = 1e-3 * RUN_MS_PER_VEHICLE_S.get(name, 2.4) * sc.n * sc.duration
+    if name == "reachset" and dict(getattr(make, "options", ())).get("local_updates", True):
+        est += LOCAL_UPDATE_S * len(getattr(sc, "obstacles", ()) or ())
+    return est
+
+
 def _call(i, fn, args):
     return i, fn(*args)
 
 
 def run_tasks(fn, tasks, jobs: int = 2, log: RunLog | None = None, backend: str = "loky",
-              scheduler: str | None = None, progress: str | None = None) -> list:
+              scheduler: str | None = None, progress: str | None = None, cost=None) -> list:
     """``[fn(*args) for key, args in tasks]`` in parallel, in the order of ``tasks``.
 
     ``fn`` returns a JSON-able record (a dict). With ``log`` each finished run is appended to it
     as soon as it finishes and runs already in it are not run again (their logged record is
     returned). ``backend`` / ``scheduler``: :func:`parallel_backend`. ``progress``: a tqdm bar
-    of that name (None: none)."""
+    of that name (None: none). ``cost``: ``args -> expected run time`` (any unit); the runs are
+    then handed out longest first (the classic LPT schedule: the short ones fill the end of the
+    sweep on every worker), the results still come back in the order of ``tasks``."""
     from joblib import Parallel, delayed
 
     tasks = list(tasks)
     out: list = [None] * len(tasks)
     todo = []
-    for i, (key, args) in enumerate(tasks):
+    order = range(len(tasks))
+    if cost is not None:
+        est = [float(cost(*args)) for _, args in tasks]
+        order = sorted(order, key=lambda i: -est[i])  # stable: equal costs keep their order
+    for i in order:
+        key, args = tasks[i]
         rec = log.get(key) if log is not None else None
         if rec is None:
             todo.append(i)
@@ -417,21 +473,39 @@ def run_cells(make_controllers, cells, seeds, jobs: int = 2, base=None, duration
     """Run every cell for every seed: ``{cell label: CellResult}`` in the order of ``cells``.
     ``base`` defaults to the embedded ``side_by_side`` scenario; ``log``, ``backend`` and
     ``scheduler``: :func:`run_tasks` (records keyed by cell label, controller, seed and scenario)."""
+    return run_cells_many({"_": make_controllers}, cells, seeds, jobs, base, duration, progress, log, backend,
+                          scheduler)["_"]
+
+
+def run_cells_many(makers: dict, cells, seeds, jobs: int = 2, base=None, duration=None,
+                   progress: bool = True, log: RunLog | None = None, backend: str = "loky",
+                   scheduler: str | None = None) -> dict:
+    """:func:`run_cells` for several controller factories (``{name: factory}``) in one sweep:
+    ``{name: {cell label: CellResult}}``, the same records as one :func:`run_cells` per factory.
+
+    One pool of tasks instead of one per factory: no worker waits at a barrier between two
+    controllers' sweeps. Tasks are handed out in the order of ``makers`` (put the slowest
+    controller first: the short runs then fill the end of the sweep on both cores)."""
     base = load_scenario(scenario_path("side_by_side")) if base is None else base
     cells, seeds = list(cells), [int(s) for s in seeds]
     if not cells or not seeds:
         raise ValueError("run_cells needs at least one cell and one seed")
-    ctrl = controller_id(make_controllers)
     pairs = [(c, s) for c in cells for s in seeds]
     tasks = []
-    for c, s in pairs:
-        sc = c.scenario(base, duration)
-        tasks.append((run_key(c.label, ctrl, s, sc), (make_controllers, sc, s)))
+    for make in makers.values():
+        ctrl = controller_id(make)
+        for c, s in pairs:
+            sc = c.scenario(base, duration)
+            tasks.append((run_key(c.label, ctrl, s, sc), (make, sc, s)))
     recs = run_tasks(_run_record, tasks, jobs, log, backend, scheduler,
-                     progress="Table 2.1 runs" if progress else None)
-    runs = [RunResult(int(r["seed"]), dict(r["metrics"]), int(r["fallbacks"]), bool(r["finite"])) for r in recs]
-    return {c.label: CellResult.from_runs(c, seeds, [r for (cc, _), r in zip(pairs, runs) if cc == c])
-            for c in cells}
+                     progress="Table 2.1 runs" if progress else None, cost=expected_run_s)
+    out = {}
+    for k, name in enumerate(makers):
+        part = recs[k * len(pairs):(k + 1) * len(pairs)]
+        runs = [RunResult(int(r["seed"]), dict(r["metrics"]), int(r["fallbacks"]), bool(r["finite"])) for r in part]
+        out[name] = {c.label: CellResult.from_runs(c, seeds, [r for (cc, _), r in zip(pairs, runs) if cc == c])
+                     for c in cells}
+    return out
 
 
 def find_cell(results: dict, row: str, noise) -> CellResult | None:

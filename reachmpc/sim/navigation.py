@@ -41,6 +41,7 @@ The simulator calls :meth:`Navigation.propagate` after every RK step; metrics us
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 from reachmpc.sim.channel import AcousticChannel, ChannelConfig
@@ -49,6 +50,32 @@ from reachmpc.sim.channel import AcousticChannel, ChannelConfig
 BEACON = -1
 #: A fix on the wire: float64 time stamp + two float32 coordinates.
 FIX_BYTES = 16
+
+
+@nb.njit(cache=True, nogil=True)
+def _dead_reckon(raw, k, x, prev, disturbance, dt):
+    """:meth:`Navigation.propagate_reference`'s dead-reckoning update, compiled: ``raw[k] =
+    raw[k - 1] + ((x[:, :2] - prev) - dt * disturbance[:, :2])`` and ``prev = x[:, :2]``, the
+    same operations in the same order (elementwise, so bit-identical; tested)."""
+    for i in range(x.shape[0]):
+        for j in range(2):
+            step = x[i, j] - prev[i, j]
+            step = step - dt * disturbance[i, j]
+            raw[k, i, j] = raw[k - 1, i, j] + step
+            prev[i, j] = x[i, j]
+
+
+@nb.njit(cache=True, nogil=True)
+def _estimate(raw, k, offset, x, xh, diff):
+    """:meth:`Navigation._set`, compiled: ``xh = x`` with ``xh[:, :2] = raw[k] + offset``, and
+    ``diff[k] = xh[:, :2] - x[:, :2]`` (the error's components; its norm is taken once, at the
+    end: :attr:`Navigation.error`)."""
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            xh[i, j] = x[i, j]
+        for j in range(2):
+            xh[i, j] = raw[k, i, j] + offset[i, j]
+            diff[k, i, j] = xh[i, j] - x[i, j]
 
 
 class Navigation:
@@ -81,7 +108,6 @@ class Navigation:
         self.fixes_sent = 0
         self.fixes_used = 0
         if self.kind == "fix":
-            self.error = None
             return
         rng = np.random.default_rng() if rng is None else rng
         self.rng = rng
@@ -90,7 +116,8 @@ class Navigation:
         self.offset = np.zeros((self.n, 2))
         self.last_fix = np.full(self.n, -np.inf)
         self._prev = x0[:, :2].copy()
-        self.error = np.zeros((steps + 1, self.n))
+        self._diff = np.zeros((steps + 1, self.n, 2))  # estimate - true position, per step
+        self._error = None
         self.channel = None
         if self.kind == "acoustic_fix" and channel is not None:
             self.channel = AcousticChannel(channel, rng)
@@ -110,10 +137,40 @@ class Navigation:
         """The estimates ``(n, 6)`` now (the true state for ``fix``); do not modify."""
         return self._x
 
+    @property
+    def error(self):
+        """Position estimate error (m), ``(steps + 1, n)``: ``|p_hat - p|`` at every simulation
+        step so far (None for ``fix``)."""
+        if self.kind == "fix":
+            return None
+        if self._error is None:
+            self._error = np.hypot(self._diff[..., 0], self._diff[..., 1])
+        return self._error
+
     def propagate(self, k: int, x, disturbance=None) -> None:
         """Advance to simulation step ``k`` (time ``k dt``) given the true states ``x`` there and
         the step's additive ``xdot`` disturbance ``(n, 6)`` (:func:`reachmpc.sim.noise.process_noise`):
-        integrate the measured velocities, send the fixes due now, use the fixes arrived by now."""
+        integrate the measured velocities, send the fixes due now, use the fixes arrived by now.
+
+        Compiled (:func:`_dead_reckon`, :func:`_estimate`) and bit-identical to
+        :meth:`propagate_reference`, the NumPy statement of the same update (tested)."""
+        if self.kind == "fix":
+            self._x = x
+            return
+        x = np.ascontiguousarray(x, dtype=float)
+        d = _ZERO_DISTURBANCE if disturbance is None else np.asarray(disturbance, dtype=float)
+        if d.shape != x.shape:
+            d = np.broadcast_to(d, x.shape)
+        _dead_reckon(self.raw, k, x, self._prev, d, self.dt)
+        if self.channel is not None:
+            self._fixes(k, x)
+        xh = np.empty_like(x)
+        _estimate(self.raw, k, self.offset, x, xh, self._diff)
+        self._error = None
+        self._x = xh
+
+    def propagate_reference(self, k: int, x, disturbance=None) -> None:
+        """:meth:`propagate` as NumPy statements (the reference of the tests)."""
         if self.kind == "fix":
             self._x = x
             return
@@ -138,7 +195,10 @@ class Navigation:
         if ch is None:
             return
         t = k * self.dt
-        if k % self.stride == 0 and ch.config.enabled:
+        due = k % self.stride == 0 and ch.config.enabled
+        if not due and t < ch.quiet_until():
+            return  # nothing sent, nothing can arrive: the receives below would return nothing
+        if due:
             std = self.section.fix_std
             for i in range(self.n):
                 p = x[i, :2] + (self.rng.normal(0.0, std, 2) if std > 0 else 0.0)
@@ -157,5 +217,9 @@ class Navigation:
     def _set(self, k: int, x) -> None:
         xh = np.array(x, dtype=float, copy=True)
         xh[:, :2] = self.raw[k] + self.offset
-        self.error[k] = np.hypot(*(xh[:, :2] - x[:, :2]).T)
+        self._diff[k] = xh[:, :2] - x[:, :2]
+        self._error = None
         self._x = xh
+
+
+_ZERO_DISTURBANCE = np.zeros((1, 6))

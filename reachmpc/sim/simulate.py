@@ -27,6 +27,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 import shapely
 
@@ -43,6 +44,16 @@ def rk4_all(x, tau, dt, p, current, accel, prm):
     out = np.empty_like(x)
     rk4_into(x, tau, dt, prm, float(current[0]), float(current[1]), accel, out)
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _all_finite(x) -> bool:
+    """``np.all(np.isfinite(x))`` of a 2-D array, without the temporary."""
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            if not math.isfinite(x[i, j]):
+                return False
+    return True
 
 
 class ControllerError(RuntimeError):
@@ -176,6 +187,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
     lo0, lo1 = (float(v) for v in lb - tol)
     hi0, hi1 = (float(v) for v in ub + tol)
     prm = packed_params(p)
+    current = (float(sc.current[0]), float(sc.current[1]))
     obstacles = sc.obstacle_list
     min_dist, collisions = float("inf"), 0
     iterator = range(M)
@@ -187,10 +199,14 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
                         unit="step", leave=False)
 
     def check(tau, i, t):
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != (2,) or not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
+        if not (type(tau) is np.ndarray and tau.dtype == np.float64):
+            tau = np.asarray(tau, dtype=float)
+        if tau.shape != (2,):
             raise ControllerError(f"vehicle {i} at t={t:.2f} s: command {tau!r} is not two finite numbers")
-        if not (lo0 <= tau[0] <= hi0 and lo1 <= tau[1] <= hi1):
+        a, b = tau.tolist()  # scalars: this runs for every vehicle at every dt
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ControllerError(f"vehicle {i} at t={t:.2f} s: command {tau!r} is not two finite numbers")
+        if not (lo0 <= a <= hi0 and lo1 <= b <= hi1):
             raise ControllerError(
                 f"vehicle {i} at t={t:.2f} s: command {tau} outside the actuator box [{lb}, {ub}]"
             )
@@ -224,19 +240,23 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
         for s in range(S):
             k = m * S + s
             tk = k * dt
-            tau = np.stack([check(c.inner(tk, nav.x_hat[i].copy(), cmd[i]), i, tk) for i, c in enumerate(ctrls)])
-            x = rk4_all(x, tau, dt, p, sc.current, accel[s], prm)
-            if not np.all(np.isfinite(x)):
+            tau = taus[k]  # filled in place: the fast layer's command of every vehicle
+            x_hat = nav.x_hat
+            for i, c in enumerate(ctrls):
+                tau[i] = check(c.inner(tk, x_hat[i].copy(), cmd[i]), i, tk)
+            acc = accel[s]
+            x = rk4_all(x, tau, dt, p, current, acc, prm)
+            if not _all_finite(x):
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
-            nav.propagate(k + 1, x, accel[s])  # navigation: the estimate the controllers see next
-            taus[k] = tau
+            nav.propagate(k + 1, x, acc)  # navigation: the estimate the controllers see next
             xs[k + 1] = x
-            present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
-            pts = shapely.points(x[:, 0], x[:, 1]) if present else None
-            for ob in present:
-                dists = shapely.distance(ob.polygon, pts)
-                min_dist = min(min_dist, float(dists.min()))
-                collisions += int(np.sum(dists <= 0.0))
+            if obstacles:
+                present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
+                pts = shapely.points(x[:, 0], x[:, 1]) if present else None
+                for ob in present:
+                    dists = shapely.distance(ob.polygon, pts)
+                    min_dist = min(min_dist, float(dists.min()))
+                    collisions += int(np.sum(dists <= 0.0))
     stats = channel.stats()
     lost = {link: np.asarray(channel.dropped_times(*link)) for link in stats.links}
     qdrop = {link: channel.queue_dropped_times(*link) for link in stats.links}
