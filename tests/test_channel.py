@@ -530,3 +530,30 @@ def test_simulated_tdma_pair_waits_for_its_slot_and_low_rate_queue_drops():
     assert sum(len(v) for v in res.queue_dropped_times.values()) == tot.dropped
     fig = plotting.plot_time_series(res)
     assert f"dropped by a full modem queue ({tot.dropped}; row: sender)" in plotting.legend_labels(fig.axes[4])
+
+
+def test_quiet_until_bounds_every_receive():
+    """Before ``quiet_until()`` no receive, for any receiver, returns a message (the simulator's
+    fix channel skips its per-step polls on it); a frame waiting for a busy modem makes it -inf;
+    at the bound itself the earliest message arrives."""
+    rng = np.random.default_rng(5)
+    ch = AcousticChannel(ChannelConfig(bit_rate=400.0, jitter_std=0.05, loss=Bernoulli(0.2)), rng)
+    assert ch.quiet_until() == np.inf
+    t = 0.0
+    for _ in range(300):
+        t += float(rng.uniform(0.0, 0.3))
+        for _ in range(int(rng.integers(0, 3))):
+            ch.send(int(rng.integers(0, 3)), int(rng.integers(0, 3)), t, [1.0], int(rng.integers(8, 60)),
+                    float(rng.uniform(0.0, 900.0)))
+        q = ch.quiet_until()
+        if ch.waiting():
+            assert q == -np.inf
+            continue
+        assert q == min((ch.next_arrival(r) for r in range(3)), default=np.inf)
+        if q > t:  # strictly before the bound: nothing for anyone
+            before = t + 0.5 * (min(q, t + 1.0) - t)
+            assert all(ch.receive(r, before) == [] for r in range(3))
+            assert ch.quiet_until() == q  # and nothing changed
+        if np.isfinite(q) and rng.random() < 0.3:  # at the bound the earliest message arrives
+            got = [m for r in range(3) for m in ch.receive(r, q)]
+            assert got and min(m.arrival_time for m in got) == q

@@ -59,3 +59,27 @@ def test_compiled_command_bit_identical_to_numpy():
             x = x0 + rng.normal(size=6) * [1.0, 1.0, 3.5, 0.2, 0.2, 0.2]
             np.testing.assert_array_equal(fast.command(k * DT, x), ref.command_reference(k * DT, x))
         np.testing.assert_array_equal(fast.xs, ref.xs)
+
+
+def test_compiled_linearisation_and_cached_gain_bit_identical():
+    """The lower layer's linearisation (compiled Jacobians and f, NumPy's einsum for c) equals
+    discretize.linearize bit for bit over random states, inputs and currents of every vehicle;
+    the per-process gain cache hands out copies equal to a fresh DARE solution."""
+    from reachmpc.control.lowlevel import _linearize, cruise_lqr_gain, cruise_lqr_gain_uncached
+    from reachmpc.vehicle.discretize import linearize
+    from reachmpc.vehicle.model import PARAMETER_SETS, packed_params
+
+    rng = np.random.default_rng(8)
+    for p in PARAMETER_SETS.values():
+        prm = packed_params(p)
+        for _ in range(300):
+            x = rng.normal(size=6) * [50, 50, 4, 1, 0.5, 0.5] + [0, 0, 0, 1, 0, 0]
+            tau = rng.uniform(-20, 20, 2)
+            cur = tuple(rng.normal(size=2) * 0.2)
+            for a, b in zip(linearize(x, tau, p, cur), _linearize(x, tau, prm, cur)):
+                np.testing.assert_array_equal(a, b)
+        K = cruise_lqr_gain(p, DT, R)
+        np.testing.assert_array_equal(K, cruise_lqr_gain_uncached(p, DT, R))
+        K[:] = 0.0  # a caller's copy: the cache is untouched
+        np.testing.assert_array_equal(cruise_lqr_gain(p, DT, R), cruise_lqr_gain_uncached(p, DT, R))
+        assert not np.array_equal(cruise_lqr_gain(p, DT, R, Q=(1, 1, 1, 1, 1, 1)), cruise_lqr_gain(p, DT, R))

@@ -208,3 +208,30 @@ def test_ratio_comparison_is_zero_on_the_seeds_own_table():
     doubled = _fake_results(lambda row, nz: SEED_TABLE.get(row, SEED_TABLE["delay"])[nz][3]
                             * (2.0 if row == "none" else 1.0) * (1.1 if row == "delay-nopred" else 1.0))
     assert ratio_comparison(doubled)["comm"]["0,0.25"]["log10_error"] == pytest.approx(np.log10(2.0))
+
+
+@pytest.mark.parametrize("nav,mode,predict", [("acoustic_fix", "delay", True), ("acoustic_fix", "delay", False),
+                                              ("acoustic_fix", "none", True), ("dead_reckoning", "ideal", True)])
+def test_compiled_navigation_bit_identical_to_the_numpy_statement(monkeypatch, nav, mode, predict):
+    """Navigation.propagate (compiled dead reckoning and estimate, the fix channel polled only
+    when something can arrive) equals propagate_reference (the NumPy statements) bit for bit:
+    the whole closed loop, the estimate errors and the fix counts, under a random current, a
+    lossy delayed fix channel with jitter, and a fix error."""
+    from dataclasses import replace
+
+    from reachmpc.mission.scenario import ChannelSection, LossSection
+    from reachmpc.sim.navigation import Navigation
+
+    sc = scenario(nav, mode=mode, mean=0.05, variance=0.02, hold="step", duration=30.0, fix_std=0.3)
+    sc = sc.with_(channel=replace(sc.channel, jitter_std=0.07, loss=LossSection(kind="bernoulli", p=0.3)),
+                  navigation=replace(sc.navigation, predict=predict))
+    assert isinstance(sc.channel, ChannelSection)
+    fast = simulate(sc, lambda i: SlotTracker(), seed=11)
+    monkeypatch.setattr(Navigation, "propagate", Navigation.propagate_reference)
+    ref = simulate(sc, lambda i: SlotTracker(), seed=11)
+    np.testing.assert_array_equal(fast.x, ref.x)
+    np.testing.assert_array_equal(fast.tau, ref.tau)
+    assert fast.navigation == ref.navigation
+    if nav == "acoustic_fix" and mode != "none":
+        assert 0 < fast.navigation["fixes_used"] < fast.navigation["fixes_sent"]  # some fixes lost
+        assert fast.navigation["max_error_m"] > 0.0

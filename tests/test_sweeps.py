@@ -93,3 +93,55 @@ def test_dask_backend_gives_identical_results(tmp_path, reference):
     with RunLog(path) as log:
         assert _sweep(jobs=2, backend="dask", log=log) == reference
     assert len(path.read_text().splitlines()) == len(CELLS) * len(SEEDS)
+
+
+def test_several_controllers_in_one_sweep_equal_one_sweep_each(reference):
+    """run_cells_many: both controllers' runs in one pool, longest expected first, give the same
+    records as one run_cells per controller (and the LQ MPC's equal the reference sweep's)."""
+    los = factory("los")
+    many = experiments.run_cells_many({"los": los, "lqmpc": factory("lqmpc")}, CELLS, SEEDS, jobs=2,
+                                      duration=DURATION, progress=False)
+    assert list(many) == ["los", "lqmpc"]
+    assert {k: v.to_json() for k, v in many["lqmpc"].items()} == reference
+    alone = run_cells(los, CELLS, SEEDS, jobs=1, duration=DURATION, progress=False)
+    assert {k: v.to_json() for k, v in many["los"].items()} == {k: v.to_json() for k, v in alone.items()}
+
+
+def test_cost_orders_the_hand_out_not_the_results(monkeypatch):
+    """With ``cost`` the runs start longest first (stable among equal costs); the results still
+    come back in the order of the tasks. The expected costs rank the controllers and scenarios
+    as measured (LQ MPC > reach-set > line of sight; more vehicles and seconds cost more)."""
+    started = []
+    tasks = [({"k": i}, (c,)) for i, c in enumerate([1.0, 5.0, 2.0, 5.0, 0.5])]
+    out = run_tasks(lambda c: started.append(c) or {"c": c}, tasks, jobs=1, cost=lambda c: c)
+    assert out == [{"c": c} for _, (c,) in tasks]
+    assert started == [5.0, 5.0, 2.0, 1.0, 0.5]
+    sc = experiments.load_scenario(experiments.scenario_path("side_by_side"))
+    est = {n: experiments.expected_run_s(factory(n), sc) for n in ("lqmpc", "reachset", "los")}
+    assert est["lqmpc"] > est["reachset"] > est["los"] > 0
+    assert experiments.expected_run_s(factory("los"), sc.with_(duration=2 * sc.duration)) == pytest.approx(
+        2 * est["los"])
+
+
+def _hold_memory(mb, seconds):
+    """A task that keeps ``mb`` MB alive in its worker (as the per-process table cache does)."""
+    import os
+    import time
+
+    import numpy as np
+
+    _HELD.append(np.ones(mb * 131072))  # touched: counts in the RSS
+    time.sleep(seconds)
+    return {"pid": os.getpid()}
+
+
+_HELD: list = []
+
+
+def test_loky_workers_keep_their_caches():
+    """A worker whose RSS grows by more than loky's 300 MB "leak" limit after its first task (a
+    reach-set table family loaded after an LQ MPC run) is not restarted: every task runs in one
+    of the two first workers."""
+    tasks = [({"k": i}, (0 if i < 2 else 200, 0.4)) for i in range(8)]
+    pids = {r["pid"] for r in run_tasks(_hold_memory, tasks, jobs=2)}
+    assert len(pids) <= 2

@@ -123,6 +123,7 @@ class Navigation:
             self.channel = AcousticChannel(channel, rng)
             self.stride = int(round(section.fix_period / self.dt))
             self.beacon = np.asarray(section.beacon, dtype=float)
+            self._quiet = -np.inf
         self._fixes(0, x0)
         self._set(0, x0)
 
@@ -196,8 +197,10 @@ class Navigation:
             return
         t = k * self.dt
         due = k % self.stride == 0 and ch.config.enabled
-        if not due and t < ch.quiet_until():
-            return  # nothing sent, nothing can arrive: the receives below would return nothing
+        if not due and t < self._quiet:
+            # nothing sent, nothing can arrive: the receives below would return nothing (only
+            # this object uses its channel, so its state is that of the last call below)
+            return
         if due:
             std = self.section.fix_std
             for i in range(self.n):
@@ -213,6 +216,7 @@ class Navigation:
                 kf = int(round(msg.send_time / self.dt)) if self.section.predict else k
                 self.offset[i] = np.asarray(msg.payload) - self.raw[kf, i]
                 self.fixes_used += 1
+        self._quiet = ch.quiet_until()
 
     def _set(self, k: int, x) -> None:
         xh = np.array(x, dtype=float, copy=True)
