@@ -134,3 +134,47 @@ def test_compiled_simulator_bit_identical_to_numpy_path(monkeypatch):
     np.testing.assert_array_equal(fast.x, ref.x)
     np.testing.assert_array_equal(fast.tau, ref.tau)
     assert fast.min_obstacle_distance == ref.min_obstacle_distance
+
+
+def test_reference_states_memo_and_shared_setups():
+    """Scenario.reference_states is memoised per scenario object: the same numbers as a fresh
+    object, each call a fresh copy (a caller may write into it), not pickled; the simulator's
+    re-indexed Setup equals Setup.for_vehicle for every vehicle."""
+    import pickle
+
+    from reachmpc.control.interface import Controller, Decision, Setup
+    from reachmpc.mission.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("formation5"))
+    t = np.linspace(0.0, sc.duration, 301)
+    a = sc.reference_states(t)
+    a[0][:] = np.nan  # the caller's copy
+    b = sc.reference_states(t)
+    fresh = sc.with_(seed=sc.seed).reference_states(t)
+    for u, v in zip(b, fresh):
+        np.testing.assert_array_equal(u, v)
+    for s in (0.0, 3.25, np.float64(3.25)):  # scalars too
+        for u, v in zip(sc.reference_states(s), sc.with_(seed=sc.seed).reference_states(s)):
+            np.testing.assert_array_equal(u, v)
+    assert "_reference_cache" in sc.__dict__
+    assert "_reference_cache" not in pickle.loads(pickle.dumps(sc)).__dict__
+    for k in range(12):  # bounded
+        sc.reference_states(t + k)
+    assert len(sc.__dict__["_reference_cache"]) == sc.REFERENCE_CACHE
+
+    seen = []
+
+    class Rec(Controller):
+        name = "rec"
+
+        def reset(self, setup):
+            super().reset(setup)
+            seen.append(setup)
+
+        def step(self, t, state, inbox, obstacles=()):
+            return Decision(tau=np.array([self.setup.params.trim_thrust(1.0), 0.0]))
+
+    simulate(sc.with_(duration=1.0), lambda i: Rec())
+    assert [s.index for s in seen] == list(range(sc.n))
+    assert all(s == Setup.for_vehicle(sc.with_(duration=1.0), s.index) for s in seen)
+    assert len({id(s.scenario) for s in seen}) == 1  # one scenario object for the run

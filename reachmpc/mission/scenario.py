@@ -386,9 +386,32 @@ class Scenario:
         return tuple(o for o in self.obstacle_list if o.appear_time <= t)
 
     def reference_states(self, t):
-        """Reference states ``(..., n, 6)`` and feed-forward inputs ``(..., n, 2)`` at ``t``."""
-        xs, taus = zip(*(slot_states(self.ref, o, t, self.params) for o in self.form.offsets))
-        return np.stack(xs, -2), np.stack(taus, -2)
+        """Reference states ``(..., n, 6)`` and feed-forward inputs ``(..., n, 2)`` at ``t``.
+
+        Memoised per scenario object on the times' bytes (the last :data:`REFERENCE_CACHE`
+        time sets; fresh copies returned): every controller of a run asks for every slot over the
+        same grid in its ``reset`` (issue 10: 50 vehicles did so 50 times, 1-9 s per run)."""
+        key = (type(t), np.shape(t), np.asarray(t, dtype=float).tobytes())
+        cache = self.__dict__.get("_reference_cache")
+        if cache is None:
+            cache = self.__dict__["_reference_cache"] = {}
+        hit = cache.get(key)
+        if hit is None:
+            xs, taus = zip(*(slot_states(self.ref, o, t, self.params) for o in self.form.offsets))
+            hit = (np.stack(xs, -2), np.stack(taus, -2))
+            while len(cache) >= self.REFERENCE_CACHE:
+                cache.pop(next(iter(cache)))
+            cache[key] = hit
+        return hit[0].copy(), hit[1].copy()
+
+    #: time sets :meth:`reference_states` keeps per scenario object
+    REFERENCE_CACHE = 8
+
+    def __getstate__(self):
+        """Pickled without the :meth:`reference_states` memo (process pools)."""
+        state = dict(self.__dict__)
+        state.pop("_reference_cache", None)
+        return state
 
     @cached_property
     def sampled_reference(self):

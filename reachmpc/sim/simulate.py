@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba as nb
 import numpy as np
@@ -160,8 +160,12 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
     ctrls: list[Controller] = [controllers(i) for i in range(n)] if callable(controllers) else list(controllers)
     if len(ctrls) != n:
         raise ValueError(f"need one controller per vehicle: got {len(ctrls)} for a formation of {n}")
+    # one Setup, re-indexed: every vehicle's setup holds the same scenario object, so what its
+    # controller derives from it (the sampled reference, reference_states) is computed once per
+    # run, not once per vehicle (Setup.for_vehicle copies the scenario: O(n^2) at n = 50)
+    setup0 = Setup.for_vehicle(sc, 0)
     for i, c in enumerate(ctrls):
-        c.reset(Setup.for_vehicle(sc, i))
+        c.reset(setup0 if i == 0 else replace(setup0, index=i))
     ss = np.random.SeedSequence(sc.seed if seed is None else seed)
     rng_noise, rng_chan = (np.random.default_rng(s) for s in ss.spawn(2))
     channel = AcousticChannel(channel_config(sc), rng_chan)
