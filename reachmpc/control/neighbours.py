@@ -10,9 +10,10 @@ import numba
 import numpy as np
 
 from reachmpc.control.messages import _HEAD, Message, decode_state
-from reachmpc.vehicle.model import NU, NX, VehicleParams
+from reachmpc.vehicle.model import NU, NX, VehicleParams, packed_params, rk4_into
 from reachmpc.vehicle.model import rk4_step_compiled as rk4_step  # bit-identical to model.rk4_step
 
+_NO_ACCEL = np.zeros((1, NX))
 _TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
 
 
@@ -28,6 +29,24 @@ def _clip_rows(a, lb, ub):
             elif x > ub[c]:
                 a[i, c] = ub[c]
 
+
+
+@numba.njit(cache=True)
+def _advance(x, seg_h, seg_n, seg_tau, k, j, k_t, j_t, prm, cx, cy, acc, out):
+    """The node loop of :meth:`NeighbourModel.predict`, compiled (issue 10: a 0.5 s delay is ten
+    RK4 substeps, 30 us as a Python loop of :func:`rk4_step` calls): from node ``j`` of segment
+    ``k`` to node ``j_t`` of segment ``k_t``, ``x`` (1, 6) advanced in place by
+    :func:`reachmpc.vehicle.model.rk4_into` (the same arithmetic, so the same bits as the loop);
+    returns the reached ``(k, j)``."""
+    while k < k_t or (k == k_t and j < j_t):
+        if j >= seg_n[k]:
+            k += 1
+            j = 0
+            continue
+        rk4_into(x, seg_tau[k:k + 1], seg_h[k], prm, cx, cy, acc, out)
+        x[0, :] = out[0, :]
+        j += 1
+    return k, j
 
 
 class NeighbourModel:
@@ -68,6 +87,7 @@ class NeighbourModel:
         self.plan_dt: float | None = None
         self.n_resets = 0
         self._segments: list | None = None
+        self._arrays = None  # the segments as arrays (_seg_arrays)
         self._cache = None  # (segment index, node index, state)
 
     # -- updates ---------------------------------------------------------------------------
@@ -115,6 +135,7 @@ class NeighbourModel:
         # reset is on the receiver's step path; a controller that reads only the state and plan,
         # like the reach-set MPC's flow map, never builds them)
         self._segments = None
+        self._arrays = None
         self._cache = None
         return True
 
@@ -173,13 +194,12 @@ class NeighbourModel:
         if (k, j) > (k_t, j_t):  # query behind the cache: restart from the stamp
             k, j, x = 0, 0, self.state.copy()
         p, c = self.params, self.current
-        while (k, j) < (k_t, j_t):
-            t0k, hk, nk, tauk = segs[k]
-            if j >= nk:
-                k, j = k + 1, 0
-                continue
-            x = rk4_step(x, tauk, hk, p, c)
-            j += 1
+        if (k, j) < (k_t, j_t):
+            h_arr, n_arr, tau_arr, prm = self._seg_arrays()
+            z = x.reshape(1, NX).copy()
+            k, j = _advance(z, h_arr, n_arr, tau_arr, k, j, k_t, j_t, prm, c[0], c[1], _NO_ACCEL,
+                            np.empty((1, NX)))
+            x = z[0]
         self._cache = (k, j, x)
         rem = t - (t0 + j_t * h)
         if rem > _TIME_TOL:
@@ -197,6 +217,23 @@ class NeighbourModel:
         if self._segments is None:
             self._segments = self._build_segments()
         return self._segments
+
+    def _seg_arrays(self):
+        """The segments as arrays for :func:`_advance` (substep, substep count, input per segment;
+        the open tail's count ``inf``) and the packed vehicle coefficients, built once per reset."""
+        arr = self.__dict__.get("_arrays")
+        if arr is None:
+            segs = self._segs()
+            prm = self.__dict__.get("_prm")
+            if prm is None:
+                prm = self._prm = packed_params(self.params)
+            # every plan segment has the same substep and count (_build_segments); the tail its own
+            h, n = np.full(len(segs), segs[0][1]), np.full(len(segs), float(segs[0][2]))
+            h[-1], n[-1] = segs[-1][1], segs[-1][2]
+            tau = (np.concatenate((self.plan, self.plan[-1:])) if self.plan is not None
+                   else np.asarray(segs[-1][3], float).reshape(1, NU))
+            arr = self._arrays = (h, n, tau, prm)
+        return arr
 
     def _build_segments(self):
         """``(t_start, substep, n_substeps, tau)`` per plan period, then an open-ended tail."""
