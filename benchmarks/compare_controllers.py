@@ -30,6 +30,7 @@ Monte Carlo sweeps (:func:`reachmpc.sim.experiments.run_tasks`, docs/design.md "
 from __future__ import annotations
 
 import argparse
+import gc
 from dataclasses import replace
 import json
 import os
@@ -302,8 +303,6 @@ def speed_section(ctrls, quick, out, repeats=None):
     The reach-set MPC runs with ``local_updates=False`` here: with an obstacle in view its step is
     the obstacle-rejecting step it takes while a local value update is pending (issue 10 item 3);
     the update itself is timed by the missions section."""
-    import os
-
     rs_noupd = factory("reachset", table=ctrls["reachset"].table, local_updates=False)
     makers = {"lqmpc": ctrls["lqmpc"], "reachset": rs_noupd}
     ns = SPEED_NS_QUICK if quick else SPEED_NS
@@ -311,6 +310,36 @@ def speed_section(ctrls, quick, out, repeats=None):
     plans = {n: speed_plan(n, T, quick) for n in ns}
     if repeats:  # forced (tests, diagnostics): the same rounds for every size
         plans = {n: (d, repeats) for n, (d, _) in plans.items()}
+    # The benchmark's own results (every earlier section's records and per-step infos) are a large
+    # long-lived heap that a vehicle's control process would not carry: collected and frozen here,
+    # so a generation-2 collection does not rescan it inside a timed step; the collector's pauses
+    # during the section are recorded (speed_gc) beside the step times.
+    gc.collect()
+    gc.freeze()
+    pauses = {"n": 0, "gen2": 0, "max_ms": 0.0, "t0": 0.0}
+
+    def _gc_watch(phase, info):
+        if phase == "start":
+            pauses["t0"] = time.perf_counter()
+            return
+        dt = (time.perf_counter() - pauses["t0"]) * 1e3
+        pauses["n"] += 1
+        pauses["gen2"] += info.get("generation") == 2
+        pauses["max_ms"] = max(pauses["max_ms"], dt)
+
+    gc.callbacks.append(_gc_watch)
+    try:
+        _speed_rows(makers, rs_noupd, ns, plans, out)
+    finally:
+        gc.callbacks.remove(_gc_watch)
+        gc.unfreeze()
+    out["speed_gc"] = {"collections": pauses["n"], "gen2": pauses["gen2"], "max_pause_ms": pauses["max_ms"]}
+    print(f"garbage collector during the section: {pauses['n']} collections ({pauses['gen2']} of generation 2), "
+          f"longest pause {pauses['max_ms']:.2f} ms")
+
+
+def _speed_rows(makers, rs_noupd, ns, plans, out):
+    """The body of :func:`speed_section`: warm-up, hot loop, then every size and obstacle setting."""
     load0, t_start = os.getloadavg(), time.perf_counter()
     warm = {}
     for name, make in makers.items():  # compile / load before any timing (numba, JAX, tables)
