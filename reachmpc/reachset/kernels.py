@@ -316,37 +316,17 @@ def _core_add(za, zc, zp, bu, bv, br, sne, cse, P, a, m0, m1, m2, m3, m4, m5, U,
     """``vsum[k] += a x' P x`` of :func:`fused_costs`'s linear-regime core for one mode, over the
     structure-of-arrays rows (slot-frame position and heading errors ``za, zc, zp``, body
     velocities ``bu, bv, br``); ``coupling`` 1 / 2: the position-velocity block takes the
-    slot-frame velocity error (``cse, sne``: its cos / sin; 2: libm's), 0: body-frame deviations.
+    slot-frame velocity error (``cse, sne``: the heading error's cos / sin, filled by the caller:
+    1 :func:`sincos_many`, 2 libm), 0: body-frame deviations.
     Each mode's constants are hoisted out of the loop (the same arithmetic, in the same order)."""
     p00, p01, p02, p03, p04, p05 = P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[0, 4], P[0, 5]
     p11, p12, p13, p14, p15 = P[1, 1], P[1, 2], P[1, 3], P[1, 4], P[1, 5]
     p22, p23, p24, p25 = P[2, 2], P[2, 3], P[2, 4], P[2, 5]
     p33, p34, p35, p44, p45, p55 = P[3, 3], P[3, 4], P[3, 5], P[4, 4], P[4, 5], P[5, 5]
     K = za.shape[0]
-    if coupling == 1:  # slot-frame velocity error in the position-velocity coupling, sincos_many's trig
+    if coupling != 0:  # slot-frame velocity error in the position-velocity coupling
         for k in range(K):
             ce, se = cse[k], sne[k]
-            x0 = za[k] - m0
-            x1 = zc[k] - m1
-            x2 = zp[k] - c0 - m2
-            x3 = bu[k] - U - c1 - m3
-            x4 = bv[k] - V - m4
-            x5 = br[k] - W - m5
-            uu, vv = bu[k], bv[k]
-            y3 = uu * ce - vv * se - U - c1 - m3
-            y4 = uu * se + vv * ce - U * x2 - m4
-            q = (p00 * x0 * x0 + p11 * x1 * x1 + p22 * x2 * x2
-                 + 2.0 * (x0 * (p01 * x1 + p02 * x2) + x1 * p12 * x2)
-                 + 2.0 * (x0 * (p03 * y3 + p04 * y4 + p05 * x5)
-                          + x1 * (p13 * y3 + p14 * y4 + p15 * x5)
-                          + x2 * (p23 * y3 + p24 * y4 + p25 * x5))
-                 + p33 * x3 * x3 + p44 * x4 * x4 + p55 * x5 * x5
-                 + 2.0 * (x3 * (p34 * x4 + p35 * x5) + x4 * p45 * x5))
-            vsum[k] += a * q
-        return
-    if coupling == 2:  # the same with libm's cos / sin
-        for k in range(K):
-            ce, se = np.cos(zp[k]), np.sin(zp[k])
             x0 = za[k] - m0
             x1 = zc[k] - m1
             x2 = zp[k] - c0 - m2
@@ -519,6 +499,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         # structure-of-arrays rows of the first loop (issue 10: contiguous loads, so the loop
         # vectorises); the same values as z[k, 0..2] and world[k, 3..5]
         za, zc, zp, bu, bv, br = soa[0, :K], soa[1, :K], soa[2, :K], soa[3, :K], soa[4, :K], soa[5, :K]
+        if coupling == 2:  # the reference trig: libm's cos / sin of the same heading errors
+            for k in range(K):
+                cse[k], sne[k] = np.cos(zp[k]), np.sin(zp[k])
         for m in range(M):
             _core_add(za, zc, zp, bu, bv, br, sne, cse, Pq[m], mscale[m], mshift[m, 0], mshift[m, 1],
                       mshift[m, 2], mshift[m, 3], mshift[m, 4], mshift[m, 5], s1[3], s1[4], s1[5], cshift[0],
@@ -799,6 +782,46 @@ def _inside(xy, ptr, owner, p, x, y):
                 if x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
                     inside = not inside
     return inside
+
+
+@numba.njit(cache=True)
+def _point_segment(px, py, ax, ay, bx, by):
+    """Distance from ``(px, py)`` to the segment ``A B``: GEOS's ``Distance::pointToSegment``
+    formula (projection factor ``r``; the end points' distances outside ``[0, 1]``)."""
+    if ax == bx and ay == by:
+        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    len2 = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
+    r = ((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / len2
+    if r <= 0.0:
+        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
+    if r >= 1.0:
+        return math.sqrt((px - bx) * (px - bx) + (py - by) * (py - by))
+    s = ((ay - py) * (bx - ax) - (ax - px) * (by - ay)) / len2
+    return abs(s) * math.sqrt(len2)
+
+
+@numba.njit(cache=True)
+def neg_polygon_distance(packed, world, out):
+    """``out[k] = -shapely.distance(polygon, Point(world[k, :2]))`` for the first polygon of
+    ``packed`` (:func:`pack_obstacles`): 0 inside it (even-odd over its rings, boundary included),
+    else the least distance to an edge of any ring. The boxed-in rule of the reach-set step
+    (the candidate that ends farthest out), without creating a shapely point per candidate
+    (issue 10: 812 points and the collections they triggered were the slow steps with an
+    obstacle in view)."""
+    xy, ptr, owner, box = packed
+    for k in range(world.shape[0]):
+        x, y = world[k, 0], world[k, 1]
+        inside = _inside(xy, ptr, owner, 0, x, y)
+        d = np.inf
+        for r in range(owner.shape[0]):
+            if owner[r] != 0:
+                continue
+            for i in range(ptr[r], ptr[r + 1] - 1):
+                q = _point_segment(x, y, xy[i, 0], xy[i, 1], xy[i + 1, 0], xy[i + 1, 1])
+                if q < d:
+                    d = q
+        out[k] = -0.0 if inside or d == 0.0 else -d
+    return out
 
 
 @numba.njit(cache=True)

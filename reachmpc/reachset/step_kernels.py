@@ -12,14 +12,13 @@
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 
-# cell3 and flow_steps live with the step's kernel (numba's cache does not follow calls into
-# other modules: the step calls both); re-exported here, their documented home
-from reachmpc.reachset.kernels import cell3, flow_steps  # noqa: F401
+# cell3, flow_steps and neg_polygon_distance live with the step's kernel (numba's cache does not
+# follow calls into other modules: the step calls them, and neg_polygon_distance reads the
+# kernel's even-odd test); re-exported here, their documented home
+from reachmpc.reachset.kernels import cell3, flow_steps, neg_polygon_distance  # noqa: F401
 
 
 @numba.njit(cache=True)
@@ -62,47 +61,3 @@ def pack_obstacles(polygons) -> tuple:
         return no_obstacles()
     return (np.ascontiguousarray(np.concatenate(xy)), np.asarray(ptr, np.int64), np.asarray(owner, np.int64),
             np.asarray(boxes, float).reshape(-1, 4))
-
-
-@numba.njit(cache=True)
-def _point_segment(px, py, ax, ay, bx, by):
-    """Distance from ``(px, py)`` to the segment ``A B``: GEOS's ``Distance::pointToSegment``
-    formula (projection factor ``r``; the end points' distances outside ``[0, 1]``)."""
-    if ax == bx and ay == by:
-        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
-    len2 = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
-    r = ((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / len2
-    if r <= 0.0:
-        return math.sqrt((px - ax) * (px - ax) + (py - ay) * (py - ay))
-    if r >= 1.0:
-        return math.sqrt((px - bx) * (px - bx) + (py - by) * (py - by))
-    s = ((ay - py) * (bx - ax) - (ax - px) * (by - ay)) / len2
-    return abs(s) * math.sqrt(len2)
-
-
-@numba.njit(cache=True)
-def neg_polygon_distance(packed, world, out):
-    """``out[k] = -shapely.distance(polygon, Point(world[k, :2]))`` for the first polygon of
-    ``packed`` (:func:`pack_obstacles`): 0 inside it (even-odd over its rings, boundary included),
-    else the least distance to an edge of any ring. The boxed-in rule of the reach-set step
-    (the candidate that ends farthest out), without creating a shapely point per candidate
-    (issue 10: 812 points and the collections they triggered were the slow steps with an
-    obstacle in view)."""
-    xy, ptr, owner, box = packed
-    for k in range(world.shape[0]):
-        x, y = world[k, 0], world[k, 1]
-        inside = False
-        d = np.inf
-        for r in range(owner.shape[0]):
-            if owner[r] != 0:
-                continue
-            for i in range(ptr[r], ptr[r + 1] - 1):
-                x0, y0, x1, y1 = xy[i, 0], xy[i, 1], xy[i + 1, 0], xy[i + 1, 1]
-                if (y0 > y) != (y1 > y):
-                    if x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
-                        inside = not inside
-                q = _point_segment(x, y, x0, y0, x1, y1)
-                if q < d:
-                    d = q
-        out[k] = -0.0 if inside or d == 0.0 else -d
-    return out
