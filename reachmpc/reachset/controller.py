@@ -201,7 +201,7 @@ class ReachSetController(Controller):
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
-                 update_nice: int = UPDATE_NICE):
+                 update_nice: int = UPDATE_NICE, preview: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -220,6 +220,9 @@ class ReachSetController(Controller):
         self.table_dtype = table_dtype
         self.obstacle_lookahead = bool(obstacle_lookahead)
         self.lqr_core = bool(lqr_core)
+        # docs/design.md 7.4: the reference's motion over the rest of the horizon in the core's
+        # linear term (the LQ tracking problem's preview); finite-horizon tables with the core only
+        self.preview = bool(preview)
         # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
         # slot-frame errors: "state" (position, heading and velocities: the derivation's full
         # error), "position" (positions only, neighbours at their slots' heading and speed: before)
@@ -302,6 +305,7 @@ class ReachSetController(Controller):
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
+        self._preview_reset()
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._core_cache = {}
@@ -483,6 +487,7 @@ class ReachSetController(Controller):
         self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
         self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
+        self._preview_reset()
         self._stack_dref()
 
     def _stack_dref(self):
@@ -563,6 +568,65 @@ class ReachSetController(Controller):
         self.mode_scale = np.asarray([w[1] for w in wanted], float)
         self.mode_coef = np.asarray([w[2] for w in wanted], float).reshape(len(wanted), n)
         return base
+
+    def _preview_reset(self):
+        """The reference's defects (:func:`reachmpc.reachset.preview.reference_defects`) of every slot
+        on the sampling grid and, per sample, whether any is nonzero within the horizon after it
+        (a straight line: none, and the step is the one without preview, bit for bit)."""
+        spec = getattr(self.base_table, "spec", None)
+        self._pv_steps = 0
+        if not (self.preview and self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
+            return
+        from reachmpc.reachset.preview import reference_defects
+
+        sc = self.setup.scenario
+        self._pv_steps = int(round(spec.horizon / self.T))
+        self._pv_g = g = reference_defects(self.x_ref, self.tau_ref, self.T, sc.dt, self.params)
+        nz = np.concatenate([[0], np.cumsum(np.any(np.abs(g) > 1e-12, axis=(1, 2)))])
+        K = len(g)
+        lo = np.minimum(np.arange(K) + 1, K)
+        hi = np.minimum(lo + self._pv_steps, K)
+        self._pv_active = nz[hi] - nz[lo] > 0  # sample k: any defect in the periods k+1 .. k+steps
+        # per mode the members' defects projected (P_ii (g_i + sum_b coef_b g_b)), and the gains
+        # N per mode and rounded slot motion (preview_gains' own cache is keyed by the spec)
+        i = self.setup.index
+        steps, M = self._pv_steps, len(self.mode_tables)
+        proj = np.zeros((M, K + steps, 6))
+        for m in range(M):
+            gm = g[:, i].copy()
+            for b, j in enumerate(self.nbrs):
+                gm += self.mode_coef[m, b] * g[:, j]
+            proj[m, :K] = self.mode_scale[m] * gm
+        # row k: every mode's projected defects of the periods k .. k + steps - 1, flat (M * steps * 6)
+        win = np.lib.stride_tricks.sliding_window_view(proj, steps, axis=1)  # (M, K + 1, 6, steps)
+        self._pv_proj = np.ascontiguousarray(win[:, :K].transpose(1, 0, 3, 2).reshape(K, M, steps * 6))
+        self._pv_N = {}
+
+    def _preview_terms(self, k_ref, J):
+        """Docs/design.md 7.4: ``J += beta sum_mu 2 q_mu' x`` over the candidates (``x``: the core's
+        slot-frame error at ``t + Delta``, velocities about the slot's motion: the kernel's
+        structure-of-arrays rows), ``q_mu = sum_j N_j g^mu_j`` with mode ``mu``'s projection
+        ``g^mu = P_ii (g_i + sum_b coef_b g_b)`` of the members' defects. Returns whether ``J``
+        changed (not where no defect lies within the horizon)."""
+        if k_ref + 1 >= len(self._pv_active) or not self._pv_active[k_ref]:
+            return False
+        s1 = self.x_ref[k_ref + 1, self.setup.index]
+        U, W = float(s1[3]), float(s1[5])
+        key = (self._g, round(U / 0.05), round(W / 0.01))
+        N = self._pv_N.get(key)
+        if N is None:  # every mode's gains side by side: (6, M * steps * 6), one product per step
+            from reachmpc.reachset.preview import preview_gains
+
+            steps = self._pv_steps
+            N = np.concatenate([preview_gains(t.spec, U, W, self.T, steps).transpose(1, 0, 2).reshape(6, -1)
+                                for t in self.mode_tables], axis=1)
+            N = self._pv_N[key] = np.ascontiguousarray(N)
+        q = N @ self._pv_proj[k_ref + 1].reshape(-1)
+        soa = self._ws[16]
+        K = len(J)
+        lin = q @ soa[:6, :K] - (q[3] * U + q[4] * float(s1[4]) + q[5] * W)
+        J += (2.0 * self.beta) * lin
+        return True
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
         """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 6)``, slot frame at ``t + Delta``:
@@ -912,6 +976,8 @@ class ReachSetController(Controller):
             self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
             self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
             self._nbr_buf, t_step, self._plan16, self._msg_buf)
+        if self._pv_steps and self._preview_terms(k_ref, J):
+            self._kbest = -1  # the kernel's argmin was of J without the preview term
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):

@@ -1,0 +1,122 @@
+"""Reference preview in the linear-regime value (issue 9 item 4; docs/design.md sec. 7.4).
+
+The value tables and the core ``x' P6 x`` of :mod:`reachmpc.reachset.lqr_core` assume the slot
+keeps the motion it has at ``t + Delta`` for the rest of the horizon. A slot whose motion changes
+inside the horizon (a lawnmower's leg end: speed and turn rate jump within one period) is then met
+only when it happens, where the LQ MPC, whose QP holds the reference over its whole horizon, starts
+to turn and change speed before it. In the linear regime the change enters the slot-frame error
+dynamics as an affine term,
+
+    x_{j+1} = Phi x_j + Psi w_j + g_j,
+
+``g_j`` the **defect** of the reference under its own feed-forward: the error at ``t_{j+1}`` of a
+vehicle that starts exactly on its slot at ``t_j`` and applies ``tau_ref(t_j)`` over the period
+(:func:`reference_defects`; zero on a straight line or a steady circle whose feed-forward holds
+it). The finite-horizon LQ value with the forcing is ``x' P x + 2 q' x + const`` with the same ``P``
+and the linear term of the backward recursion (``S_m = T Q_x + P_(m-1)``, ``K_m`` the gain,
+``A_m = Phi - Psi K_m``)
+
+    q_m = A_m' (S_m g_first + q_(m-1)),   q_0 = 0,
+
+so for ``M = H / T`` steps to go ``q = sum_j N_j g_(k+1+j)`` with ``N_j = A_M' ... A_(M-j)'
+S_(M-j)`` (:func:`preview_gains`, cached per linearisation like the core). The online step adds
+``2 q' x`` to each candidate's value (per formation mode, with the mode's projection of the
+members' defects, :meth:`ReachSetController._preview_terms`).
+
+The sway row is left out of the defect, as the feed-forward leaves it (``slot_states`` inverts the
+surge and yaw rows of (2.1) with ``v = 0`` and leaves the sway to feedback): in a turn the
+reference's ``v = 0`` is not the vehicle's trim, and its sway "defect" is the reference's own
+inconsistency, which no input can follow (measured in sec. 7.4: keeping it costs 15 % on the
+lawnmower).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, linearise, state_weight
+from reachmpc.reachset.problems import PROBLEMS
+from reachmpc.vehicle.model import dynamics
+
+#: the defect's components that enter the preview: (e_along, e_cross, e_psi, u, v, r) without v
+DEFECT_ROWS = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 1.0])
+
+_GAINS: dict = {}
+
+
+def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray:
+    """``g (K, n, 6)``: for every sample ``j < K - 1`` and slot, the slot-frame error at ``t_(j+1)``
+    (``e_along, e_cross, e_psi, u - U, v, r - omega`` about the slot there) of the vehicle started
+    on its reference state at ``t_j`` under the feed-forward ``tau_ref(t_j)`` held for ``T`` (RK4 of
+    (2.1) at ``dt``, all samples at once); the sway component is zeroed (:data:`DEFECT_ROWS`), the
+    last row is zero."""
+    x = np.array(x_ref[:-1], dtype=float)
+    tau = np.asarray(tau_ref[:-1], dtype=float)
+    sub = max(1, int(round(T / dt)))
+    h = T / sub
+    for _ in range(sub):
+        k1 = dynamics(x, tau, params)
+        k2 = dynamics(x + 0.5 * h * k1, tau, params)
+        k3 = dynamics(x + 0.5 * h * k2, tau, params)
+        k4 = dynamics(x + h * k3, tau, params)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    s = np.asarray(x_ref[1:], dtype=float)
+    c, sn = np.cos(s[..., 2]), np.sin(s[..., 2])
+    dx, dy = x[..., 0] - s[..., 0], x[..., 1] - s[..., 1]
+    g = np.zeros(np.shape(x_ref), dtype=float)
+    g[:-1, :, 0] = c * dx + sn * dy
+    g[:-1, :, 1] = -sn * dx + c * dy
+    g[:-1, :, 2] = (x[..., 2] - s[..., 2] + math.pi) % (2.0 * math.pi) - math.pi
+    g[:-1, :, 3:] = x[..., 3:] - s[..., 3:]
+    g *= DEFECT_ROWS
+    return g
+
+
+def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndarray:
+    """``N (steps, 6, 6)`` of the module docstring for the six-state problem of ``spec`` (its
+    ``Q``, ``R``) linearised about a slot at speed ``U`` and turn rate ``omega`` (rounded as
+    :func:`reachmpc.reachset.lqr_core.core_at`), exact ZOH over ``T``, ``steps`` periods to go;
+    cached."""
+    p = spec.params()
+    U = max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP)
+    omega = round(float(omega) / TURN_STEP) * TURN_STEP
+    key = (spec.config_digest, tuple(spec.Q), tuple(spec.R), spec.vehicle, U, omega, float(T), int(steps))
+    N = _GAINS.get(key)
+    if N is not None:
+        return N
+    six = PROBLEMS["full6"].build(p, U, tuple(spec.Q), spec.R, 0.0)
+    A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
+    n, m = B.shape
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n], blk[:n, n:] = A, B
+    E = scipy.linalg.expm(blk * T)
+    Phi, Psi = E[:n, :n], E[:n, n:]
+    Qd, Rd = T * state_weight(six), T * np.diag(six.R)
+    P = np.zeros((n, n))
+    closed, S_of = [], []
+    for _ in range(int(steps)):  # m = 1 .. steps periods to go
+        S = Qd + P
+        K = np.linalg.solve(Rd + Psi.T @ S @ Psi, Psi.T @ S @ Phi)
+        closed.append(Phi - Psi @ K)
+        S_of.append(S)
+        P = Phi.T @ S @ Phi - Phi.T @ S @ Psi @ K
+        P = 0.5 * (P + P.T)
+    N = np.empty((int(steps), n, n))
+    pre = np.eye(n)
+    for j in range(int(steps)):
+        m_idx = int(steps) - 1 - j
+        pre = pre @ closed[m_idx].T
+        N[j] = pre @ S_of[m_idx]
+    N.setflags(write=False)
+    _GAINS[key] = N
+    return N
+
+
+def linear_term(N, defects) -> np.ndarray:
+    """``q = sum_j N_j g_j`` over the defects ``(J, 6)`` of the periods after ``t + Delta`` (at
+    most ``len(N)``)."""
+    J = min(len(N), len(defects))
+    return np.einsum("jab,jb->a", N[:J], defects[:J])
