@@ -575,6 +575,7 @@ class ReachSetController(Controller):
         (a straight line: none, and the step is the one without preview, bit for bit)."""
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
+        self._pvq = np.zeros(8)
         if not (self.preview and self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
             return
         from reachmpc.reachset.preview import reference_defects
@@ -602,16 +603,20 @@ class ReachSetController(Controller):
         self._pv_proj = np.ascontiguousarray(win[:, :K].transpose(1, 0, 3, 2).reshape(K, M, steps * 6))
         self._pv_N = {}
 
-    def _preview_terms(self, k_ref, J):
-        """Docs/design.md 7.4: ``J += beta sum_mu 2 q_mu' x`` over the candidates (``x``: the core's
-        slot-frame error at ``t + Delta``, velocities about the slot's motion: the kernel's
-        structure-of-arrays rows), ``q_mu = sum_j N_j g^mu_j`` with mode ``mu``'s projection
-        ``g^mu = P_ii (g_i + sum_b coef_b g_b)`` of the members' defects. Returns whether ``J``
-        changed (not where no defect lies within the horizon)."""
-        if k_ref + 1 >= len(self._pv_active) or not self._pv_active[k_ref]:
-            return False
+    def _preview_q(self, k_ref):
+        """Docs/design.md 7.4: the candidates' preview term ``2 beta q' (x - x_s)`` as the kernel's
+        ``pvq`` (8,) (:func:`reachmpc.reachset.kernels.fused_step`): ``[active, 2 beta q, 2 beta
+        q . (0, 0, 0, U, V, W)]``, ``q = sum_mu sum_j N_j g^mu_j`` with mode ``mu``'s projection
+        ``g^mu = P_ii (g_i + sum_b coef_b g_b)`` of the members' defects (``x``: the core's
+        slot-frame error at ``t + Delta`` and body velocities; ``x_s`` the slot's motion there).
+        ``active`` 0 where no defect lies within the horizon (a straight line: the step without
+        preview, bit for bit)."""
+        pvq = self._pvq
+        if not self._pv_steps or k_ref + 1 >= len(self._pv_active) or not self._pv_active[k_ref]:
+            pvq[0] = 0.0
+            return pvq
         s1 = self.x_ref[k_ref + 1, self.setup.index]
-        U, W = float(s1[3]), float(s1[5])
+        U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
         key = (self._g, round(U / 0.05), round(W / 0.01))
         N = self._pv_N.get(key)
         if N is None:  # every mode's gains side by side: (6, M * steps * 6), one product per step
@@ -621,12 +626,11 @@ class ReachSetController(Controller):
             N = np.concatenate([preview_gains(t.spec, U, W, self.T, steps).transpose(1, 0, 2).reshape(6, -1)
                                 for t in self.mode_tables], axis=1)
             N = self._pv_N[key] = np.ascontiguousarray(N)
-        q = N @ self._pv_proj[k_ref + 1].reshape(-1)
-        soa = self._ws[16]
-        K = len(J)
-        lin = q @ soa[:6, :K] - (q[3] * U + q[4] * float(s1[4]) + q[5] * W)
-        J += (2.0 * self.beta) * lin
-        return True
+        q = (2.0 * self.beta) * (N @ self._pv_proj[k_ref + 1].reshape(-1))
+        pvq[0] = 1.0
+        pvq[1:7] = q
+        pvq[7] = q[3] * U + q[4] * V + q[5] * W
+        return pvq
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
         """Mode centres ``c_mu = -sum_j P_ij e~_j / P_ii`` ``(M, 6)``, slot frame at ``t + Delta``:
@@ -935,6 +939,10 @@ class ReachSetController(Controller):
             J += self.beta * (Pu * (e1[:, 3] - s1[3] - cshift[1] - wu) ** 2 + Pr * (e1[:, 5] - s1[5] - wr) ** 2)
         for pj, dj in zip(nbr_pos, nbr_d):
             J += self._form_T * ((world[:, :2] - pj - dj) ** 2 @ self.L)
+        pvq = self._preview_q(k_ref)
+        if pvq[0]:  # the reference preview (design 7.4): 2 beta q' (x - x_s) at the core's coordinates
+            x = np.concatenate([e1[:, :3], world[:, 3:6]], axis=1)
+            J += x @ pvq[1:7] - pvq[7]
         return J, excess
 
     def fused_costs(self, t, state, obstacles=()):
@@ -975,9 +983,7 @@ class ReachSetController(Controller):
             excess, world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1], self._obstacle_rings(obstacles), self._VU3,
             self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
             self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
-            self._nbr_buf, t_step, self._plan16, self._msg_buf)
-        if self._pv_steps and self._preview_terms(k_ref, J):
-            self._kbest = -1  # the kernel's argmin was of J without the preview term
+            self._nbr_buf, t_step, self._plan16, self._msg_buf, self._preview_q(k_ref))
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):
@@ -1005,6 +1011,10 @@ class ReachSetController(Controller):
                     self._obstacle_rings(obstacles), self._VU3, np.zeros(2), self._current_shift(self.x_ref[k_ref + 1, i]),
                     self.lookahead, self._cores(self.x_ref[k_ref + 1, i]), 2 * self._coupling(t),  # 2: libm trig
                     np.empty(B), np.full(3, -1.0))  # the plans' effort is not kept
+        pvq = self._preview_q(k_ref)
+        if pvq[0]:  # the reference preview (design 7.4), as fused_step adds it
+            e1 = self._error(world, self.x_ref[k_ref + 1, i])
+            J += np.concatenate([e1[:, :3], world[:, 3:6]], axis=1) @ pvq[1:7] - pvq[7]
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J, self._ws_ref)

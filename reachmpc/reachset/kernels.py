@@ -872,7 +872,7 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift, cshift,
                lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
-               t, plan16, msg):
+               t, plan16, msg, pvq):
     """The online step's compiled part in one call (issue 10: one dispatch instead of four):
     with ``nb_on``, first the neighbours' predictions into ``nbr_pos`` (:func:`neighbour_data` with
     ``nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf``; only where the mode shifts ``mshift`` do
@@ -882,8 +882,11 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
     of ``J`` (``np.argmin``'s: the first minimum), and, where ``msg`` is not empty, the message of
     candidate ``k`` at ``t`` into ``msg`` (:func:`reachmpc.control.messages.encode_state`'s values:
     the stamp rounded to ms, ``msg[1]`` the plan period as preset, the state rounded to float32,
-    the plan ``plan16[k]``, pre-rounded to float16). Returns ``(n_rejected, velocity_clamped, k,
-    J[k], excess[k] > 0)``."""
+    the plan ``plan16[k]``, pre-rounded to float16). ``pvq`` (8,): the reference preview of
+    docs/design.md 7.4 where ``pvq[0] != 0``: ``J += pvq[1:7] . x - pvq[7]`` over the candidates'
+    core coordinates ``x`` (the structure-of-arrays rows: slot-frame errors, body velocities), i.e.
+    ``2 beta q' (x - (0, 0, 0, U, V, W))``, before the argmin. Returns ``(n_rejected,
+    velocity_clamped, k, J[k], excess[k] > 0)``."""
     ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])  # the workspace (workspace_buffers)
     if nb_on:
         neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
@@ -892,6 +895,12 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
                        Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                        nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
                        cshift, lookahead, Pq, coupling, effort, eff_key)
+    if pvq[0] != 0.0:
+        soa = ws[16]
+        q0, q1, q2, q3, q4, q5, qc = pvq[1], pvq[2], pvq[3], pvq[4], pvq[5], pvq[6], pvq[7]
+        for k in range(J.shape[0]):
+            J[k] += (q0 * soa[0, k] + q1 * soa[1, k] + q2 * soa[2, k] + q3 * soa[3, k] + q4 * soa[4, k]
+                     + q5 * soa[5, k]) - qc
     k = np.argmin(J)
     if msg.shape[0] > 0:  # encode_state's payload of candidate k: stamp, period (preset), float32 state, plan
         msg[0] = np.rint(t * 1000.0) / 1000.0
