@@ -64,6 +64,22 @@ def _scratch(K: int, d: int) -> tuple:
     return got
 
 
+_BOXED_IN_WARM = set()
+
+
+def _warm_boxed_in(K: int) -> None:
+    """Load the boxed-in rule's compiled distance (:func:`reachmpc.reachset.kernels.neg_polygon_distance`)
+    once per process before a mission with obstacles: its first use, at the first step with every
+    candidate rejected, otherwise loads it from numba's cache inside that step (measured: 347 ms on
+    the 2-core dev box of session 7, a 521 ms step in the speed section's n = 2 obstacle mission)."""
+    if K in _BOXED_IN_WARM:
+        return
+    import shapely
+
+    neg_polygon_distance(pack_obstacles([shapely.box(0.0, 0.0, 1.0, 1.0)]), np.zeros((K, 6)), np.zeros(K))
+    _BOXED_IN_WARM.add(K)
+
+
 def _velocity_weights(p, R, U_s):
     """``P_u, P_r``: cost-to-go of a surge / yaw-rate error in the velocity loop (scalar LQR).
 
@@ -378,6 +394,9 @@ class ReachSetController(Controller):
         if self.local_updates and setup.max_obstacles:
             self.table.local_updater()  # compile before the mission, not at the obstacle
             self._warm_local_increment()
+        if setup.max_obstacles:
+            _warm_boxed_in(len(self.table.controls))
+        self._warm_cores()
 
     def _warm_local_increment(self):
         """Compile (or load from numba's cache) the local increment for the updater's value dtype
@@ -603,6 +622,43 @@ class ReachSetController(Controller):
         self._pv_proj = np.ascontiguousarray(win[:, :K].transpose(1, 0, 3, 2).reshape(K, M, steps * 6))
         self._pv_N = {}
 
+    def _pv_gains(self, U, W):
+        """Every mode's preview gains (:func:`reachmpc.reachset.preview.preview_gains`) at the slot
+        motion ``(U, W)``, side by side ``(6, M * steps * 6)`` (one product per step), cached per
+        speed group and rounded motion as the cores are (:meth:`_cores`)."""
+        from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP
+
+        key = (self._g, round(U / SPEED_STEP), round(W / TURN_STEP))
+        N = self._pv_N.get(key)
+        if N is None:
+            from reachmpc.reachset.preview import preview_gains
+
+            steps = self._pv_steps
+            N = self._pv_N[key] = np.ascontiguousarray(np.concatenate(
+                [preview_gains(t.spec, U, W, self.T, steps).transpose(1, 0, 2).reshape(6, -1)
+                 for t in self._cur_tables], axis=1))
+        return N
+
+    def _warm_cores(self):
+        """The cores (:meth:`_cores`) and preview gains (:meth:`_pv_gains`) of every rounded slot
+        motion the mission's sampled reference passes through, computed in ``reset`` (a Riccati
+        solution takes 16 ms and a gain set 9 ms per mode on the 2-core box: in a step they made the
+        60 ms steps of the curved missions; on a line there is one)."""
+        if not self.lqr_core:
+            return
+        from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP
+
+        seen = set()
+        for s1 in self.x_ref[1:, self.setup.index]:
+            key = (round(float(s1[3]) / SPEED_STEP), round(float(s1[5]) / TURN_STEP))
+            if key in seen:
+                continue
+            seen.add(key)
+            self._cores(s1)
+            if self._pv_steps:
+                self._pv_gains(float(s1[3]), float(s1[5]))
+        self._core_last = (-1, math.nan, math.nan, None)
+
     def _preview_q(self, k_ref):
         """Docs/design.md 7.4: the candidates' preview term ``2 beta q' (x - x_s)`` as the kernel's
         ``pvq`` (8,) (:func:`reachmpc.reachset.kernels.fused_step`): ``[active, 2 beta q, 2 beta
@@ -617,16 +673,7 @@ class ReachSetController(Controller):
             return pvq
         s1 = self.x_ref[k_ref + 1, self.setup.index]
         U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
-        key = (self._g, round(U / 0.05), round(W / 0.01))
-        N = self._pv_N.get(key)
-        if N is None:  # every mode's gains side by side: (6, M * steps * 6), one product per step
-            from reachmpc.reachset.preview import preview_gains
-
-            steps = self._pv_steps
-            N = np.concatenate([preview_gains(t.spec, U, W, self.T, steps).transpose(1, 0, 2).reshape(6, -1)
-                                for t in self.mode_tables], axis=1)
-            N = self._pv_N[key] = np.ascontiguousarray(N)
-        q = (2.0 * self.beta) * (N @ self._pv_proj[k_ref + 1].reshape(-1))
+        q = (2.0 * self.beta) * (self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1))
         pvq[0] = 1.0
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W
