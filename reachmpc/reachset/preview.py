@@ -50,11 +50,14 @@ _GAINS: dict = {}
 def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray:
     """``g (K, n, 6)``: for every sample ``j < K - 1`` and slot, the slot-frame error at ``t_(j+1)``
     (``e_along, e_cross, e_psi, u - U, v, r - omega`` about the slot there) of the vehicle started
-    on its reference state at ``t_j`` under the feed-forward ``tau_ref(t_j)`` held for ``T`` (RK4 of
-    (2.1) at ``dt``, all samples at once); the sway component is zeroed (:data:`DEFECT_ROWS`), the
-    last row is zero."""
+    on its reference state at ``t_j`` under the feed-forward ``tau_ref(t_j)``, clipped to the
+    actuator box, held for ``T`` (RK4 of (2.1) at ``dt``, all samples at once); the sway component
+    is zeroed (:data:`DEFECT_ROWS`), the last row is zero."""
     x = np.array(x_ref[:-1], dtype=float)
-    tau = np.asarray(tau_ref[:-1], dtype=float)
+    # the feed-forward as far as the actuators hold it: a reference whose feed-forward leaves the box
+    # (a waypoint corner's fillet asks for 53 N m of yaw moment on a 4.4 N m fin) is previewed as
+    # the vehicle can follow it, not as the unbounded linear model would
+    tau = np.clip(np.asarray(tau_ref[:-1], dtype=float), params.tau_lb, params.tau_ub)
     sub = max(1, int(round(T / dt)))
     h = T / sub
     for _ in range(sub):
