@@ -355,8 +355,10 @@ class ReachSetController(Controller):
         self._nb_lam = lam
         self._nb_par = np.array([0.0, self.T, 2.0 * self.T, lam or 0.0, float(self.relax_stale),
                                  float(self.mode_shift == "state" and self.formation_value), float(self.k_trim)])
-        # the prediction runs inside the step's compiled call when the mode shifts do not need it first
-        self._nb_fused = lam is not None and not (self.formation_value and nn)
+        # the prediction runs inside the step's compiled call, and the formation modes' centres from
+        # it there too (kernels.mode_centres; 2: with the heading and velocity columns)
+        self._nb_fused = lam is not None
+        self._sh_mode = (2 if self.mode_shift == "state" else 1) if (self.formation_value and nn) else 0
         self._stack_dref()
         self._zero_shifts = np.zeros((len(self.mode_tables), 6))
         self._shifts = np.zeros((len(self.mode_tables), 6))
@@ -1003,14 +1005,15 @@ class ReachSetController(Controller):
         x_ref = self.x_ref
         s1 = x_ref[k_ref + 1, i]
         nb_on = self._nb_fused
-        if nb_on:  # predicted inside the compiled call below; the shifts do not depend on them
+        if nb_on:  # predicted inside the compiled call below, the mode centres from them there too
             self._nb_prepare(t)
             nbr_pos, nbr_d = self._nbr_pos, self._dref[k_ref + 1]
+            shifts = self._shifts if self._sh_mode else self._zero_shifts
         else:
             nbr_pos, nbr_d = self._neighbour_data(k_ref, t)
-        # the trivial cases inline (issue 10: a method call each): no formation in the value, one
-        # speed set, no current, no local value
-        shifts = self._zero_shifts if nb_on else self._mode_shifts(s1, nbr_pos, nbr_d)
+            shifts = self._mode_shifts(s1, nbr_pos, nbr_d)
+        # the trivial cases inline (issue 10: a method call each): one speed set, no current, no
+        # local value
         self._step_data = (nbr_pos, nbr_d, shifts)
         if len(self._groups) > 1:
             self._speed_group(s1)
@@ -1030,7 +1033,8 @@ class ReachSetController(Controller):
             excess, world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1], self._obstacle_rings(obstacles), self._VU3,
             self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
             self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
-            self._nbr_buf, t_step, self._plan16, self._msg_buf, self._preview_q(k_ref))
+            self._nbr_buf, t_step, self._plan16, self._msg_buf, self._preview_q(k_ref),
+            self._sh_mode if nb_on else 0, self._neg_coef, self._et)
         return J, excess, world, bool(clamped), int(nrej)
 
     def batch_costs(self, t, state, plans, obstacles=()):

@@ -867,12 +867,41 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
     return n
 
 
+@numba.njit(cache=True, inline="always")
+def mode_centres(s1, pos, d, err, negcoef, et, out, state):
+    """The formation modes' centres ``out`` (M, 6) of
+    :meth:`reachmpc.reachset.controller.ReachSetController._mode_shifts`: each neighbour's
+    predicted position plus ``d^ij`` in the slot frame at ``s1`` into ``et`` (A, 2), then ``out[:, :2]
+    = negcoef @ et`` and, with ``state``, ``out[:, 2:] = negcoef @ err`` (the same arithmetic, the
+    sums in the neighbours' order)."""
+    c, s = math.cos(s1[2]), math.sin(s1[2])
+    sx, sy = s1[0], s1[1]
+    A = pos.shape[0]
+    for a in range(A):
+        qx = pos[a, 0] + d[a, 0] - sx
+        qy = pos[a, 1] + d[a, 1] - sy
+        et[a, 0] = c * qx + s * qy
+        et[a, 1] = -s * qx + c * qy
+    for m in range(out.shape[0]):
+        for col in range(2):
+            acc = 0.0
+            for a in range(A):
+                acc += negcoef[m, a] * et[a, col]
+            out[m, col] = acc
+        if state:
+            for col in range(4):
+                acc = 0.0
+                for a in range(A):
+                    acc += negcoef[m, a] * err[a, col]
+                out[m, 2 + col] = acc
+
+
 @numba.njit(cache=True)
 def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift, cshift,
                lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
-               t, plan16, msg, pvq):
+               t, plan16, msg, pvq, sh_mode, negcoef, et):
     """The online step's compiled part in one call (issue 10: one dispatch instead of four):
     with ``nb_on``, first the neighbours' predictions into ``nbr_pos`` (:func:`neighbour_data` with
     ``nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf``; only where the mode shifts ``mshift`` do
@@ -885,11 +914,15 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
     the plan ``plan16[k]``, pre-rounded to float16). ``pvq`` (8,): the reference preview of
     docs/design.md 7.4 where ``pvq[0] != 0``: ``J += pvq[1:7] . x - pvq[7]`` over the candidates'
     core coordinates ``x`` (the structure-of-arrays rows: slot-frame errors, body velocities), i.e.
-    ``2 beta q' (x - (0, 0, 0, U, V, W))``, before the argmin. Returns ``(n_rejected,
+    ``2 beta q' (x - (0, 0, 0, U, V, W))``, before the argmin. ``sh_mode`` 1 / 2: the formation
+    modes' centres ``mshift`` from the predictions just made (:func:`mode_centres`; 2 with the
+    heading and velocity columns, ``mode_shift="state"``), 0: ``mshift`` as given. Returns ``(n_rejected,
     velocity_clamped, k, J[k], excess[k] > 0)``."""
     ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])  # the workspace (workspace_buffers)
     if nb_on:
         neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
+    if sh_mode > 0:
+        mode_centres(s1, nbr_pos, nbr_d, nbr_err, negcoef, et, mshift, sh_mode == 2)
     cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
     nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
                        Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
