@@ -98,3 +98,54 @@ def test_preview_changes_nothing_on_a_line_and_acts_ahead_of_a_turn(table):
     assert len(differ) and on.t[differ[0]] >= k_jump - 10.0 - 0.5 and on.t[differ[0]] < k_jump
     p = sc.params
     assert np.all(on.tau[..., 0] >= p.tau_lb[0] - 1e-9) and np.all(on.tau[..., 0] <= p.tau_ub[0] + 1e-9)
+
+
+def test_no_riccati_solve_or_gain_set_inside_a_step(table, monkeypatch):
+    """Every core and preview gain set the mission's reference needs is computed in ``reset``: over
+    a lawnmower mission (speed and turn rate change at every leg end) no step calls ``core_at`` or
+    ``preview_gains`` (each is 9-16 ms on the 2-core box, which made 60 ms steps before)."""
+    from reachmpc.reachset import preview as pv
+
+    in_step, calls = [False], {"core_at": 0, "preview_gains": 0}
+
+    def counting(name, f):
+        def g(*a, **k):
+            calls[name] += in_step[0]
+            return f(*a, **k)
+        return g
+
+    monkeypatch.setattr(lc, "core_at", counting("core_at", lc.core_at))
+    monkeypatch.setattr(pv, "preview_gains", counting("preview_gains", pv.preview_gains))
+    step = ReachSetController.step
+
+    def timed_step(self, *a, **k):
+        in_step[0] = True
+        try:
+            return step(self, *a, **k)
+        finally:
+            in_step[0] = False
+
+    monkeypatch.setattr(ReachSetController, "step", timed_step)
+    sc = load_scenario(scenario_path("survey_sharp")).with_(duration=45.0)
+    res = simulate(sc, [ReachSetController(table) for _ in range(sc.n)])
+    assert res.fallback_count == 0 and calls == {"core_at": 0, "preview_gains": 0}
+
+
+def test_boxed_in_distance_is_loaded_with_the_step_s_own_types(table):
+    """``reset`` with obstacles loads the boxed-in rule's kernel for exactly the argument types the
+    step passes it (its workspace's endpoints and costs): a boxed-in step adds no compilation."""
+    from reachmpc.control.interface import Setup
+    from reachmpc.reachset.kernels import neg_polygon_distance
+
+    sc = load_scenario({"duration": 10.0, "reference": {"kind": "line", "speed": 1.0},
+                        "formation": {"offsets": [[0.0, 0.0]], "edges": []}, "channel": {"mode": "none"},
+                        "obstacles": [{"polygon": [[20.0, -4.0], [28.0, -4.0], [28.0, 4.0], [20.0, 4.0]]}]})
+    c = ReachSetController(table)
+    c.reset(Setup.for_vehicle(sc, 0))
+    before = list(neg_polygon_distance.signatures)
+    assert before
+    x = sc.initial_states()[0]
+    obstacles = sc.obstacle_list
+    c.fused_costs(0.0, x, obstacles)
+    neg_polygon_distance(c._first_polygon(obstacles), c._world, c._J)
+    assert list(neg_polygon_distance.signatures) == before
