@@ -591,9 +591,11 @@ class ReachSetController(Controller):
         return base
 
     def _preview_reset(self):
-        """The reference's defects (:func:`reachmpc.reachset.preview.reference_defects`) of every slot
-        on the sampling grid and, per sample, whether any is nonzero within the horizon after it
-        (a straight line: none, and the step is the one without preview, bit for bit)."""
+        """The reference's defects (:func:`reachmpc.reachset.preview.reference_defects`) of the slots
+        of this vehicle's local problem (itself first, then its neighbours: O(n) per vehicle, not
+        O(n^2) per formation) on the sampling grid and, per sample, whether any is nonzero within
+        the horizon after it (a straight line: none, and the step is the one without preview, bit
+        for bit)."""
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
         self._pvq = np.zeros(8)
@@ -603,7 +605,8 @@ class ReachSetController(Controller):
 
         sc = self.setup.scenario
         self._pv_steps = int(round(spec.horizon / self.T))
-        self._pv_g = g = reference_defects(self.x_ref, self.tau_ref, self.T, sc.dt, self.params)
+        members = [self.setup.index] + list(self.nbrs)
+        g = reference_defects(self.x_ref[:, members], self.tau_ref[:, members], self.T, sc.dt, self.params)
         nz = np.concatenate([[0], np.cumsum(np.any(np.abs(g) > 1e-12, axis=(1, 2)))])
         K = len(g)
         lo = np.minimum(np.arange(K) + 1, K)
@@ -611,13 +614,12 @@ class ReachSetController(Controller):
         self._pv_active = nz[hi] - nz[lo] > 0  # sample k: any defect in the periods k+1 .. k+steps
         # per mode the members' defects projected (P_ii (g_i + sum_b coef_b g_b)), and the gains
         # N per mode and rounded slot motion (preview_gains' own cache is keyed by the spec)
-        i = self.setup.index
         steps, M = self._pv_steps, len(self.mode_tables)
         proj = np.zeros((M, K + steps, 6))
         for m in range(M):
-            gm = g[:, i].copy()
-            for b, j in enumerate(self.nbrs):
-                gm += self.mode_coef[m, b] * g[:, j]
+            gm = g[:, 0].copy()
+            for b in range(len(self.nbrs)):
+                gm += self.mode_coef[m, b] * g[:, 1 + b]
             proj[m, :K] = self.mode_scale[m] * gm
         # row k: every mode's projected defects of the periods k .. k + steps - 1, flat (M * steps * 6)
         win = np.lib.stride_tricks.sliding_window_view(proj, steps, axis=1)  # (M, K + 1, 6, steps)
