@@ -255,4 +255,5 @@ def test_precompute_default_from_a_built_wheel(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith(str(tmp_path / "site"))  # the wheel's copy, not the clone
-    assert json.loads((away / "tab/manifest.json").read_text())["config"]["name"] == "nauv3"
+    shipped = tomllib.loads((PKG_CONFIGS / "default.toml").read_text())["name"]  # the wheel's default job
+    assert json.loads((away / "tab/manifest.json").read_text())["config"]["name"] == shipped
