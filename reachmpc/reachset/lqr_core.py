@@ -195,16 +195,29 @@ def core_at(spec, U: float, omega: float):
     ``-omega S e_p`` included. A reference whose speed varies (the sine's slots, 0.9-1.2 m/s) or
     that turns (the survey's 0.2 rad/s) is linearised where it is, not at the table's nominal
     ``U_s`` on a straight line; ``(U_s, 0)`` gives the second element of :func:`cores`."""
-    from reachmpc.reachset.problems import steady_speed
-
-    p = spec.params()
-    U = min(max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP), steady_speed(p, p.tau_u_max) - SPEED_STEP)
-    omega = round(float(omega) / TURN_STEP) * TURN_STEP
+    U, omega = slot_motion(spec, U, omega)
     key = (spec.config_digest, tuple(spec.Q), spec.U_s, spec.discount, getattr(spec, "horizon", None), tuple(spec.R),
            spec.vehicle, U, omega)
     P = _CORES.get(key)
     if P is None:
-        six = PROBLEMS["full6"].build(p, U, tuple(spec.Q), spec.R, 0.0)
-        A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
+        six, A, B = slot_model(spec, U, omega)
         P = _CORES[key] = spec_riccati(A, B, state_weight(six), six.R, spec)
     return P
+
+
+def slot_motion(spec, U: float, omega: float) -> tuple:
+    """The slot motion ``(U, omega)`` rounded as the cores are linearised (:data:`SPEED_STEP`,
+    :data:`TURN_STEP`; the speed kept inside ``(0, u_full)``)."""
+    from reachmpc.reachset.problems import steady_speed
+
+    p = spec.params()
+    U = min(max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP), steady_speed(p, p.tau_u_max) - SPEED_STEP)
+    return U, round(float(omega) / TURN_STEP) * TURN_STEP
+
+
+def slot_model(spec, U: float, omega: float) -> tuple:
+    """``(problem, A, B)``: the six-state problem of ``spec`` and its linearisation about a slot
+    moving at the (already rounded) speed ``U`` and turn rate ``omega``."""
+    six = PROBLEMS["full6"].build(spec.params(), U, tuple(spec.Q), spec.R, 0.0)
+    A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
+    return six, A, B

@@ -21,7 +21,7 @@ and the linear term of the backward recursion (``S_m = T Q_x + P_(m-1)``, ``K_m`
 so for ``M = H / T`` steps to go ``q = sum_j N_j g_(k+1+j)`` with ``N_j = A_M' ... A_(M-j)'
 S_(M-j)`` (:func:`preview_gains`, cached per linearisation like the core). The online step adds
 ``2 q' x`` to each candidate's value (per formation mode, with the mode's projection of the
-members' defects, :meth:`ReachSetController._preview_terms`).
+members' defects, :meth:`ReachSetController._preview_q`).
 
 The sway row is left out of the defect, as the feed-forward leaves it (``slot_states`` inverts the
 surge and yaw rows of (2.1) with ``v = 0`` and leaves the sway to feedback): in a turn the
@@ -32,14 +32,12 @@ lawnmower).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import scipy.linalg
 
-from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP, linearise, state_weight
-from reachmpc.reachset.problems import PROBLEMS
-from reachmpc.vehicle.model import dynamics
+from reachmpc.reachset.lqr_core import slot_model, slot_motion, state_weight
+from reachmpc.vehicle.discretize import zoh
+from reachmpc.vehicle.frames import to_slot
+from reachmpc.vehicle.model import rk4_step
 
 #: the defect's components that enter the preview: (e_along, e_cross, e_psi, u, v, r) without v
 DEFECT_ROWS = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 1.0])
@@ -59,21 +57,11 @@ def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray
     # the vehicle can follow it, not as the unbounded linear model would
     tau = np.clip(np.asarray(tau_ref[:-1], dtype=float), params.tau_lb, params.tau_ub)
     sub = max(1, int(round(T / dt)))
-    h = T / sub
     for _ in range(sub):
-        k1 = dynamics(x, tau, params)
-        k2 = dynamics(x + 0.5 * h * k1, tau, params)
-        k3 = dynamics(x + 0.5 * h * k2, tau, params)
-        k4 = dynamics(x + h * k3, tau, params)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    s = np.asarray(x_ref[1:], dtype=float)
-    c, sn = np.cos(s[..., 2]), np.sin(s[..., 2])
-    dx, dy = x[..., 0] - s[..., 0], x[..., 1] - s[..., 1]
+        x = rk4_step(x, tau, T / sub, params)
     g = np.zeros(np.shape(x_ref), dtype=float)
-    g[:-1, :, 0] = c * dx + sn * dy
-    g[:-1, :, 1] = -sn * dx + c * dy
-    g[:-1, :, 2] = (x[..., 2] - s[..., 2] + math.pi) % (2.0 * math.pi) - math.pi
-    g[:-1, :, 3:] = x[..., 3:] - s[..., 3:]
+    g[:-1] = to_slot(x, x_ref[1:])
+    g[:-1, :, 3:] -= x_ref[1:, :, 3:]
     g *= DEFECT_ROWS
     return g
 
@@ -83,20 +71,14 @@ def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndar
     ``Q``, ``R``) linearised about a slot at speed ``U`` and turn rate ``omega`` (rounded as
     :func:`reachmpc.reachset.lqr_core.core_at`), exact ZOH over ``T``, ``steps`` periods to go;
     cached."""
-    p = spec.params()
-    U = max(SPEED_STEP, round(float(U) / SPEED_STEP) * SPEED_STEP)
-    omega = round(float(omega) / TURN_STEP) * TURN_STEP
+    U, omega = slot_motion(spec, U, omega)
     key = (spec.config_digest, tuple(spec.Q), tuple(spec.R), spec.vehicle, U, omega, float(T), int(steps))
     N = _GAINS.get(key)
     if N is not None:
         return N
-    six = PROBLEMS["full6"].build(p, U, tuple(spec.Q), spec.R, 0.0)
-    A, B = linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, omega]), omega)
-    n, m = B.shape
-    blk = np.zeros((n + m, n + m))
-    blk[:n, :n], blk[:n, n:] = A, B
-    E = scipy.linalg.expm(blk * T)
-    Phi, Psi = E[:n, :n], E[:n, n:]
+    six, A, B = slot_model(spec, U, omega)
+    n = A.shape[0]
+    Phi, Psi, _ = zoh(A, B, np.zeros(n), T)
     Qd, Rd = T * state_weight(six), T * np.diag(six.R)
     P = np.zeros((n, n))
     closed, S_of = [], []
