@@ -114,3 +114,21 @@ def test_trim_thrust_holds_cruise():
     x = np.array([0, 0, 0, 1.2, 0, 0])
     tau = np.array([LAUV.trim_thrust(1.2), 0.0])
     assert abs(dynamics(x, tau, LAUV)[3]) < 1e-14
+
+
+@pytest.mark.parametrize("p", PARAMS, ids=lambda p: p.name)
+def test_steady_sway_holds_the_sway_row_and_is_where_a_held_turn_settles(p):
+    """VehicleParams.steady_sway zeroes the sway row of (2.1) for any surge and yaw rate (both signs,
+    arrays), vanishes on a straight line, and is the sway a vehicle held at (u, r) settles to: the
+    sway row alone, integrated from v = 0 with u and r frozen, converges to it."""
+    u = np.array([0.3, 1.0, 1.6, 1.0, 0.9])
+    r = np.array([0.05, -0.2, 0.3, 0.0, -0.0197])
+    v = p.steady_sway(u, r)
+    x = np.stack([0 * u, 0 * u, 0 * u, u, v, r], -1)
+    assert np.max(np.abs(dynamics(x, np.zeros((5, 2)), p)[:, 4])) < 1e-12
+    assert v[3] == 0.0 and np.all(np.sign(v[r != 0]) == -np.sign(r[r != 0]))  # slips outward
+    z = x.copy()
+    z[:, 4] = 0.0
+    for _ in range(4000):  # 200 s of explicit Euler at 0.05 s on the sway row only
+        z[:, 4] += 0.05 * dynamics(z, np.zeros((5, 2)), p)[:, 4]
+    assert np.allclose(z[:, 4], v, atol=1e-9)

@@ -45,8 +45,8 @@ def test_resume_after_interrupt_is_bit_identical(tmp_path):
     assert not checkpoint_path(tmp_path / "cut").exists()
     t = load_table(tmp_path / "cut")
     assert t.V.shape == (17, 17, 12) and t.u_opt.shape == (17, 17, 12, 2) and t.grad.shape == (17, 17, 12, 3)
-    K = t.reach.controls.shape[0]  # 625 box sequences + the constant fine corrections near trim
-    assert K > 625 and t.reach.endpoints.shape == (3, 3, 3, K, 6) and t.reach.controls.shape == (K, 2, 2)
+    K = t.reach.controls.shape[0]  # the 9 x 9 box of constant inputs + the fine corrections near trim
+    assert K > 81 and t.reach.endpoints.shape == (3, 3, 3, K, 6) and t.reach.controls.shape == (K, 1, 2)
     assert t.V.flags.c_contiguous and t.V.min() >= 0
     m = t.manifest
     for k in ("schema_version", "config", "model_params", "axes", "scheme", "reachmpc_version", "files"):

@@ -185,12 +185,12 @@ def test_neighbour_prediction_through_the_delay(table):
     c._read_inbox([Message(0, 1, 10.0, payload, size, 10.1)])
     # truth: the sender applies its plan for one period, then trim (what the model assumes)
     x = x0.copy()
-    for tau in (plan[0], plan[0], plan[1], plan[1]):
-        for _ in range(5):
+    n_seg = int(round(c.T / c.S / 0.025))  # RK4 steps per segment of the plan (S segments over T)
+    for tau in plan:
+        for _ in range(n_seg):
             x = rk4_step(x, tau, 0.025, sc.params)
-    trim = c.table.controls[c.k_trim]
-    for tau in (trim[0], trim[1]):
-        for _ in range(10):
+    for tau in c.table.controls[c.k_trim]:
+        for _ in range(n_seg):
             x = rk4_step(x, tau, 0.025, sc.params)
     pred = c._neighbour_position(0, int(round(10.5 / c.T)) + 1, 11.0)
     stale = x0[:2]

@@ -217,7 +217,7 @@ class ReachSetController(Controller):
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
-                 update_nice: int = UPDATE_NICE, preview: bool = True):
+                 update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -239,6 +239,8 @@ class ReachSetController(Controller):
         # docs/design.md 7.4: the reference's motion over the rest of the horizon in the core's
         # linear term (the LQ tracking problem's preview); finite-horizon tables with the core only
         self.preview = bool(preview)
+        # docs/design.md 10.9: the slots' reference about the sway a turn holds (VehicleParams.steady_sway)
+        self.turn_sway = bool(turn_sway)
         # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
         # slot-frame errors: "state" (position, heading and velocities: the derivation's full
         # error), "position" (positions only, neighbours at their slots' heading and speed: before)
@@ -321,6 +323,7 @@ class ReachSetController(Controller):
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
+        self.x_ref = self._turn_sway(self.x_ref)
         self._preview_reset()
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
@@ -507,9 +510,23 @@ class ReachSetController(Controller):
         sc = self.setup.scenario
         self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
         self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
+        self.x_ref = self._turn_sway(self.x_ref)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
         self._preview_reset()
         self._stack_dref()
+
+    def _turn_sway(self, x_ref):
+        """The slots' reference states with the sway a turn holds (design sec. 10.9): the reference
+        carries ``v = 0``, but a vehicle on a slot turning at ``r`` with surge ``u`` slides sideways
+        at :meth:`VehicleParams.steady_sway` ``(u, r)``; the core's velocity error, the neighbours'
+        predicted errors and the preview's defects are taken about that motion, so the value's
+        minimum is the slot itself, not a cross offset beside it. A copy; ``turn_sway=False``: as
+        given."""
+        if not self.turn_sway:
+            return x_ref
+        x_ref = np.array(x_ref, dtype=float)
+        x_ref[..., 4] = self.params.steady_sway(x_ref[..., 3], x_ref[..., 5])
+        return x_ref
 
     def _stack_dref(self):
         """``d_ref`` as one ``(steps, n_nbrs, 2)`` array (a step's ``nbr_d`` is a view of one row)."""
@@ -606,7 +623,12 @@ class ReachSetController(Controller):
         sc = self.setup.scenario
         self._pv_steps = int(round(spec.horizon / self.T))
         members = [self.setup.index] + list(self.nbrs)
-        g = reference_defects(self.x_ref[:, members], self.tau_ref[:, members], self.T, sc.dt, self.params)
+        # the reference as the path gives it (v = 0; _turn_sway's steady sway left out): started at
+        # the steady sway, the defects would carry its jumps at every change of turn rate, which a
+        # vehicle's sway follows over seconds (measured worse, design sec. 10.9)
+        xg = self.x_ref[:, members].copy()
+        xg[..., 4] = 0.0
+        g = reference_defects(xg, self.tau_ref[:, members], self.T, sc.dt, self.params)
         nz = np.concatenate([[0], np.cumsum(np.any(np.abs(g) > 1e-12, axis=(1, 2)))])
         K = len(g)
         lo = np.minimum(np.arange(K) + 1, K)

@@ -118,6 +118,20 @@ class VehicleParams:
         """Surge thrust that holds straight cruise at speed ``u`` (v = r = 0)."""
         return -(self.X_u * u + self.X_uu * abs(u) * u)
 
+    def steady_sway(self, u, r):
+        """Sway speed at which the sway row of (2.1) is in equilibrium for surge ``u`` and yaw rate
+        ``r`` (arrays broadcast): ``-m11 u r + Y_v v + Y_vv |v| v = 0``. A vehicle that holds a turn
+        slides sideways at this speed; the reference of :mod:`reachmpc.mission.reference` carries
+        ``v = 0`` (the sway is unactuated). With ``Y_v, Y_vv <= 0`` the left side falls strictly
+        with ``v``: the root is ``v = -sign(a) w``, ``|Y_vv| w^2 + |Y_v| w = |a|``, ``a = m11 u r``."""
+        a = self.m11 * np.asarray(u, float) * np.asarray(r, float)
+        yv, yvv = abs(self.Y_v), abs(self.Y_vv)
+        if yvv > 0.0:
+            w = (np.sqrt(yv * yv + 4.0 * yvv * np.abs(a)) - yv) / (2.0 * yvv)
+        else:
+            w = np.abs(a) / yv
+        return -np.sign(a) * w
+
     def replace(self, **changes) -> "VehicleParams":
         return dataclasses.replace(self, **changes)
 
