@@ -6,6 +6,8 @@ slot on a straight line and on the seed's sine. Beside the LQ MPC and the shippe
 * ``reachset_refined``: the reach-set step with its chosen input refined continuously
   (``refine_iters=2``; the shipped candidates are constant over the step, so the refinement is
   one constant input), i.e. what the finite candidate set costs;
+* ``reachset_interpolated``: ``interpolate=True``, the argmin moved to the vertex of the parabolas
+  through its grid neighbours' costs (no extra evaluation);
 * ``reachset_no_turn_sway``: ``turn_sway=False``, the slots' reference with ``v = 0``;
 * ``slot_lqr``: the exact discrete LQR of the six-state model (2.1) linearised about the slot's
   motion, over the LQ MPC's horizon and weights, continuous input clipped to the box: the LQ
@@ -116,6 +118,7 @@ def controllers(table, two_seg=None):
     spec = load_table(table).spec
     out = {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table),
            "reachset_refined": factory("reachset", table=table, refine_iters=2),
+           "reachset_interpolated": factory("reachset", table=table, interpolate=True),
            "reachset_no_turn_sway": factory("reachset", table=table, turn_sway=False),
            "slot_lqr": lambda sc: [SlotLQR(spec) for _ in range(sc.n)]}
     if two_seg is not None:

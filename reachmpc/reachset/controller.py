@@ -80,6 +80,64 @@ def _warm_boxed_in(K: int) -> None:
     _BOXED_IN_WARM.add(K)
 
 
+_GRID_NBRS: dict = {}
+
+
+def _input_grid_neighbours(controls):
+    """For constant candidates ``controls`` (K, 1, 2): per candidate the nearest candidate below and
+    above in surge at the same yaw moment, and in yaw moment at the same surge (``-1``: none),
+    ``(K, 4)`` as ``[u-, u+, r-, r+]``; cached per array (tables are loaded once per process)."""
+    hit = _GRID_NBRS.get(id(controls))
+    if hit is not None and hit[0] is controls:
+        return hit[1]
+    out = _GRID_NBRS[id(controls)] = (controls, _grid_neighbours(controls))
+    return out[1]
+
+
+def _grid_neighbours(controls):
+    c = np.asarray(controls, float)[:, 0]
+    K = len(c)
+    out = np.full((K, 4), -1, np.int64)
+    for axis, other in ((0, 1), (1, 0)):
+        same = np.abs(c[:, None, other] - c[None, :, other]) < 1e-9
+        d = c[None, :, axis] - c[:, None, axis]  # [k, j]: j's input minus k's along the axis
+        below = np.where(same & (d < -1e-9), d, -np.inf)
+        above = np.where(same & (d > 1e-9), d, np.inf)
+        jb, ja = np.argmax(below, axis=1), np.argmin(above, axis=1)
+        ok_b, ok_a = np.isfinite(below[np.arange(K), jb]), np.isfinite(above[np.arange(K), ja])
+        out[ok_b, 2 * axis] = jb[ok_b]
+        out[ok_a, 2 * axis + 1] = ja[ok_a]
+    return out
+
+
+def _vertex(nb, c, J, world, k):
+    """The argmin ``k`` moved, axis by axis, to the vertex of the parabola through its two grid
+    neighbours' costs and its own (``nb`` of :func:`_input_grid_neighbours`, ``c`` the inputs
+    (K, 2)), and its endpoint moved to first order along the same neighbours. ``None`` when a
+    neighbour is missing, its cost not finite, or the parabola not convex."""
+    tau = c[k].copy()
+    end = world[k].copy()
+    for axis in (0, 1):
+        lo, hi = nb[2 * axis], nb[2 * axis + 1]
+        if lo < 0 or hi < 0:
+            continue
+        j0, jl, jh = J[k], J[lo], J[hi]
+        if not (math.isfinite(jl) and math.isfinite(jh)):
+            return None
+        x0, xl, xh = c[k, axis], c[lo, axis], c[hi, axis]
+        # J(x) through (xl, jl), (x0, j0), (xh, jh): vertex of the interpolating parabola
+        dl, dh = xl - x0, xh - x0
+        a = ((jl - j0) / dl - (jh - j0) / dh) / (dl - dh)
+        b = (jl - j0) / dl - a * dl
+        if not a > 0.0:
+            continue
+        x = min(max(-b / (2.0 * a), dl), dh)
+        tau[axis] = x0 + x
+        j = lo if x < 0 else hi
+        end += (world[j] - world[k]) * (x / (dl if x < 0 else dh))
+    return tau[None, :], end
+
+
 def _velocity_weights(p, R, U_s):
     """``P_u, P_r``: cost-to-go of a surge / yaw-rate error in the velocity loop (scalar LQR).
 
@@ -217,7 +275,8 @@ class ReachSetController(Controller):
                  refine_iters: int = 0, obstacle_lookahead: bool = True, lqr_core: bool = True,
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
-                 update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True):
+                 update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
+                 interpolate: bool = False):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -241,6 +300,9 @@ class ReachSetController(Controller):
         self.preview = bool(preview)
         # docs/design.md 10.9: the slots' reference about the sway a turn holds (VehicleParams.steady_sway)
         self.turn_sway = bool(turn_sway)
+        # docs/design.md 10.9: the argmin moved to the vertex of the parabolas through its grid
+        # neighbours' costs (constant candidates only; no extra evaluation)
+        self.interpolate = bool(interpolate)
         # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
         # slot-frame errors: "state" (position, heading and velocities: the derivation's full
         # error), "position" (positions only, neighbours at their slots' heading and speed: before)
@@ -314,6 +376,7 @@ class ReachSetController(Controller):
             np.asarray(tb.controls, float).reshape(K, -1).astype(np.float16).astype(float))
         self._msg_probe = encode_state(0.0, np.zeros(6), tb.controls[0], self.T / self.S)
         self._msg_len, self._msg_size = len(self._msg_probe[0]), self._msg_probe[1]
+        self._grid_nbrs = _input_grid_neighbours(tb.controls) if (self.interpolate and self.S == 1) else None
         self._msg_dt = float(self._msg_probe[0][1])
         # the kernel writes the chosen candidate's message here (kernels.fused_step); empty: not at all
         self._msg_buf = np.zeros(self._msg_len if self.comm else 0)
@@ -913,6 +976,11 @@ class ReachSetController(Controller):
         if self.refine_iters and math.isfinite(Jk):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
             kp = -1  # a refined plan is not a candidate's: encoded in full
+        elif self._grid_nbrs is not None and math.isfinite(Jk) and not self.local_values:
+            got = _vertex(self._grid_nbrs[k], tb.controls[:, 0], J, world, k)
+            if got is not None:
+                self.plan, planned = got
+                kp = -1
         d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
