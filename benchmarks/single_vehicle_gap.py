@@ -83,14 +83,9 @@ class SlotLQR(Controller):
         if K is None:
             six, A, B = lqr_core.slot_model(self.spec, *key)
             d = zoh(A, B, np.zeros(6), self.T)
-            Qx, R = lqr_core.state_weight(six), np.diag(six.R)
-            P = np.zeros((6, 6))
-            for _ in range(self.N - 1):  # cost-to-go after the first step: N - 1 more steps
-                M = Qx + P
-                P = d.Phi.T @ M @ d.Phi - d.Phi.T @ M @ d.Psi @ np.linalg.solve(R + d.Psi.T @ M @ d.Psi,
-                                                                                d.Psi.T @ M @ d.Phi)
-            M = Qx + P
-            K = self._gains[key] = np.linalg.solve(R + d.Psi.T @ M @ d.Psi, d.Psi.T @ M @ d.Phi)
+            # the first gain with N periods to go (the LQ MPC's horizon)
+            K = self._gains[key] = lqr_core.discrete_recursion(d.Phi, d.Psi, lqr_core.state_weight(six),
+                                                               np.diag(six.R), self.N)[0][-1]
         return K
 
     def step(self, t, state, inbox, obstacles=()):

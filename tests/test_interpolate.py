@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from reachmpc.mission.scenario import load_scenario
-from reachmpc.reachset.controller import ReachSetController, _input_grid_neighbours, _vertex
+from reachmpc.reachset.controller import ReachSetController
+from reachmpc.reachset.refine import grid_vertex, input_grid_neighbours
 from reachmpc.reachset.online_table import OnlineTable
 from reachmpc.sim.simulate import simulate
 from small_table import build_small_table
@@ -20,7 +21,7 @@ def _grid():
 
 def test_grid_neighbours_are_the_nearest_along_each_axis():
     u, r, controls = _grid()
-    nb = _input_grid_neighbours(controls)
+    nb = input_grid_neighbours(controls)
     c = controls[:, 0]
     for k, (ul, uh, rl, rh) in enumerate(nb):
         iu, ir = np.flatnonzero(u == c[k, 0])[0], np.flatnonzero(r == c[k, 1])[0]
@@ -35,18 +36,18 @@ def test_grid_neighbours_are_the_nearest_along_each_axis():
 def test_vertex_is_exact_on_a_separable_quadratic_and_moves_the_endpoint_linearly():
     u, r, controls = _grid()
     c = controls[:, 0]
-    nb = _input_grid_neighbours(controls)
+    nb = input_grid_neighbours(controls)
     star = np.array([2.3, 0.17])
     J = 3.0 * (c[:, 0] - star[0]) ** 2 + 7.0 * (c[:, 1] - star[1]) ** 2
     world = np.zeros((len(c), 6))
     world[:, 0], world[:, 1] = 2.0 * c[:, 0], -0.5 * c[:, 1]  # endpoints linear in the input
     k = int(np.argmin(J))
-    tau, end = _vertex(nb[k], c, J, world, k)
+    tau, end = grid_vertex(nb[k], c, J, world, k)
     np.testing.assert_allclose(tau[0], star, atol=1e-12)
     np.testing.assert_allclose(end[:2], [2.0 * star[0], -0.5 * star[1]], atol=1e-12)
     J2 = J.copy()
     J2[nb[k][0]] = np.inf  # a rejected neighbour: no move
-    assert _vertex(nb[k], c, J2, world, k) is None
+    assert grid_vertex(nb[k], c, J2, world, k) is None
 
 
 @pytest.fixture(scope="module")

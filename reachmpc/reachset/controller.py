@@ -40,6 +40,7 @@ from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, f
 from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
                                             pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
+from reachmpc.reachset.refine import grid_vertex, input_grid_neighbours
 from reachmpc.mission.paths import as_state, sample_index
 from reachmpc.vehicle.frames import body_to_world, to_slot
 
@@ -78,64 +79,6 @@ def _warm_boxed_in(K: int) -> None:
 
     neg_polygon_distance(pack_obstacles([shapely.box(0.0, 0.0, 1.0, 1.0)]), np.zeros((K, 6)), np.zeros(K))
     _BOXED_IN_WARM.add(K)
-
-
-_GRID_NBRS: dict = {}
-
-
-def _input_grid_neighbours(controls):
-    """For constant candidates ``controls`` (K, 1, 2): per candidate the nearest candidate below and
-    above in surge at the same yaw moment, and in yaw moment at the same surge (``-1``: none),
-    ``(K, 4)`` as ``[u-, u+, r-, r+]``; cached per array (tables are loaded once per process)."""
-    hit = _GRID_NBRS.get(id(controls))
-    if hit is not None and hit[0] is controls:
-        return hit[1]
-    out = _GRID_NBRS[id(controls)] = (controls, _grid_neighbours(controls))
-    return out[1]
-
-
-def _grid_neighbours(controls):
-    c = np.asarray(controls, float)[:, 0]
-    K = len(c)
-    out = np.full((K, 4), -1, np.int64)
-    for axis, other in ((0, 1), (1, 0)):
-        same = np.abs(c[:, None, other] - c[None, :, other]) < 1e-9
-        d = c[None, :, axis] - c[:, None, axis]  # [k, j]: j's input minus k's along the axis
-        below = np.where(same & (d < -1e-9), d, -np.inf)
-        above = np.where(same & (d > 1e-9), d, np.inf)
-        jb, ja = np.argmax(below, axis=1), np.argmin(above, axis=1)
-        ok_b, ok_a = np.isfinite(below[np.arange(K), jb]), np.isfinite(above[np.arange(K), ja])
-        out[ok_b, 2 * axis] = jb[ok_b]
-        out[ok_a, 2 * axis + 1] = ja[ok_a]
-    return out
-
-
-def _vertex(nb, c, J, world, k):
-    """The argmin ``k`` moved, axis by axis, to the vertex of the parabola through its two grid
-    neighbours' costs and its own (``nb`` of :func:`_input_grid_neighbours`, ``c`` the inputs
-    (K, 2)), and its endpoint moved to first order along the same neighbours. ``None`` when a
-    neighbour is missing, its cost not finite, or the parabola not convex."""
-    tau = c[k].copy()
-    end = world[k].copy()
-    for axis in (0, 1):
-        lo, hi = nb[2 * axis], nb[2 * axis + 1]
-        if lo < 0 or hi < 0:
-            continue
-        j0, jl, jh = J[k], J[lo], J[hi]
-        if not (math.isfinite(jl) and math.isfinite(jh)):
-            return None
-        x0, xl, xh = c[k, axis], c[lo, axis], c[hi, axis]
-        # J(x) through (xl, jl), (x0, j0), (xh, jh): vertex of the interpolating parabola
-        dl, dh = xl - x0, xh - x0
-        a = ((jl - j0) / dl - (jh - j0) / dh) / (dl - dh)
-        b = (jl - j0) / dl - a * dl
-        if not a > 0.0:
-            continue
-        x = min(max(-b / (2.0 * a), dl), dh)
-        tau[axis] = x0 + x
-        j = lo if x < 0 else hi
-        end += (world[j] - world[k]) * (x / (dl if x < 0 else dh))
-    return tau[None, :], end
 
 
 def _velocity_weights(p, R, U_s):
@@ -376,7 +319,7 @@ class ReachSetController(Controller):
             np.asarray(tb.controls, float).reshape(K, -1).astype(np.float16).astype(float))
         self._msg_probe = encode_state(0.0, np.zeros(6), tb.controls[0], self.T / self.S)
         self._msg_len, self._msg_size = len(self._msg_probe[0]), self._msg_probe[1]
-        self._grid_nbrs = _input_grid_neighbours(tb.controls) if (self.interpolate and self.S == 1) else None
+        self._grid_nbrs = input_grid_neighbours(tb.controls) if (self.interpolate and self.S == 1) else None
         self._msg_dt = float(self._msg_probe[0][1])
         # the kernel writes the chosen candidate's message here (kernels.fused_step); empty: not at all
         self._msg_buf = np.zeros(self._msg_len if self.comm else 0)
@@ -385,9 +328,9 @@ class ReachSetController(Controller):
         self._msg_t = None
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
-        self.ref_times, self.x_ref, self.tau_ref = sc.sampled_reference
-        self.x_ref = self._turn_sway(self.x_ref)
-        self._preview_reset()
+        self.ref_times, x_given, self.tau_ref = sc.sampled_reference
+        self.x_ref = self._turn_sway(x_given)
+        self._preview_reset(x_given)
         self.R = np.asarray(sc.cost.R, float)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._core_cache = {}
@@ -572,19 +515,19 @@ class ReachSetController(Controller):
             return
         sc = self.setup.scenario
         self.ref_times = np.arange(max(k + 2, 2 * len(self.ref_times))) * self.T
-        self.x_ref, self.tau_ref = sc.reference_states(self.ref_times)
-        self.x_ref = self._turn_sway(self.x_ref)
+        x_given, self.tau_ref = sc.reference_states(self.ref_times)
+        self.x_ref = self._turn_sway(x_given)
         self.d_ref = {j: sc.form.desired_offset(sc.ref, self.setup.index, j, self.ref_times) for j in self.nbrs}
-        self._preview_reset()
+        self._preview_reset(x_given)
         self._stack_dref()
 
     def _turn_sway(self, x_ref):
         """The slots' reference states with the sway a turn holds (design sec. 10.9): the reference
         carries ``v = 0``, but a vehicle on a slot turning at ``r`` with surge ``u`` slides sideways
         at :meth:`VehicleParams.steady_sway` ``(u, r)``; the core's velocity error, the neighbours'
-        predicted errors and the preview's defects are taken about that motion, so the value's
-        minimum is the slot itself, not a cross offset beside it. A copy; ``turn_sway=False``: as
-        given."""
+        predicted errors and the mode centres are taken about that motion, so the value's minimum
+        is the slot itself, not a cross offset beside it (the preview's defects keep the reference
+        as given, :meth:`_preview_reset`). A copy; ``turn_sway=False``: as given."""
         if not self.turn_sway:
             return x_ref
         x_ref = np.array(x_ref, dtype=float)
@@ -670,7 +613,7 @@ class ReachSetController(Controller):
         self.mode_coef = np.asarray([w[2] for w in wanted], float).reshape(len(wanted), n)
         return base
 
-    def _preview_reset(self):
+    def _preview_reset(self, x_given):
         """The reference's defects (:func:`reachmpc.reachset.preview.reference_defects`) of the slots
         of this vehicle's local problem (itself first, then its neighbours: O(n) per vehicle, not
         O(n^2) per formation) on the sampling grid and, per sample, whether any is nonzero within
@@ -686,12 +629,10 @@ class ReachSetController(Controller):
         sc = self.setup.scenario
         self._pv_steps = int(round(spec.horizon / self.T))
         members = [self.setup.index] + list(self.nbrs)
-        # the reference as the path gives it (v = 0; _turn_sway's steady sway left out): started at
-        # the steady sway, the defects would carry its jumps at every change of turn rate, which a
-        # vehicle's sway follows over seconds (measured worse, design sec. 10.9)
-        xg = self.x_ref[:, members].copy()
-        xg[..., 4] = 0.0
-        g = reference_defects(xg, self.tau_ref[:, members], self.T, sc.dt, self.params)
+        # of the reference as the path gives it (``x_given``, without _turn_sway's steady sway):
+        # started at the steady sway, the defects would carry its jumps at every change of turn
+        # rate, which a vehicle's sway follows over seconds (measured worse, design sec. 10.9)
+        g = reference_defects(x_given[:, members], self.tau_ref[:, members], self.T, sc.dt, self.params)
         nz = np.concatenate([[0], np.cumsum(np.any(np.abs(g) > 1e-12, axis=(1, 2)))])
         K = len(g)
         lo = np.minimum(np.arange(K) + 1, K)
@@ -977,7 +918,7 @@ class ReachSetController(Controller):
             self.plan, planned = self._refine(t, state, k, obstacles, info)
             kp = -1  # a refined plan is not a candidate's: encoded in full
         elif self._grid_nbrs is not None and math.isfinite(Jk) and not self.local_values:
-            got = _vertex(self._grid_nbrs[k], tb.controls[:, 0], J, world, k)
+            got = grid_vertex(self._grid_nbrs[k], tb.controls[:, 0], J, world, k)
             if got is not None:
                 self.plan, planned = got
                 kp = -1

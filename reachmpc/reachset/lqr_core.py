@@ -108,6 +108,22 @@ def finite_riccati(A, B, Qx, R, horizon: float, discount: float = 0.0):
     return 0.5 * (P + P.T)
 
 
+def discrete_recursion(Phi, Psi, Qd, Rd, steps: int):
+    """The finite-horizon Riccati recursion of ``min sum_(j=1..m) x_j' Qd x_j + w_(j-1)' Rd w_(j-1)``,
+    ``x_(j+1) = Phi x_j + Psi w_j``, for ``m = 1 .. steps`` periods to go: ``(K, S)`` with ``K[m-1]``
+    the first input's gain (``w_0 = -K x_0``) and ``S[m-1] = Qd + P_(m-1)`` (``P`` the cost-to-go,
+    ``P_0 = 0``), both ``(steps, ...)``."""
+    n, k = Psi.shape
+    P = np.zeros((n, n))
+    K, S = np.empty((int(steps), k, n)), np.empty((int(steps), n, n))
+    for m in range(int(steps)):
+        S[m] = Qd + P
+        K[m] = np.linalg.solve(Rd + Psi.T @ S[m] @ Psi, Psi.T @ S[m] @ Phi)
+        P = Phi.T @ S[m] @ Phi - Phi.T @ S[m] @ Psi @ K[m]
+        P = 0.5 * (P + P.T)
+    return K, S
+
+
 def spec_riccati(A, B, Qx, R, spec):
     """The core of a table built to ``spec``: :func:`finite_riccati` at ``spec.horizon`` for a
     finite-horizon table, else the stationary :func:`discounted_riccati`."""

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from reachmpc.reachset.lqr_core import slot_model, slot_motion, state_weight
+from reachmpc.reachset.lqr_core import discrete_recursion, slot_model, slot_motion, state_weight
 from reachmpc.vehicle.discretize import zoh
 from reachmpc.vehicle.frames import to_slot
 from reachmpc.vehicle.model import rk4_step
@@ -79,21 +79,12 @@ def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndar
     six, A, B = slot_model(spec, U, omega)
     n = A.shape[0]
     Phi, Psi, _ = zoh(A, B, np.zeros(n), T)
-    Qd, Rd = T * state_weight(six), T * np.diag(six.R)
-    P = np.zeros((n, n))
-    closed, S_of = [], []
-    for _ in range(int(steps)):  # m = 1 .. steps periods to go
-        S = Qd + P
-        K = np.linalg.solve(Rd + Psi.T @ S @ Psi, Psi.T @ S @ Phi)
-        closed.append(Phi - Psi @ K)
-        S_of.append(S)
-        P = Phi.T @ S @ Phi - Phi.T @ S @ Psi @ K
-        P = 0.5 * (P + P.T)
+    K, S_of = discrete_recursion(Phi, Psi, T * state_weight(six), T * np.diag(six.R), steps)  # m = 1 .. steps to go
     N = np.empty((int(steps), n, n))
     pre = np.eye(n)
     for j in range(int(steps)):
         m_idx = int(steps) - 1 - j
-        pre = pre @ closed[m_idx].T
+        pre = pre @ (Phi - Psi @ K[m_idx]).T
         N[j] = pre @ S_of[m_idx]
     N.setflags(write=False)
     _GAINS[key] = N

@@ -15,6 +15,8 @@ cost is lower, so the refinement is never worse than the best candidate under th
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -118,3 +120,63 @@ def refine(cost, u0, lo, hi, iters: int = 2, rel_step: float = 1e-3):
 
 def _row(aux, k):
     return None if aux is None else aux[k].copy()
+
+
+# --- the argmin interpolated on the input grid (ReachSetController(interpolate=True), design 10.9)
+
+_GRID_NBRS: dict = {}
+
+
+def input_grid_neighbours(controls):
+    """For constant candidates ``controls`` (K, 1, 2): per candidate the nearest candidate below and
+    above in surge at the same yaw moment, and in yaw moment at the same surge (``-1``: none),
+    ``(K, 4)`` as ``[u-, u+, r-, r+]``; cached per array (tables are loaded once per process)."""
+    hit = _GRID_NBRS.get(id(controls))
+    if hit is not None and hit[0] is controls:
+        return hit[1]
+    out = _GRID_NBRS[id(controls)] = (controls, _grid_neighbours(controls))
+    return out[1]
+
+
+def _grid_neighbours(controls):
+    c = np.asarray(controls, float)[:, 0]
+    K = len(c)
+    out = np.full((K, 4), -1, np.int64)
+    for axis, other in ((0, 1), (1, 0)):
+        same = np.abs(c[:, None, other] - c[None, :, other]) < 1e-9
+        d = c[None, :, axis] - c[:, None, axis]  # [k, j]: j's input minus k's along the axis
+        below = np.where(same & (d < -1e-9), d, -np.inf)
+        above = np.where(same & (d > 1e-9), d, np.inf)
+        jb, ja = np.argmax(below, axis=1), np.argmin(above, axis=1)
+        ok_b, ok_a = np.isfinite(below[np.arange(K), jb]), np.isfinite(above[np.arange(K), ja])
+        out[ok_b, 2 * axis] = jb[ok_b]
+        out[ok_a, 2 * axis + 1] = ja[ok_a]
+    return out
+
+
+def grid_vertex(nb, c, J, world, k):
+    """The argmin ``k`` moved, axis by axis, to the vertex of the parabola through its two grid
+    neighbours' costs and its own (``nb`` of :func:`input_grid_neighbours`, ``c`` the inputs
+    (K, 2)), and its endpoint moved to first order along the same neighbours. ``None`` when a
+    neighbour is missing, its cost not finite, or the parabola not convex."""
+    tau = c[k].copy()
+    end = world[k].copy()
+    for axis in (0, 1):
+        lo, hi = nb[2 * axis], nb[2 * axis + 1]
+        if lo < 0 or hi < 0:
+            continue
+        j0, jl, jh = J[k], J[lo], J[hi]
+        if not (math.isfinite(jl) and math.isfinite(jh)):
+            return None
+        x0, xl, xh = c[k, axis], c[lo, axis], c[hi, axis]
+        # J(x) through (xl, jl), (x0, j0), (xh, jh): vertex of the interpolating parabola
+        dl, dh = xl - x0, xh - x0
+        a = ((jl - j0) / dl - (jh - j0) / dh) / (dl - dh)
+        b = (jl - j0) / dl - a * dl
+        if not a > 0.0:
+            continue
+        x = min(max(-b / (2.0 * a), dl), dh)
+        tau[axis] = x0 + x
+        j = lo if x < 0 else hi
+        end += (world[j] - world[k]) * (x / (dl if x < 0 else dh))
+    return tau[None, :], end
