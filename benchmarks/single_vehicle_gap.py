@@ -12,6 +12,14 @@ slot on a straight line and on the seed's sine. Beside the LQ MPC and the shippe
 * ``slot_lqr``: the exact discrete LQR of the six-state model (2.1) linearised about the slot's
   motion, over the LQ MPC's horizon and weights, continuous input clipped to the box: the LQ
   MPC's problem without its re-linearisation along its own plan and without its constraints;
+* ``lqmpc_sqp3``: the LQ MPC with three linearise-solve passes per step (``sqp_iterations=3``,
+  sequential QP: each pass re-linearises (2.4) about the plan the one before returned), i.e. near
+  the optimum of the nonlinear MPC problem over the same horizon: how much the LQ MPC's single
+  linearisation costs it;
+* ``lqmpc_future_unboxed``: the LQ MPC with its input box on the first planned input only (the
+  later ones free): whether its plan's knowledge of the future fin and thrust limits is what the
+  reach-set MPC's unconstrained linear-regime core lacks (``benchmarks/lq_optimality.py`` runs
+  both LQ MPC variants on the Table 2.1 cells and the missions; docs/design.md 10.10);
 * ``reachset_two_segments`` (full run only): the reach-set MPC on the candidate family before
   session 8 (2 piecewise-constant segments per step, 812 candidates), built into
   ``tables/default_2seg`` (about 10 s).
@@ -24,7 +32,6 @@ Prints C (2.3) per case and controller and its excess over the LQ MPC.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -46,6 +53,9 @@ from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 from reachmpc.vehicle.discretize import zoh  # noqa: E402
 from reachmpc.vehicle.frames import to_slot  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lq_optimality import FutureUnboxed, finish  # noqa: E402  (the LQ MPC boxed on its first input only)
 
 #: (label, reference kind, initial cross-track offset, m)
 CASES = (("line, 1 m off", "line", 1.0), ("line, 3 m off", "line", 3.0), ("sine, 1 m off", "sine", 1.0),
@@ -111,7 +121,9 @@ def scenario(kind, offset, duration):
 
 def controllers(table, two_seg=None):
     spec = load_table(table).spec
-    out = {"lqmpc": factory("lqmpc"), "reachset": factory("reachset", table=table),
+    out = {"lqmpc": factory("lqmpc"), "lqmpc_sqp3": factory("lqmpc", sqp_iterations=3),
+           "lqmpc_future_unboxed": FutureUnboxed(),
+           "reachset": factory("reachset", table=table),
            "reachset_refined": factory("reachset", table=table, refine_iters=2),
            "reachset_interpolated": factory("reachset", table=table, interpolate=True),
            "reachset_no_turn_sway": factory("reachset", table=table, turn_sway=False),
@@ -152,13 +164,7 @@ def main(argv=None):
         out["cases"][label] = {n: {"C": c, "excess_pct": 100.0 * (c / row["lqmpc"] - 1.0)} for n, c in row.items()}
         print(f"{label:<20}" + "".join(f"{row[n]:>14.3f} ({100.0 * (row[n] / row['lqmpc'] - 1.0):+5.1f} %)"
                                        for n in names))
-    out["all_finite"] = bool(all(np.isfinite(v["C"]) for r in out["cases"].values() for v in r.values()))
-    out["wall_s"] = time.perf_counter() - t0
-    print(f"all finite: {out['all_finite']}; wall {out['wall_s']:.1f} s")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
-        print(f"wrote {args.json}")
-    return 0 if out["all_finite"] else 1
+    return finish(out, all(np.isfinite(v["C"]) for r in out["cases"].values() for v in r.values()), t0, args.json)
 
 
 if __name__ == "__main__":

@@ -307,3 +307,30 @@ def test_osqp_statuses_count_every_solve_of_a_mission():
         assert sum(c.osqp_statuses.values()) == c.n_solves > 0
     n_fb = sum(bool(f) for step in res.fallbacks for f in step)
     assert sum(c.osqp_statuses.get("solved", 0) for c in ctrls) == sum(c.n_solves for c in ctrls) - n_fb
+
+
+def test_sqp_iterations_converge_to_a_fixed_point_of_the_linearisation():
+    """``sqp_iterations = n``: each pass re-linearises (2.4) about the plan the one before solved, so
+    the plans of n and n + 1 passes approach each other (sequential QP converging on the nonlinear
+    MPC's optimum); 1 pass is the default controller, bit for bit. From 3 m off and 0.5 rad of
+    heading error (measured: the first plan change 0.47 N, the fourth 0.0074 N)."""
+    from reachmpc.mission.scenario import FormationSection
+
+    sc = side_by_side(formation=FormationSection(offsets=((0.0, -5.0),), edges=()), initial_error=(0.0, 3.0, 0.5))
+    x0 = sc.initial_states()[0]
+    plans = []
+    for n in range(1, 6):
+        c = LQMPC(sqp_iterations=n)
+        c.reset(Setup.for_vehicle(sc, 0))
+        c.decide(0.0, x0)
+        plans.append(c.plan_tau[0].copy())
+    d = [np.abs(b - a).max() for a, b in zip(plans, plans[1:])]
+    assert d[0] > 0.05  # the re-linearisation matters this far from the reference
+    assert d[3] < 0.1 * d[0] and d[2] < 0.5 * d[0]
+    ref = LQMPC()  # the default: one pass
+    ref.reset(Setup.for_vehicle(sc, 0))
+    ref.decide(0.0, x0)
+    np.testing.assert_array_equal(ref.plan_tau[0], plans[0])
+    for bad in (0, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="sqp_iterations"):
+            LQMPC(sqp_iterations=bad)

@@ -61,6 +61,7 @@ the straight-cruise linearisation, applied to the error expressed in the plan's 
 from __future__ import annotations
 
 import math
+import numbers
 import time
 
 import numpy as np
@@ -118,6 +119,12 @@ class LQMPC(Controller):
         the plain solve has not converged in :data:`reachmpc.lqmpc.qp.PLAIN_FIRST_ITERS`
         iterations), at every step, or never (the path before: plain ADMM to
         ``osqp_settings``' tolerance). docs/lqmpc.md, "The obstacle QP".
+    sqp_iterations : int
+        Linearise-solve passes per step (steps 4-6). 1 (default): the seed's one linearisation
+        along the nominal per step (sec. 2.3). ``n > 1``: each further pass re-linearises (2.4)
+        about the plan the previous pass returned and solves again (sequential QP), which
+        converges to the optimum of the nonlinear MPC problem over the same horizon: the
+        yardstick of how much the single linearisation costs (docs/design.md sec. 10.10).
     """
 
     name = "lqmpc"
@@ -126,7 +133,10 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted", polish="obstacles"):
+                 warm_start="shifted", polish="obstacles", sqp_iterations=1):
+        if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
+            raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
+        self.sqp_iterations = int(sqp_iterations)
         if not (len(u_bounds) == 2 and u_bounds[0] < u_bounds[1]):
             raise ValueError(f"u_bounds must be (low, high) with low < high, got {u_bounds!r}")
         for nm, val in (("v_max", v_max), ("slack_weight", slack_weight),
@@ -249,6 +259,10 @@ class LQMPC(Controller):
         fallback = None
         if since is None or since >= self.c_h:
             fallback, solve_info = self._solve(t, m, x0, tau_nom)
+            for _ in range(self.sqp_iterations - 1):  # sequential QP: about the plan just solved
+                if fallback is not None:
+                    break
+                fallback, solve_info = self._solve(t, m, x0, self.plan_tau.copy())
             info.update(solve_info)
             since = 0
         else:
