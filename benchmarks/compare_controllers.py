@@ -246,6 +246,9 @@ def _summary(runs):
     infos = [inf for r in runs for row in r[1][1:] for inf in row]
     out = {**_stats(st), "first_step_ms": float(max(r[0][0].max() for r in runs)), "steps": int(st.size),
            "repeats": len(runs), "collisions": int(sum(r[2] for r in runs))}
+    if runs[0][0].shape[1] > 1:  # vehicle 0 steps first each period, right after the simulator's work
+        out["p99_first_vehicle_ms"] = float(np.percentile(np.concatenate([r[0][1:, 0] for r in runs]), 99))
+        out["p99_other_vehicles_ms"] = float(np.percentile(np.concatenate([r[0][1:, 1:].ravel() for r in runs]), 99))
     solved = [(t, inf) for t, inf in zip(st, infos) if "t_solve_ms" in inf]
     if solved:
         out["phases"] = {k: _stats([inf[k] for _, inf in solved]) for k in LQ_PHASES}
@@ -386,6 +389,17 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
               + f"; OSQP iterations median {out['speed'][n]['lqmpc']['osqp_iters']['median']:.0f}")
 
 
+def _p99_split(rows) -> str:
+    """The reach-set p99 of the worst row split by stepping position: vehicle 0 steps first in every
+    period, right after the simulator has integrated every vehicle and run their lower layers."""
+    n, obst, r = max(rows, key=lambda x: x[2]["reachset"]["p99_ms"])
+    rs = r["reachset"]
+    if "p99_first_vehicle_ms" not in rs:
+        return ""
+    return (f" (n = {n}{', obstacle' if obst else ''}: vehicle 0, stepped first after the simulator's work, "
+            f"{rs['p99_first_vehicle_ms']:.3f} ms; the others {rs['p99_other_vehicles_ms']:.3f} ms)")
+
+
 def speed_goals(out, T, wall_s, quick):
     """Issue 10's speed goals, each with its figure (``met`` False where missed)."""
     sp, so = out["speed"], out["speed_obstacle"]
@@ -413,7 +427,7 @@ def speed_goals(out, T, wall_s, quick):
         ("reach-set median <= 0.1 ms per vehicle, with and without obstacle", rs_med <= 0.1,
          f"worst {rs_med:.3f} ms over n = {ns}"),
         ("reach-set p99 <= 0.3 ms per vehicle, with and without obstacle", rs_p99 <= 0.3,
-         f"worst {rs_p99:.3f} ms over n = {ns}"),
+         f"worst {rs_p99:.3f} ms over n = {ns}" + _p99_split(rows)),
         ("ratio of medians reach-set / LQ MPC <= 0.1 for every n", ratio <= 0.1, f"worst {ratio:.3f}"),
         (f"max controller step time below T = {T:g} s, every mission", shown and worst < 1e3 * T,
          f"{worst:.1f} ms ({covered})"),
