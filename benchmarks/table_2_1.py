@@ -93,8 +93,12 @@ def print_block(title, res, concl, ratios):
         print(f"  why {k} fails: {why}")
 
 
-def explain(res, concl) -> dict:
-    """Why each failing conclusion fails, from the cells: ``{id: text}``.
+def explain(res, concl, accounted: dict | None = None) -> dict:
+    """Why each failing conclusion fails, from the cells: ``{id: text}``; ``accounted`` (a dict,
+    filled when given): ``{id: bool}``, True where every failing noise level gets a reason from the
+    cells (3a: both delay rows within two standard errors of the undelayed C; 3b: the difference
+    within two standard errors of zero, or the stale-data row below instant communication), False
+    where the text only states the numbers.
 
     3a (prediction keeps C closer to the undelayed C): per failing noise level, the seed-paired
     differences of both delay rows from the undelayed C, and whether both are within two standard
@@ -106,11 +110,13 @@ def explain(res, concl) -> dict:
     happens to cancel another one (docs/design.md section 4: the steady lead an unseen mean
     current causes, against the stale neighbour seen about T behind)."""
     out = {}
+    acc = {} if accounted is None else accounted
     for c in concl:
         if c["holds"]:
             continue
+        acc[c["id"]] = False
         if c["id"] == "3a":
-            parts = []
+            parts, reasons = [], []
             for nz in NOISES:
                 key = f"{nz[0]:g},{nz[1]:g}"
                 try:
@@ -121,13 +127,15 @@ def explain(res, concl) -> dict:
                 if abs(dp["mean"]) < abs(dn["mean"]):
                     continue
                 flat = all(abs(d["mean"]) <= 2 * d["se"] for d in (dp, dn))
+                reasons.append(flat)
                 parts.append(f"({key}): C - C(no delay), paired: prediction {dp['mean']:+.1f} +- {dp['se']:.1f}, "
                              f"none {dn['mean']:+.1f} +- {dn['se']:.1f}"
                              + (" -> both within 2 standard errors of the undelayed C: the delay makes no "
                                 "measurable difference here" if flat else ""))
             out["3a"] = "; ".join(parts) or c["detail"]
+            acc["3a"] = bool(reasons) and all(reasons)
         elif c["id"] == "3b":
-            parts = []
+            parts, reasons = [], []
             for nz in NOISES:
                 key = f"{nz[0]:g},{nz[1]:g}"
                 pred, nop, ideal = (find_cell(res, r, nz) for r in ("delay", "delay-nopred", "ideal"))
@@ -138,8 +146,10 @@ def explain(res, concl) -> dict:
                 if pd and abs(pd["mean"]) <= 2 * pd["se"]:
                     parts.append(f"({key}): C(prediction) - C(none) = {sig} -> within 2 standard errors of 0: "
                                  "prediction makes no measurable difference here")
+                    reasons.append(True)
                     continue
                 bias = nop.mean() < ideal.mean()
+                reasons.append(bias)
                 parts.append(f"({key}): C(prediction) - C(none) = {sig}; C(instant communication) = "
                              f"{ideal.mean():.1f} {'>' if bias else '<='} C(no prediction) = {nop.mean():.1f}"
                              + (" -> the stale data beats exact, instant data: a bias, not information (under "
@@ -147,6 +157,7 @@ def explain(res, concl) -> dict:
                                 "back against the steady lead of the unseen mean current; docs/design.md "
                                 "section 4)" if bias else ""))
             out["3b"] = "; ".join(parts) or c["detail"]
+            acc["3b"] = bool(reasons) and all(reasons)
         else:
             out[c["id"]] = c["detail"]
     return out
@@ -223,14 +234,21 @@ def main(argv=None) -> int:
               f"{'  <- default' if lab == default.label else ''}")
     dflt = blocks[f"lqmpc {default.label}"]
     for b in blocks.values():
-        b["why"] = explain(b["results"], b["conclusions"])
+        b["why_accounted"] = {}
+        b["why"] = explain(b["results"], b["conclusions"], b["why_accounted"])
     settings = f"{n_seeds} seeds, {mission_s:g} s missions"
 
-    def five(b, who):
-        bad = [c["id"] for c in b["conclusions"] if not c["holds"]]
-        ok = not bad and len(b["conclusions"]) == 5
+    def five(b, who, or_explained=False):
+        """All five hold; with ``or_explained`` (the reach-set MPC's goal: "the same five
+        conclusions, or which fail and why") also met when :func:`explain` gives every failure a
+        reason from the cells (its ``accounted``), not only its numbers."""
+        concl = {c["id"]: c for c in b["conclusions"]}
+        bad = [k for k, c in concl.items() if not c["holds"]]
+        held = not bad and len(concl) == 5
+        explained = len(concl) == 5 and all(b["why_accounted"].get(k, False) for k in bad)
         why = "; ".join(f"{k}: {b['why'][k]}" for k in bad)
-        return ok, (f"{who}, {default.label}, {settings}: all five hold" if ok else
+        ok = held or (or_explained and explained)
+        return ok, (f"{who}, {default.label}, {settings}: all five hold" if held else
                     f"{who}, {default.label}, {settings}: {', '.join(bad)} fail -- {why}")
 
     def comm(b, who):
@@ -245,7 +263,7 @@ def main(argv=None) -> int:
     if "reachset" in args.controllers:
         rb = blocks[f"reachset {default.label}"]
         goals.append(("the reach-set MPC shows the same five conclusions (or which fail and why)",
-                      *five(rb, "reach-set MPC")))
+                      *five(rb, "reach-set MPC", or_explained=True)))
         goals.append(("C(no comm) / C(comm) >= 5 at every noise level, reach-set MPC (reported)", *comm(rb, "reach-set MPC")))
     goals = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]
     print("\nGoals:")
@@ -277,7 +295,8 @@ def main(argv=None) -> int:
                "reachset_conclusions": (blocks[f"reachset {default.label}"]["conclusions"]
                                         if "reachset" in args.controllers else None),
                "by_interpretation": {k: {"controller": b["controller"], "interpretation": b["interpretation"].label,
-                                         "conclusions": b["conclusions"], "ratios": b["ratios"], "why": b["why"]}
+                                         "conclusions": b["conclusions"], "ratios": b["ratios"], "why": b["why"],
+                                         "why_accounted": b["why_accounted"]}
                                      for k, b in blocks.items()},
                "ratios": dflt["ratios"], "ranking": ranking, "goals": goals, "step_time": speed}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -98,7 +98,7 @@ def test_update_runs_at_lower_priority_and_xla_threads_are_restored(table, monke
     import os
     import threading
 
-    from reachmpc.reachset import controller as rc
+    from reachmpc.reachset import background as rc
     from reachmpc.reachset.local_update import LocalUpdater
 
     real, seen = LocalUpdater.update, {}
