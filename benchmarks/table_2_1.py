@@ -96,13 +96,14 @@ def print_block(title, res, concl, ratios):
 def explain(res, concl, accounted: dict | None = None) -> dict:
     """Why each failing conclusion fails, from the cells: ``{id: text}``; ``accounted`` (a dict,
     filled when given): ``{id: bool}``, True where every failing noise level gets a reason from the
-    cells (3a: both delay rows within two standard errors of the undelayed C; 3b: the difference
-    within two standard errors of zero, or the stale-data row below instant communication), False
-    where the text only states the numbers.
+    cells (3a: both delay rows within two standard errors of the undelayed C, or of each other; 3b:
+    the difference within two standard errors of zero, or the stale-data row below instant
+    communication), False where the text only states the numbers.
 
     3a (prediction keeps C closer to the undelayed C): per failing noise level, the seed-paired
     differences of both delay rows from the undelayed C, and whether both are within two standard
-    errors of it (then the delay itself makes no measurable difference).
+    errors of it (then the delay itself makes no measurable difference) or of each other (then
+    which row is closer to the undelayed C is not measurable).
     3b (prediction lowers C under delay): per noise level where it fails, the seed-paired
     difference C(prediction) - C(no prediction) +- its standard error (within two standard errors
     of zero: no measurable difference) and C with instant communication. If the no-prediction row costs less than instant communication, the stale
@@ -127,11 +128,18 @@ def explain(res, concl, accounted: dict | None = None) -> dict:
                 if abs(dp["mean"]) < abs(dn["mean"]):
                     continue
                 flat = all(abs(d["mean"]) <= 2 * d["se"] for d in (dp, dn))
-                reasons.append(flat)
+                # the two delay rows against each other, paired: when they are within two standard
+                # errors, which of them is closer to the undelayed C is not measurable
+                dd = paired_difference(res, "delay", "delay-nopred", nz)
+                tie = abs(dd["mean"]) <= 2 * dd["se"]
+                reasons.append(flat or tie)
                 parts.append(f"({key}): C - C(no delay), paired: prediction {dp['mean']:+.1f} +- {dp['se']:.1f}, "
                              f"none {dn['mean']:+.1f} +- {dn['se']:.1f}"
                              + (" -> both within 2 standard errors of the undelayed C: the delay makes no "
-                                "measurable difference here" if flat else ""))
+                                "measurable difference here" if flat else
+                                f" -> the two delay rows differ by {dd['mean']:+.1f} +- {dd['se']:.1f} (paired), within "
+                                "2 standard errors: which is closer to the undelayed C is not measurable here"
+                                if tie else ""))
             out["3a"] = "; ".join(parts) or c["detail"]
             acc["3a"] = bool(reasons) and all(reasons)
         elif c["id"] == "3b":
