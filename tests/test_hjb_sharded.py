@@ -145,7 +145,9 @@ print(json.dumps({"cut": cut, "files": files, "index": [s["index"] for s in meta
 """
 
 
-@pytest.mark.parametrize("n_rows", [18, 17])
+# 17 rows: axis 0 does not split evenly over the 2 devices (the padding rows path); 18, the even split,
+# runs the same code without the padding and is kept for -m slow (13 s in a fresh process)
+@pytest.mark.parametrize("n_rows", [pytest.param(18, marks=pytest.mark.slow), 17])
 def test_sharded_checkpoint_is_written_per_shard_and_resumes_to_the_one_device_table(tmp_path, n_rows):
     """Issue 15 item 3: a solve on 2 devices checkpoints each device's block of V in its own file
     (no npz of the whole V), resumes from them, and ends at the one-device table; also when axis 0
