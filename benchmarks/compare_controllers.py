@@ -62,7 +62,7 @@ _jax_compilation_cache()
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.experiments import (  # noqa: E402
     METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, add_sweep_arguments, controller_id, expected_run_s,
-    run_cells, run_cells_many, run_key, run_tasks, sweep_options, table_cells)
+    mean_and_se, run_cells, run_cells_many, run_key, run_tasks, sweep_options, table_cells)
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
 from reachmpc.mission.reference import Formation  # noqa: E402
@@ -699,8 +699,7 @@ def main(argv=None):
         title = f"{ROW_TITLES[cell.row]} ({cell.noise[0]:g}, {cell.noise[1]:g})"
         vals = [a.mean(k) for k in METRICS] + [b.mean(k) for k in METRICS]
         print(title.ljust(44) + "".join(f"{v:>11.2f}" for v in vals) + f"{seed_vals[3] if seed_vals else float('nan'):>9.1f}")
-        d = np.asarray(b.metrics["C"].values) - np.asarray(a.metrics["C"].values)  # paired by seed
-        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        se = mean_and_se(np.subtract(b.metrics["C"].values, a.metrics["C"].values))[1]  # paired by seed
         wins.append((title, b.mean("C") <= a.mean("C"), b.mean("C"), a.mean("C"), se))
         out["cells"][label] = {"lqmpc": a.to_json(), "reachset": b.to_json(), "seed": seed_vals}
     lap("cells")

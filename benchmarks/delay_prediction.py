@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
-from reachmpc.sim.experiments import Cell, run_tasks  # noqa: E402
+from reachmpc.sim.experiments import Cell, mean_and_se, run_tasks  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 
@@ -91,8 +91,7 @@ KEYS = ("C", "TM", "FM", "CM", "nb_err_true_m", "nb_err_own_estimate_m", "nb_alo
 
 
 def paired(a, b):
-    d = np.subtract(a, b)
-    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+    return mean_and_se(np.subtract(a, b))
 
 
 def main(argv=None) -> int:

@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.lqmpc.controller import LQMPC  # noqa: E402
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
-from reachmpc.sim.experiments import run_cells_many, run_tasks, table_cells  # noqa: E402
+from reachmpc.sim.experiments import mean_and_se, run_cells_many, run_tasks, table_cells  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.simulate import simulate  # noqa: E402
 
@@ -84,9 +84,8 @@ def _mission_c(make, sc, seed):
 
 def paired(a, b) -> dict:
     """``b - a`` per seed: mean, standard error (NaN for one seed), relative mean."""
-    d = np.subtract(b, a)
-    se = float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.nan
-    return {"mean": float(d.mean()), "se": se, "pct": 100.0 * float(d.mean()) / float(np.mean(a))}
+    mean, se = mean_and_se(np.subtract(b, a))
+    return {"mean": mean, "se": se, "pct": 100.0 * mean / float(np.mean(a))}
 
 
 def main(argv=None):

@@ -521,6 +521,14 @@ def _get(results, row, noise, key="C"):
     return math.nan if v is None else v.mean(key)
 
 
+def mean_and_se(d) -> tuple[float, float]:
+    """Mean of the per-seed differences ``d`` and its standard error ``std(d, ddof=1) / sqrt(n)``
+    (NaN for one seed): the paired statistic every benchmark reports."""
+    d = np.asarray(d, float)
+    se = float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.nan
+    return float(np.mean(d)), se
+
+
 def paired_difference(results, row_a: str, row_b: str, noise, key: str = "C") -> dict:
     """``key`` of row ``row_a`` minus row ``row_b`` at ``noise``, paired by seed.
 
@@ -537,8 +545,8 @@ def paired_difference(results, row_a: str, row_b: str, noise, key: str = "C") ->
         raise ValueError(f"paired_difference: seeds differ ({list(a.seeds)} vs {list(b.seeds)}); "
                          "run both rows with the same seeds")
     d = np.subtract(a.metrics[key].values, b.metrics[key].values)
-    se = float(np.std(d, ddof=1) / math.sqrt(d.size)) if d.size > 1 else math.nan
-    return {"mean": float(np.mean(d)), "se": se, "n": int(d.size), "seeds": list(a.seeds),
+    mean, se = mean_and_se(d)
+    return {"mean": mean, "se": se, "n": int(d.size), "seeds": list(a.seeds),
             "values": [float(v) for v in d]}
 
 
