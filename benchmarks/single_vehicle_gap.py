@@ -1,7 +1,9 @@
 """Where the reach-set MPC loses to the LQ MPC without any formation (issue 9; docs/design.md 10.9).
 
 One vehicle on the side-by-side mission's slot (5 m off the path), no noise, started 0-3 m off its
-slot on a straight line and on the seed's sine. Beside the LQ MPC and the shipped reach-set MPC:
+slot on a straight line and on the seed's sine; and on its slot on the line under a steady water
+current of 0.1 m/s north and east that neither controller models (the biased cells' noise mean
+without its variance: where the biased cells' gap comes from, docs/design.md 10.11). Beside the LQ MPC and the shipped reach-set MPC:
 
 * ``reachset_refined``: the reach-set step with its chosen input refined continuously
   (``refine_iters=2``; the shipped candidates are constant over the step, so the refinement is
@@ -34,6 +36,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -57,10 +60,13 @@ from reachmpc.vehicle.frames import to_slot  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lq_optimality import FutureUnboxed, finish  # noqa: E402  (the LQ MPC boxed on its first input only)
 
-#: (label, reference kind, initial cross-track offset, m)
-CASES = (("line, 1 m off", "line", 1.0), ("line, 3 m off", "line", 3.0), ("sine, 1 m off", "sine", 1.0),
-         ("sine, 3 m off", "sine", 3.0), ("sine, on the slot", "sine", 0.0))
-QUICK_CASES = (CASES[0], CASES[3])
+#: m/s: the biased Table 2.1 cells' noise mean (0.1), as a steady current with no variance
+CURRENT = 0.1
+#: (label, reference kind, initial cross-track offset (m), unseen steady current (m/s, north and east))
+CASES = (("line, 1 m off", "line", 1.0, 0.0), ("line, 3 m off", "line", 3.0, 0.0), ("sine, 1 m off", "sine", 1.0, 0.0),
+         ("sine, 3 m off", "sine", 3.0, 0.0), ("sine, on the slot", "sine", 0.0, 0.0),
+         ("line, unseen current", "line", 0.0, CURRENT))
+QUICK_CASES = (CASES[0], CASES[3], CASES[5])
 #: the candidate family before session 8 (precompute/default.toml then): two segments of the 5 x 5
 #: box grid plus 21 x 9 constant fine offsets
 TWO_SEGMENTS = {"reach.segments": 2, "reach.levels": 5,
@@ -112,11 +118,15 @@ class SlotLQR(Controller):
         return self.low.command(t, state)
 
 
-def scenario(kind, offset, duration):
+def scenario(kind, offset, duration, current=0.0):
+    """The pair's vehicle 0 alone on its slot; ``current`` (m/s): the noise's mean with zero variance,
+    i.e. a steady water current of that speed north and east that no controller models (the Table
+    2.1 cells' noise enters as a random current, docs/design.md sec. 4)."""
     base = load_scenario(scenario_path("side_by_side"))
     return base.with_(formation=FormationSection(offsets=((0.0, -5.0),), edges=()), duration=float(duration),
                       reference=ReferenceSection(kind=kind, speed=base.reference.speed) if kind == "line"
-                      else base.reference, initial_error=(0.0, float(offset), 0.0))
+                      else base.reference, initial_error=(0.0, float(offset), 0.0),
+                      noise=replace(base.noise, mean=float(current), variance=0.0))
 
 
 def controllers(table, two_seg=None):
@@ -153,10 +163,11 @@ def main(argv=None):
     cases = QUICK_CASES if args.quick else CASES
     out = {"duration_s": duration, "table": str(table), "cases": {}}
     names = list(ctrls)
-    print(f"one vehicle, no noise, {duration:g} s, seed 0: C (2.3), and its excess over the LQ MPC")
+    print(f"one vehicle, no noise (the last case: a steady unseen current of {CURRENT:g} m/s north and east), "
+          f"{duration:g} s, seed 0: C (2.3), and its excess over the LQ MPC")
     print(f"{'case':<20}" + "".join(f"{n:>24}" for n in names))
-    for label, kind, off in cases:
-        sc = scenario(kind, off, duration)
+    for label, kind, off, cur in cases:
+        sc = scenario(kind, off, duration, cur)
         row = {}
         for n, make in ctrls.items():
             res = simulate(sc, make(sc), seed=0)
