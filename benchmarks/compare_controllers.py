@@ -644,7 +644,7 @@ def full6_goals(f6) -> list:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells, 60 s missions, small table (CI)")
+    ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 60 s missions, small table (CI)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes for the Table 2.1 cells")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
@@ -705,12 +705,12 @@ def main(argv=None):
     lap("cells")
 
     # --- the finite candidate set vs a continuous refinement (issue 9 item 3) ------------------
-    refine_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
-                   seeds, args.jobs, duration, res["reachset"], out)
+    # --quick: the first two cells (CI time); full: the communicating cells without delay
+    side_cells = cells[:2] if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)]
+    refine_section(table, vtabs, side_cells, seeds, args.jobs, duration, res["reachset"], out)
     lap("refinement")
 
-    value_read_section(table, vtabs, cells if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)],
-                       seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
+    value_read_section(table, vtabs, side_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
     lap("value_read")
 
     # --- obstacle and dropouts -----------------------------------------------------------------
@@ -722,7 +722,7 @@ def main(argv=None):
     for name in ("triangle_obstacle", "dropouts"):
         sc = load_scenario(scenario_path(name))
         if args.quick and name == "dropouts":
-            sc = sc.with_(duration=100.0)
+            sc = sc.with_(duration=60.0)
         mtasks += [(name, cname, make, sc) for cname, make in ctrls_m.items()]
     recs = run_tasks(mission, [(run_key(name, controller_id(make), 0, sc), (make, sc)) for name, _, make, sc in mtasks],
                      args.jobs, cost=expected_run_s, **{k: v for k, v in sweep.items() if k != "log"})

@@ -180,10 +180,10 @@ def reachset_factory(table):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 seeds, 40 s missions, short timing")
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 20 s missions, short timing")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 2)")
     ap.add_argument("--duration", type=float, default=None,
-                    help="mission length, s (default: the scenario's 200 s; quick 40 s)")
+                    help="mission length, s (default: the scenario's 200 s; quick 20 s)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
     ap.add_argument("--json", default=None, help="write every cell (mean, std, values) here")
     ap.add_argument("--no-speed", action="store_true", help="skip the step-time section")
@@ -211,7 +211,7 @@ def main(argv=None) -> int:
         ips.append(default)
     n_seeds = args.seeds or (2 if args.quick else 10)
     seeds = range(n_seeds)
-    duration = args.duration if args.duration is not None else 40.0 if args.quick else None
+    duration = args.duration if args.duration is not None else 20.0 if args.quick else None
     mission_s = duration if duration is not None else load_scenario(scenario_path("side_by_side")).duration
     progress = sys.stderr.isatty() or bool(os.environ.get("TQDM"))
     t0 = time.perf_counter()
