@@ -3,7 +3,8 @@
 One vehicle on the side-by-side mission's slot (5 m off the path), no noise, started 0-3 m off its
 slot on a straight line and on the seed's sine; and on its slot on the line under a steady water
 current of 0.1 m/s north and east that neither controller models (the biased cells' noise mean
-without its variance: where the biased cells' gap comes from, docs/design.md 10.11). Beside the LQ MPC and the shipped reach-set MPC:
+without its variance: where the biased cells' gap comes from, docs/design.md 10.11). Beside the LQ
+MPC and the shipped reach-set MPC:
 
 * ``reachset_refined``: the reach-set step with its chosen input refined continuously
   (``refine_iters=2``; the shipped candidates are constant over the step, so the refinement is
@@ -145,7 +146,7 @@ def controllers(table, two_seg=None):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 cases, 20 s, no two-segment table (CI)")
+    ap.add_argument("--quick", action="store_true", help="3 cases (line 1 m, sine 3 m, the current), 20 s, no two-segment table (CI)")
     ap.add_argument("--duration", type=float, default=None, help="mission length, s (default 60, quick 20)")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="the shipped default table (built when missing)")
     ap.add_argument("--json", default=None, help="write every number here")
