@@ -644,7 +644,8 @@ def full6_goals(f6) -> list:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 60 s missions, small table (CI)")
+    ap.add_argument("--quick", action="store_true",
+                    help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 60 s missions (CI)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes for the Table 2.1 cells")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
@@ -706,11 +707,11 @@ def main(argv=None):
 
     # --- the finite candidate set vs a continuous refinement (issue 9 item 3) ------------------
     # --quick: the first two cells (CI time); full: the communicating cells without delay
-    side_cells = cells[:2] if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)]
-    refine_section(table, vtabs, side_cells, seeds, args.jobs, duration, res["reachset"], out)
+    variant_cells = cells[:2] if args.quick else [c for c in cells if c.row == "ideal" or c.noise == (0, 0)]
+    refine_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], out)
     lap("refinement")
 
-    value_read_section(table, vtabs, side_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
+    value_read_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
     lap("value_read")
 
     # --- obstacle and dropouts -----------------------------------------------------------------

@@ -146,7 +146,8 @@ def controllers(table, two_seg=None):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="3 cases (line 1 m, sine 3 m, the current), 20 s, no two-segment table (CI)")
+    ap.add_argument("--quick", action="store_true",
+                    help="3 cases (line 1 m, sine 3 m, the current), 20 s, no two-segment table (CI)")
     ap.add_argument("--duration", type=float, default=None, help="mission length, s (default 60, quick 20)")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="the shipped default table (built when missing)")
     ap.add_argument("--json", default=None, help="write every number here")
