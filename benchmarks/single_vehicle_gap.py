@@ -35,6 +35,7 @@ Prints C (2.3) per case and controller and its excess over the LQ MPC.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from dataclasses import replace
@@ -63,11 +64,13 @@ from lq_optimality import FutureUnboxed, finish  # noqa: E402  (the LQ MPC boxed
 
 #: m/s: the biased Table 2.1 cells' noise mean (0.1), as a steady current with no variance
 CURRENT = 0.1
-#: (label, reference kind, initial cross-track offset (m), unseen steady current (m/s, north and east))
-CASES = (("line, 1 m off", "line", 1.0, 0.0), ("line, 3 m off", "line", 3.0, 0.0), ("sine, 1 m off", "sine", 1.0, 0.0),
-         ("sine, 3 m off", "sine", 3.0, 0.0), ("sine, on the slot", "sine", 0.0, 0.0),
-         ("line, unseen current", "line", 0.0, CURRENT))
-QUICK_CASES = (CASES[0], CASES[3], CASES[5])
+#: (label, reference kind, initial cross-track offset (m), steady current (m/s, north and east), whether
+#: the controllers know it (the scenario's ``current``) or not (the noise's mean))
+CASES = (("line, 1 m off", "line", 1.0, 0.0, False), ("line, 3 m off", "line", 3.0, 0.0, False),
+         ("sine, 1 m off", "sine", 1.0, 0.0, False), ("sine, 3 m off", "sine", 3.0, 0.0, False),
+         ("sine, on the slot", "sine", 0.0, 0.0, False), ("line, unseen current", "line", 0.0, CURRENT, False),
+         ("line, known current", "line", 0.0, CURRENT, True))
+QUICK_CASES = (CASES[0], CASES[3], CASES[5], CASES[6])
 #: the candidate family before session 8 (precompute/default.toml then): two segments of the 5 x 5
 #: box grid plus 21 x 9 constant fine offsets
 TWO_SEGMENTS = {"reach.segments": 2, "reach.levels": 5,
@@ -110,8 +113,14 @@ class SlotLQR(Controller):
         k = sample_index(t, self.T)
         s0, s1 = self.x_ref[k, i], self.x_ref[k + 1, i]
         e = to_slot(state[None], s0)[0]
-        x = np.array([e[0], e[1], e[2], state[3] - s0[3], state[4] - s0[4], state[5] - s0[5]])
-        tau = np.clip(self.tau_ref[k, i] - self._gain(s1[3], s1[5]) @ x, p.tau_lb, p.tau_ub)
+        # a known water current: about the crab that holds the slot (heading offset psi_c, water
+        # speed u_eq, its trim thrust), as the reach-set MPC's read (ReachSetController._current_shift)
+        c = np.asarray(self.setup.scenario.current, float)
+        da, dc = math.cos(s0[2]) * c[0] + math.sin(s0[2]) * c[1], -math.sin(s0[2]) * c[0] + math.cos(s0[2]) * c[1]
+        psi_c, u_eq = math.atan2(-dc, s0[3] - da), math.hypot(s0[3] - da, dc)
+        x = np.array([e[0], e[1], e[2] - psi_c, state[3] - u_eq, state[4] - s0[4], state[5] - s0[5]])
+        ff = self.tau_ref[k, i] + np.array([p.trim_thrust(u_eq) - p.trim_thrust(s0[3]), 0.0])
+        tau = np.clip(ff - self._gain(s1[3], s1[5]) @ x, p.tau_lb, p.tau_ub)
         self.low.plan(t, state, tau[None])
         return Decision(tau=tau)
 
@@ -119,15 +128,18 @@ class SlotLQR(Controller):
         return self.low.command(t, state)
 
 
-def scenario(kind, offset, duration, current=0.0):
-    """The pair's vehicle 0 alone on its slot; ``current`` (m/s): the noise's mean with zero variance,
-    i.e. a steady water current of that speed north and east that no controller models (the Table
-    2.1 cells' noise enters as a random current, docs/design.md sec. 4)."""
+def scenario(kind, offset, duration, current=0.0, known=False):
+    """The pair's vehicle 0 alone on its slot; ``current`` (m/s, north and east): with ``known``
+    the scenario's water current, which both controllers' models carry; without, the noise's mean
+    with zero variance, i.e. a steady water current that no controller models (the Table 2.1
+    cells' noise enters as a random current, docs/design.md sec. 4)."""
     base = load_scenario(scenario_path("side_by_side"))
+    c = float(current)
     return base.with_(formation=FormationSection(offsets=((0.0, -5.0),), edges=()), duration=float(duration),
                       reference=ReferenceSection(kind=kind, speed=base.reference.speed) if kind == "line"
                       else base.reference, initial_error=(0.0, float(offset), 0.0),
-                      noise=replace(base.noise, mean=float(current), variance=0.0))
+                      noise=replace(base.noise, mean=0.0 if known else c, variance=0.0),
+                      current=(c, c) if known else (0.0, 0.0))
 
 
 def controllers(table, two_seg=None):
@@ -147,7 +159,7 @@ def controllers(table, two_seg=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
-                    help="3 cases (line 1 m, sine 3 m, the current), 20 s, no two-segment table (CI)")
+                    help="4 cases (line 1 m, sine 3 m, the two currents), 20 s, no two-segment table (CI)")
     ap.add_argument("--duration", type=float, default=None, help="mission length, s (default 60, quick 20)")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="the shipped default table (built when missing)")
     ap.add_argument("--json", default=None, help="write every number here")
@@ -165,11 +177,11 @@ def main(argv=None):
     cases = QUICK_CASES if args.quick else CASES
     out = {"duration_s": duration, "table": str(table), "cases": {}}
     names = list(ctrls)
-    print(f"one vehicle, no noise (the last case: a steady unseen current of {CURRENT:g} m/s north and east), "
+    print(f"one vehicle, no noise (the last cases: a steady current of {CURRENT:g} m/s north and east, unseen / known), "
           f"{duration:g} s, seed 0: C (2.3), and its excess over the LQ MPC")
     print(f"{'case':<20}" + "".join(f"{n:>24}" for n in names))
-    for label, kind, off, cur in cases:
-        sc = scenario(kind, off, duration, cur)
+    for label, kind, off, cur, known in cases:
+        sc = scenario(kind, off, duration, cur, known)
         row = {}
         for n, make in ctrls.items():
             res = simulate(sc, make(sc), seed=0)

@@ -18,10 +18,10 @@ def table(tmp_path_factory):
     return OnlineTable.from_tables(build_small_table(tmp_path_factory.mktemp("tables") / "small"))
 
 
-def _forced_lq_cost(Phi, Psi, Qd, Rd, x0, g):
+def _forced_lq_cost(Phi, Psi, Qd, Rd, x0, g, delta=None):
     """Optimal cost of ``sum_(j=1..M) x_j' Qd x_j + sum_(j<M) w_j' Rd w_j``, ``x_(j+1) = Phi x_j +
     Psi w_j + g_j``, by one dense least-squares problem over the M inputs (independent of the
-    recursion in reachmpc.reachset.preview)."""
+    recursion in reachmpc.reachset.preview); ``delta``: every input weighed as ``w_j + delta``."""
     M, n, m = len(g), Phi.shape[0], Psi.shape[1]
     # x_j = Phi^j x0 + sum_(i<j) Phi^(j-1-i) (Psi w_i + g_i), j = 1..M
     pw = [np.eye(n)]
@@ -35,7 +35,8 @@ def _forced_lq_cost(Phi, Psi, Qd, Rd, x0, g):
     Lq = np.linalg.cholesky(np.kron(np.eye(M), Qd)).T
     Lr = np.linalg.cholesky(np.kron(np.eye(M), Rd)).T
     G = np.vstack([Lq @ Su, Lr])
-    h = np.concatenate([-Lq @ Sx, np.zeros(M * m)])
+    d = np.zeros(M * m) if delta is None else np.tile(delta, M)
+    h = np.concatenate([-Lq @ Sx, -Lr @ d])
     w = np.linalg.lstsq(G, h, rcond=None)[0]
     return float(np.sum((G @ w - h) ** 2))
 
@@ -61,6 +62,33 @@ def test_linear_term_is_the_forced_lq_optimum(table):
     for x in rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05], size=(3, 6)):
         d = (_forced_lq_cost(Phi, Psi, Qd, Rd, x, g) - c0) - _forced_lq_cost(Phi, Psi, Qd, Rd, x, 0 * g)
         assert d == pytest.approx(2.0 * q @ x, rel=1e-6, abs=1e-9)
+
+
+def test_effort_gains_are_the_offset_lq_optimum(table):
+    """With every period's effort weighed about an input ``Delta`` off the trim, the x-dependent
+    part of the optimal cost is ``2 (G Delta)' x`` with ``G`` of :func:`effort_gains`, checked
+    against the dense least-squares solve (a 1 % error in ``G`` fails)."""
+    import scipy.linalg
+
+    from reachmpc.reachset.preview import effort_gains
+
+    spec, T, steps, U, om = table.spec, 0.5, 8, 1.0, 0.0
+    six = PROBLEMS["full6"].build(spec.params(), U, tuple(spec.Q), spec.R, 0.0)
+    A, B = lc.linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, om]), om)
+    blk = np.zeros((8, 8))
+    blk[:6, :6], blk[:6, 6:] = A, B
+    E = scipy.linalg.expm(blk * T)
+    Phi, Psi = E[:6, :6], E[:6, 6:]
+    Qd, Rd = T * lc.state_weight(six) + 1e-12 * np.eye(6), T * np.diag(six.R)
+    delta = np.array([-0.66, 0.3])
+    q = effort_gains(spec, U, om, T, steps) @ delta
+    g0 = np.zeros((steps, 6))
+    c0 = _forced_lq_cost(Phi, Psi, Qd, Rd, np.zeros(6), g0, delta)
+    rng = np.random.default_rng(4)
+    for x in rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05], size=(3, 6)):
+        d = (_forced_lq_cost(Phi, Psi, Qd, Rd, x, g0, delta) - c0) - _forced_lq_cost(Phi, Psi, Qd, Rd, x, g0)
+        assert d == pytest.approx(2.0 * q @ x, rel=1e-6, abs=1e-9)
+        assert abs(d - 2.02 * q @ x) > 1e-3 * abs(d)
 
 
 def test_defects_vanish_on_a_line_and_carry_the_leg_end_jump():

@@ -260,3 +260,27 @@ def test_water_current_is_held_without_a_standing_offset(table):
         J2, _ = c.candidate_costs(t, x, world)
         assert np.max(np.abs(J1 - J2)) < 1e-9 * max(1.0, np.abs(J2).max())
         np.testing.assert_allclose(w1, world, atol=1e-12)
+
+
+def test_known_current_effort_offset_holds_the_slot_as_the_lq_mpc(table, monkeypatch):
+    """Docs/design.md 7.4, "The effort offset": a known current along the track lowers the thrust
+    that holds the slot below the reference's feed-forward, about which the effort is weighed.
+    Weighed over the step's first period only, a little more thrust always looks cheaper and the
+    vehicle settles ahead of its slot (the default table: 0.092 m); with the offset's linear term
+    in the value over the horizon it settles where the LQ MPC does (the LQ MPC's QP carries the
+    same effort over its whole horizon), and without that term measurably further ahead."""
+    from reachmpc.lqmpc.controller import LQMPC
+    from reachmpc.vehicle.frames import to_slot
+
+    sc = line_scenario(current=[0.15, 0.0], duration=60.0)
+
+    def along(res):
+        e = to_slot(res.x[:, 0], res.x_ref[:, 0])
+        return float(e[res.t >= 40.0, 0].mean())
+
+    lq = along(simulate(sc, lambda i: LQMPC()))
+    rs = along(simulate(sc, lambda i: ReachSetController(table)))
+    monkeypatch.setattr(ReachSetController, "_effort_offset_reset", lambda self, slots, steps: None)
+    off = along(simulate(sc, lambda i: ReachSetController(table)))
+    assert abs(rs - lq) < 0.02, (rs, lq)
+    assert off - lq > 2.0 * abs(rs - lq) + 0.02, (off, rs, lq)

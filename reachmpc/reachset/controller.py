@@ -223,6 +223,12 @@ class ReachSetController(Controller):
         self._msg_t = None
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
+        # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
+        # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
+        c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
+        self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._has_drift = bool(self._drift.any())
+        self._zero2 = np.zeros(2)
         self.ref_times, x_given, self.tau_ref = sc.sampled_reference
         self.x_ref = self._turn_sway(x_given)
         self._preview_reset(x_given)
@@ -269,12 +275,6 @@ class ReachSetController(Controller):
         self._et, self._neg_coef = np.empty((nn, 2)), np.ascontiguousarray(-self.mode_coef)
         self._box = [(tb.state_cols[a], float(tb.lo[a]), float(tb.hi[a])) for a in range(tb.ndim) if not tb.periodic[a]]
         self._tau_box = (float(p.tau_lb[0]), float(p.tau_ub[0]), float(p.tau_lb[1]), float(p.tau_ub[1]))
-        # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
-        # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
-        c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
-        self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
-        self._has_drift = bool(self._drift.any())
-        self._zero2 = np.zeros(2)
         # obstacle rejection looks ahead by the time to turn a quarter circle at the yaw-rate limit
         self.lookahead = (0.5 * math.pi / p.r_max) if (self.obstacle_lookahead and p.r_max > 0) else 0.0
         self._nbr_k = {}  # neighbour -> candidate nearest its shared plan (matched once per message)
@@ -517,13 +517,17 @@ class ReachSetController(Controller):
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
         self._pvq = np.zeros(8)
-        if not (self.preview and self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
+        self._eo_proj, self._eo_G = None, {}
+        if not (self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
+            return
+        members = [self.setup.index] + list(self.nbrs)
+        self._effort_offset_reset(x_given[:, members], int(round(spec.horizon / self.T)))
+        if not self.preview:
             return
         from reachmpc.reachset.preview import reference_defects
 
         sc = self.setup.scenario
         self._pv_steps = int(round(spec.horizon / self.T))
-        members = [self.setup.index] + list(self.nbrs)
         # of the reference as the path gives it (``x_given``, without _turn_sway's steady sway):
         # started at the steady sway, the defects would carry its jumps at every change of turn
         # rate, which a vehicle's sway follows over seconds (measured worse, design sec. 10.9)
@@ -546,6 +550,51 @@ class ReachSetController(Controller):
         win = np.lib.stride_tricks.sliding_window_view(proj, steps, axis=1)  # (M, K + 1, 6, steps)
         self._pv_proj = np.ascontiguousarray(win[:, :K].transpose(1, 0, 3, 2).reshape(K, M, steps * 6))
         self._pv_N = {}
+
+    def _effort_offset_reset(self, slots, steps):
+        """Docs/design.md 7.4, "The effort offset": under a known water current the thrust that
+        holds a slot, ``tau_eq = trim(u_eq)`` at the crab's water speed ``u_eq = U + du_c``
+        (:meth:`_current_shift`), is not the reference's feed-forward ``tau_ref``, about which every
+        period's effort is weighed. The offset ``Delta = tau_eq - tau_ref`` (its current-induced part
+        ``trim(U + du_c) - trim(U)``, surge only: the yaw moment that holds a crab is zero) adds the
+        linear term ``G Delta`` (:func:`reachmpc.reachset.preview.effort_gains`) to the value over
+        the horizon; without it the step weighs the offset over its first period only, and a
+        little more thrust than the equilibrium's always looks cheaper (a single vehicle settled
+        0.092 m ahead of its slot, where the LQ MPC, which weighs it over its horizon, holds the
+        slot). Per sample and mode, the members' offsets projected as the preview's defects
+        (``P_ii (Delta_i + sum_b coef_b Delta_b)``); ``None`` without a current."""
+        if not self._has_drift:
+            return
+        d = self._drift / self.T
+        c, s = np.cos(slots[..., 2]), np.sin(slots[..., 2])
+        da, dc = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        U = slots[..., 3]
+        u_eq = np.hypot(U - da, dc)
+        delta = np.zeros(slots.shape[:2] + (2,))
+        delta[..., 0] = self.params.trim_thrust(u_eq) - self.params.trim_thrust(U)
+        M = len(self.mode_tables)
+        proj = np.zeros((len(slots), M, 2))
+        for m in range(M):
+            dm = delta[:, 0].copy()
+            for b in range(len(self.nbrs)):
+                dm += self.mode_coef[m, b] * delta[:, 1 + b]
+            proj[:, m] = self.mode_scale[m] * dm
+        self._eo_proj = proj.reshape(len(slots), M * 2)
+        self._eo_steps = int(steps)
+
+    def _eo_gains(self, U, W):
+        """Every mode's effort-offset gains (:func:`reachmpc.reachset.preview.effort_gains`) at the
+        slot motion ``(U, W)``, side by side ``(6, M * 2)``, cached as :meth:`_pv_gains`."""
+        from reachmpc.reachset.lqr_core import SPEED_STEP, TURN_STEP
+
+        key = (self._g, round(U / SPEED_STEP), round(W / TURN_STEP))
+        G = self._eo_G.get(key)
+        if G is None:
+            from reachmpc.reachset.preview import effort_gains
+
+            G = self._eo_G[key] = np.ascontiguousarray(np.concatenate(
+                [effort_gains(t.spec, U, W, self.T, self._eo_steps) for t in self._cur_tables], axis=1))
+        return G
 
     def _pv_gains(self, U, W):
         """Every mode's preview gains (:func:`reachmpc.reachset.preview.preview_gains`) at the slot
@@ -582,6 +631,8 @@ class ReachSetController(Controller):
             self._cores(s1)
             if self._pv_steps:
                 self._pv_gains(float(s1[3]), float(s1[5]))
+            if self._eo_proj is not None:
+                self._eo_gains(float(s1[3]), float(s1[5]))
         self._core_last = (-1, math.nan, math.nan, None)
 
     def _preview_q(self, k_ref):
@@ -593,12 +644,17 @@ class ReachSetController(Controller):
         ``active`` 0 where no defect lies within the horizon (a straight line: the step without
         preview, bit for bit)."""
         pvq = self._pvq
-        if not self._pv_steps or k_ref + 1 >= len(self._pv_active) or not self._pv_active[k_ref]:
+        pv = bool(self._pv_steps) and k_ref + 1 < len(self._pv_active) and bool(self._pv_active[k_ref])
+        eo = self._eo_proj is not None and k_ref + 1 < len(self._eo_proj)
+        if not (pv or eo):
             pvq[0] = 0.0
             return pvq
         s1 = self.x_ref[k_ref + 1, self.setup.index]
         U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
-        q = (2.0 * self.beta) * (self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1))
+        q = self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1) if pv else np.zeros(6)
+        if eo:  # the known current's effort offset (_effort_offset_reset)
+            q = q + self._eo_gains(U, W) @ self._eo_proj[k_ref + 1]
+        q *= 2.0 * self.beta
         pvq[0] = 1.0
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W

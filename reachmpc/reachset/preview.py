@@ -91,6 +91,34 @@ def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndar
     return N
 
 
+def effort_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndarray:
+    """``G (6, 2)``: the linear term ``q = G Delta`` of the ``steps``-period value when every
+    period's effort is weighed about an input ``Delta`` off the linearisation's trim,
+    ``(w_j + Delta)' R_d (w_j + Delta)`` (docs/design.md 7.4, "The effort offset": a known water
+    current moves the thrust that holds the slot away from the reference's feed-forward). From the
+    backward recursion of :func:`discrete_recursion` (``S_m``, ``K_m``, ``A_m = Phi - Psi K_m``):
+
+        q_m = A_m' q_(m-1) - K_m' R_d Delta,   q_0 = 0
+
+    (the input's own offset terms cancel, ``A_m' S_m Psi = K_m' R_d``). Same linearisation and
+    cache key as :func:`preview_gains`."""
+    U, omega = slot_motion(spec, U, omega)
+    key = ("effort", spec.config_digest, tuple(spec.Q), tuple(spec.R), spec.vehicle, U, omega, float(T), int(steps))
+    G = _GAINS.get(key)
+    if G is not None:
+        return G
+    six, A, B = slot_model(spec, U, omega)
+    Phi, Psi, _ = zoh(A, B, np.zeros(A.shape[0]), T)
+    Rd = T * np.diag(six.R)
+    K, _ = discrete_recursion(Phi, Psi, T * state_weight(six), Rd, steps)
+    G = np.zeros((A.shape[0], B.shape[1]))
+    for m in range(int(steps)):  # m + 1 periods to go
+        G = (Phi - Psi @ K[m]).T @ G - K[m].T @ Rd
+    G.setflags(write=False)
+    _GAINS[key] = G
+    return G
+
+
 def linear_term(N, defects) -> np.ndarray:
     """``q = sum_j N_j g_j`` over the defects ``(J, 6)`` of the periods after ``t + Delta`` (at
     most ``len(N)``)."""
