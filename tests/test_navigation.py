@@ -168,6 +168,8 @@ def test_acceleration_noise_held_or_white_changes_the_velocities():
     ({"navigation": {"kind": "gps"}}, "navigation.kind"),
     ({"navigation": {"fix_period": 0.07}}, "navigation.fix_period"),
     ({"navigation": {"fix_std": -1.0}}, "navigation.fix_std"),
+    ({"navigation": {"estimate_current": True}}, "navigation.estimate_current"),
+    ({"navigation": {"kind": "acoustic_fix", "current_time_constant": 0.0}}, "navigation.current_time_constant"),
 ])
 def test_bad_navigation_and_noise_keys_are_refused(data, match):
     with pytest.raises(ConfigError, match=match):
@@ -210,9 +212,12 @@ def test_ratio_comparison_is_zero_on_the_seeds_own_table():
     assert ratio_comparison(doubled)["comm"]["0,0.25"]["log10_error"] == pytest.approx(np.log10(2.0))
 
 
-@pytest.mark.parametrize("nav,mode,predict", [("acoustic_fix", "delay", True), ("acoustic_fix", "delay", False),
-                                              ("acoustic_fix", "none", True), ("dead_reckoning", "ideal", True)])
-def test_compiled_navigation_bit_identical_to_the_numpy_statement(monkeypatch, nav, mode, predict):
+@pytest.mark.parametrize("nav,mode,predict,est", [("acoustic_fix", "delay", True, False),
+                                                  ("acoustic_fix", "delay", False, False),
+                                                  ("acoustic_fix", "none", True, False),
+                                                  ("dead_reckoning", "ideal", True, False),
+                                                  ("acoustic_fix", "delay", True, True)])
+def test_compiled_navigation_bit_identical_to_the_numpy_statement(monkeypatch, nav, mode, predict, est):
     """Navigation.propagate (compiled dead reckoning and estimate, the fix channel polled only
     when something can arrive) equals propagate_reference (the NumPy statements) bit for bit:
     the whole closed loop, the estimate errors and the fix counts, under a random current, a
@@ -224,7 +229,7 @@ def test_compiled_navigation_bit_identical_to_the_numpy_statement(monkeypatch, n
 
     sc = scenario(nav, mode=mode, mean=0.05, variance=0.02, hold="step", duration=30.0, fix_std=0.3)
     sc = sc.with_(channel=replace(sc.channel, jitter_std=0.07, loss=LossSection(kind="bernoulli", p=0.3)),
-                  navigation=replace(sc.navigation, predict=predict))
+                  navigation=replace(sc.navigation, predict=predict, estimate_current=est))
     assert isinstance(sc.channel, ChannelSection)
     fast = simulate(sc, lambda i: SlotTracker(), seed=11)
     monkeypatch.setattr(Navigation, "propagate", Navigation.propagate_reference)
@@ -235,3 +240,58 @@ def test_compiled_navigation_bit_identical_to_the_numpy_statement(monkeypatch, n
     if nav == "acoustic_fix" and mode != "none":
         assert 0 < fast.navigation["fixes_used"] < fast.navigation["fixes_sent"]  # some fixes lost
         assert fast.navigation["max_error_m"] > 0.0
+
+
+class CurrentSpy(Spy):
+    """A :class:`Spy` that also records the current it is given (Controller.set_current)."""
+
+    def reset(self, setup):
+        super().reset(setup)
+        self.currents = []
+
+    def step(self, t, state, inbox, obstacles=()):
+        self.currents.append((t, self.current))
+        return super().step(t, state, inbox, obstacles)
+
+
+def test_current_estimate_converges_geometrically_to_an_unseen_steady_current():
+    """Exact fixes every period without delay, an unseen steady current ``w``: each fix's
+    innovation is ``(w - c_hat) Delta`` (the dead reckoning integrated ``c_hat`` since the last
+    fix), so the estimate the controller is given at step ``m`` is ``w (1 - (1 - alpha)^m)``,
+    ``alpha = Delta / tau_c`` (navigation module docstring), to rounding; and the position
+    estimate error shrinks with it."""
+    tau_c = 5.0
+    sc = scenario("acoustic_fix", mean=DRIFT, duration=30.0, estimate_current=True, current_time_constant=tau_c)
+    spies = [CurrentSpy(), CurrentSpy()]
+    res = simulate(sc, spies)
+    alpha = sc.mpc.T / tau_c
+    for spy in spies:
+        assert len(spy.currents) == round(sc.duration / sc.mpc.T)
+        for t, c in spy.currents:
+            m = round(t / sc.mpc.T)
+            np.testing.assert_allclose(c, DRIFT * (1.0 - (1.0 - alpha) ** m) * np.ones(2), atol=1e-9)
+    off = simulate(scenario("acoustic_fix", mean=DRIFT, duration=30.0), lambda i: SlotTracker())
+    assert res.navigation["rms_error_m"] < 0.5 * off.navigation["rms_error_m"]
+
+
+def test_current_estimate_without_noise_stays_zero():
+    """Nothing unseen moves the vehicles: every innovation is zero (to rounding), the estimate
+    stays zero, and the closed loop is the one without estimation."""
+    spies = [CurrentSpy(), CurrentSpy()]
+    res = simulate(scenario("acoustic_fix", mode="delay", estimate_current=True), spies)
+    plain = simulate(scenario("acoustic_fix", mode="delay"), lambda i: SlotTracker())
+    assert max(abs(v) for spy in spies for _, c in spy.currents for v in c) < 1e-9
+    np.testing.assert_allclose(res.x, plain.x, atol=1e-8)
+
+
+def test_set_current_refuses_bad_values_naming_them():
+    from reachmpc.control.validation import ControllerInputError
+    from reachmpc.control.interface import Setup
+
+    spy = Spy()
+    spy.reset(Setup.for_vehicle(scenario(), 0))
+    for bad in ([np.nan, 0.0], [1.0], "north"):
+        with pytest.raises(ControllerInputError, match="set_current expects two finite numbers"):
+            spy.set_current(bad)
+    spy.set_current((0.1, -0.2))
+    assert spy.current == (0.1, -0.2)

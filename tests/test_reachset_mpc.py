@@ -284,3 +284,25 @@ def test_known_current_effort_offset_holds_the_slot_as_the_lq_mpc(table, monkeyp
     off = along(simulate(sc, lambda i: ReachSetController(table)))
     assert abs(rs - lq) < 0.02, (rs, lq)
     assert off - lq > 2.0 * abs(rs - lq) + 0.02, (off, rs, lq)
+
+
+def test_estimated_current_removes_the_standing_offset_of_both_mpcs(table):
+    """An unseen steady current of 0.1 m/s north and east (the biased Table 2.1 cells' noise mean,
+    no variance), acoustic fixes every period: without an estimate both MPCs settle about 0.3 m
+    ahead of and 0.45 m beside the slot (no disturbance state); with ``[navigation]
+    estimate_current`` the fixes' innovations estimate it, both controllers' models carry it
+    (Controller.set_current), and the offset goes (offset-free MPC)."""
+    from reachmpc.lqmpc.controller import LQMPC
+    from reachmpc.vehicle.frames import to_slot
+
+    def offset(est, make):
+        sc = line_scenario(duration=60.0, noise={"mean": 0.1, "variance": 0.0, "entry": "velocity"},
+                           channel={"mode": "ideal"},
+                           navigation={"kind": "acoustic_fix", "estimate_current": est, "current_time_constant": 8.0})
+        res = simulate(sc, lambda i: make())
+        e = to_slot(res.x[:, 0], res.x_ref[:, 0])[res.t >= 45.0]
+        return float(np.hypot(e[:, 0].mean(), e[:, 1].mean()))
+
+    for make in (LQMPC, lambda: ReachSetController(table)):
+        off, on = offset(False, make), offset(True, make)
+        assert off > 0.3 and on < 0.05, (off, on)

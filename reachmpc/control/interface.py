@@ -276,6 +276,30 @@ class Controller(ABC):
         self._safe_hold = None
         self.message_drops = Counter()  # reason -> messages dropped at the boundary
         self.inner_fallbacks = 0
+        #: the water current the controller's models carry, m/s NED (:meth:`set_current`)
+        self.current = tuple(float(c) for c in setup.scenario.current)
+
+    def set_current(self, current) -> None:
+        """The water current ``(c_N, c_E)`` m/s the vehicle's navigation estimates now: the
+        scenario's known current plus the estimate of what the sensors do not see
+        (``[navigation] estimate_current``, reachmpc/sim/navigation.py). The controller's models
+        carry it from the next :meth:`decide` on. Two finite numbers, else
+        :class:`ControllerInputError` naming the value. Kept in ``self.current``; a subclass whose
+        models carry the current updates them in :meth:`_current_changed` (called only on a change)."""
+        try:
+            c = tuple(float(v) for v in np.asarray(current, dtype=float).reshape(-1))
+        except (TypeError, ValueError):
+            c = ()
+        if len(c) != 2 or not all(math.isfinite(v) for v in c):
+            raise ControllerInputError(f"{self.name}: set_current expects two finite numbers (m/s north, east), "
+                                       f"got {current!r}", reason="invalid_current")
+        if c != getattr(self, "current", None):
+            self.current = c
+            self._current_changed(c)
+
+    def _current_changed(self, current: tuple) -> None:
+        """Hook of :meth:`set_current`: the models' current changed to ``current`` (default: none
+        to update)."""
 
     # -- the validated boundary (template method) -------------------------------------------
     def decide(self, t, state, inbox=(), obstacles=(), *, strict: bool | None = None) -> Decision:

@@ -209,6 +209,13 @@ class LQMPC(Controller):
         self._z = self._y = None  # last QP solution (deviations) for the shifted warm start
         self._sides = np.zeros((self.nV, self.nO), int)  # passing sides, 0 = not chosen yet
 
+    def _current_changed(self, current):
+        """:meth:`Controller.set_current`: the nominal rollout and its linearisation (each step),
+        the neighbours' prediction models and the lower layer carry the new current."""
+        for m in self.models.values():
+            m.current = current
+        self.tracker.current = current
+
     @property
     def osqp_statuses(self):
         """OSQP status -> solves so far (and ``"kkt_not_quasidefinite"`` -> refused matrix updates)."""
@@ -362,7 +369,7 @@ class LQMPC(Controller):
         target = self._nominal(m, since)
         roll = nominal_rollout if self.rollout == "compiled" else nominal_rollout_reference
         extra = {"prm": self.prm} if self.rollout == "compiled" else {}
-        xbar, tau_nom, Phi, Psi = roll(x0, target, tau_shift, self.K_T, p, self.sc.current, self.T, **extra)
+        xbar, tau_nom, Phi, Psi = roll(x0, target, tau_shift, self.K_T, p, self.current, self.T, **extra)
         t1 = time.perf_counter()
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
         self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm))

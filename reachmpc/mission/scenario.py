@@ -160,6 +160,10 @@ class NavigationSection:
     ``fix_std`` m and telemetered over the scenario's acoustic channel: its delay and losses apply,
     and ``channel.mode = "none"`` means no fixes either). ``predict``: carry a delayed fix forward
     by the dead-reckoned displacement since it was taken (else the stale fix is taken as now).
+    ``estimate_current`` (``acoustic_fix`` only): estimate the water current the sensors do not see
+    from the fixes' innovations, a first-order filter of time constant ``current_time_constant``
+    s; the dead reckoning integrates the estimate and the controllers' models are given it
+    (:meth:`reachmpc.control.interface.Controller.set_current`). Off: the seed's setting.
     """
 
     kind: str = "fix"
@@ -167,12 +171,17 @@ class NavigationSection:
     fix_std: float = 0.0
     beacon: tuple[float, float] = (0.0, 0.0)
     predict: bool = True
+    estimate_current: bool = False
+    current_time_constant: float = 20.0
 
     def __post_init__(self):
         check(self.kind in NAVIGATION_KINDS, "kind",
               f"must be one of {', '.join(NAVIGATION_KINDS)}, got {self.kind!r}")
         check(self.fix_period > 0, "fix_period", "must be > 0 s")
         check(self.fix_std >= 0, "fix_std", "must be >= 0 m")
+        check(self.current_time_constant > 0, "current_time_constant", "must be > 0 s")
+        check(not self.estimate_current or self.kind == "acoustic_fix", "estimate_current",
+              f"needs position fixes: set kind = \"acoustic_fix\" (got {self.kind!r}) or estimate_current = false")
 
 
 @dataclass(frozen=True)

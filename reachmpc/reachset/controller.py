@@ -199,7 +199,7 @@ class ReachSetController(Controller):
         self.velocity_weights = (tuple(self.velocity_weight_scale * w for w in _velocity_weights(p, sc.cost.R, tb.U_s))
                                  if tb.u_opt is not None and not self.lqr_core else (0.0, 0.0))
         self.nbrs = setup.neighbours
-        self.models = {j: NeighbourModel(p, sc.dt, sc.current) for j in self.nbrs}
+        self.models = {j: NeighbourModel(p, sc.dt, self.current) for j in self.nbrs}
         self.predict = setup.predict if self._predict is None else self._predict
         self.comm = setup.communicate
         self.S = tb.controls.shape[1]
@@ -221,14 +221,17 @@ class ReachSetController(Controller):
         if self.comm:
             self._msg_buf[1] = self._msg_dt
         self._msg_t = None
-        self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=sc.current, enabled=self.inner_loop)
+        self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=self.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
         # (exact for (2.1): the current enters only the kinematics); the table's own current is in its spec
         c_tab = np.asarray(tb.spec.current if tb.spec is not None else (0.0, 0.0), float)
-        self._drift = (np.asarray(sc.current, float) - c_tab) * self.T
+        self._c_tab = c_tab
+        self._drift = (np.asarray(self.current, float) - c_tab) * self.T
         self._has_drift = bool(self._drift.any())
         self._zero2 = np.zeros(2)
+        # the navigation estimates the current (set_current each step): its gains computed in reset
+        self._estimated_current = bool(getattr(sc.navigation, "estimate_current", False))
         self.ref_times, x_given, self.tau_ref = sc.sampled_reference
         self.x_ref = self._turn_sway(x_given)
         self._preview_reset(x_given)
@@ -517,7 +520,7 @@ class ReachSetController(Controller):
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
         self._pvq = np.zeros(8)
-        self._eo_proj, self._eo_G = None, {}
+        self._eo_proj, self._eo_G, self._eo_slots = None, {}, None
         if not (self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
             return
         members = [self.setup.index] + list(self.nbrs)
@@ -563,7 +566,9 @@ class ReachSetController(Controller):
         0.092 m ahead of its slot, where the LQ MPC, which weighs it over its horizon, holds the
         slot). Per sample and mode, the members' offsets projected as the preview's defects
         (``P_ii (Delta_i + sum_b coef_b Delta_b)``); ``None`` without a current."""
+        self._eo_slots, self._eo_steps = slots, int(steps)
         if not self._has_drift:
+            self._eo_proj = None
             return
         d = self._drift / self.T
         c, s = np.cos(slots[..., 2]), np.sin(slots[..., 2])
@@ -580,7 +585,6 @@ class ReachSetController(Controller):
                 dm += self.mode_coef[m, b] * delta[:, 1 + b]
             proj[:, m] = self.mode_scale[m] * dm
         self._eo_proj = proj.reshape(len(slots), M * 2)
-        self._eo_steps = int(steps)
 
     def _eo_gains(self, U, W):
         """Every mode's effort-offset gains (:func:`reachmpc.reachset.preview.effort_gains`) at the
@@ -631,7 +635,7 @@ class ReachSetController(Controller):
             self._cores(s1)
             if self._pv_steps:
                 self._pv_gains(float(s1[3]), float(s1[5]))
-            if self._eo_proj is not None:
+            if self._eo_slots is not None and (self._eo_proj is not None or self._estimated_current):
                 self._eo_gains(float(s1[3]), float(s1[5]))
         self._core_last = (-1, math.nan, math.nan, None)
 
@@ -1032,7 +1036,7 @@ class ReachSetController(Controller):
         k_ref = int(round(t / self.T))
         plans = np.ascontiguousarray(plans, dtype=float)
         B = plans.shape[0]
-        cur = self.setup.scenario.current
+        cur = self.current
         body = rollout_body(state, plans, self._h, self._nsub, self._prm, float(cur[0]), float(cur[1]),
                             np.empty((B, 6)))
         nbr_pos, nbr_d, shifts = self._step_data
@@ -1065,6 +1069,18 @@ class ReachSetController(Controller):
                                           self.table.controls[k], p.tau_lb, p.tau_ub, iters=self.refine_iters)
         info.update(refined_gain=J_k - J_u, refine_evaluations=n)
         return u, world_u
+
+    def _current_changed(self, current):
+        """:meth:`Controller.set_current`: the endpoints' drift, the crab read, the effort offset
+        (recomputed for the new current), the neighbours' prediction models and the lower layer
+        carry the new current."""
+        self._drift = (np.asarray(current, float) - self._c_tab) * self.T
+        self._has_drift = bool(self._drift.any())
+        if self._eo_slots is not None:
+            self._effort_offset_reset(self._eo_slots, self._eo_steps)
+        for m in self.models.values():
+            m.current = current
+        self.low.current = current
 
     def _current_shift(self, s1):
         """``(psi_c, du_c)``: heading offset and surge change that hold the slot against the water

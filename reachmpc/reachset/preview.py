@@ -66,6 +66,22 @@ def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray
     return g
 
 
+def _recursion(spec, U: float, omega: float, T: float, steps: int) -> tuple:
+    """``(Phi, Psi, K, S, R_d)`` of :func:`discrete_recursion` for the six-state problem of
+    ``spec`` linearised about a slot at the (rounded) ``U``, ``omega``, exact ZOH over ``T``; cached
+    (the linearisation is most of the 9 ms a gain set takes), shared by :func:`preview_gains` and
+    :func:`effort_gains`."""
+    key = ("recursion", spec.config_digest, tuple(spec.Q), tuple(spec.R), spec.vehicle, U, omega, float(T), int(steps))
+    hit = _GAINS.get(key)
+    if hit is None:
+        six, A, B = slot_model(spec, U, omega)
+        Phi, Psi, _ = zoh(A, B, np.zeros(A.shape[0]), T)
+        Rd = T * np.diag(six.R)
+        K, S_of = discrete_recursion(Phi, Psi, T * state_weight(six), Rd, steps)  # m = 1 .. steps to go
+        hit = _GAINS[key] = (Phi, Psi, K, S_of, Rd)
+    return hit
+
+
 def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndarray:
     """``N (steps, 6, 6)`` of the module docstring for the six-state problem of ``spec`` (its
     ``Q``, ``R``) linearised about a slot at speed ``U`` and turn rate ``omega`` (rounded as
@@ -76,10 +92,8 @@ def preview_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndar
     N = _GAINS.get(key)
     if N is not None:
         return N
-    six, A, B = slot_model(spec, U, omega)
-    n = A.shape[0]
-    Phi, Psi, _ = zoh(A, B, np.zeros(n), T)
-    K, S_of = discrete_recursion(Phi, Psi, T * state_weight(six), T * np.diag(six.R), steps)  # m = 1 .. steps to go
+    Phi, Psi, K, S_of, _ = _recursion(spec, U, omega, T, steps)
+    n = Phi.shape[0]
     N = np.empty((int(steps), n, n))
     pre = np.eye(n)
     for j in range(int(steps)):
@@ -107,11 +121,8 @@ def effort_gains(spec, U: float, omega: float, T: float, steps: int) -> np.ndarr
     G = _GAINS.get(key)
     if G is not None:
         return G
-    six, A, B = slot_model(spec, U, omega)
-    Phi, Psi, _ = zoh(A, B, np.zeros(A.shape[0]), T)
-    Rd = T * np.diag(six.R)
-    K, _ = discrete_recursion(Phi, Psi, T * state_weight(six), Rd, steps)
-    G = np.zeros((A.shape[0], B.shape[1]))
+    Phi, Psi, K, _, Rd = _recursion(spec, U, omega, T, steps)
+    G = np.zeros((Phi.shape[0], Psi.shape[1]))
     for m in range(int(steps)):  # m + 1 periods to go
         G = (Phi - Psi @ K[m]).T @ G - K[m].T @ Rd
     G.setflags(write=False)

@@ -35,6 +35,24 @@ Fixes are handled when they arrive, at the simulation step. A reset, not a filte
 velocity sensors the only error is the unobserved drift since the fix, so weighting the fix
 against the prediction (an EKF) would only matter with ``fix_std > 0``.
 
+*The water current* (``estimate_current``, ``acoustic_fix`` only; off by default, as in the seed,
+whose vehicles do not estimate it). A steady current the sensors do not see moves the vehicle by
+``w Delta_f`` between two fixes ``Delta_f`` apart, and the fix's innovation (the fix less the
+estimate at the time it was taken) measures it. The estimate ``c_hat`` is a first-order filter of
+the innovation rate with time constant ``tau_c`` (``current_time_constant``):
+
+    c_hat <- c_hat + min(1, Delta_f / tau_c) nu / Delta_f,   nu = p_f - p_hat(t_f),
+
+so under a constant ``w`` and exact fixes ``c_hat -> w`` as ``1 - exp(-t / tau_c)`` (tested), and a
+random current of zero mean averages out over ``tau_c``. The dead reckoning integrates ``c_hat``
+with the measured velocities (``p_DR += dt c_hat``), and the simulator gives each controller its
+vehicle's ``current + c_hat`` (:meth:`reachmpc.control.interface.Controller.set_current`): the
+models of both MPCs then carry the estimated current as they carry a known one. This is the
+disturbance state of offset-free MPC (an integrator on the fix innovations), in its simplest form: with
+exact velocity sensors the current is the only unobserved state of the position, so a scalar gain
+per axis is the steady-state Kalman gain of a random-walk current for some process noise, and
+``tau_c`` names it in seconds.
+
 Heading and velocities in the estimate are the measured (true) ones; only ``(x, y)`` is estimated.
 The simulator calls :meth:`Navigation.propagate` after every RK step; metrics use the true state.
 """
@@ -53,14 +71,17 @@ FIX_BYTES = 16
 
 
 @nb.njit(cache=True, nogil=True)
-def _dead_reckon(raw, k, x, prev, disturbance, dt):
+def _dead_reckon(raw, k, x, prev, disturbance, dt, chat, est):
     """:meth:`Navigation.propagate_reference`'s dead-reckoning update, compiled: ``raw[k] =
-    raw[k - 1] + ((x[:, :2] - prev) - dt * disturbance[:, :2])`` and ``prev = x[:, :2]``, the
-    same operations in the same order (elementwise, so bit-identical; tested)."""
+    raw[k - 1] + ((x[:, :2] - prev) - dt * disturbance[:, :2])`` (``+ dt * chat`` with ``est``, the
+    estimated current) and ``prev = x[:, :2]``, the same operations in the same order
+    (elementwise, so bit-identical; tested)."""
     for i in range(x.shape[0]):
         for j in range(2):
             step = x[i, j] - prev[i, j]
             step = step - dt * disturbance[i, j]
+            if est:
+                step = step + dt * chat[i, j]
             raw[k, i, j] = raw[k - 1, i, j] + step
             prev[i, j] = x[i, j]
 
@@ -107,6 +128,10 @@ class Navigation:
         self._x = x0
         self.fixes_sent = 0
         self.fixes_used = 0
+        #: the estimated unobserved water current (n, 2), m/s NED (zero unless ``estimate_current``)
+        self.current_hat = np.zeros((self.n, 2))
+        self.estimates_current = bool(getattr(section, "estimate_current", False)) and self.kind == "acoustic_fix"
+        self._tau_c = float(getattr(section, "current_time_constant", 20.0))
         if self.kind == "fix":
             return
         rng = np.random.default_rng() if rng is None else rng
@@ -162,7 +187,7 @@ class Navigation:
         d = _ZERO_DISTURBANCE if disturbance is None else np.asarray(disturbance, dtype=float)
         if d.shape != x.shape:
             d = np.broadcast_to(d, x.shape)
-        _dead_reckon(self.raw, k, x, self._prev, d, self.dt)
+        _dead_reckon(self.raw, k, x, self._prev, d, self.dt, self.current_hat, self.estimates_current)
         if self.channel is not None:
             self._fixes(k, x)
         xh = np.empty_like(x)
@@ -179,6 +204,8 @@ class Navigation:
         step = pos - self._prev
         if disturbance is not None:
             step = step - self.dt * np.asarray(disturbance)[:, :2]  # the unmeasured current's share
+        if self.estimates_current:
+            step = step + self.dt * self.current_hat  # the estimated current (module docstring)
         self.raw[k] = self.raw[k - 1] + step
         self._prev = pos.copy()
         self._fixes(k, x)
@@ -212,9 +239,15 @@ class Navigation:
             for msg in ch.receive(i, t):
                 if msg.send_time <= self.last_fix[i]:
                     continue  # older than the fix in use (reordering, duplicate)
-                self.last_fix[i] = msg.send_time
                 kf = int(round(msg.send_time / self.dt)) if self.section.predict else k
-                self.offset[i] = np.asarray(msg.payload) - self.raw[kf, i]
+                pf = np.asarray(msg.payload, dtype=float)
+                if self.estimates_current and np.isfinite(self.last_fix[i]):
+                    # the innovation over the time between the two fixes (module docstring)
+                    gap = msg.send_time - self.last_fix[i]
+                    nu = pf - (self.raw[kf, i] + self.offset[i])
+                    self.current_hat[i] += min(1.0, gap / self._tau_c) * nu / gap
+                self.last_fix[i] = msg.send_time
+                self.offset[i] = pf - self.raw[kf, i]
                 self.fixes_used += 1
         self._quiet = ch.quiet_until()
 

@@ -225,6 +225,8 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
             inbox = channel.receive(i, t)
             c.wait_background(t)  # simulated time: background work done by t on a real vehicle
             t0 = time.perf_counter()
+            if nav.estimates_current:  # the navigation's current estimate for the models (timed: their update)
+                c.set_current((current[0] + nav.current_hat[i, 0], current[1] + nav.current_hat[i, 1]))
             d = c.decide(t, nav.x_hat[i].copy(), inbox, visible)
             step_times[m, i] = time.perf_counter() - t0
             cmd[i] = check(d.tau, i, t)
