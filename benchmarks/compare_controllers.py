@@ -61,8 +61,9 @@ _jax_compilation_cache()
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.experiments import (  # noqa: E402
-    METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, add_sweep_arguments, controller_id, expected_run_s,
-    mean_and_se, run_cells, run_cells_many, run_key, run_tasks, sweep_options, table_cells)
+    CURRENT_SUFFIX, METRICS, ROW_TITLES, SEED_NOMINAL, SEED_TABLE, Cell, Interpretation, add_sweep_arguments,
+    controller_id, expected_run_s, mean_and_se, run_cells, run_cells_many, run_key, run_tasks, sweep_options,
+    table_cells)
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.reachset.precompute import ensure_table, load_config  # noqa: E402
 from reachmpc.mission.reference import Formation  # noqa: E402
@@ -499,6 +500,31 @@ def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq
     out["value_read"] = {"cells": rows, "wall_s": time.perf_counter() - t0}
 
 
+def estimated_current_section(ctrls_fv, cells, seeds, jobs, duration, plain, out, sweep=None):
+    """The biased cells (noise mean 0.1: a steady unseen current) with the navigation's current
+    estimate (``[navigation] estimate_current``, docs/design.md sec. 4), both controllers on the
+    same seeds, beside the default cells' ``plain`` runs (``out["estimated_current"]``)."""
+    t0 = time.perf_counter()
+    ip = Interpretation.of(load_scenario(scenario_path("side_by_side")))  # the default reading, plus the estimate
+    ip = replace(ip, navigation=ip.navigation + CURRENT_SUFFIX)
+    biased = [replace(c, interpretation=ip) for c in cells if c.noise[0] > 0 and c.mode != "none"]
+    res = run_cells_many(ctrls_fv, biased, seeds, jobs=jobs, duration=duration, progress=False, **(sweep or {}))
+    print("\nbiased cells with the current estimated from the fixes (both MPCs' models carry it), mean C")
+    print(f"{'cell':<34}{'LQ plain':>10}{'RS plain':>10}{'LQ est.':>10}{'RS est.':>10}{'RS-LQ est.':>12}{'SE':>6}")
+    rows = {}
+    for c in biased:
+        a, b = res["lqmpc"][c.label], res["reachset"][c.label]
+        key = replace(c, interpretation=None).label
+        d, se = mean_and_se(np.subtract(b.metrics["C"].values, a.metrics["C"].values))
+        rows[key] = {"lqmpc_plain": plain["lqmpc"][key].mean("C"), "reachset_plain": plain["reachset"][key].mean("C"),
+                     "lqmpc_estimated": a.mean("C"), "reachset_estimated": b.mean("C"), "diff": d, "diff_se": se}
+        r = rows[key]
+        print(f"{key:<34}{r['lqmpc_plain']:>10.2f}{r['reachset_plain']:>10.2f}{a.mean('C'):>10.2f}{b.mean('C'):>10.2f}"
+              f"{d:>+12.2f}{se:>6.2f}")
+    out["estimated_current"] = {"cells": rows, "interpretation": biased[0].interpretation.label if biased else None,
+                                "wall_s": time.perf_counter() - t0}
+
+
 #: issue 9 item 5: the side-by-side pair at this speed, served by a speed family of tables
 FAST_SPEED = 1.2
 
@@ -713,6 +739,9 @@ def main(argv=None):
 
     value_read_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
     lap("value_read")
+
+    estimated_current_section(ctrls_fv, cells, seeds, args.jobs, duration, res, out, sweep)
+    lap("estimated_current")
 
     # --- obstacle and dropouts -----------------------------------------------------------------
     print("\nmissions".ljust(24) + f"{'ctrl':>10}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'coll':>6}{'min d':>7}"

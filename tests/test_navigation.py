@@ -295,3 +295,12 @@ def test_set_current_refuses_bad_values_naming_them():
             spy.set_current(bad)
     spy.set_current((0.1, -0.2))
     assert spy.current == (0.1, -0.2)
+
+
+def test_interpretation_with_the_current_estimate_round_trips():
+    ip = Interpretation.parse("acoustic_fix+current/velocity/step")
+    sc = Cell("ideal", (0.1, 0.02), interpretation=ip).scenario(scenario())
+    assert (sc.navigation.kind, sc.navigation.estimate_current) == ("acoustic_fix", True)
+    assert Interpretation.of(sc) == ip
+    plain = Cell("ideal", (0.1, 0.02), interpretation=Interpretation.parse("acoustic_fix/velocity/step"))
+    assert not plain.scenario(sc).navigation.estimate_current

@@ -58,12 +58,18 @@ ROW_TITLES = {
 }
 
 
+#: an interpretation's navigation with the current estimate (``acoustic_fix+current``)
+CURRENT_SUFFIX = "+current"
+
+
 @dataclass(frozen=True)
 class Interpretation:
     """How the seed's Table 2.1 experiment is read (issue 11): what a vehicle knows of its own
     position (``navigation``: fix | dead_reckoning | acoustic_fix, :mod:`reachmpc.sim.navigation`)
     and where the noise enters (``entry``: acceleration | velocity) and for how long one draw
-    lasts (``hold``: period | step, :mod:`reachmpc.sim.noise`)."""
+    lasts (``hold``: period | step, :mod:`reachmpc.sim.noise`). ``acoustic_fix+current``: the
+    fixes also estimate the unseen current (``[navigation] estimate_current``), which both MPCs'
+    models then carry."""
 
     navigation: str
     entry: str
@@ -73,10 +79,20 @@ class Interpretation:
     def label(self) -> str:
         return f"{self.navigation}/{self.entry}/{self.hold}"
 
+    @property
+    def navigation_kind(self) -> str:
+        """The ``[navigation] kind`` (the label without ``+current``)."""
+        return self.navigation.removesuffix(CURRENT_SUFFIX)
+
+    @property
+    def estimates_current(self) -> bool:
+        return self.navigation.endswith(CURRENT_SUFFIX)
+
     @classmethod
     def of(cls, sc) -> "Interpretation":
         """The interpretation a scenario uses."""
-        return cls(sc.navigation.kind, sc.noise.entry, sc.noise.hold)
+        est = CURRENT_SUFFIX if getattr(sc.navigation, "estimate_current", False) else ""
+        return cls(sc.navigation.kind + est, sc.noise.entry, sc.noise.hold)
 
     @classmethod
     def parse(cls, text: str) -> "Interpretation":
@@ -126,7 +142,8 @@ class Cell:
         nav = replace(base.navigation, predict=self.predict)
         if self.interpretation is not None:
             nz = replace(nz, entry=self.interpretation.entry, hold=self.interpretation.hold)
-            nav = replace(nav, kind=self.interpretation.navigation)
+            nav = replace(nav, kind=self.interpretation.navigation_kind,
+                          estimate_current=self.interpretation.estimates_current)
         sc = base.with_(noise=nz, channel=ch, navigation=nav)
         return sc if duration is None else sc.with_(duration=float(duration))
 
