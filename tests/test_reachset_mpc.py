@@ -306,3 +306,25 @@ def test_estimated_current_removes_the_standing_offset_of_both_mpcs(table):
     for make in (LQMPC, lambda: ReachSetController(table)):
         off, on = offset(False, make), offset(True, make)
         assert off > 0.3 and on < 0.05, (off, on)
+
+
+def test_set_current_equals_a_known_current(table):
+    """A current handed over with ``set_current`` (the navigation's estimate, every step) is the
+    same to the step as the scenario's known current: endpoints' drift, crab read and effort
+    offset (computed per step instead of per mission) give the same costs at the same state."""
+    known = line_scenario(current=[0.12, -0.05], duration=20.0)
+    still = line_scenario(duration=20.0)
+    a = ReachSetController(table, table_dtype="float64")
+    a.reset(Setup.for_vehicle(known, 0))
+    b = ReachSetController(table, table_dtype="float64")
+    b.reset(Setup.for_vehicle(still, 0))
+    b.set_current((0.12, -0.05))
+    rng = np.random.default_rng(5)
+    for k in range(3):
+        t = 0.5 * (4 + 7 * k)
+        xr, _ = known.reference_states(t)
+        x = xr[0] + rng.normal(scale=[0.5, 0.5, 0.1, 0.05, 0.02, 0.02])
+        Ja = a.fused_costs(t, x)[0].copy()
+        Jb = b.fused_costs(t, x)[0].copy()
+        np.testing.assert_allclose(Jb, Ja, rtol=1e-12, atol=1e-12)
+    assert a._preview_q(10)[0] == 1.0  # the offset is on (a straight line has no preview)

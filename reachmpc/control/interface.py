@@ -32,6 +32,13 @@ the next valid step. Never NaN, never an exception in the control loop. With ``s
 an invalid input raises one :class:`ControllerInputError` line and a failing step or output one
 :class:`ControllerOutputError` line instead.
 
+**The water current** the controller's models carry starts as the scenario's known ``current``
+(:attr:`Controller.current`). A navigation that estimates the current the sensors do not see
+(``[navigation] estimate_current``) hands its estimate over before each step with
+:meth:`Controller.set_current` (checked: two finite numbers, else one
+:class:`ControllerInputError` line; a controller whose models carry the current overrides
+:meth:`Controller._current_changed`).
+
 Every subclass's :meth:`inner` is wrapped once at class creation (``__init_subclass__``): a
 non-finite or out-of-box fast command, or an exception, is replaced by the upper layer's command
 (if valid) or the safe command, and counted in :attr:`Controller.inner_fallbacks`.

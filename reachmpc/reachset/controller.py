@@ -520,7 +520,7 @@ class ReachSetController(Controller):
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
         self._pvq = np.zeros(8)
-        self._eo_proj, self._eo_G, self._eo_slots = None, {}, None
+        self._eo_proj, self._eo_G, self._eo_slots, self._eo_live = None, {}, None, False
         if not (self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
             return
         members = [self.setup.index] + list(self.nbrs)
@@ -566,7 +566,7 @@ class ReachSetController(Controller):
         0.092 m ahead of its slot, where the LQ MPC, which weighs it over its horizon, holds the
         slot). Per sample and mode, the members' offsets projected as the preview's defects
         (``P_ii (Delta_i + sum_b coef_b Delta_b)``); ``None`` without a current."""
-        self._eo_slots, self._eo_steps = slots, int(steps)
+        self._eo_slots, self._eo_steps, self._eo_live = slots, int(steps), False
         if not self._has_drift:
             self._eo_proj = None
             return
@@ -585,6 +585,23 @@ class ReachSetController(Controller):
                 dm += self.mode_coef[m, b] * delta[:, 1 + b]
             proj[:, m] = self.mode_scale[m] * dm
         self._eo_proj = proj.reshape(len(slots), M * 2)
+
+    def _eo_row(self, k):
+        """The effort offset's projection ``(M * 2,)`` at sample ``k`` for the current now (what
+        :meth:`_effort_offset_reset` computes for every sample at once, here for one: a current
+        that changes every step, ``set_current``)."""
+        p, slots = self.params, self._eo_slots[k]
+        d0, d1 = self._drift[0] / self.T, self._drift[1] / self.T
+        du = np.empty(len(slots))
+        for a, sl in enumerate(slots):
+            c, s = math.cos(sl[2]), math.sin(sl[2])
+            U = float(sl[3])
+            u_eq = math.hypot(U - (c * d0 + s * d1), -s * d0 + c * d1)
+            du[a] = p.trim_thrust(u_eq) - p.trim_thrust(U)
+        M = len(self.mode_tables)
+        row = np.zeros(M * 2)
+        row[0::2] = self.mode_scale * (du[0] + self.mode_coef @ du[1:])
+        return row
 
     def _eo_gains(self, U, W):
         """Every mode's effort-offset gains (:func:`reachmpc.reachset.preview.effort_gains`) at the
@@ -649,15 +666,16 @@ class ReachSetController(Controller):
         preview, bit for bit)."""
         pvq = self._pvq
         pv = bool(self._pv_steps) and k_ref + 1 < len(self._pv_active) and bool(self._pv_active[k_ref])
-        eo = self._eo_proj is not None and k_ref + 1 < len(self._eo_proj)
+        live = self._eo_live and k_ref + 1 < len(self._eo_slots)
+        eo = live or (self._eo_proj is not None and k_ref + 1 < len(self._eo_proj))
         if not (pv or eo):
             pvq[0] = 0.0
             return pvq
         s1 = self.x_ref[k_ref + 1, self.setup.index]
         U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
         q = self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1) if pv else np.zeros(6)
-        if eo:  # the known current's effort offset (_effort_offset_reset)
-            q = q + self._eo_gains(U, W) @ self._eo_proj[k_ref + 1]
+        if eo:  # the current's effort offset (_effort_offset_reset; live: set_current, _eo_row)
+            q = q + self._eo_gains(U, W) @ (self._eo_row(k_ref + 1) if live else self._eo_proj[k_ref + 1])
         q *= 2.0 * self.beta
         pvq[0] = 1.0
         pvq[1:7] = q
@@ -1076,8 +1094,8 @@ class ReachSetController(Controller):
         carry the new current."""
         self._drift = (np.asarray(current, float) - self._c_tab) * self.T
         self._has_drift = bool(self._drift.any())
-        if self._eo_slots is not None:
-            self._effort_offset_reset(self._eo_slots, self._eo_steps)
+        if self._eo_slots is not None:  # the effort offset's row of each step, from now on (_eo_row)
+            self._eo_proj, self._eo_live = None, self._has_drift
         for m in self.models.values():
             m.current = current
         self.low.current = current
