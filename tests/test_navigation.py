@@ -272,6 +272,10 @@ def test_current_estimate_converges_geometrically_to_an_unseen_steady_current():
             np.testing.assert_allclose(c, DRIFT * (1.0 - (1.0 - alpha) ** m) * np.ones(2), atol=1e-9)
     off = simulate(scenario("acoustic_fix", mean=DRIFT, duration=30.0), lambda i: SlotTracker())
     assert res.navigation["rms_error_m"] < 0.5 * off.navigation["rms_error_m"]
+    m_end = round(sc.duration / sc.mpc.T)
+    np.testing.assert_allclose(res.navigation["current_estimate_m_s"],
+                               DRIFT * (1.0 - (1.0 - alpha) ** m_end) * np.ones((sc.n, 2)), atol=1e-9)
+    assert "current_estimate_m_s" not in off.navigation
 
 
 def test_current_estimate_without_noise_stays_zero():

@@ -212,10 +212,14 @@ class Navigation:
         self._set(k, x)
 
     def summary(self) -> dict:
-        """``kind``, fixes sent and used, RMS and max position estimate error (m) over the run."""
+        """``kind``, fixes sent and used, RMS and max position estimate error (m) over the run, and
+        with ``estimate_current`` the current estimate at its end (``current_estimate_m_s``)."""
         err = self.error if self.error is not None else np.zeros((1, self.n))
-        return {"kind": self.kind, "fixes_sent": self.fixes_sent, "fixes_used": self.fixes_used,
-                "rms_error_m": float(np.sqrt(np.mean(err**2))), "max_error_m": float(err.max())}
+        out = {"kind": self.kind, "fixes_sent": self.fixes_sent, "fixes_used": self.fixes_used,
+               "rms_error_m": float(np.sqrt(np.mean(err**2))), "max_error_m": float(err.max())}
+        if self.estimates_current:  # the estimate at the end of the run, m/s NED per vehicle
+            out["current_estimate_m_s"] = self.current_hat.tolist()
+        return out
 
     # -- internals ------------------------------------------------------------------------
     def _fixes(self, k: int, x) -> None:
