@@ -89,7 +89,7 @@ FORMATION_MODES = (1, 2, 3)
 NONLINEAR_MISSIONS = {
     "large_error": None,
     "survey_sharp": None,
-    "saturation": ("saturation", ("saturation_formation_n2",)),
+    "saturation": ("saturation", ("saturation_formation_n1", "saturation_formation_n2")),
     "formation5": None,
 }
 

@@ -36,6 +36,7 @@ def tables(tmp_path_factory):
     for name, cfg, over in (("base", "precompute/default_stationary.toml", SMALL),
                             ("n2", "precompute/formation_n2_stationary.toml", SMALL),
                             ("base_h", "precompute/default.toml", horizon),
+                            ("n1_h", "precompute/formation_n1.toml", horizon),
                             ("n2_h", "precompute/formation_n2.toml", horizon)):
         d = tmp_path_factory.mktemp("tables") / name
         run_precompute(load_config(cfg, over), d, progress=False, log=lambda *a: None)
@@ -140,3 +141,41 @@ def test_formation_shift_kernel_equals_reference(tables):
         assert np.abs(sh[:, 2]).max() > 0.05 and np.abs(sh[:, 3:]).max() > 1e-3, sh
         np.testing.assert_allclose(J1, J0, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(ex1, ex0, atol=1e-9)
+
+
+def test_vehicle_residual_reads_its_own_weight_table_once(tables):
+    """Design 7.2, session 11 (``residual="vehicle"``, the default): with the formation in the
+    value, the table's nonlinear residual is read once, at the vehicle's own error, from the table
+    of its own weight ``Q + deg L`` (the pair: ``Q + L``), and the modes add their linear cores. The
+    compiled step equals the NumPy reference; the per-mode read (``residual="mode"``) gives other
+    costs; a missing ``Q + deg L`` table falls back to the ``Q`` table with a warning that names the
+    precompute command; without neighbours both reads are the same."""
+    from reachmpc.control.interface import Setup
+
+    sc = pair()
+    c = ReachSetController(tables["base_h"], value_tables=(tables["n1_h"], tables["n2_h"]), table_dtype="float64")
+    c.reset(Setup.for_vehicle(sc, 0))
+    assert c._cur_residual is tables["n1_h"] and c._VU3.shape[0] == 1 and len(c.mode_tables) == 2
+    old = ReachSetController(tables["base_h"], value_tables=(tables["n1_h"], tables["n2_h"]), table_dtype="float64",
+                             residual="mode")
+    old.reset(Setup.for_vehicle(sc, 0))
+    assert old._cur_residual is None and old._VU3.shape[0] == 2
+    for ctrl in (c, old):
+        ctrl.models[1].reset(3.0, np.array([3.0, 6.5, 0.1, 1.0, 0.0, 0.02]))
+    for x in ([4.0, -3.0, 0.2, 1.1, 0.05, -0.1], [2.0, -6.0, -0.3, 0.9, 0.0, 0.1]):
+        x = np.array(x)
+        J1, ex1, _, _, _ = c.fused_costs(3.0, x)
+        J1 = J1.copy()
+        world, _, _ = c.endpoints(x)
+        J0, ex0 = c.candidate_costs(3.0, x, world)
+        np.testing.assert_allclose(J1, J0, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ex1, ex0, atol=1e-9)
+        Jm = old.fused_costs(3.0, x)[0]
+        assert np.abs(Jm - J1).max() > 1e-3
+    with pytest.warns(UserWarning, match="precompute formation_n1"):
+        ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],)).reset(Setup.for_vehicle(sc, 0))
+    alone = load_scenario({"duration": 20.0, "reference": {"kind": "line"},
+                           "formation": {"offsets": [[0.0, 0.0]], "edges": []}, "channel": {"mode": "none"}})
+    a = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],))])
+    b = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],), residual="mode")])
+    assert np.array_equal(a.x, b.x)

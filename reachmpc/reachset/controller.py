@@ -114,7 +114,7 @@ class ReachSetController(Controller):
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
-                 interpolate: bool = False):
+                 interpolate: bool = False, residual: str = "vehicle"):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -147,6 +147,12 @@ class ReachSetController(Controller):
         if mode_shift not in ("state", "position"):
             raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
         self.mode_shift = mode_shift
+        # docs/design.md 7.2, session 11: with the formation in the value, the table's nonlinear
+        # residual read once at the vehicle's own error from the table of its own weight Q + deg L
+        # ("vehicle"), the modes carrying their linear cores; "mode": a residual per mode (before)
+        if residual not in ("vehicle", "mode"):
+            raise ValueError(f"residual: 'vehicle' or 'mode', got {residual!r}")
+        self.residual = residual
         self.background_updates = bool(background_updates)
         # issue 10 item 3: the background update's threads run at this much lower priority (nice)
         if not (isinstance(update_nice, int) and not isinstance(update_nice, bool) and 0 <= update_nice <= 19):
@@ -239,7 +245,7 @@ class ReachSetController(Controller):
         self.d_ref = {j: sc.form.desired_offset(sc.ref, setup.index, j, self.ref_times) for j in self.nbrs}
         self._core_cache = {}
         self._core_last = (None, math.nan, math.nan, None)  # (group, speed, turn rate, cores) of the last step
-        self._groups = [self._online_reads(tabs) for _, tabs in self.speed_groups]
+        self._groups = [self._online_reads(tabs, res) for (_, tabs), res in zip(self.speed_groups, self._residual_tables)]
         self._group_speeds = np.asarray([U for U, _ in self.speed_groups], float)
         self._use_group(int(np.argmin(np.abs(self._group_speeds - float(sc.reference.speed)))))
         self._ends_flat = self._groups[0]["ends"]
@@ -320,7 +326,7 @@ class ReachSetController(Controller):
             a[...] = 0  # defined points (e = 0, in the region)
         self._add_local(lv, 0.5, np.zeros(len(self.table.controls)), ws)
 
-    def _online_reads(self, tables):
+    def _online_reads(self, tables, residual=None):
         """What the compiled step reads for one set of mode tables (one slot speed), in
         ``table_dtype``, built once per process and shared by every controller on them (cached on
         the base table: one copy for any number of vehicles, so more vehicles do not mean more
@@ -332,10 +338,12 @@ class ReachSetController(Controller):
         velocity-consistency term; on three-axis tables ``VU3`` ``(M, N, 3)`` interleaves the three
         (read with one set of weights), or is ``V`` alone ``(M, N, 1)`` with ``lqr_core`` (no
         velocity term there: issue 10, a third of the cache lines per read), and ``V`` / ``U`` are
-        ``(M, 0)`` (unread: the kernel takes ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``."""
+        ``(M, 0)`` (unread: the kernel takes ``M`` from them); otherwise ``VU3`` is ``(0, 0, 3)``.
+        ``residual`` (:meth:`_residual_source`): ``VU3`` is that table's residual alone, ``(1, N, 1)``,
+        read once at the vehicle's own error (the kernel's one-residual read)."""
         tb = self.table
         dt = np.dtype(self.table_dtype)
-        key = (tuple(id(t) for t in tables), self.lqr_core, dt.str)
+        key = (tuple(id(t) for t in tables), self.lqr_core, dt.str, id(residual) if residual is not None else None)
         cache = self.base_table.__dict__.setdefault("_online_reads", {})
         if key not in cache:
             ends = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]), dtype=dt)
@@ -346,7 +354,11 @@ class ReachSetController(Controller):
             else:
                 V = np.stack([t.V.ravel() for t in tables])
             U = [np.stack([(t.u_opt[c] if t.u_opt is not None else t.V).ravel() for t in tables]) for c in (0, 1)]
-            if tb.V.ndim == 3 and self.lqr_core:  # no velocity term (velocity_weights 0): V alone, (M, N, 1),
+            if residual is not None and len(tables) > 1:  # one residual, at the vehicle's own error
+                M = V.shape[0]
+                VU3 = np.ascontiguousarray(residual_table(residual)[0].ravel()[None, :, None], dtype=dt)
+                V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
+            elif tb.V.ndim == 3 and self.lqr_core:  # no velocity term (velocity_weights 0): V alone, (M, N, 1),
                 VU3 = np.ascontiguousarray(V[..., None], dtype=dt)  # a third of the cache lines per read
                 M = V.shape[0]
                 V, U = np.zeros((M, 0), dt), [np.zeros((M, 0), dt)] * 2
@@ -358,13 +370,15 @@ class ReachSetController(Controller):
                 VU3 = np.zeros((0, 0, 3), dt)
                 V, U = np.ascontiguousarray(V, dtype=dt), [np.ascontiguousarray(u, dtype=dt) for u in U]
             # the mode tables are kept alive with their arrays, so their ids stay unique in the key
-            cache[key] = (tuple(tables), {"tables": list(tables), "ends": ends, "V": V, "U": U, "VU3": VU3})
+            one = residual if (residual is not None and len(tables) > 1) else None
+            cache[key] = (tuple(tables) + (residual,), {"tables": list(tables), "ends": ends, "V": V, "U": U, "VU3": VU3,
+                                                        "residual": one})
         return cache[key][1]
 
     def _use_group(self, g):
         """Read the mode tables of speed group ``g`` from now on (:meth:`_select_table`)."""
         a = self._groups[g]
-        self._g, self._cur_tables = g, a["tables"]
+        self._g, self._cur_tables, self._cur_residual = g, a["tables"], a["residual"]
         self._Vstack, self._Ustack, self._VU3 = a["V"], a["U"], a["VU3"]
 
     def _speed_group(self, s1):
@@ -503,13 +517,40 @@ class ReachSetController(Controller):
                     raise ConfigError(f"value_tables: the table for Q + {m} L has another grid than {base.V.shape}; "
                                       f"build all formation tables on the default grid ({rebuild})")
                 tabs.append(t)
-            groups.append((U, tabs))
-        self.speed_groups = groups
-        nominal = int(np.argmin([abs(U - S) for U, _ in groups]))
+            groups.append((U, tabs, self._residual_source(pool, sc, n, U, len(speeds) > 1, tabs)))
+        self.speed_groups = [(U, tabs) for U, tabs, _ in groups]
+        self._residual_tables = [r for _, _, r in groups]
+        nominal = int(np.argmin([abs(U - S) for U, _, _ in groups]))
         self.mode_tables = groups[nominal][1]
         self.mode_scale = np.asarray([w[1] for w in wanted], float)
         self.mode_coef = np.asarray([w[2] for w in wanted], float).reshape(len(wanted), n)
         return base
+
+    def _residual_source(self, pool, sc, n, U, family, tabs):
+        """With ``residual="vehicle"`` and the formation in the value (docs/design.md 7.2, session
+        11): the table whose nonlinear residual the step reads once at the vehicle's own error, the
+        one of its own weight ``Q + deg L`` (``deg`` = its neighbours in its local problem, the
+        diagonal of the local problem's position weight). Falls back, with a warning naming the
+        table to build, to the ``mu = 0`` table (weight ``Q``). ``None``: a residual per mode
+        (``residual="mode"``, no formation in the value, a table with velocity axes or without the
+        core)."""
+        if not (self.residual == "vehicle" and self.formation_value and self.lqr_core and self.base_table.V.ndim == 3):
+            return None
+        from reachmpc.reachset.formation_value import check_isotropic, mode_weights
+
+        want = mode_weights(sc.cost.Q, check_isotropic(sc.form.weight), float(n))
+        hit = [t for t in pool if t.spec is not None and np.allclose(list(t.spec.Q), want) and abs(t.U_s - U) < 1e-6]
+        if hit and hit[0].V.shape == self.base_table.V.shape and np.allclose(hit[0].lo, self.base_table.lo) \
+                and np.allclose(hit[0].dx, self.base_table.dx):
+            return hit[0]
+        import warnings
+
+        build = f"reachmpc precompute formation_n{n} --out tables/formation_n{n}" + (
+            f"_u{U:g} --set solver.speed={U:g}" if family else "")
+        warnings.warn(f"residual='vehicle': no value table with Q + {n} L = {want} (vehicle {self.setup.index}'s own "
+                      f"weight) among value_tables; reading the residual of the Q table instead ({build})",
+                      stacklevel=3)
+        return tabs[0]
 
     def _preview_reset(self, x_given):
         """The reference's defects (:func:`reachmpc.reachset.preview.reference_defects`) of the slots
@@ -952,10 +993,13 @@ class ReachSetController(Controller):
             if self.lqr_core:  # residual read plus the six-state core (design 7.2)
                 from reachmpc.reachset.lqr_core import residual_table
 
-                D = residual_table(tm)[0]
                 P6 = self._cores(s1)[m]
-                v, ex = interp_table(D, tm.lo, tm.dx, tm.periodic, zl)
-                v = v + tm.outside_weight * ex
+                if self._cur_residual is None:
+                    D = residual_table(tm)[0]
+                    v, ex = interp_table(D, tm.lo, tm.dx, tm.periodic, zl)
+                    v = v + tm.outside_weight * ex
+                else:  # one residual at the own error, below: the mode adds its core alone
+                    v, ex = np.zeros(len(z)), np.zeros(len(z))
                 sh = shifts[m]
                 x = np.column_stack([z[:, 0] - sh[0], z[:, 1] - sh[1], z[:, 2] - cshift[0] - sh[2],
                                      world[:, 3] - s1[3] - cshift[1] - sh[3], world[:, 4] - s1[4] - sh[4],
@@ -976,6 +1020,15 @@ class ReachSetController(Controller):
             if tm.u_opt is not None:
                 wu += interp_table(tm.u_opt[0], tm.lo, tm.dx, tm.periodic, zl)[0]
                 wr += interp_table(tm.u_opt[1], tm.lo, tm.dx, tm.periodic, zl)[0]
+        if self.lqr_core and self._cur_residual is not None:  # residual="vehicle" (_residual_source)
+            from reachmpc.reachset.lqr_core import residual_table
+
+            rt = self._cur_residual
+            zo = z.copy()
+            zo[:, 2] -= cshift[0]
+            v, ex = interp_table(residual_table(rt)[0], rt.lo, rt.dx, rt.periodic, zo)
+            Vk += v + tb.outside_weight * ex  # the kernel weighs the excess with the base table's
+            excess += ex
         for lv in self.local_values:
             if lv.active(t + self.T):
                 # the obstacle's increment over V, at the endpoint's true slot-frame position

@@ -391,6 +391,9 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ``Pu = Pr = 0`` (the core's read: a third of the memory); ``(0, 0, 3)`` to read them apart.
     ``ends_flat``, ``Vstack``, ``uopt_*`` and ``VU3`` may be stored in float32 (the controller's
     ``table_dtype``, issue 10: half the memory); every sum and product is float64.
+    With ``VU3`` ``(1, N, 1)`` and ``M > 1`` modes (``residual="vehicle"``, docs/design.md 7.2) the
+    one residual is read once at the vehicle's own error ``z`` (scale 1, no mode centre) and the
+    modes contribute their cores only.
     ``drift`` (2,): the water current's displacement over the step, ``(c - c_table) Delta``, added
     to every endpoint (exact: the current enters (2.1) only through the kinematics). ``cshift``
     (2,): the current's stationary crab angle and surge change, ``(psi_c, du_c)``: the value is read
@@ -463,7 +466,21 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     wu[:] = 0.0
     wr[:] = 0.0
     excess[:] = 0.0
-    for m in range(M):
+    # one residual for M > 1 modes (residual="vehicle", docs/design.md 7.2): read once at the
+    # vehicle's own slot-frame error (scale 1, no mode centre; the current's crab applies)
+    own = d == 3 and VU3.shape[0] == 1 and M > 1
+    if own:
+        if vel or VU3.shape[2] != 1:
+            raise ValueError("fused_costs: one residual at the own error needs V alone (M, N, 1) and no velocity term")
+        for k in range(K):
+            zm[k, 0] = z[k, 0]
+            zm[k, 1] = z[k, 1]
+            zm[k, 2] = z[k, 2] - cshift[0]
+        _interp3_v(VU3[0].reshape(-1), shape, lo, dx, periodic, zm, val, ex, ws[14], ws[15])
+        for k in range(K):
+            vsum[k] += val[k] + outside_weight * ex[k]
+            excess[k] += ex[k]
+    for m in range(M if not own else 0):
         a = mscale[m]
         for k in range(K):
             zm[k, 0] = a * (z[k, 0] - mshift[m, 0])
