@@ -533,7 +533,8 @@ def speed_range_section(table, vtabs, seeds, quick, out, jobs=2, sweep=None):
     """A table serves one slot speed; the family (1.0 m/s default tables and the same at
     :data:`FAST_SPEED`) serves the side-by-side pair at 1.2 m/s, the step reading the set nearest
     the slot's speed (docs/design.md 10.4). Both controllers, the same seeds; ``out["speed_range"]``."""
-    fam = (_ensure("default", FAST_SPEED), _ensure("formation_n2", FAST_SPEED))
+    # the pair's modes (Q, Q + 2 L) and each vehicle's own weight Q + L (the residual's, design 7.2)
+    fam = (_ensure("default", FAST_SPEED), _ensure("formation_n1", FAST_SPEED), _ensure("formation_n2", FAST_SPEED))
     sc = load_scenario(scenario_path("side_by_side"))
     sc = sc.with_(reference=replace(sc.reference, speed=FAST_SPEED), name=f"side_by_side_u{FAST_SPEED:g}")
     if quick:
