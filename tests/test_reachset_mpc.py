@@ -328,3 +328,20 @@ def test_set_current_equals_a_known_current(table):
         Jb = b.fused_costs(t, x)[0].copy()
         np.testing.assert_allclose(Jb, Ja, rtol=1e-12, atol=1e-12)
     assert a._preview_q(10)[0] == 1.0  # the offset is on (a straight line has no preview)
+
+
+def test_any_finite_current_keeps_both_commands_in_the_box(table):
+    """``set_current`` with random currents, some beyond the vehicle's speed (3 m/s): both MPCs'
+    steps still return a finite command inside the actuator box (a fallback is allowed, an
+    exception or an out-of-box command is not)."""
+    from reachmpc.lqmpc.controller import LQMPC
+
+    sc = line_scenario(duration=30.0)
+    p, rng = sc.params, np.random.default_rng(0)
+    for c in (ReachSetController(table), LQMPC()):
+        c.reset(Setup.for_vehicle(sc, 0))
+        x = sc.initial_states()[0]
+        for k in range(20):
+            c.set_current(rng.normal(scale=1.0, size=2) * (3.0 if k % 5 == 0 else 0.3))
+            tau = c.decide(0.5 * k, x, []).tau
+            assert np.all(np.isfinite(tau)) and np.all(tau >= p.tau_lb - 1e-9) and np.all(tau <= p.tau_ub + 1e-9)
