@@ -293,6 +293,8 @@ def test_set_current_refuses_bad_values_naming_them():
     from reachmpc.control.interface import Setup
 
     spy = Spy()
+    with pytest.raises(ControllerInputError, match="before set_current"):
+        spy.set_current((0.1, 0.0))
     spy.reset(Setup.for_vehicle(scenario(), 0))
     for bad in ([np.nan, 0.0], [1.0], "north"):
         with pytest.raises(ControllerInputError, match="set_current expects two finite numbers"):

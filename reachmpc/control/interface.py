@@ -293,6 +293,8 @@ class Controller(ABC):
         carry it from the next :meth:`decide` on. Two finite numbers, else
         :class:`ControllerInputError` naming the value. Kept in ``self.current``; a subclass whose
         models carry the current updates them in :meth:`_current_changed` (called only on a change)."""
+        if getattr(self, "setup", None) is None:
+            raise ControllerInputError(f"{self.name}: call reset(setup) before set_current()", reason="not_reset")
         try:
             c = tuple(float(v) for v in np.asarray(current, dtype=float).reshape(-1))
         except (TypeError, ValueError):

@@ -561,6 +561,7 @@ class ReachSetController(Controller):
         spec = getattr(self.base_table, "spec", None)
         self._pv_steps = 0
         self._pvq = np.zeros(8)
+        self._pvq_rows = {}  # sample -> pvq of _preview_q, while it depends on the sample alone
         self._eo_proj, self._eo_G, self._eo_slots, self._eo_live = None, {}, None, False
         if not (self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
             return
@@ -712,6 +713,10 @@ class ReachSetController(Controller):
         if not (pv or eo):
             pvq[0] = 0.0
             return pvq
+        if not live:  # a function of the sample alone: computed once per sample (issue 10)
+            hit = self._pvq_rows.get(k_ref)
+            if hit is not None:
+                return hit
         s1 = self.x_ref[k_ref + 1, self.setup.index]
         U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
         q = self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1) if pv else np.zeros(6)
@@ -721,6 +726,8 @@ class ReachSetController(Controller):
         pvq[0] = 1.0
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W
+        if not live:
+            self._pvq_rows[k_ref] = pvq.copy()
         return pvq
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
@@ -1149,6 +1156,7 @@ class ReachSetController(Controller):
         self._has_drift = bool(self._drift.any())
         if self._eo_slots is not None:  # the effort offset's row of each step, from now on (_eo_row)
             self._eo_proj, self._eo_live = None, self._has_drift
+        self._pvq_rows = {}
         for m in self.models.values():
             m.current = current
         self.low.current = current
