@@ -41,20 +41,26 @@ def _forced_lq_cost(Phi, Psi, Qd, Rd, x0, g, delta=None):
     return float(np.sum((G @ w - h) ** 2))
 
 
-def test_linear_term_is_the_forced_lq_optimum(table):
-    """For the linearised six-state vehicle with a forcing sequence, the optimal cost over the
-    horizon is ``x' P x + 2 q' x + c``: the x-dependent part of (forced cost - unforced cost) equals
-    ``2 q' x`` with ``q = sum_j N_j g_j`` of :func:`preview_gains`, to 1e-8 relative."""
+def _discrete_problem(spec, U, om, T):
+    """``(Phi, Psi, Qd, Rd)``: the six-state problem of ``spec`` linearised about a slot at speed
+    ``U`` and turn rate ``om``, its exact ZOH over ``T`` by the block matrix exponential (not the
+    project's ``zoh``), and the period's weights."""
     import scipy.linalg
 
-    spec, T, steps, U, om = table.spec, 0.5, 8, 1.0, 0.05
     six = PROBLEMS["full6"].build(spec.params(), U, tuple(spec.Q), spec.R, 0.0)
     A, B = lc.linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, om]), om)
     blk = np.zeros((8, 8))
     blk[:6, :6], blk[:6, 6:] = A, B
     E = scipy.linalg.expm(blk * T)
-    Phi, Psi = E[:6, :6], E[:6, 6:]
-    Qd, Rd = T * lc.state_weight(six) + 1e-12 * np.eye(6), T * np.diag(six.R)
+    return E[:6, :6], E[:6, 6:], T * lc.state_weight(six) + 1e-12 * np.eye(6), T * np.diag(six.R)
+
+
+def test_linear_term_is_the_forced_lq_optimum(table):
+    """For the linearised six-state vehicle with a forcing sequence, the optimal cost over the
+    horizon is ``x' P x + 2 q' x + c``: the x-dependent part of (forced cost - unforced cost) equals
+    ``2 q' x`` with ``q = sum_j N_j g_j`` of :func:`preview_gains`, to 1e-8 relative."""
+    spec, T, steps, U, om = table.spec, 0.5, 8, 1.0, 0.05
+    Phi, Psi, Qd, Rd = _discrete_problem(spec, U, om, T)
     rng = np.random.default_rng(3)
     g = rng.normal(scale=0.05, size=(steps, 6))
     q = linear_term(preview_gains(spec, U, om, T, steps), g)
@@ -68,18 +74,10 @@ def test_effort_gains_are_the_offset_lq_optimum(table):
     """With every period's effort weighed about an input ``Delta`` off the trim, the x-dependent
     part of the optimal cost is ``2 (G Delta)' x`` with ``G`` of :func:`effort_gains`, checked
     against the dense least-squares solve (a 1 % error in ``G`` fails)."""
-    import scipy.linalg
-
     from reachmpc.reachset.preview import effort_gains
 
     spec, T, steps, U, om = table.spec, 0.5, 8, 1.0, 0.0
-    six = PROBLEMS["full6"].build(spec.params(), U, tuple(spec.Q), spec.R, 0.0)
-    A, B = lc.linearise(six, np.array([0.0, 0.0, 0.0, U, 0.0, om]), om)
-    blk = np.zeros((8, 8))
-    blk[:6, :6], blk[:6, 6:] = A, B
-    E = scipy.linalg.expm(blk * T)
-    Phi, Psi = E[:6, :6], E[:6, 6:]
-    Qd, Rd = T * lc.state_weight(six) + 1e-12 * np.eye(6), T * np.diag(six.R)
+    Phi, Psi, Qd, Rd = _discrete_problem(spec, U, om, T)
     delta = np.array([-0.66, 0.3])
     q = effort_gains(spec, U, om, T, steps) @ delta
     g0 = np.zeros((steps, 6))
