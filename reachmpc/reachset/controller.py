@@ -562,7 +562,7 @@ class ReachSetController(Controller):
         self._pv_steps = 0
         self._pvq = np.zeros(8)
         self._pvq_rows = {}  # sample -> pvq of _preview_q, while it depends on the sample alone
-        self._eo_proj, self._eo_G, self._eo_slots, self._eo_live = None, {}, None, False
+        self._eo_G, self._eo_slots = {}, None
         if not (self.lqr_core and spec is not None and getattr(spec, "horizon", None)):
             return
         members = [self.setup.index] + list(self.nbrs)
@@ -597,8 +597,8 @@ class ReachSetController(Controller):
         self._pv_N = {}
 
     def _effort_offset_reset(self, slots, steps):
-        """Docs/design.md 7.4, "The effort offset": under a known water current the thrust that
-        holds a slot, ``tau_eq = trim(u_eq)`` at the crab's water speed ``u_eq = U + du_c``
+        """Docs/design.md 7.4, "The effort offset": under a water current the thrust that holds a
+        slot, ``tau_eq = trim(u_eq)`` at the crab's water speed ``u_eq = U + du_c``
         (:meth:`_current_shift`), is not the reference's feed-forward ``tau_ref``, about which every
         period's effort is weighed. The offset ``Delta = tau_eq - tau_ref`` (its current-induced part
         ``trim(U + du_c) - trim(U)``, surge only: the yaw moment that holds a crab is zero) adds the
@@ -606,32 +606,15 @@ class ReachSetController(Controller):
         the horizon; without it the step weighs the offset over its first period only, and a
         little more thrust than the equilibrium's always looks cheaper (a single vehicle settled
         0.092 m ahead of its slot, where the LQ MPC, which weighs it over its horizon, holds the
-        slot). Per sample and mode, the members' offsets projected as the preview's defects
-        (``P_ii (Delta_i + sum_b coef_b Delta_b)``); ``None`` without a current."""
-        self._eo_slots, self._eo_steps, self._eo_live = slots, int(steps), False
-        if not self._has_drift:
-            self._eo_proj = None
-            return
-        d = self._drift / self.T
-        c, s = np.cos(slots[..., 2]), np.sin(slots[..., 2])
-        da, dc = c * d[0] + s * d[1], -s * d[0] + c * d[1]
-        U = slots[..., 3]
-        u_eq = np.hypot(U - da, dc)
-        delta = np.zeros(slots.shape[:2] + (2,))
-        delta[..., 0] = self.params.trim_thrust(u_eq) - self.params.trim_thrust(U)
-        M = len(self.mode_tables)
-        proj = np.zeros((len(slots), M, 2))
-        for m in range(M):
-            dm = delta[:, 0].copy()
-            for b in range(len(self.nbrs)):
-                dm += self.mode_coef[m, b] * delta[:, 1 + b]
-            proj[:, m] = self.mode_scale[m] * dm
-        self._eo_proj = proj.reshape(len(slots), M * 2)
+        slot). Keeps the members' slots ``slots`` (samples, members, 6) and the horizon's periods;
+        :meth:`_eo_row` projects the offsets of one sample for the current now."""
+        self._eo_slots, self._eo_steps = slots, int(steps)
 
     def _eo_row(self, k):
-        """The effort offset's projection ``(M * 2,)`` at sample ``k`` for the current now (what
-        :meth:`_effort_offset_reset` computes for every sample at once, here for one: a current
-        that changes every step, ``set_current``)."""
+        """The effort offset's projection ``(M * 2,)`` at sample ``k`` for the current now: per mode,
+        the members' offsets projected as the preview's defects (``P_ii (Delta_i + sum_b coef_b
+        Delta_b)``; a common current lands in the mean mode). :meth:`_preview_q` keeps it per sample
+        until the current changes."""
         p, slots = self.params, self._eo_slots[k]
         d0, d1 = self._drift[0] / self.T, self._drift[1] / self.T
         du = np.empty(len(slots))
@@ -694,7 +677,7 @@ class ReachSetController(Controller):
             self._cores(s1)
             if self._pv_steps:
                 self._pv_gains(float(s1[3]), float(s1[5]))
-            if self._eo_slots is not None and (self._eo_proj is not None or self._estimated_current):
+            if self._eo_slots is not None and (self._has_drift or self._estimated_current):
                 self._eo_gains(float(s1[3]), float(s1[5]))
         self._core_last = (-1, math.nan, math.nan, None)
 
@@ -708,26 +691,25 @@ class ReachSetController(Controller):
         preview, bit for bit)."""
         pvq = self._pvq
         pv = bool(self._pv_steps) and k_ref + 1 < len(self._pv_active) and bool(self._pv_active[k_ref])
-        live = self._eo_live and k_ref + 1 < len(self._eo_slots)
-        eo = live or (self._eo_proj is not None and k_ref + 1 < len(self._eo_proj))
+        eo = self._has_drift and self._eo_slots is not None and k_ref + 1 < len(self._eo_slots)
         if not (pv or eo):
             pvq[0] = 0.0
             return pvq
-        if not live:  # a function of the sample alone: computed once per sample (issue 10)
-            hit = self._pvq_rows.get(k_ref)
-            if hit is not None:
-                return hit
+        # a function of the sample and the current alone: computed once per sample (issue 10),
+        # until the current changes (_current_changed)
+        hit = self._pvq_rows.get(k_ref)
+        if hit is not None:
+            return hit
         s1 = self.x_ref[k_ref + 1, self.setup.index]
         U, V, W = float(s1[3]), float(s1[4]), float(s1[5])
         q = self._pv_gains(U, W) @ self._pv_proj[k_ref + 1].reshape(-1) if pv else np.zeros(6)
-        if eo:  # the current's effort offset (_effort_offset_reset; live: set_current, _eo_row)
-            q = q + self._eo_gains(U, W) @ (self._eo_row(k_ref + 1) if live else self._eo_proj[k_ref + 1])
+        if eo:  # the current's effort offset (_effort_offset_reset, _eo_row)
+            q = q + self._eo_gains(U, W) @ self._eo_row(k_ref + 1)
         q *= 2.0 * self.beta
         pvq[0] = 1.0
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W
-        if not live:
-            self._pvq_rows[k_ref] = pvq.copy()
+        self._pvq_rows[k_ref] = pvq.copy()
         return pvq
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
@@ -1150,12 +1132,10 @@ class ReachSetController(Controller):
 
     def _current_changed(self, current):
         """:meth:`Controller.set_current`: the endpoints' drift, the crab read, the effort offset
-        (recomputed for the new current), the neighbours' prediction models and the lower layer
-        carry the new current."""
+        (its kept rows dropped), the neighbours' prediction models and the lower layer carry the
+        new current."""
         self._drift = (np.asarray(current, float) - self._c_tab) * self.T
         self._has_drift = bool(self._drift.any())
-        if self._eo_slots is not None:  # the effort offset's row of each step, from now on (_eo_row)
-            self._eo_proj, self._eo_live = None, self._has_drift
         self._pvq_rows = {}
         for m in self.models.values():
             m.current = current
