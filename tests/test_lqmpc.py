@@ -220,6 +220,39 @@ def test_vectorised_qp_vectors_match_loops():
     np.testing.assert_array_equal(c.qp.write_A(Phi, Psi, nrm).copy(), c.qp.A_values(Phi, Psi, nrm))
 
 
+@pytest.mark.parametrize("scenario,vehicle", [("side_by_side", 0), ("side_by_side", 1), ("triangle_obstacle", 2)])
+def test_compiled_qp_vectors_equal_the_numpy_statement(scenario, vehicle):
+    """The compiled q, l, u (:func:`reachmpc.lqmpc.assembly.qp_vectors`) equal the vectorised
+    NumPy statement it replaced, on perturbed nominals with headings across the wrap, for a pair
+    (one edge) and a triangle with the obstacle in view (three edges, obstacle rows), and without
+    any edge (a formation of one); the compiled matrix scatter equals the permuted values."""
+    sc = load_scenario(scenario_path(scenario))
+    if vehicle == 1:  # one vehicle, no formation edge
+        sc = sc.with_(formation=type(sc.formation)(offsets=((0.0, 0.0),), edges=(), weight=sc.formation.weight))
+    c = LQMPC()
+    c.reset(Setup.for_vehicle(sc, 0))
+    rng = np.random.default_rng(7 + vehicle)
+    m = 90
+    t = m * sc.mpc.T
+    for trial in range(3):
+        xbar = c.xref[m : m + c.N + 1].transpose(1, 0, 2) + rng.normal(size=(c.nV, c.N + 1, 6)) * (0.5 + trial)
+        xbar[..., 2] += np.pi * trial  # heading errors across the wrap
+        tau_nom = c.tref[m : m + c.N].transpose(1, 0, 2) + rng.normal(size=(c.nV, c.N, 2))
+        if scenario == "triangle_obstacle":
+            c._see(sc.visible_obstacles(t))
+            assert c.obstacles[0] is not None
+        sides = c._sides.copy()
+        q, l, u, nrm = c._vectors(t, m, xbar, tau_nom)
+        c._sides[:] = sides  # the passing sides as the first call found them
+        q2, l2, u2, nrm2 = c._vectors_numpy(t, m, xbar, tau_nom)
+        np.testing.assert_allclose(q, q2, rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(l, l2)
+        np.testing.assert_array_equal(u, u2)
+        np.testing.assert_array_equal(nrm, nrm2)
+    Phi, Psi = rng.normal(size=(c.nV, c.N, 6, 6)), rng.normal(size=(c.nV, c.N, 6, 2))
+    np.testing.assert_array_equal(c.qp.write_A(Phi, Psi, nrm).copy(), c.qp.A_values(Phi, Psi, nrm))
+
+
 def test_shifted_warm_start_moves_each_step_forward():
     sc = side_by_side(mpc=MPCSection(horizon=4, T=0.5))
     c = LQMPC()

@@ -78,6 +78,7 @@ from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 from reachmpc.lqmpc.qp import (KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, PLAIN_FIRST_ITERS,  # noqa: F401
                                SparseQP)
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
+from reachmpc.lqmpc.assembly import compiled_vectors_args, qp_vectors
 from reachmpc.mission.paths import as_state, sample_index
 
 
@@ -198,6 +199,7 @@ class LQMPC(Controller):
         self.models = {j: NeighbourModel(p, self.dt, sc.current) for j in self.V[1:]}
         self.communicate, self.predict = setup.communicate, setup.predict
         self._build_qp()
+        self._qv_args = compiled_vectors_args(self)  # the mission constants of qp_vectors
         self.tracker = PlanTracker(p, self.dt, self.T, sc.cost.R, self.inner_Q, sc.current,
                                    enabled=self.inner_gain)  # the lower layer
         self.K = self.tracker.K
@@ -415,8 +417,37 @@ class LQMPC(Controller):
                           "t_solve_ms": 1e3 * (t3 - t2), "osqp_statuses": dict(self.qp.statuses)}
 
     def _vectors(self, t, m, xbar, tau_nom):
-        """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory (all blocks,
-        steps, edges and obstacles at once)."""
+        """``q, l, u`` of the QP and the obstacle normals for the nominal trajectory: the cost and
+        box rows in one compiled pass (:func:`reachmpc.lqmpc.assembly.qp_vectors`, issue 10), the
+        obstacle rows of the obstacles in view as in :meth:`_vectors_numpy`."""
+        nz = self.nz
+        q, l, u = np.empty(nz), np.empty(nz), np.empty(nz)
+        qp_vectors(xbar, tau_nom, self.xref, self.tref, self._dref, self._inc, m, *self._qv_args, q, l, u)
+        nrm = np.zeros((self.nV, self.N, self.nO, 2))
+        if any(ob is not None for ob in self.obstacles):
+            self._obstacle_rows(m, xbar, l, nrm)
+        return q, l, u, nrm
+
+    def _obstacle_rows(self, m, xbar, l, nrm):
+        """The lower bounds ``l`` of the obstacle rows and their normals ``nrm`` for the obstacles
+        in view (blocks and steps at once; each block's passing side, :meth:`_passing_sides`)."""
+        N, nV = self.N, self.nV
+        xr = self.xref[m + 1 : m + N + 1].transpose(1, 0, 2)
+        xb = xbar[:, 1:]
+        nus = starboard_normal(xr[..., 2]).reshape(nV * N, 2)
+        pts = xb[..., :2].reshape(nV * N, 2)
+        nu0 = starboard_normal(self.xref[m, :, 2])  # (nV, 2)
+        for o, ob in enumerate(self.obstacles):  # obstacles (at most the mission's few)
+            if ob is None:
+                continue
+            sigma = self._passing_sides(o, ob, xbar[:, 0, :2], nu0)
+            n_k, b_k = ob.halfplanes(pts, nus, np.repeat(sigma, N)[:, None])
+            nrm[:, :, o] = n_k.reshape(nV, N, 2)
+            l[self.So[:, :, o].ravel()] = b_k - np.einsum("ij,ij->i", n_k, pts)
+
+    def _vectors_numpy(self, t, m, xbar, tau_nom):
+        """:meth:`_vectors` in vectorised NumPy (the code before the compiled pass; the reference
+        the tests compare it with)."""
         N, nV, sc = self.N, self.nV, self.sc
         Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
         xr = self.xref[m + 1 : m + N + 1].transpose(1, 0, 2)  # (nV, N, 6) at k = 1..N

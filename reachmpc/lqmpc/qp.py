@@ -26,6 +26,7 @@ import osqp
 import scipy.sparse as sp
 
 from reachmpc.vehicle.model import NU, NX
+from reachmpc.lqmpc.assembly import write_matrix
 
 NB = 3  # bounded states per step: u, v, r
 
@@ -244,8 +245,7 @@ class SparseQP:
     def write_A(self, Phi, Psi, nrm):
         """Write the step-dependent matrix values in place (same result as :meth:`A_values`)."""
         Ax = self._Ax
-        Ax[self._pos_phi] = Phi[:, 1:].ravel()
-        Ax[self._pos_psi] = Psi.ravel()
+        write_matrix(Ax, self._pos_phi, self._pos_psi, Phi, Psi)  # compiled scatter (issue 10)
         if self.nO:
             Ax[self._pos_n0] = nrm[..., 0].ravel()
             Ax[self._pos_n1] = nrm[..., 1].ravel()
