@@ -481,6 +481,36 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
                          "median_ms_refined": ms["refined"], "wall_s": time.perf_counter() - t0}
 
 
+#: docs/design.md 10.13: the reach-set MPC's variant with a second reach step from its best
+#: candidates' endpoints (``ReachSetController(second_step=...)``), run beside the default
+SECOND_STEP = 4
+
+
+def second_step_section(table, vtabs, cells, seeds, jobs, duration, one_runs, lq_runs, out):
+    """The reach-set MPC with :data:`SECOND_STEP` of its best candidates expanded by a second reach
+    step (docs/design.md 10.13) against its one step and the LQ MPC: mean C over the same cells and
+    seeds, and the median step time of both on one 60 s mission of the first cell
+    (``out["second_step"]``)."""
+    t0 = time.perf_counter()
+    make = factory("reachset", table=table, value_tables=vtabs, second_step=SECOND_STEP)
+    two = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
+    ms = {k: mission(m, sc)["median_ms"] for k, m in
+          (("one", factory("reachset", table=table, value_tables=vtabs)), ("two", make))}
+    print(f"\none step vs a second reach step from the best {SECOND_STEP} candidates, mean C over seeds; median "
+          f"step {ms['one']:.3f} ms one, {ms['two']:.3f} ms two ({cells[0].mode}, 60 s)")
+    print(f"{'cell':<34}{'C one':>10}{'C two':>10}{'C LQ MPC':>10}{'two-one':>9}{'SE':>6}")
+    rows = {}
+    for label, r in two.items():
+        d, se = mean_and_se(np.subtract(r.metrics["C"].values, one_runs[label].metrics["C"].values))
+        rows[label] = {"C_one_step": one_runs[label].mean("C"), "C_second_step": r.mean("C"),
+                       "C_lqmpc": lq_runs[label].mean("C"), "diff": d, "diff_se": se}
+        print(f"{label:<34}{rows[label]['C_one_step']:>10.2f}{r.mean('C'):>10.2f}{rows[label]['C_lqmpc']:>10.2f}"
+              f"{d:>+9.2f}{se:>6.2f}")
+    out["second_step"] = {"candidates": SECOND_STEP, "cells": rows, "median_ms_one_step": ms["one"],
+                          "median_ms_second_step": ms["two"], "wall_s": time.perf_counter() - t0}
+
+
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
     """Issue 9 item 2, the variants of the value read measured side by side on the same cells and
     seeds (docs/design.md 7.2): the default linear-regime core (``lqr_core``: the table's residual
@@ -741,6 +771,9 @@ def main(argv=None):
     value_read_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
     lap("value_read")
 
+    second_step_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
+    lap("second_step")
+
     estimated_current_section(ctrls_fv, cells, seeds, args.jobs, duration, res, out, sweep)
     lap("estimated_current")
 
@@ -768,8 +801,10 @@ def main(argv=None):
     lap("speed_range")
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
-    nl = run_missions(lambda n: controllers(*mission_tables[n], los=True), list(NONLINEAR_MISSIONS), seeds,
-                      args.jobs, args.quick, sweep)
+    # with the second-step variant beside the default (docs/design.md 10.13)
+    nl = run_missions(lambda n: {**controllers(*mission_tables[n], los=True), "rs_2step": factory(
+        "reachset", table=mission_tables[n][0], value_tables=mission_tables[n][1], second_step=SECOND_STEP)},
+                      list(NONLINEAR_MISSIONS), seeds, args.jobs, args.quick, sweep)
     print(f"\nnonlinear missions, mean over seeds {seeds[0]}..{seeds[-1]}; C = tracking + effort + formation")
     print(f"{'mission':<15}{'ctrl':>9}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'C trk':>9}{'C eff':>8}{'C frm':>9}"
           f"{'med ms':>8}")

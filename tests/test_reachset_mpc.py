@@ -345,3 +345,60 @@ def test_any_finite_current_keeps_both_commands_in_the_box(table):
             c.set_current(rng.normal(scale=1.0, size=2) * (3.0 if k % 5 == 0 else 0.3))
             tau = c.decide(0.5 * k, x, []).tau
             assert np.all(np.isfinite(tau)) and np.all(tau >= p.tau_lb - 1e-9) and np.all(tau <= p.tau_ub + 1e-9)
+
+
+def test_second_step_of_one_candidate_is_the_one_step(table):
+    """``second_step=1`` expands only the one-step argmin, so it chooses it: the closed loop of the
+    side-by-side pair (formation term, neighbour messages, preview on the sine) is the default's
+    to the last bit."""
+    from reachmpc.mission.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=15.0)
+    runs = [simulate(sc, [ReachSetController(table, second_step=n) for _ in range(2)], seed=3) for n in (0, 1)]
+    np.testing.assert_array_equal(runs[0].x, runs[1].x)
+    np.testing.assert_array_equal(runs[0].tau, runs[1].tau)
+
+
+def test_second_step_stage_is_the_step_cost_without_the_value(table):
+    """The stage the second step keeps (:meth:`ReachSetController._stage_costs`) is the cost (2.7)
+    over the first period alone: the effort of each candidate's inputs about the slot's
+    feed-forward plus the trapezoid of the tracking cost on the start and end errors, computed
+    here from the candidates, the NumPy endpoints and the slot frame (one vehicle, a line:
+    no formation term, no preview); the expanded candidates' two-step costs are that stage plus
+    the best cost from their endpoints, and every other candidate is out."""
+    from reachmpc.vehicle.frames import to_slot
+
+    sc = line_scenario()
+    c = ReachSetController(table, second_step=5, table_dtype="float64")  # the NumPy endpoints are float64
+    c.reset(Setup.for_vehicle(sc, 0))
+    rng = np.random.default_rng(11)
+    for trial in range(3):
+        t = 0.5 * (4 + 3 * trial)
+        k_ref = int(round(t / c.T))
+        x = c.x_ref[k_ref, 0] + rng.normal(scale=[1.5, 1.5, 0.4, 0.1, 0.05, 0.05])
+        J, excess, world, _, _ = c.fused_costs(t, x)
+        stage = c._stage_costs(k_ref, J)
+        ref_world, _, _ = c.endpoints(x)
+        e0 = to_slot(x[None], c.x_ref[k_ref, 0])[0]
+        e1 = to_slot(ref_world, c.x_ref[k_ref + 1, 0])
+        Q, R = np.asarray(sc.cost.Q), np.asarray(sc.cost.R)
+        dtau = table.controls - c.tau_ref[k_ref, 0]
+        effort = (dtau ** 2 @ R).sum(axis=1) * (c.T / table.controls.shape[1])
+        track = 0.5 * c.T * ((e0[:3] ** 2 @ Q) + (e1[:, :3] ** 2 @ Q))
+        np.testing.assert_allclose(stage, effort + track, rtol=1e-9, atol=1e-9)
+        J1, world1 = J.copy(), world.copy()  # the workspace's: the second passes overwrite them
+        J2, _, w2 = c._second_step(t, (), J, excess, world, stage)
+        np.testing.assert_array_equal(w2, world1)
+        top = np.argsort(J1)[:5]
+        assert np.isfinite(J2[top]).all() and np.isinf(np.delete(J2, top)).all()
+        k = int(top[0])
+        best = c.fused_costs(t + c.T, world1[k])[0].min()
+        np.testing.assert_allclose(J2[k], stage[k] + c.beta * best, rtol=1e-12)
+
+
+def test_second_step_option_checked(table):
+    for bad in (-1, 1.5, True, "4"):
+        with pytest.raises(ValueError, match="second_step"):
+            ReachSetController(table, second_step=bad)
+    with pytest.raises(ValueError, match="second_step"):
+        ReachSetController(table, second_step=4, refine_iters=2)

@@ -114,7 +114,7 @@ class ReachSetController(Controller):
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
-                 interpolate: bool = False, residual: str = "vehicle"):
+                 interpolate: bool = False, residual: str = "vehicle", second_step: int = 0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -153,6 +153,15 @@ class ReachSetController(Controller):
         if residual not in ("vehicle", "mode"):
             raise ValueError(f"residual: 'vehicle' or 'mode', got {residual!r}")
         self.residual = residual
+        # docs/design.md 10.13: the best `second_step` candidates of the one-step cost (2.7) are
+        # expanded by a second reach step from their endpoints, and the choice is the least
+        # stage + second step + value at t + 2 Delta (a fixed look-ahead over the stored reach
+        # sets: second_step + 1 passes of the compiled step, no iteration); 0: the one step
+        if not (isinstance(second_step, int) and not isinstance(second_step, bool) and second_step >= 0):
+            raise ValueError(f"second_step: an integer >= 0 (0: off), got {second_step!r}")
+        if second_step and (refine_iters or interpolate):
+            raise ValueError("second_step: not with refine_iters or interpolate (each replaces the one-step argmin)")
+        self.second_step = second_step
         self.background_updates = bool(background_updates)
         # issue 10 item 3: the background update's threads run at this much lower priority (nice)
         if not (isinstance(update_nice, int) and not isinstance(update_nice, bool) and 0 <= update_nice <= 19):
@@ -897,10 +906,15 @@ class ReachSetController(Controller):
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
+        stage = self._stage_costs(k_ref, J) if self.second_step else None
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
                 k = -1
+        if self.second_step:
+            J, excess, world = self._second_step(t, obstacles, J, excess, world, stage)
+            k = -1
+            info["second_step"] = True
         if obstacles:
             info["rejected"] = nrej
             if not (k >= 0 and math.isfinite(Jk)) and not np.isfinite(J).any():
@@ -928,6 +942,44 @@ class ReachSetController(Controller):
         d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
+
+    def _stage_costs(self, k_ref, J):
+        """The candidates' cost (2.7) over ``[t, t + Delta]`` alone (tracking trapezoid, effort,
+        formation): ``J`` of the pass just made less its value part, the discounted ``V`` (with
+        the velocity term and the core) and the reference preview (kernels.fused_step); ``inf``
+        where rejected. A copy."""
+        K = len(J)
+        stage = J - self.beta * self._ws[3][:K]
+        pvq = self._preview_q(k_ref)
+        if pvq[0]:
+            stage -= pvq[1:7] @ self._ws[16][:6, :K] - pvq[7]
+        return stage
+
+    def _second_step(self, t, obstacles, J, excess, world, stage):
+        """docs/design.md 10.13: ``J2_k = stage_k + beta min_k' J(t + Delta, x_k)_k'`` for the
+        ``second_step`` least one-step costs ``J`` (``x_k`` the candidate's endpoint, the second
+        step's costs those of the same compiled pass from there, with its local values), ``inf``
+        for the other candidates; the one-step ``J`` again where no second step is finite (every
+        continuation rejected). Returns copies ``(J2, excess, world)`` (the second passes reuse
+        the workspace) and leaves no kernel argmin (``_kbest``) behind."""
+        J1, excess, world = J.copy(), excess.copy(), world.copy()
+        K = len(J1)
+        n = min(self.second_step, K)
+        top = np.argpartition(J1, n - 1)[:n] if n < K else np.arange(K)
+        J2 = np.full(K, np.inf)
+        t1 = t + self.T
+        for k in top.tolist():
+            if not math.isfinite(J1[k]):
+                continue
+            Jn = self.fused_costs(t1, world[k], obstacles)[0]
+            for lv in self.local_values:
+                if lv.active(t1 + self.T):
+                    self._add_local(lv, t1 + self.T, Jn)
+            J2[k] = stage[k] + self.beta * float(np.min(Jn))
+        self._kbest = -1
+        if not np.isfinite(J2).any():
+            return J1, excess, world
+        return J2, excess, world
 
     def _inside_box(self, e0) -> bool:
         """:meth:`OnlineTable.inside` of the error ``e0`` (6,) on the table's axes, with the bounds
