@@ -458,17 +458,23 @@ def speed_goals(out, T, wall_s, quick):
     return goals
 
 
+def _variant_runs(table, vtabs, cells, seeds, jobs, duration, **options):
+    """The reach-set MPC with ``options`` on ``cells`` (``{label: CellResult}``), and the median
+    step time of the default and of the variant on one 60 s mission of the first cell."""
+    make = factory("reachset", table=table, value_tables=vtabs, **options)
+    runs = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
+    return runs, tuple(mission(m, sc)["median_ms"] for m in (factory("reachset", table=table, value_tables=vtabs), make))
+
+
 def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out, iters=2):
     """The reach-set MPC with its argmin over the finite reach set, and with ``iters`` projected
     coordinate-Newton steps on the chosen input (:mod:`reachmpc.reachset.refine`): mean C over the
     same cells and seeds, and the median step time of both on one 60 s mission of the first cell
     (``out["refinement"]``)."""
     t0 = time.perf_counter()
-    make = factory("reachset", table=table, value_tables=vtabs, refine_iters=iters)
-    ref = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
-    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
-    ms = {k: mission(m, sc)["median_ms"] for k, m in
-          (("finite", factory("reachset", table=table, value_tables=vtabs)), ("refined", make))}
+    ref, (ms_finite, ms_refined) = _variant_runs(table, vtabs, cells, seeds, jobs, duration, refine_iters=iters)
+    ms = {"finite": ms_finite, "refined": ms_refined}
     print(f"\nfinite reach set vs continuous refinement ({iters} iterations), mean C over seeds; median step "
           f"{ms['finite']:.3f} ms finite, {ms['refined']:.3f} ms refined ({cells[0].mode}, 60 s)")
     print(f"{'cell':<34}{'C finite':>10}{'C refined':>11}{'gain %':>8}")
@@ -492,11 +498,8 @@ def second_step_section(table, vtabs, cells, seeds, jobs, duration, one_runs, lq
     seeds, and the median step time of both on one 60 s mission of the first cell
     (``out["second_step"]``)."""
     t0 = time.perf_counter()
-    make = factory("reachset", table=table, value_tables=vtabs, second_step=SECOND_STEP)
-    two = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
-    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0)
-    ms = {k: mission(m, sc)["median_ms"] for k, m in
-          (("one", factory("reachset", table=table, value_tables=vtabs)), ("two", make))}
+    two, (ms_one, ms_two) = _variant_runs(table, vtabs, cells, seeds, jobs, duration, second_step=SECOND_STEP)
+    ms = {"one": ms_one, "two": ms_two}
     print(f"\none step vs a second reach step from the best {SECOND_STEP} candidates, mean C over seeds; median "
           f"step {ms['one']:.3f} ms one, {ms['two']:.3f} ms two ({cells[0].mode}, 60 s)")
     print(f"{'cell':<34}{'C one':>10}{'C two':>10}{'C LQ MPC':>10}{'two-one':>9}{'SE':>6}")
