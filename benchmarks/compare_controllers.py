@@ -280,7 +280,8 @@ def hot_loop(make, calls=2000):
     sc = speed_scenario(2, 2.0)
     ctrls = make(sc)
     simulate(sc, ctrls)
-    c, x0 = ctrls[1], sc.initial_states()
+    c = ctrls[1]
+    x0 = sc.reference_states(1.5)[0]  # both vehicles on their slots at t = 1.5 s (the one step: within 1 m)
     msg = Message(sender=0, receiver=1, send_time=1.0, payload=encode_state(1.0, x0[0], c.plan, c.T / c.S)[0],
                   size_bytes=40, arrival_time=1.1)
 
@@ -487,31 +488,30 @@ def refine_section(table, vtabs, cells, seeds, jobs, duration, finite_runs, out,
                          "median_ms_refined": ms["refined"], "wall_s": time.perf_counter() - t0}
 
 
-#: docs/design.md 10.13: the reach-set MPC's variant with a second reach step from its best
-#: candidates' endpoints (``ReachSetController(second_step=...)``), run beside the default
-SECOND_STEP = 4
-
-
-def second_step_section(table, vtabs, cells, seeds, jobs, duration, one_runs, lq_runs, out):
-    """The reach-set MPC with :data:`SECOND_STEP` of its best candidates expanded by a second reach
-    step (docs/design.md 10.13) against its one step and the LQ MPC: mean C over the same cells and
-    seeds, and the median step time of both on one 60 s mission of the first cell
-    (``out["second_step"]``)."""
+def second_step_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq_runs, out):
+    """The reach-set MPC's second reach step (docs/design.md 10.13; by default from its 4 best
+    candidates where the vehicle is more than 1 m off its slot): the default's C beside the one
+    step everywhere (``second_step=0``) and the second step at every step
+    (``second_step_beyond=0``), the same cells and seeds, the LQ MPC beside, and the median step
+    time of each on one 60 s mission of the first cell (``out["second_step"]``)."""
     t0 = time.perf_counter()
-    two, (ms_one, ms_two) = _variant_runs(table, vtabs, cells, seeds, jobs, duration, second_step=SECOND_STEP)
-    ms = {"one": ms_one, "two": ms_two}
-    print(f"\none step vs a second reach step from the best {SECOND_STEP} candidates, mean C over seeds; median "
-          f"step {ms['one']:.3f} ms one, {ms['two']:.3f} ms two ({cells[0].mode}, 60 s)")
-    print(f"{'cell':<34}{'C one':>10}{'C two':>10}{'C LQ MPC':>10}{'two-one':>9}{'SE':>6}")
+    one, (ms_default, ms_one) = _variant_runs(table, vtabs, cells, seeds, jobs, duration, second_step=0)
+    every, (_, ms_every) = _variant_runs(table, vtabs, cells, seeds, jobs, duration, second_step_beyond=0.0)
+    print(f"\nthe second reach step: one step everywhere / where > 1 m off the slot (default) / at every step, mean C "
+          f"over seeds; median step {ms_one:.3f} / {ms_default:.3f} / {ms_every:.3f} ms ({cells[0].mode}, 60 s)")
+    print(f"{'cell':<34}{'C one':>10}{'C default':>11}{'C every':>10}{'C LQ MPC':>10}{'dflt-one':>10}{'SE':>6}")
     rows = {}
-    for label, r in two.items():
-        d, se = mean_and_se(np.subtract(r.metrics["C"].values, one_runs[label].metrics["C"].values))
-        rows[label] = {"C_one_step": one_runs[label].mean("C"), "C_second_step": r.mean("C"),
-                       "C_lqmpc": lq_runs[label].mean("C"), "diff": d, "diff_se": se}
-        print(f"{label:<34}{rows[label]['C_one_step']:>10.2f}{r.mean('C'):>10.2f}{rows[label]['C_lqmpc']:>10.2f}"
-              f"{d:>+9.2f}{se:>6.2f}")
-    out["second_step"] = {"candidates": SECOND_STEP, "cells": rows, "median_ms_one_step": ms["one"],
-                          "median_ms_second_step": ms["two"], "wall_s": time.perf_counter() - t0}
+    for label, r in default_runs.items():
+        if label not in one:
+            continue
+        d, se = mean_and_se(np.subtract(r.metrics["C"].values, one[label].metrics["C"].values))
+        rows[label] = {"C_one_step": one[label].mean("C"), "C_default": r.mean("C"), "C_every_step": every[label].mean("C"),
+                       "C_lqmpc": lq_runs[label].mean("C"), "diff_default_one": d, "diff_se": se}
+        w = rows[label]
+        print(f"{label:<34}{w['C_one_step']:>10.2f}{w['C_default']:>11.2f}{w['C_every_step']:>10.2f}{w['C_lqmpc']:>10.2f}"
+              f"{d:>+10.2f}{se:>6.2f}")
+    out["second_step"] = {"cells": rows, "median_ms_one_step": ms_one, "median_ms_default": ms_default,
+                          "median_ms_every_step": ms_every, "wall_s": time.perf_counter() - t0}
 
 
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
@@ -804,9 +804,9 @@ def main(argv=None):
     lap("speed_range")
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------
-    # with the second-step variant beside the default (docs/design.md 10.13)
-    nl = run_missions(lambda n: {**controllers(*mission_tables[n], los=True), "rs_2step": factory(
-        "reachset", table=mission_tables[n][0], value_tables=mission_tables[n][1], second_step=SECOND_STEP)},
+    # with the one step everywhere beside the default (its second step beyond 1 m; docs/design.md 10.13)
+    nl = run_missions(lambda n: {**controllers(*mission_tables[n], los=True), "rs_1step": factory(
+        "reachset", table=mission_tables[n][0], value_tables=mission_tables[n][1], second_step=0)},
                       list(NONLINEAR_MISSIONS), seeds, args.jobs, args.quick, sweep)
     print(f"\nnonlinear missions, mean over seeds {seeds[0]}..{seeds[-1]}; C = tracking + effort + formation")
     print(f"{'mission':<15}{'ctrl':>9}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'C trk':>9}{'C eff':>8}{'C frm':>9}"

@@ -354,9 +354,37 @@ def test_second_step_of_one_candidate_is_the_one_step(table):
     from reachmpc.mission.scenario import scenario_path
 
     sc = load_scenario(scenario_path("side_by_side")).with_(duration=15.0)
-    runs = [simulate(sc, [ReachSetController(table, second_step=n) for _ in range(2)], seed=3) for n in (0, 1)]
+    runs = [simulate(sc, [ReachSetController(table, second_step=n, second_step_beyond=0.0) for _ in range(2)], seed=3)
+            for n in (0, 1)]
     np.testing.assert_array_equal(runs[0].x, runs[1].x)
     np.testing.assert_array_equal(runs[0].tau, runs[1].tau)
+
+
+def test_second_step_runs_only_beyond_its_radius(table):
+    """The second step looks ahead only where the tracking cost rate e'Qe exceeds that of a
+    ``second_step_beyond`` metre offset: with a radius beyond every error of the mission the closed
+    loop is the one step's to the last bit, with 0 it looks ahead at every step, and the default
+    (1 m) on the pair's 3 m start does so in the transient only."""
+    from reachmpc.mission.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=15.0)
+
+    def run(**kw):
+        cs = [ReachSetController(table, **kw) for _ in range(2)]
+        res = simulate(sc, cs, seed=3)
+        return res, sum(1 for row in res.infos for inf in row if inf.get("second_step")), sum(len(r) for r in res.infos)
+
+    one, n_one, steps = run(second_step=0)
+    far, n_far, _ = run(second_step=4, second_step_beyond=1e6)
+    every, n_every, _ = run(second_step=4, second_step_beyond=0.0)
+    default, n_default, _ = run()
+    assert n_one == n_far == 0
+    np.testing.assert_array_equal(one.x, far.x)
+    assert n_every == steps  # every step of both vehicles
+    assert 0 < n_default < n_every
+    slot = default.x_ref[:, :, :2]
+    err = np.hypot(*(default.x[:, :, :2] - slot).transpose(2, 0, 1))
+    assert err[0].max() > 1.0  # the 3 m start is beyond the radius
 
 
 def test_second_step_stage_is_the_step_cost_without_the_value(table):
@@ -400,5 +428,8 @@ def test_second_step_option_checked(table):
     for bad in (-1, 1.5, True, "4"):
         with pytest.raises(ValueError, match="second_step"):
             ReachSetController(table, second_step=bad)
-    with pytest.raises(ValueError, match="second_step"):
-        ReachSetController(table, second_step=4, refine_iters=2)
+    for bad in (-0.1, math.inf, math.nan, True):
+        with pytest.raises(ValueError, match="second_step_beyond"):
+            ReachSetController(table, second_step_beyond=bad)
+    assert ReachSetController(table, refine_iters=2).second_step == 0  # the refinement replaces it
+    assert ReachSetController(table, interpolate=True).second_step == 0

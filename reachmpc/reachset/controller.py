@@ -114,7 +114,8 @@ class ReachSetController(Controller):
                  speed_tables: tuple = (), table_dtype: str = "float32", formation_obstacles: bool = False,
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
-                 interpolate: bool = False, residual: str = "vehicle", second_step: int = 0):
+                 interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
+                 second_step_beyond: float = 1.0):
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -153,15 +154,21 @@ class ReachSetController(Controller):
         if residual not in ("vehicle", "mode"):
             raise ValueError(f"residual: 'vehicle' or 'mode', got {residual!r}")
         self.residual = residual
-        # docs/design.md 10.13: the best `second_step` candidates of the one-step cost (2.7) are
-        # expanded by a second reach step from their endpoints, and the choice is the least
-        # stage + second step + value at t + 2 Delta (a fixed look-ahead over the stored reach
-        # sets: second_step + 1 passes of the compiled step, no iteration); 0: the one step
+        # docs/design.md 10.13: where the vehicle is far from its slot (its tracking cost e'Qe above
+        # that of a `second_step_beyond` metre offset; 0: at every step), the best `second_step`
+        # candidates of the one-step cost (2.7) are expanded by a second reach step from their
+        # endpoints, and the choice is the least stage + second step + value at t + 2 Delta (a
+        # fixed look-ahead over the stored reach sets: second_step + 1 passes of the compiled
+        # step, no iteration); second_step = 0: the one step everywhere
         if not (isinstance(second_step, int) and not isinstance(second_step, bool) and second_step >= 0):
             raise ValueError(f"second_step: an integer >= 0 (0: off), got {second_step!r}")
-        if second_step and (refine_iters or interpolate):
-            raise ValueError("second_step: not with refine_iters or interpolate (each replaces the one-step argmin)")
-        self.second_step = second_step
+        if not (isinstance(second_step_beyond, (int, float)) and not isinstance(second_step_beyond, bool)
+                and math.isfinite(second_step_beyond) and second_step_beyond >= 0):
+            raise ValueError(f"second_step_beyond: metres >= 0 (0: the second step at every step), "
+                             f"got {second_step_beyond!r}")
+        if refine_iters or interpolate:  # each replaces the one-step argmin
+            second_step = 0
+        self.second_step, self.second_step_beyond = second_step, float(second_step_beyond)
         self.background_updates = bool(background_updates)
         # issue 10 item 3: the background update's threads run at this much lower priority (nice)
         if not (isinstance(update_nice, int) and not isinstance(update_nice, bool) and 0 <= update_nice <= 19):
@@ -906,12 +913,12 @@ class ReachSetController(Controller):
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
-        stage = self._stage_costs(k_ref, J) if self.second_step else None
+        stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
                 k = -1
-        if self.second_step:
+        if stage is not None:
             J, excess, world = self._second_step(t, obstacles, J, excess, world, stage)
             k = -1
             info["second_step"] = True
@@ -942,6 +949,17 @@ class ReachSetController(Controller):
         d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
         return d
+
+    def _far(self, e0) -> bool:
+        """Whether the step looks a second step ahead (:meth:`_second_step`): the tracking cost
+        rate ``e' Q e`` of the slot-frame error ``e0`` (the cost's own weights on along, cross and
+        heading error) exceeds that of a ``second_step_beyond`` metre position offset,
+        ``min(Q_along, Q_cross) b^2``; always with ``b = 0``."""
+        b = self.second_step_beyond
+        if b == 0.0:
+            return True
+        Q = self.Q
+        return Q[0] * e0[0] * e0[0] + Q[1] * e0[1] * e0[1] + Q[2] * e0[2] * e0[2] > min(Q[0], Q[1]) * b * b
 
     def _stage_costs(self, k_ref, J):
         """The candidates' cost (2.7) over ``[t, t + Delta]`` alone (tracking trapezoid, effort,
