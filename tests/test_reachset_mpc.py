@@ -433,3 +433,17 @@ def test_second_step_option_checked(table):
             ReachSetController(table, second_step_beyond=bad)
     assert ReachSetController(table, refine_iters=2).second_step == 0  # the refinement replaces it
     assert ReachSetController(table, interpolate=True).second_step == 0
+
+
+def test_second_step_at_the_end_of_the_sampled_reference(table):
+    """The second pass reads the slot one sample beyond the step's own: at the last sample the
+    controller holds it extends the reference first (issue 14 item 8: the path has no fixed end)."""
+    sc = line_scenario(duration=5.0)
+    c = ReachSetController(table)
+    c.reset(Setup.for_vehicle(sc, 0))
+    k = len(c.ref_times) - 2  # the last step whose own slots (k, k + 1) are covered
+    t = k * c.T
+    x = sc.reference_states(t)[0][0] + np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.0])
+    d = c.step(t, x, [])
+    assert d.info.get("second_step") and np.all(np.isfinite(d.tau))
+    assert len(c.ref_times) > k + 2

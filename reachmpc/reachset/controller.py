@@ -986,6 +986,7 @@ class ReachSetController(Controller):
         top = np.argpartition(J1, n - 1)[:n] if n < K else np.arange(K)
         J2 = np.full(K, np.inf)
         t1 = t + self.T
+        self._cover_reference(sample_index(t1, self.T))  # the second pass reads the slot one sample further
         for k in top.tolist():
             if not math.isfinite(J1[k]):
                 continue
