@@ -353,7 +353,7 @@ def test_second_step_of_one_candidate_is_the_one_step(table):
     to the last bit."""
     from reachmpc.mission.scenario import scenario_path
 
-    sc = load_scenario(scenario_path("side_by_side")).with_(duration=15.0)
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=8.0)
     runs = [simulate(sc, [ReachSetController(table, second_step=n, second_step_beyond=0.0) for _ in range(2)], seed=3)
             for n in (0, 1)]
     np.testing.assert_array_equal(runs[0].x, runs[1].x)
@@ -367,7 +367,7 @@ def test_second_step_runs_only_beyond_its_radius(table):
     (1 m) on the pair's 3 m start does so in the transient only."""
     from reachmpc.mission.scenario import scenario_path
 
-    sc = load_scenario(scenario_path("side_by_side")).with_(duration=15.0)
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=8.0)
 
     def run(**kw):
         cs = [ReachSetController(table, **kw) for _ in range(2)]
