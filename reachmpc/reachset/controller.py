@@ -10,7 +10,10 @@ At ``t = kT`` vehicle ``i``
 3. expresses each endpoint in the frame of its formation slot at ``t + Delta`` (docs/design.md,
    section 7) and evaluates the cost of (2.7): stage cost over the step (trapezoid of the tracking
    term, the stored effort, the formation term with its neighbours' predicted positions) plus the
-   value function ``V`` at the endpoint;
+   value function ``V`` at the endpoint; where the vehicle is more than ``second_step_beyond``
+   (1 m) off its slot, the ``second_step`` (4) best candidates are instead costed by their stage
+   plus the best cost of the same step taken again from their endpoints (a fixed look-ahead over
+   the stored reach sets, docs/design.md 10.13);
 4. applies the control sequence of the argmin (``inner`` switches segments at the simulation rate)
    and broadcasts its state and chosen sequence to its neighbours (32 + 4 S bytes).
 
