@@ -728,7 +728,10 @@ class ReachSetController(Controller):
         pvq[0] = 1.0
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W
-        self._pvq_rows[k_ref] = pvq.copy()
+        rows = self._pvq_rows
+        if len(rows) > 8:  # a step reads its own sample and the next (the second step): keep a few
+            rows.clear()
+        rows[k_ref] = pvq.copy()
         return pvq
 
     def _mode_shifts(self, s1, nbr_pos, nbr_d):
