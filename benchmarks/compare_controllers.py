@@ -185,6 +185,56 @@ def mission(make, sc, seed=0):
             "local_updates": [r.stats for r in res.local_updates]}
 
 
+def throughput_section(ctrls, quick, out):
+    """Issue 10 item 4: missions per second, and how much of a mission is the controller.
+
+    The seed's pair (``side_by_side`` as embedded: ideal channel, no noise; 60 s with ``--quick``,
+    else 200 s), seed 0, serially in this process after one warm-up run of the same mission
+    (compilation and the per-process caches: its wall is reported apart): per controller the wall
+    time of a mission (median of 3, 1 with ``--quick``), the sum of its upper-layer steps (the
+    timed ``decide`` calls) and the rest (simulator: RK4 of (2.1), the fast layer of every
+    vehicle, navigation, channel, checks). The line-of-sight law's near-free step shows the
+    simulator alone. Limited by the controller where its steps are at least half the wall."""
+    sc = load_scenario(scenario_path("side_by_side"))
+    sc = sc.with_(duration=60.0 if quick else sc.duration)
+    reps = 1 if quick else 3
+    rows = {}
+    for name, make in ctrls.items():
+        t0 = time.perf_counter()
+        simulate(sc, make(sc), seed=0)  # warm: compilation, the per-process caches (cores per turn rate)
+        first = time.perf_counter() - t0
+        walls, steps = [], []
+        for _ in range(reps):
+            c = make(sc)
+            t0 = time.perf_counter()
+            res = simulate(sc, c, seed=0)
+            walls.append(time.perf_counter() - t0)
+            steps.append(float(res.step_times.sum()))
+        k = int(np.argsort(walls)[len(walls) // 2])
+        w, st = walls[k], steps[k]
+        rows[name] = {"wall_s": w, "controller_s": st, "simulator_s": w - st, "missions_per_s": 1.0 / w,
+                      "controller_share": st / w, "first_mission_s": first}
+    out["throughput"] = {"mission": sc.name, "duration_s": sc.duration, "vehicles": sc.n, "repeats": reps,
+                         "controllers": rows}
+    print(f"\nthroughput: {sc.name}, {sc.n} vehicles, {sc.duration:g} s, serial (median of {reps})")
+    print(f"{'controller':<12}{'missions/s':>11}{'wall s':>9}{'steps s':>9}{'rest s':>8}{'steps share':>13}"
+          f"{'first s':>9}")
+    for name, r in rows.items():
+        print(f"{name:<12}{r['missions_per_s']:>11.2f}{r['wall_s']:>9.3f}{r['controller_s']:>9.3f}"
+              f"{r['simulator_s']:>8.3f}{100 * r['controller_share']:>12.0f}%{r['first_mission_s']:>9.2f}")
+
+
+def throughput_goals(out):
+    """Issue 10 item 4: the MPC runs limited by the controllers, not by the simulator."""
+    rows = out["throughput"]["controllers"]
+    mpcs = [n for n in ("lqmpc", "reachset") if n in rows]
+    return [("simulator not the limit: each MPC's upper-layer steps >= 50 % of its mission's wall time",
+             all(rows[n]["controller_share"] >= 0.5 for n in mpcs),
+             "; ".join(f"{n}: {100 * rows[n]['controller_share']:.0f} % ({rows[n]['missions_per_s']:.2f} missions/s, "
+                       f"rest {rows[n]['simulator_s']:.3f} s)" for n in mpcs)
+             + (f"; simulator alone (los): {rows['los']['simulator_s']:.3f} s" if "los" in rows else ""))]
+
+
 #: Formation sizes of the speed section (fixed neighbour count: two each, line abreast).
 SPEED_NS, SPEED_NS_QUICK = (2, 5, 10, 20, 50), (2, 5)
 #: Warm per-vehicle steps pooled per size, obstacle setting and controller (full run): the p99 is
@@ -822,6 +872,9 @@ def main(argv=None):
     speed_section(ctrls, args.quick, out)
     lap("speed")
 
+    throughput_section(ctrls_m, args.quick, out)
+    lap("throughput")
+
     # --- the full six-state table (issue 15 item 2), when one is available --------------------------
     if full6 is not None:
         full6_section(full6, table, cells, seeds, args.jobs, duration, out, sweep,
@@ -856,6 +909,7 @@ def main(argv=None):
         ("zero collisions (reach-set)", rs_coll == 0, f"{rs_coll} reach-set, {coll} both"),
     ]
     goals += speed_goals(out, load_scenario(scenario_path("side_by_side")).mpc.T, time.perf_counter() - t0, args.quick)
+    goals += throughput_goals(out)
     if "full6" in out:
         goals += full6_goals(out["full6"])
     out["goals"] = [{"goal": g, "met": bool(ok), "detail": d} for g, ok, d in goals]

@@ -83,3 +83,75 @@ def test_compiled_linearisation_and_cached_gain_bit_identical():
         K[:] = 0.0  # a caller's copy: the cache is untouched
         np.testing.assert_array_equal(cruise_lqr_gain(p, DT, R), cruise_lqr_gain_uncached(p, DT, R))
         assert not np.array_equal(cruise_lqr_gain(p, DT, R, Q=(1, 1, 1, 1, 1, 1)), cruise_lqr_gain(p, DT, R))
+
+
+def test_batched_fast_layer_equals_each_tracker_and_flags_non_finite_estimates():
+    """track_all (the simulator's one call per dt for every vehicle) writes each tracker's own
+    command bit for bit, and hands a vehicle whose estimate is not finite back (use cleared)."""
+    from reachmpc.control.lowlevel import track_all
+
+    rng = np.random.default_rng(5)
+    n, S = 4, 10
+    trs = [PlanTracker(LAUV, DT, T, R) for _ in range(n)]
+    t0 = 2.0
+    for tr in trs:
+        x0 = rng.normal(size=6) * [5.0, 5.0, 3.0, 0.3, 0.2, 0.2] + [0, 0, 0, 1.0, 0, 0]
+        tr.plan(t0, x0, rng.uniform([-2.0, -6.0], [14.0, 6.0], size=(2, 2)))
+    plans = [tr.period_plan() for tr in trs]
+    T0 = np.array([p[0] for p in plans])
+    XS, TAUS = np.stack([p[1] for p in plans]), np.stack([p[2] for p in plans])
+    K = np.stack([tr.K for tr in trs])
+    for s in range(S):
+        tk = t0 + s * DT
+        x_hat = rng.normal(size=(n, 6)) * [1.0, 1.0, 3.5, 0.2, 0.2, 0.2] + XS[:, s]
+        x_hat[2, 1] = np.nan if s == 3 else x_hat[2, 1]
+        use, out = np.ones(n, bool), np.full((n, 2), -7.0)
+        bad = track_all(tk, DT, T0, XS, TAUS, K, LAUV.tau_lb, LAUV.tau_ub, x_hat, use, out)
+        assert bad == (1 if s == 3 else 0)
+        for i, tr in enumerate(trs):
+            if s == 3 and i == 2:
+                assert not use[i]
+                continue
+            assert use[i]
+            np.testing.assert_array_equal(out[i], tr.command(tk, x_hat[i]))
+
+
+def test_simulated_fast_layer_equals_the_guarded_per_vehicle_path():
+    """The simulator's batched fast layer changes nothing: the LQ MPC's trajectories, commands and
+    fast-layer fallbacks equal those of the same controller stepped through its guarded inner()
+    one vehicle at a time (plan_tracker() -> None), also with a non-finite planned state."""
+    from reachmpc.lqmpc.controller import LQMPC
+    from reachmpc.mission.scenario import load_scenario, scenario_path
+    from reachmpc.sim.simulate import simulate
+
+    class PerVehicle(LQMPC):
+        def plan_tracker(self):
+            return None
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=12.0)
+    a = simulate(sc, [LQMPC() for _ in range(sc.n)], seed=2)
+    b = simulate(sc, [PerVehicle() for _ in range(sc.n)], seed=2)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.tau, b.tau)
+
+    class Blind(LQMPC):  # a non-finite planned state at one dt: the fast layer falls back like inner()
+        periods = 0
+
+        def plan_tracker(self):
+            tr = super().plan_tracker()
+            self.periods += 1
+            if tr is not None and self.setup.index == 1 and self.periods == 6:
+                tr.period_plan()  # predicted now, then damaged
+                tr.xs[4, 0] = np.nan
+            return tr
+
+    class BlindPerVehicle(Blind):
+        def plan_tracker(self):
+            Blind.plan_tracker(self)
+            return None
+
+    ca, cb = [Blind() for _ in range(sc.n)], [BlindPerVehicle() for _ in range(sc.n)]
+    a, b = simulate(sc, ca, seed=2), simulate(sc, cb, seed=2)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    assert [c.inner_fallbacks for c in ca] == [c.inner_fallbacks for c in cb] == [0, 1]

@@ -410,6 +410,14 @@ class Controller(ABC):
         time ``t`` has finished (a controller without background work: nothing to do). The
         simulator calls it before each :meth:`decide`, outside the timed step."""
 
+    def plan_tracker(self):
+        """The :class:`reachmpc.control.lowlevel.PlanTracker` whose ``command`` *is* this
+        controller's :meth:`inner` this period, or ``None`` (the default). The simulator then runs
+        the fast layer of every such vehicle in one compiled call (``track_all``) and keeps the
+        guarded :meth:`inner` for the rest, for a vehicle in safe hold, and for any non-finite
+        command; the commands are the same either way."""
+        return None
+
     def inner(self, t: float, state: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Lower layer at every simulation step; default: hold the upper layer's ``tau``."""
         hold = getattr(self, "_safe_hold", None)

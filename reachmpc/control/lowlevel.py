@@ -54,6 +54,39 @@ def _track(x_plan, x, tau_plan, K, lb, ub):
 
 
 @nb.njit(cache=True, nogil=True)
+def track_all(tk, dt, t0, XS, TAUS, K, lb, ub, x_hat, use, out):
+    """:meth:`PlanTracker.command` of every vehicle ``i`` with ``use[i]`` at time ``tk`` in one
+    compiled call (the simulator's fast layer, :func:`reachmpc.sim.simulate.simulate`): the
+    period's planned states ``XS[i]`` (S+1, 6) and inputs ``TAUS[i]`` (S, 2) from ``t0[i]``, gains
+    ``K[i]``, estimates ``x_hat[i]``; writes ``out[i]`` through :func:`_track` itself, so each
+    command is bit-identical to the tracker's. The plan index is ``round((tk - t0) / dt)``
+    clipped like :meth:`PlanTracker.command` (``floor(. + 0.5)``: the quotient lies within
+    rounding of an integer, where both roundings agree). Returns the number of vehicles whose
+    estimate or command is not finite; their ``use[i]`` is cleared, for the caller's guarded
+    per-vehicle path (:meth:`reachmpc.control.interface.Controller.inner`)."""
+    S = TAUS.shape[1]
+    bad = 0
+    for i in range(x_hat.shape[0]):
+        if not use[i]:
+            continue
+        k = min(max(int(math.floor((tk - t0[i]) / dt + 0.5)), 0), S - 1)
+        ok = True
+        for j in range(x_hat.shape[1]):
+            if not math.isfinite(x_hat[i, j]):
+                ok = False
+        if ok:
+            tau = _track(XS[i, k], x_hat[i], TAUS[i, k], K[i], lb, ub)
+            for j in range(tau.shape[0]):
+                if not math.isfinite(tau[j]):
+                    ok = False
+                out[i, j] = tau[j]
+        if not ok:
+            use[i] = False
+            bad += 1
+    return bad
+
+
+@nb.njit(cache=True, nogil=True)
 def _plan_states(Phi, Psi, gamma, x0, taus, xs):
     """``xs[k + 1] = Phi xs[k] + Psi taus[k] + gamma`` from ``xs[0] = x0`` (same BLAS calls and
     sums as the NumPy loop it replaces, so bit-identical)."""
@@ -188,6 +221,14 @@ class PlanTracker:
         if self._stale:
             self._predict()
         return _track(self.xs[k], np.asarray(state, float), self.taus[k], self.K, self._lb, self._ub)
+
+    def period_plan(self):
+        """``(t0, xs (S+1, 6), taus (S, 2))`` of the current plan, its planned states predicted
+        now if not yet (the same prediction :meth:`command` makes at its first call): what
+        :func:`track_all` needs. Only for an enabled tracker."""
+        if self._stale:
+            self._predict()
+        return self.t0, self.xs, self.taus
 
     def command_reference(self, t: float, state) -> np.ndarray:
         """:meth:`command` on the NumPy definitions (the reference of the tests)."""

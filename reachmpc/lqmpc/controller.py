@@ -500,6 +500,11 @@ class LQMPC(Controller):
         """Fast loop (:class:`reachmpc.control.lowlevel.PlanTracker`): ``tau_plan + K e``, clipped."""
         return self.tracker.command(t, state)
 
+    def plan_tracker(self):
+        """:meth:`Controller.plan_tracker`: ``self.tracker`` while :meth:`inner` is this class's own."""
+        ok = type(self).inner is LQMPC.inner and self.tracker.enabled and self._safe_hold is None
+        return self.tracker if ok else None
+
     # ---------------------------------------------------------------------------------------
     # Introspection (tests)
     # ---------------------------------------------------------------------------------------

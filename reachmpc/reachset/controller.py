@@ -1433,3 +1433,9 @@ class ReachSetController(Controller):
     def inner(self, t, state, tau):
         """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""
         return self.low.command(t, state)
+
+    def plan_tracker(self):
+        """:meth:`Controller.plan_tracker`: ``self.low`` while :meth:`inner` is this class's own
+        (a subclass that overrides it gets the guarded per-vehicle call)."""
+        ok = type(self).inner is ReachSetController.inner and self.low.enabled and self._safe_hold is None
+        return self.low if ok else None

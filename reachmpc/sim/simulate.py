@@ -34,6 +34,7 @@ import shapely
 from reachmpc.sim.channel import (AcousticChannel, Bernoulli, ChannelConfig, ChannelStats, DuneRange,
                                   GilbertElliott, LinkStats, NoLoss)
 from reachmpc.control.interface import Controller, Setup
+from reachmpc.control.lowlevel import track_all
 from reachmpc.sim.navigation import Navigation
 from reachmpc.sim.noise import process_noise
 from reachmpc.vehicle.model import NX, packed_params, rk4_into
@@ -54,6 +55,33 @@ def _all_finite(x) -> bool:
             if not math.isfinite(x[i, j]):
                 return False
     return True
+
+
+class _FastLayer:
+    """The period's plans of the vehicles whose :meth:`Controller.plan_tracker` serves their
+    fast layer (:func:`reachmpc.control.lowlevel.track_all`), stacked in buffers reused across
+    periods."""
+
+    def __init__(self, n: int, S: int):
+        self.t0 = np.zeros(n)
+        self.xs = np.zeros((n, S + 1, NX))
+        self.taus = np.zeros((n, S, 2))
+        self.K = np.zeros((n, 2, NX))
+        self.use = np.zeros(n, dtype=np.bool_)
+
+    def period(self, ctrls, S: int, dt: float):
+        """``(self or None, slow)``: ``slow`` the vehicles that take the guarded per-vehicle path."""
+        slow = []
+        self.use[:] = False
+        for i, c in enumerate(ctrls):
+            tr = c.plan_tracker()
+            if tr is None or tr.n != S or abs(tr.dt - dt) > 1e-12 or not tr.enabled:
+                slow.append(i)
+                continue
+            self.t0[i], xs, taus = tr.period_plan()
+            self.xs[i], self.taus[i], self.K[i] = xs, taus, tr.K
+            self.use[i] = True
+        return (self if self.use.any() else None), slow
 
 
 class ControllerError(RuntimeError):
@@ -216,6 +244,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
             )
         return tau
 
+    fast_layer = _FastLayer(n, S)
     for m in iterator:
         t = m * T
         cmd = np.empty((n, 2))
@@ -243,24 +272,36 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
         infos.append(step_info)
         fallbacks.append(step_fb)
         accel = process_noise(sc.noise, rng_noise, n, S)  # (S, n, 6): sc.noise.entry, .hold
+        # the fast layer: every vehicle whose inner() is its PlanTracker in one compiled call per
+        # dt (track_all, bit-identical to the tracker's command); the others, and any non-finite
+        # command, through their guarded inner() as before
+        fast, slow = fast_layer.period(ctrls, S, dt)
         for s in range(S):
             k = m * S + s
             tk = k * dt
             tau = taus[k]  # filled in place: the fast layer's command of every vehicle
             x_hat = nav.x_hat
-            for i, c in enumerate(ctrls):
-                tau[i] = check(c.inner(tk, x_hat[i].copy(), cmd[i]), i, tk)
+            if fast is not None:
+                use = fast.use.copy()
+                if track_all(tk, dt, fast.t0, fast.xs, fast.taus, fast.K, lb, ub, x_hat, use, tau):
+                    for i in np.flatnonzero(fast.use & ~use).tolist():
+                        tau[i] = check(ctrls[i].inner(tk, x_hat[i].copy(), cmd[i]), i, tk)
+            for i in slow:
+                tau[i] = check(ctrls[i].inner(tk, x_hat[i].copy(), cmd[i]), i, tk)
             acc = accel[s]
             x = rk4_all(x, tau, dt, p, current, acc, prm)
             if not _all_finite(x):
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
             nav.propagate(k + 1, x, acc)  # navigation: the estimate the controllers see next
             xs[k + 1] = x
-            if obstacles:
-                present = [ob for ob in obstacles if ob.appear_time <= tk + dt]
-                pts = shapely.points(x[:, 0], x[:, 1]) if present else None
-                for ob in present:
-                    dists = shapely.distance(ob.polygon, pts)
+        if obstacles:  # the period's S states at once, each against the obstacles present by then
+            ks = np.arange(m * S, m * S + S)
+            t_after = ks * dt + dt  # the same float operations as tk + dt per step
+            for ob in obstacles:
+                sel = ks[ob.appear_time <= t_after] + 1
+                if len(sel):
+                    pos = xs[sel, :, :2].reshape(-1, 2)
+                    dists = shapely.distance(ob.polygon, shapely.points(pos[:, 0], pos[:, 1]))
                     min_dist = min(min_dist, float(dists.min()))
                     collisions += int(np.sum(dists <= 0.0))
     stats = channel.stats()
