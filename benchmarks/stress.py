@@ -9,8 +9,10 @@ embedded scenario, ``--missions`` times. Every run for the LQ MPC and the reach-
 
 Counted per kind and controller: exceptions, NaN (non-finite state, command or outgoing message),
 divergence (a vehicle ending more than :data:`DIVERGED_M` from its slot), collisions, minimum
-obstacle distance, safe-command fallbacks, damaged messages. Goals: 0 collisions, 0 NaN,
-0 exceptions (printed NOT met where missed).
+obstacle distance, safe-command fallbacks, damaged messages, and C (2.3) per run (on the obstacle
+missions the reach-set MPC's C against the LQ MPC's, paired by mission). Goals: 0 collisions,
+0 NaN, 0 exceptions, 0 diverged runs, reach-set C <= LQ MPC C on the obstacle missions (printed
+NOT met where missed).
 
     python benchmarks/stress.py --quick --json out.json
     python benchmarks/stress.py --no-channel --formation-obstacles --missions 10   # + the images option
@@ -34,7 +36,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from compare_controllers import controllers, get_table  # noqa: E402
+from compare_controllers import controllers, cost_parts, get_table, get_value_tables  # noqa: E402
+from reachmpc.sim.experiments import mean_and_se  # noqa: E402
+from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.mission.scenario import load_scenario, scenario_path  # noqa: E402
 from reachmpc.sim.faults import PayloadFaults  # noqa: E402
@@ -115,7 +119,7 @@ def obstacle_case(rng, duration: float | None):
 def run_case(make, d, faults) -> dict:
     """One closed-loop run; never raises (an exception is the outcome, by type and message)."""
     out = {"exception": None, "nan": False, "diverged": False, "collisions": 0,
-           "min_obstacle_distance": None, "safe_fallbacks": 0, "damaged": 0, "max_slot_error": None}
+           "min_obstacle_distance": None, "safe_fallbacks": 0, "damaged": 0, "max_slot_error": None, "C": None}
     try:
         sc = load_scenario(d)
         res = simulate(sc, make(sc), faults=faults)
@@ -135,6 +139,8 @@ def run_case(make, d, faults) -> dict:
     out["safe_fallbacks"] = sum(bool(f) and f.startswith("safe:") for step in res.fallbacks for f in step)
     out["damaged"] = res.faults.get("corrupted", 0) + res.faults.get("truncated", 0)
     out["loss_rate"] = res.channel_stats.total.loss_rate
+    if not out["nan"]:  # the mission's cost (2.3) and its parts (compare_controllers.cost_parts)
+        out.update({k: float(v) for k, v in metrics(res).items() if k in ("C", "TM", "FM", "CM")}, **cost_parts(res))
     return out
 
 
@@ -147,7 +153,23 @@ def summarise(runs: list) -> dict:
             "min_obstacle_distance": min(dists) if dists else None,
             "worst_slot_error": max(errs) if errs else None,
             "safe_fallbacks": sum(r["safe_fallbacks"] for r in runs), "damaged": sum(r["damaged"] for r in runs),
-            "first_exception": next((r["exception"] for r in runs if r["exception"]), None)}
+            "first_exception": next((r["exception"] for r in runs if r["exception"]), None),
+            "mean_C": float(np.mean(cs)) if (cs := [r["C"] for r in runs if r.get("C") is not None]) else None}
+
+
+def paired_cost(per: dict, a: str = "reachset", b: str = "lqmpc") -> dict | None:
+    """Controller ``a`` against ``b`` on the same missions (run ``k`` of each is the same draw):
+    mean C of each, the paired difference ``a - b`` with its standard error, how many missions
+    ``a`` costs no more than ``b``; over the missions both finished with a cost."""
+    if a not in per or b not in per:
+        return None
+    pairs = [(x["C"], y["C"]) for x, y in zip(per[a], per[b]) if x.get("C") is not None and y.get("C") is not None]
+    if not pairs:
+        return None
+    ca, cb = np.array(pairs).T
+    d, se = mean_and_se(ca - cb)
+    return {"missions": len(pairs), f"C_{a}": float(ca.mean()), f"C_{b}": float(cb.mean()), "diff": d, "diff_se": se,
+            "a_not_above_b": int(np.sum(ca <= cb)), "a": a, "b": b}
 
 
 def main(argv=None):
@@ -164,12 +186,15 @@ def main(argv=None):
                     help="also run the obstacle missions with ReachSetController(formation_obstacles=True) "
                          "(the obstacle's formation images in the local value update, docs/design.md 7.1.1)")
     ap.add_argument("--no-channel", action="store_true", help="the obstacle missions only (no channel kinds)")
+    ap.add_argument("--value-tables", action="store_true",
+                    help="the reach-set MPC with the formation-in-value tables (tables/formation_n1..3, built if "
+                         "missing), as benchmarks/compare_controllers.py runs it on its cells and missions")
     args = ap.parse_args(argv)
     runs = args.runs or (2 if args.quick else 20)
     missions = args.missions or (1 if args.quick else 50)
     ch_dur, ob_dur = (10.0, None) if args.quick else (60.0, 150.0)
     t0 = time.perf_counter()
-    ctrls = controllers(get_table(args))
+    ctrls = controllers(get_table(args), get_value_tables(args) if args.value_tables else ())
     rng = np.random.default_rng(args.seed)
     cases = [(kind, *channel_case(kind, k, runs, rng, ch_dur)) for kind in CHANNEL_KINDS for k in range(runs)]
     if args.no_channel:  # the same obstacle missions as a full run (the channel draws consumed first)
@@ -204,7 +229,13 @@ def main(argv=None):
             se = "-" if s["worst_slot_error"] is None else f"{s['worst_slot_error']:.2f}"
             print(f"{kind:<12}{cname:<10}{s['runs']:>5}{s['exceptions']:>5}{s['nan']:>5}{s['diverged']:>5}"
                   f"{s['collisions']:>6}{md:>9}{se:>11}{s['safe_fallbacks']:>6}{s['damaged']:>8}")
-    allsum = [s for by in out["summary"].values() for s in by.values()]
+    cost = paired_cost(per.get("obstacle", {}))
+    if cost is not None:
+        out["obstacle_cost"] = cost
+        print(f"\nobstacle missions, C (2.3), paired by mission: reach-set {cost['C_reachset']:.1f}, LQ MPC "
+              f"{cost['C_lqmpc']:.1f}; reach-set - LQ MPC {cost['diff']:+.1f} +- {cost['diff_se']:.1f} "
+              f"(reach-set <= LQ MPC in {cost['a_not_above_b']} of {cost['missions']})")
+    allsum = [s for by in out["summary"].values() for s in by.values() if isinstance(s, dict) and "runs" in s]
     tot = {k: sum(s[k] for s in allsum) for k in ("runs", "exceptions", "nan", "collisions", "diverged")}
     first = next((s["first_exception"] for s in allsum if s["first_exception"]), None)
     goals = [
@@ -212,13 +243,22 @@ def main(argv=None):
         ("0 NaN", tot["nan"] == 0, f"{tot['nan']} runs with a non-finite state, command or message"),
         ("0 exceptions", tot["exceptions"] == 0,
          f"{tot['exceptions']} runs raised" + (f" (first: {first})" if first else "")),
+        (f"0 diverged runs (a vehicle more than {DIVERGED_M:g} m from its slot at the end: stuck or lost)",
+         tot["diverged"] == 0, f"{tot['diverged']} of {tot['runs']} runs" + "".join(
+             f"; {kind} / {cname}: {s['diverged']}" for kind, by in out["summary"].items() for cname, s in by.items()
+             if s["diverged"])),
     ]
+    if cost is not None:  # issue 9 item 6: C on the randomised obstacle missions, with zero collisions
+        goals.append(("reach-set C <= LQ MPC C on the randomised obstacle missions (mean, paired by mission)",
+                      cost["diff"] <= 0.0, f"{cost['C_reachset']:.1f} vs {cost['C_lqmpc']:.1f}, difference "
+                      f"{cost['diff']:+.1f} +- {cost['diff_se']:.1f} over {cost['missions']} missions; reach-set "
+                      f"not above in {cost['a_not_above_b']}" + ("" if args.value_tables else
+                                                                  " (plain table; --value-tables: the cells' reach-set MPC)")))
     out["diverged_runs"] = tot["diverged"]
     out["goals"] = [{"goal": g, "met": bool(ok), "detail": det} for g, ok, det in goals]
     print("\ngoals")
     for g, ok, det in goals:
         print(f"  [{'met' if ok else 'NOT met'}] {g}: {det}")
-    print(f"  (not a goal) diverged runs (> {DIVERGED_M:g} m from the slot at the end): {tot['diverged']}")
     if args.json:
         write_json(args.json, out)
         print(f"wrote {args.json}")
