@@ -179,3 +179,53 @@ def test_vehicle_residual_reads_its_own_weight_table_once(tables):
     a = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],))])
     b = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],), residual="mode")])
     assert np.array_equal(a.x, b.x)
+
+
+def test_stall_guard_hands_the_step_to_the_plain_read_while_stalled_at_an_obstacle(tables, monkeypatch):
+    """docs/design.md 10.14: with the formation in the value, a vehicle that has slowed below half
+    its slot's speed while a local obstacle value is active decides as the plain read (own table,
+    the formation over the one step) would at the same state and local value, latched until the
+    local value ends; fast, or without an active local value, it decides as before."""
+    from types import SimpleNamespace
+
+    from reachmpc.control.interface import Setup
+    from reachmpc.reachset.local_update import LocalValue
+
+    # no local value update is run here (the local value is given): no updater to compile
+    monkeypatch.setattr(OnlineTable, "local_updater", lambda self: SimpleNamespace(horizon_max=10.0))
+    monkeypatch.setattr(ReachSetController, "_warm_local_increment", lambda self: None)
+    sc = load_scenario({"duration": 30.0, "reference": {"kind": "line"}, "channel": {"mode": "ideal"},
+                        "obstacles": [{"polygon": [[900.0, 900.0], [910.0, 900.0], [910.0, 910.0]],
+                                       "appear_time": 0.0}]})
+    setup = Setup.for_vehicle(sc, 0)
+    tb = tables["base_h"]
+    ob = sc.visible_obstacles(0.0)
+    guarded = ReachSetController(tb, value_tables=(tables["n1_h"], tables["n2_h"]))
+    unguarded = ReachSetController(tb, value_tables=(tables["n1_h"], tables["n2_h"]), stall_guard=0.0)
+    plain = ReachSetController(tb, local_updates=False)
+    for c in (guarded, unguarded, plain):
+        c.reset(setup)
+    assert guarded._twin is not None and unguarded._twin is None
+    lv = LocalValue(np.array([0.0, 12.0]), np.stack([tb.V, tb.V]), tb.spec.grid(), (slice(None),) * 3, 1)
+    xr, _ = sc.reference_states(np.array([1.0, 1.5, 2.0, 20.0]))
+    slow = xr[0, 0] + np.array([0.5, 1.5, 0.2, -0.6, 0.0, 0.0])  # 0.4 m/s against the slot's 1 m/s
+
+    def decide(c, t, state):
+        c.local_values = [lv]
+        return c.decide(t, state.copy(), (), ob, strict=True)
+
+    a, b, p = (decide(c, 1.0, slow) for c in (guarded, unguarded, plain))
+    assert a.info.get("stall_guard") and not b.info.get("stall_guard")
+    np.testing.assert_array_equal(a.tau, p.tau)
+    np.testing.assert_array_equal(a.message, p.message)
+    assert not np.array_equal(b.tau, p.tau)  # the formation read decides otherwise here
+    assert guarded.plan_tracker() is guarded._twin.low
+    fast = xr[1, 0] + np.array([0.5, 1.5, 0.2, 0.0, 0.0, 0.0])  # back at speed: still latched
+    a, p = decide(guarded, 1.5, fast), decide(plain, 1.5, fast)
+    assert a.info.get("stall_guard")
+    np.testing.assert_array_equal(a.tau, p.tau)
+    a, b = decide(guarded, 20.0, xr[3, 0]), decide(unguarded, 20.0, xr[3, 0])  # the local value has ended
+    assert not a.info.get("stall_guard") and guarded.plan_tracker() is guarded.low
+    np.testing.assert_array_equal(a.tau, b.tau)
+    with pytest.raises(ValueError, match="stall_guard"):
+        ReachSetController(tb, stall_guard=1.0)

@@ -118,7 +118,8 @@ class ReachSetController(Controller):
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
-                 second_step_beyond: float = 1.0):
+                 second_step_beyond: float = 1.0, stall_guard: float = 0.5):
+        self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -148,6 +149,14 @@ class ReachSetController(Controller):
         # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
         # slot-frame errors: "state" (position, heading and velocities: the derivation's full
         # error), "position" (positions only, neighbours at their slots' heading and speed: before)
+        # docs/design.md 10.14: with the formation in the value, while a local obstacle value is
+        # active and the vehicle's surge speed has fallen below stall_guard x its slot's speed, the
+        # step is the plain read's (own table, the formation over the one step) until the local
+        # value ends; 0: never
+        if not (isinstance(stall_guard, (int, float)) and not isinstance(stall_guard, bool)
+                and 0.0 <= stall_guard < 1.0):
+            raise ValueError(f"stall_guard: a fraction of the slot speed in [0, 1), got {stall_guard!r}")
+        self.stall_guard = float(stall_guard)
         if mode_shift not in ("state", "position"):
             raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
         self.mode_shift = mode_shift
@@ -331,6 +340,13 @@ class ReachSetController(Controller):
         if setup.max_obstacles:
             _warm_boxed_in(len(self.table.controls))
         self._warm_cores()
+        self._twin, self._stalled, self.stall_steps = None, False, 0
+        if self.formation_value and self.local_updates and setup.max_obstacles and self.stall_guard > 0:
+            # the plain read of the stall guard: this controller without the formation tables, fed
+            # the same messages; its local values are this controller's (the same update, the Q table)
+            kw = dict(self._init_options, value_tables=(), local_updates=False, stall_guard=0.0)
+            self._twin = ReachSetController(self.base_table, **kw)
+            self._twin.reset(setup)
 
     def _warm_local_increment(self):
         """Compile (or load from numba's cache) the local increment for the updater's value dtype
@@ -904,6 +920,8 @@ class ReachSetController(Controller):
         self._cover_reference(k_ref)
         if inbox:
             self._read_inbox(inbox)
+            if self._twin is not None:
+                self._twin._read_inbox(inbox)
         e0 = self._error0(state, self.x_ref[k_ref, i])
         info = {"outside": False}
         self._fallback, self._local_update = None, None
@@ -916,6 +934,8 @@ class ReachSetController(Controller):
             info["outside"] = True
         if self.local_updates and (obstacles or self._pending):
             self._update_for_obstacles(t, obstacles, e0, info)
+        if self._twin is not None and self._stall_guard(t, state, k_ref):
+            return self._twin_step(t, state, obstacles)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
@@ -954,6 +974,30 @@ class ReachSetController(Controller):
                 kp = -1
         d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
+        return d
+
+    def _stall_guard(self, t, state, k_ref) -> bool:
+        """docs/design.md 10.14: whether this step is the plain read's (``stall_guard``): latched
+        once the surge speed falls below ``stall_guard`` x the slot's speed while a local obstacle
+        value is active, released when none is."""
+        active = any(lv.active(t + self.T) for lv in self.local_values)
+        U = float(self.x_ref[k_ref, self.setup.index][3])
+        self._stalled = active and (self._stalled or float(state[3]) < self.stall_guard * U)
+        return self._stalled
+
+    def _twin_step(self, t, state, obstacles):
+        """The plain read's step (the twin's, with this controller's local values and current);
+        its plan and message are this controller's for the period (:meth:`inner`)."""
+        tw = self._twin
+        tw.local_values = self.local_values
+        if tw.current != self.current:
+            tw.set_current(self.current)
+        d = tw.step(t, state, (), obstacles)
+        self.plan, self.t_plan = tw.plan, t
+        self.stall_steps += 1
+        d.info["stall_guard"] = True
+        if self._local_update is not None:  # an update this controller started at this step
+            d.local_update = self._local_update
         return d
 
     def _far(self, e0) -> bool:
@@ -1431,11 +1475,13 @@ class ReachSetController(Controller):
                         local_update=self._local_update)
 
     def inner(self, t, state, tau):
-        """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`."""
-        return self.low.command(t, state)
+        """Lower layer: the candidate's inputs, tracked by :class:`reachmpc.control.lowlevel.PlanTracker`
+        (the stall guard's twin's while its step decides, :meth:`_twin_step`)."""
+        return (self._twin.low if getattr(self, "_stalled", False) else self.low).command(t, state)
 
     def plan_tracker(self):
-        """:meth:`Controller.plan_tracker`: ``self.low`` while :meth:`inner` is this class's own
-        (a subclass that overrides it gets the guarded per-vehicle call)."""
-        ok = type(self).inner is ReachSetController.inner and self.low.enabled and self._safe_hold is None
-        return self.low if ok else None
+        """:meth:`Controller.plan_tracker`: the tracker :meth:`inner` uses, while :meth:`inner` is
+        this class's own (a subclass that overrides it gets the guarded per-vehicle call)."""
+        low = self._twin.low if getattr(self, "_stalled", False) else self.low
+        ok = type(self).inner is ReachSetController.inner and low.enabled and self._safe_hold is None
+        return low if ok else None
