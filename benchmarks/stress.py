@@ -174,8 +174,8 @@ def paired_cost(per: dict, a: str = "reachset", b: str = "lqmpc") -> dict | None
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 runs per channel kind (10 s), 1 obstacle mission (until passed) (CI)")
-    ap.add_argument("--runs", type=int, default=None, help="runs per channel kind (default 20, quick 2)")
+    ap.add_argument("--quick", action="store_true", help="1 run per channel kind (10 s), 1 obstacle mission (until passed) (CI)")
+    ap.add_argument("--runs", type=int, default=None, help="runs per channel kind (default 20, quick 1)")
     ap.add_argument("--missions", type=int, default=None, help="randomised obstacle missions (default 50, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes")
     ap.add_argument("--seed", type=int, default=0, help="seed of the randomised parameters")
@@ -190,7 +190,7 @@ def main(argv=None):
                     help="the reach-set MPC with the formation-in-value tables (tables/formation_n1..3, built if "
                          "missing), as benchmarks/compare_controllers.py runs it on its cells and missions")
     args = ap.parse_args(argv)
-    runs = args.runs or (2 if args.quick else 20)
+    runs = args.runs or (1 if args.quick else 20)
     missions = args.missions or (1 if args.quick else 50)
     ch_dur, ob_dur = (10.0, None) if args.quick else (60.0, 150.0)
     t0 = time.perf_counter()

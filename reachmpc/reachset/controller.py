@@ -17,8 +17,10 @@ At ``t = kT`` vehicle ``i``
 4. applies the control sequence of the argmin (``inner`` switches segments at the simulation rate)
    and broadcasts its state and chosen sequence to its neighbours (32 + 4 S bytes).
 
-Candidates whose path ends or passes inside an obstacle grown by its safety radius are rejected.
-If the current error lies outside the value table, ``V`` is continued beyond the box by its
+Candidates whose path ends or passes inside an obstacle grown by its safety radius are rejected;
+with the formation in the value, a vehicle that has slowed below ``stall_guard`` (half) its slot's
+speed while a local obstacle value is active takes the plain read's step until that value ends
+(docs/design.md 10.14). If the current error lies outside the value table, ``V`` is continued beyond the box by its
 boundary value plus a quadratic penalty on the distance to the box (so the step still steers
 back and still rejects obstacle-crossing candidates); the diagnostics say so.
 """
