@@ -148,9 +148,6 @@ class ReachSetController(Controller):
         # docs/design.md 10.9: the argmin moved to the vertex of the parabolas through its grid
         # neighbours' costs (constant candidates only; no extra evaluation)
         self.interpolate = bool(interpolate)
-        # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
-        # slot-frame errors: "state" (position, heading and velocities: the derivation's full
-        # error), "position" (positions only, neighbours at their slots' heading and speed: before)
         # docs/design.md 10.14: with the formation in the value, while a local obstacle value is
         # active and the vehicle's surge speed has fallen below stall_guard x its slot's speed, the
         # step is the plain read's (own table, the formation over the one step) until the local
@@ -159,6 +156,9 @@ class ReachSetController(Controller):
                 and 0.0 <= stall_guard < 1.0):
             raise ValueError(f"stall_guard: a fraction of the slot speed in [0, 1), got {stall_guard!r}")
         self.stall_guard = float(stall_guard)
+        # docs/design.md 7.1: the formation modes' centres c_mu from the neighbours' predicted
+        # slot-frame errors: "state" (position, heading and velocities: the derivation's full
+        # error), "position" (positions only, neighbours at their slots' heading and speed: before)
         if mode_shift not in ("state", "position"):
             raise ValueError(f"mode_shift: 'state' or 'position', got {mode_shift!r}")
         self.mode_shift = mode_shift
