@@ -7,6 +7,7 @@ Every error a user can cause (bad file, bad field, bad option) is reported as on
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -132,6 +133,7 @@ def cmd_run(args) -> int:
     sc = _resolve_scenario(args.scenario)
     if "reachset" in args.controllers:
         prepare_table(args.table, sc, rebuild=args.rebuild, quiet=args.quiet)
+    _warm_for(args.controllers, args.table, args.quiet)
     results = {}
     for k, name in enumerate(args.controllers, 1):
         opts = {"table": args.table} if name == "reachset" else {}
@@ -147,6 +149,38 @@ def cmd_run(args) -> int:
     print(f"wrote {written['metrics']}, {out / 'metrics.txt'}, "
           f"{', '.join(str(p) for p in written['trajectories'].values())} and {', '.join(str(f) for f in figs)}")
     return 0
+
+
+def _warm_for(controllers, table, quiet):
+    """On a cold kernel cache, compile the kernels of ``controllers`` two processes at once before
+    the first mission (:mod:`reachmpc.warmup`: about 55 s instead of 78 s for the LQ MPC and the
+    reach-set MPC on the 2-core box); only when at least two parts are cold and two cores exist."""
+    from reachmpc.warmup import is_warm, warm_kernels
+
+    parts = tuple(p for p, names in (("lqmpc", ("lqmpc", "los")), ("reachset", ("reachset",)))
+                  if any(c in names for c in controllers) and not is_warm(p))
+    if len(parts) >= 2 and (os.cpu_count() or 1) >= 2:
+        warm_kernels(table, parts=parts, log=(lambda *a: None) if quiet else print)
+
+
+def cmd_warmup(args) -> int:
+    """Compile the controllers' kernels into numba's cache now (before a mission, a sweep, or
+    on a vehicle before it dives): the first step of a cold run otherwise waits for them."""
+    from reachmpc.warmup import PARTS, cache_dir, is_warm, warm_kernels
+
+    if cache_dir() is None:
+        raise SystemExit("reachmpc warmup: numba's cache is off (NUMBA_DISABLE_JIT or no NUMBA_CACHE_DIR); "
+                         "nothing to warm")
+    if args.table is not None and not Path(args.table, "manifest.json").is_file():
+        raise SystemExit(f"reachmpc warmup: --table {args.table}: no table there (no manifest.json); "
+                         f"build one with `reachmpc precompute default --out {args.table}` or leave --table out")
+    if args.force:
+        for p in PARTS:
+            (cache_dir() / f"warm_{p}").unlink(missing_ok=True)
+    done = warm_kernels(args.table)
+    if not done:
+        print(f"kernel cache {cache_dir()} is warm ({', '.join(p for p in PARTS if is_warm(p))})")
+    return 0 if all(is_warm(p) for p in PARTS) else 1
 
 
 def format_run_facts(blocks: dict) -> str:
@@ -244,6 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     _figure_args(r)
     r.set_defaults(func=cmd_run)
+
+    w = sub.add_parser("warmup", help="compile the controllers' kernels into numba's cache (once per install)")
+    w.add_argument("--table", default=None,
+                   help="reach-set table to compile for (default: a tiny table of the default job, built in a "
+                        "temporary folder: same kernels as the default table)")
+    w.add_argument("--force", action="store_true", help="run the warm-up even if the cache is marked warm")
+    w.set_defaults(func=cmd_warmup)
 
     s = sub.add_parser("simulate", help="simulate one scenario with one controller")
     s.add_argument("scenario", help="scenario TOML path or embedded name (side_by_side, triangle_obstacle, dropouts)")
