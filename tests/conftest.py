@@ -1,21 +1,21 @@
 import os
-
-import pytest
+import shutil
+import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# One XLA compilation cache for the whole test session (the xdist workers and every subprocess a
+# test starts inherit it): the same HJB programs are compiled by many modules (each builds its own
+# small table, tests/small_table.py) and by the CLI and notebook subprocesses; with the cache the
+# first compile of each program is the only one. A fresh folder per session (removed at its end),
+# so no run reuses programs compiled by older code; a user's own JAX_COMPILATION_CACHE_DIR is kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="reachmpc-tests-xla-")
+    os.environ["REACHMPC_TESTS_OWN_XLA_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_sessionstart(session):
-    """With xdist workers (``-n 2``), compile the controllers' numba kernels once, two processes at
-    once, before the workers start (:func:`reachmpc.warmup.warm_kernels`): on a cold cache each
-    worker would otherwise compile the same kernels itself (about 75 s each on the 2-core box).
-    Skipped on a warm cache, in the workers themselves, and with ``REACHMPC_TEST_WARMUP=0``."""
-    cfg = session.config
-    if (hasattr(cfg, "workerinput") or not getattr(cfg.option, "numprocesses", None)
-            or os.environ.get("REACHMPC_TEST_WARMUP", "1") == "0"):
-        return
-    from reachmpc.warmup import warm_kernels
 
-    tr = cfg.pluginmanager.get_plugin("terminalreporter")
-    warm_kernels(log=(lambda msg: tr.write_line(f"conftest: {msg}")) if tr else (lambda msg: None))
+def pytest_unconfigure(config):
+    own = os.environ.get("REACHMPC_TESTS_OWN_XLA_CACHE")
+    if own and not hasattr(config, "workerinput"):  # the controller (or a run without xdist)
+        shutil.rmtree(own, ignore_errors=True)
