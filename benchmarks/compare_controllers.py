@@ -850,7 +850,12 @@ def main(argv=None):
               f"{r['p99_ms']:>8.3f}{r['message_bytes']:>7d}")
     lap("obstacle_dropouts")
 
-    speed_range_section(table, vtabs, seeds, args.quick, out, args.jobs, sweep)
+    if args.quick:  # three more tables to build (40 s of a 160 s CI run); tested in test_nonlinear_missions
+        out["speed_range"] = {"skipped": "--quick"}
+        print("\nspeed range: skipped in --quick (full run; tests/test_nonlinear_missions.py "
+              "test_speed_family_serves_a_faster_mission covers the family)")
+    else:
+        speed_range_section(table, vtabs, seeds, args.quick, out, args.jobs, sweep)
     lap("speed_range")
 
     # --- missions where linearisation is poor (issue 9, docs/design.md sec. 10.2) ----------------

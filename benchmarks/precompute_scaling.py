@@ -70,7 +70,9 @@ print(json.dumps({"points": grid.size, "steps": sol.steps, "dt": sol.dt, "wall_s
 
 def cases(quick: bool):
     out = []
-    for n in ([21, 41] if quick else [21, 41, 81, 121]):
+    # --quick (CI): one grid per kind, and of the chains only the 3-D and 6-D the ratio needs (each
+    # case is a fresh process: about 6 s of import and compilation each)
+    for n in ([41] if quick else [21, 41, 81, 121]):
         out.append({"label": f"nauv kinematic3 {n}x{n}x{max(12, n // 2)}", "kind": "nauv", "dims": 3,
                     "config": "precompute/default.toml", "shape": [n, n, max(12, n // 2)], "time": 1.0})
     for s in ([[7, 7, 6, 3, 3, 3]] if quick else [[7, 7, 6, 3, 3, 3], [11, 11, 8, 5, 5, 5], [15, 15, 12, 7, 5, 7]]):
@@ -79,6 +81,8 @@ def cases(quick: bool):
     # full run: the largest grid of each dimension has >= 1 M points (101^3, 32^4, 16^5, 10^6)
     per_axis = {3: [41, 81, 101], 4: [15, 25, 32], 5: [9, 13, 16], 6: [7, 9, 10]}
     for d, sizes in per_axis.items():
+        if quick and d not in (3, 6):
+            continue
         for n in sizes[:1] if quick else sizes[1:]:
             out.append({"label": f"chain {d}-D {n}^{d}", "kind": "chain", "dims": d, "shape": [n] * d,
                         "time": 0.2 if quick else 1.0})

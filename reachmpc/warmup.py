@@ -112,10 +112,16 @@ def warm_kernels(table: str | os.PathLike | None = None, *, parts=PARTS, log=pri
     t0 = time.perf_counter()
     log(f"compiling the controllers' kernels into {cache_dir()} ({', '.join(cold)}; once per install "
         f"or source change)")
+    # the child must import this very copy of the package (numba's cache entries are per source
+    # file): `python -m` would put the working directory first, and from a source checkout that
+    # is the tree, not the installed copy this process runs
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     procs = {}
     for p in cold:
-        cmd = [sys.executable, "-m", "reachmpc.warmup", p] + ([str(table)] if table and p == "reachset" else [])
-        procs[p] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        argv = [p] + ([str(table)] if table and p == "reachset" else [])
+        code = f"import sys; sys.path.insert(0, {here!r}); from reachmpc.warmup import main; sys.exit(main({argv!r}))"
+        procs[p] = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True)
     done = []
     for p, proc in procs.items():
         out, _ = proc.communicate()

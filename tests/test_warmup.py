@@ -52,3 +52,18 @@ def test_cli_refuses_a_folder_without_a_table(cache, tmp_path):
 def test_unknown_part_is_refused():
     with pytest.raises(ValueError, match="warm-up part"):
         warmup.warm_part("osqp")
+
+
+def test_the_child_imports_this_copy_of_the_package_not_one_in_the_working_directory(cache, tmp_path, monkeypatch):
+    """numba's cache entries are per source file: a warm-up child that imported another copy (a
+    source tree in the working directory, beside an installed package) would warm the wrong one."""
+    decoy = tmp_path / "cwd" / "reachmpc"
+    decoy.mkdir(parents=True)
+    (decoy / "__init__.py").write_text("")
+    (decoy / "warmup.py").write_text("import sys\ndef main(argv):\n    print('decoy package')\n    return 3\n")
+    monkeypatch.chdir(tmp_path / "cwd")
+    logs = []
+    assert warmup.warm_kernels(tmp_path / "no_table_here", parts=("reachset",), log=logs.append) == []
+    text = "\n".join(logs)
+    assert "decoy package" not in text and "exit 3" not in text
+    assert "warm-up of reachset failed (exit 1)" in text

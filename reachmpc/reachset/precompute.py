@@ -404,6 +404,14 @@ def control_tables(setup: Setup, V):
     return grad.astype(V.dtype), np.asarray(u, dtype=np.float64)
 
 
+#: Reach sets computed in this process, by a digest of every input of ``compute_reach_sets``
+#: (the value tables of one family share the vehicle, ``Delta`` and the ``[reach]`` section: the
+#: formation tables' reach sets are the default table's; 6 s of the 9 s build of each on the
+#: 2-core box). Entries are read-only; at most :data:`_REACH_MEMO_MAX` are kept.
+_REACH_MEMO: dict = {}
+_REACH_MEMO_MAX = 4
+
+
 def reach_tables(setup: Setup, progress=True):
     from tqdm import tqdm
 
@@ -414,10 +422,24 @@ def reach_tables(setup: Setup, progress=True):
     sub = r.substeps or max(1, int(round(Delta / r.segments / sc.dt)))
     axes = tuple(np.linspace(*getattr(r, n)) for n in ("u0", "v0", "r0"))
     n = int(np.prod([len(a) for a in axes]))
+    tau_trim = np.asarray(setup.problem.tau_trim, np.float64)
+    key = hashlib.sha256(repr((repr(sc.params), [a.tobytes() for a in axes], tau_trim.tobytes(),
+                               np.asarray(sc.cost.R, np.float64).tobytes(), float(Delta), int(sub),
+                               int(r.segments), int(r.levels), [float(x) for x in r.fine_tau_u],
+                               [float(x) for x in r.fine_tau_r])).encode()).hexdigest()
     with tqdm(total=n, disable=not progress, desc="reach sets: hulls", unit="cell", file=sys.stderr) as bar:
-        rs = compute_reach_sets(sc.params, axes, setup.problem.tau_trim, sc.cost.R, Delta, sub,
-                                r.segments, r.levels, progress=bar.update,
-                                fine_u=r.fine_tau_u, fine_r=r.fine_tau_r)
+        rs = _REACH_MEMO.get(key)
+        if rs is None:
+            rs = compute_reach_sets(sc.params, axes, tau_trim, sc.cost.R, Delta, sub,
+                                    r.segments, r.levels, progress=bar.update,
+                                    fine_u=r.fine_tau_u, fine_r=r.fine_tau_r)
+            for a in rs.as_arrays().values():
+                a.flags.writeable = False
+            while len(_REACH_MEMO) >= _REACH_MEMO_MAX:
+                _REACH_MEMO.pop(next(iter(_REACH_MEMO)))
+            _REACH_MEMO[key] = rs
+        else:
+            bar.update(n)
     return rs, {"Delta": Delta, "segments": r.segments, "levels": r.levels, "substeps_per_segment": sub,
                 "fine_tau_u": list(r.fine_tau_u), "fine_tau_r": list(r.fine_tau_r),
                 "candidates": int(rs.controls.shape[0]), "cells": n}
