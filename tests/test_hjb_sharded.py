@@ -75,6 +75,7 @@ def run_two_devices(script: str):
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # CI time (docs/design.md 10.15); benchmarks/precompute_scaling.py --quick checks a 2-device solve in CI
 def test_two_device_solve_equals_one_device():
     out = run_two_devices(SCRIPT)
     for ham in ("local_lf", "local_local_lf"):

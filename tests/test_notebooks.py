@@ -1,4 +1,5 @@
-"""The notebooks in notebooks/ run top to bottom on CI settings, and are stored without outputs.
+"""The notebooks in notebooks/ run top to bottom on CI settings (03 in the default run, all four
+with ``-m slow``), and are stored without outputs.
 
 Each notebook is executed in memory with nbclient (kernel ``python3``, cwd = repository root,
 ``REACHMPC_NB_QUICK=1``); nothing is written back to notebooks/. The reduced precompute that
@@ -70,7 +71,14 @@ def kernel_env(table_cache) -> dict:
     return env
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+#: The notebook the default run executes (CI time, docs/design.md 10.15: the four took 77-122 s of
+#: a worker); the others run with ``-m slow``. Its cells use the table, simulation, metrics and
+#: plotting APIs the other three do.
+DEFAULT_RUN = "03_table_2_1_and_comparison"
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, id=p.stem, marks=() if p.stem == DEFAULT_RUN else pytest.mark.slow)
+                                  for p in NOTEBOOKS])
 def test_notebook_runs(path, table_cache, python3_kernel):
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=300, kernel_name=python3_kernel,
