@@ -12,8 +12,9 @@ argument types a mission passes. Nothing is simulated that anyone reads: the poi
 Each finished part leaves a marker in the cache folder (``NUMBA_CACHE_DIR``), so a warm cache is
 warmed once; a part that fails is reported and the mission compiles in-process as before.
 
-``reachmpc warmup`` (the CLI) and ``reachmpc run`` (on a cold cache) call :func:`warm_kernels`; so
-does the test suite before its workers start (tests/conftest.py).
+``reachmpc warmup`` (the CLI) and ``reachmpc run`` (on a cold cache, with both controllers) call
+:func:`warm_kernels`. The test suite does not: before its xdist workers it cost 72 s and saved 54 s
+(docs/design.md 10.15).
 """
 
 from __future__ import annotations
