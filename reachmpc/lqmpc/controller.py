@@ -65,6 +65,7 @@ import numbers
 import time
 
 import numpy as np
+from numpy._core.umath import clip as _clip  # np.clip's ufunc without its Python wrapper (~7 us a call here)
 import osqp
 
 from reachmpc.control.neighbours import NeighbourModel
@@ -73,7 +74,7 @@ from reachmpc.control.interface import Controller, Decision, Setup
 from reachmpc.vehicle.discretize import linearize, zoh
 from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
-from reachmpc.vehicle.model import NX, packed_params
+from reachmpc.vehicle.model import NU, NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 from reachmpc.lqmpc.qp import (KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, PLAIN_FIRST_ITERS,  # noqa: F401
                                SparseQP)
@@ -210,6 +211,9 @@ class LQMPC(Controller):
         self.n_fallback = self.n_solves = 0
         self._z = self._y = None  # last QP solution (deviations) for the shifted warm start
         self._sides = np.zeros((self.nV, self.nO), int)  # passing sides, 0 = not chosen yet
+        self._plan_shift = {}  # since -> flat indices of the shifted plan (_shifted_plan)
+        self._Xf, self._Uf = self.X.ravel(), self.U.ravel()  # flat indices of the states, inputs
+        self._XUf = np.concatenate([self._Xf, self._Uf])
 
     def _current_changed(self, current):
         """:meth:`Controller.set_current`: the nominal rollout and its linearisation (each step),
@@ -276,7 +280,7 @@ class LQMPC(Controller):
             since = 0
         else:
             info.update(status="held")
-        tau = np.clip(self.plan_tau[0, since], self.p.tau_lb, self.p.tau_ub)
+        tau = _clip(self.plan_tau[0, since], self._lb, self._ub)
         info["n_fallback"], info["n_solves"] = self.n_fallback, self.n_solves
         self.tracker.plan(t, state, tau[None])
         plan = self.plan_tau[0, since : since + self.plan_steps] if self.plan_steps else None
@@ -330,15 +334,19 @@ class LQMPC(Controller):
                 x0[b] = self.xref[m, b]
                 tau_nom[b] = self.tref[m : m + N, b]
                 src[j] = "reference"
-        return x0, np.clip(tau_nom, self.p.tau_lb, self.p.tau_ub), src
+        return x0, _clip(tau_nom, self._lb, self._ub, out=tau_nom), src
 
     def _shifted_plan(self, m, since):
         """Previous plan shifted to ``t`` (last input repeated); ``tau_ref`` before the first."""
         if since is None:
             return self.tref[m : m + self.N].transpose(1, 0, 2).copy()
         s = min(since, self.N - 1)
-        tail = np.repeat(self.plan_tau[:, -1:], s, axis=1)
-        return np.concatenate([self.plan_tau[:, s:], tail], axis=1)
+        ix = self._plan_shift.get(s)
+        if ix is None:  # flat positions of plan_tau[b, min(k + s, N - 1), c], once per s
+            k = np.minimum(np.arange(self.N) + s, self.N - 1)
+            ix = self._plan_shift[s] = ((np.arange(self.nV)[:, None, None] * self.N + k[None, :, None]) * NU
+                                        + np.arange(NU)).ravel()
+        return self.plan_tau.ravel()[ix].reshape(self.nV, self.N, NU)
 
     def _nominal(self, m, since):
         """Linearisation trajectory ``xbar_0..N-1`` (nV, N, 6): the previous predicted
@@ -381,8 +389,7 @@ class LQMPC(Controller):
             # primal states and inputs at the nominal (dz = 0), which is the shifted plan rolled
             # from the current state (docs/lqmpc.md, "Solver settings")
             z0, y0 = self.qp.shifted(self._z, since), self.qp.shifted(self._y, since)
-            z0[self.X] = 0.0
-            z0[self.U] = 0.0
+            z0[self._XUf] = 0.0
         # with an obstacle in view: polished at once when the nominal is inside a half-plane (the
         # plain solve then takes hundreds of iterations), else after PLAIN_FIRST_ITERS plain ones
         # (docs/lqmpc.md, "The obstacle QP")
@@ -395,11 +402,12 @@ class LQMPC(Controller):
         t3 = time.perf_counter()
         self.n_solves += 1
         solved = inf.status_val == osqp.SolverStatus.OSQP_SOLVED
-        ok = solved and self.qp.update_ok and np.all(np.isfinite(z))
+        # all finite: a finite sum says so in one reduction; only a non-finite one is looked into
+        ok = solved and self.qp.update_ok and (math.isfinite(z.sum()) or bool(np.isfinite(z).all()))
         if ok:
-            self.plan_tau = np.clip(tau_nom + z[self.U], self._lb, self._ub)
+            self.plan_tau = _clip(tau_nom + z[self._Uf].reshape(tau_nom.shape), self._lb, self._ub)
             self.plan_x = xbar.copy()
-            self.plan_x[:, 1:] += z[self.X]
+            self.plan_x[:, 1:] += z[self._Xf].reshape(nV, N, NX)
             self._z, self._y = z, y
         else:  # fall back to the shifted previous plan (already clipped)
             self.n_fallback += 1

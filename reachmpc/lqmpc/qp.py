@@ -187,6 +187,7 @@ class SparseQP:
             k = np.broadcast_to(np.arange(N)[None, :, None], idx.shape)
             self._step_of[idx.ravel()] = k.ravel()
             self._shift_base[idx.ravel()] = (idx - k * w).ravel()
+        self._shift_ix = {}  # s -> source indices (shifted)
         self._shift_width = np.empty(n, np.int64)
         for idx, w in ((X, NX), (U, NU), (Sb, NB), (So, nO)):
             if w:
@@ -271,8 +272,11 @@ class SparseQP:
 
     def shifted(self, v, s: int):
         """``v`` (a primal or dual vector) shifted by ``s`` steps, the last step repeated."""
-        k = np.minimum(self._step_of + s, self.N - 1)
-        return v[self._shift_base + k * self._shift_width]
+        ix = self._shift_ix.get(s)
+        if ix is None:  # the source index of every entry, once per shift
+            k = np.minimum(self._step_of + s, self.N - 1)
+            ix = self._shift_ix[s] = self._shift_base + k * self._shift_width
+        return v[ix]
 
     def _apply(self, values):
         for k, v in values.items():

@@ -63,7 +63,7 @@ def as_state(state) -> np.ndarray:
         raise ValueError(f"state must be 6 numbers [x, y, psi, u, v, r], got {state!r}") from None
     if x.shape != (NX,):
         raise ValueError(f"state must be 6 numbers [x, y, psi, u, v, r], got shape {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not math.isfinite(sum(x.tolist())) and not np.isfinite(x).all():  # a finite sum: all finite
         raise ValueError(f"state must be finite, got {x}")
     return x
 

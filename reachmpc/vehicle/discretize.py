@@ -101,6 +101,20 @@ from reachmpc.vehicle.model import dynamics_into, jacobians_into  # noqa: E402
 _NA = NX + NU + 1  # columns of the augmented generator
 
 
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _product_top(F, E, W, n, m):
+    """``W = (F_aug @ E_aug)[:n]`` for top blocks ``F, E`` (n, m) of ``[[X11, X12], [0, I]]``:
+    ``W = [F11 E11, F11 E12 + F12]``, zero entries of ``F11`` skipped."""
+    for i in range(n):
+        for j in range(m):
+            W[i, j] = F[i, j] if j >= n else 0.0  # F12 @ I
+        for l in range(n):
+            a = F[i, l]
+            if a != 0.0:
+                for j in range(m):
+                    W[i, j] += a * E[l, j]
+
+
 @_nb.njit(cache=True, nogil=True)
 def zoh_into(A, B, c, T, Phi, Psi, gamma, order=12):
     """Compiled :func:`zoh` of one affine model ``xdot = A x + B tau + c`` over ``T``: writes
@@ -133,21 +147,20 @@ def zoh_into(A, B, c, T, Phi, Psi, gamma, order=12):
     for i in range(n):
         for j in range(m):
             E[i, j] = F[i, j] / order + (1.0 if i == j else 0.0)
+    # Products row by row, ``l`` outside ``j``: each entry still sums its terms in the order
+    # l = 0..n-1 after the F12 (or E12) term, as the plain triple loop does (the same values), but
+    # the inner loop runs along contiguous rows and skips the zero entries of the row; the
+    # generator's A block is 16 of 36 entries nonzero (2.1: positions enter nothing, the heading
+    # only the kinematics), and the exponential keeps the zero blocks.
+    # Measured on the 2-core dev box (AMD EPYC), one 6 x 9 model: 14.3 -> 4.7 us (issue 10).
     for k in range(order - 1, 0, -1):
+        _product_top(F, E, W, n, m)
         for i in range(n):
             for j in range(m):
-                s = F[i, j] if j >= n else 0.0  # F12 @ I
-                for l in range(n):
-                    s += F[i, l] * E[l, j]
-                W[i, j] = s / k + (1.0 if i == j else 0.0)
+                W[i, j] = W[i, j] / k + (1.0 if i == j else 0.0)
         E, W = W, E
     for _ in range(sq):  # E @ E on the top block
-        for i in range(n):
-            for j in range(m):
-                s = E[i, j] if j >= n else 0.0
-                for l in range(n):
-                    s += E[i, l] * E[l, j]
-                W[i, j] = s
+        _product_top(E, E, W, n, m)
         E, W = W, E
     for i in range(n):
         for j in range(n):
