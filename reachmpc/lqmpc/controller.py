@@ -65,7 +65,6 @@ import numbers
 import time
 
 import numpy as np
-from numpy._core.umath import clip as _clip  # np.clip's ufunc without its Python wrapper (~7 us a call here)
 import osqp
 
 from reachmpc.control.neighbours import NeighbourModel
@@ -81,6 +80,11 @@ from reachmpc.lqmpc.qp import (KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, 
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
 from reachmpc.lqmpc.assembly import compiled_vectors_args, qp_vectors
 from reachmpc.mission.paths import as_state, sample_index
+
+try:  # np.clip's ufunc without its Python wrapper (7 us a call on the dev box; issue 10)
+    from numpy._core.umath import clip as _clip  # NumPy >= 2
+except ImportError:  # pragma: no cover - NumPy 1.26
+    from numpy.core.umath import clip as _clip
 
 
 class LQMPC(Controller):
