@@ -26,10 +26,11 @@ def build_small_table(out, config="precompute/default.toml", **more):
     return Path(out)
 
 
-def triangle_local_updater(on_overflow: str):
+def triangle_local_updater(on_overflow: str, rear_shift: int = 0):
     """The triangle mission's kinematic3 value on a coarse 31 x 31 x 16 grid (stationary, discount
     0.1, ENO2 + RK2) and a warmed-up :class:`LocalUpdater` on a 19 x 19 window of it, shared by the
-    local-update tests. Returns ``(scenario, problem, grid, V, updater)``."""
+    local-update tests (without the rear window unless ``rear_shift``: the tests of the centred and
+    side windows put obstacles on the slot's path). Returns ``(scenario, problem, grid, V, updater)``."""
     import numpy as np
 
     from reachmpc import hjb
@@ -46,6 +47,6 @@ def triangle_local_updater(on_overflow: str):
                     converge_tol=0.05)
     V = np.asarray(sol.final)
     up = LocalUpdater(problem, grid, V, discount=discount, sub_shape=(19, 19, None), settings=settings,
-                      dynamics=dyn, on_overflow=on_overflow)
+                      dynamics=dyn, on_overflow=on_overflow, rear_shift=rear_shift)
     up.warmup(full=True)
     return sc, problem, grid, V, up

@@ -57,21 +57,9 @@ def test_local_matches_full_resolve(setup, pair):
     the local update agrees with a re-solve on the whole table grid."""
     _, _, grid, V, up = setup
     obs, lv, fv = pair
-    A, B = lv.values, up.window_of(fv)
-    Vw = V[up.window]
-    rng = float(Vw.max() - Vw.min())
-    C, _ = up._constraints(up.sub_grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
-    band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
-    inner = np.zeros(A.shape[1:], bool)
-    inner[lv.interior] = True
-    d = np.abs(A.astype(float) - B)
-    # at the update time t0 (what the controller uses first): within 8 % of the V range
-    assert d[0][inner & ~band[0]].max() < 0.08 * rng
-    # at the current error e0 = 0 (all headings): within 2 %
-    assert d[0][9, 9, :].max() < 0.02 * rng
-    # mean over the whole window of time and the interior: within 2 %
-    mean = np.mean([d[k][inner & ~band[k]].mean() for k in range(len(lv.times))])
-    assert mean < 0.02 * rng
+    # at the update time t0 (what the controller uses first): within 8 % of the V range; at the
+    # current error e0 = 0 (all headings): within 2 %; mean over the window's time and interior: 2 %
+    A, Vw, _ = _agrees_with_full(up, lv, fv, obs, V, (9, 9))
     # the terminal slice is the old table on both
     np.testing.assert_array_equal(A[-1], Vw)
 
@@ -167,6 +155,24 @@ def test_signed_distance_and_scenario_pose():
     assert p[1] == pytest.approx([45.77, 0.0]) and psi == pytest.approx([0.0, 0.0])
 
 
+def _agrees_with_full(up, lv, fv, obs, V, e_node):
+    """``lv`` (a window's update) against the whole-grid re-solve ``fv`` over the same
+    horizon, with test_local_matches_full_resolve's bounds (``e_node``: the window's node of
+    ``e = 0`` in the position axes). Returns the window's values, the old V on it and its range."""
+    A, B = lv.values.astype(float), fv.values[(slice(None),) + lv.window].astype(float)
+    Vw = V[lv.window]
+    rng = float(Vw.max() - Vw.min())
+    C, _ = up._constraints(lv.grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
+    inner = np.zeros(A.shape[1:], bool)
+    inner[lv.interior] = True
+    d = np.abs(A - B)
+    assert d[0][inner & ~band[0]].max() < 0.08 * rng
+    assert d[0][e_node + (slice(None),)].max() < 0.02 * rng
+    assert np.mean([d[k][inner & ~band[k]].mean() for k in range(len(lv.times))]) < 0.02 * rng
+    return A, Vw, rng
+
+
 def test_obstacle_beside_the_slot_uses_a_side_window(setup):
     """An obstacle passing beside the slot (e_cross 2..6.5 m) does not fit the centred window
     laterally; the side window of the same shape shifted 4 nodes across takes it (compiled at
@@ -181,17 +187,7 @@ def test_obstacle_beside_the_slot_uses_a_side_window(setup):
     assert any("e_cross" in r for r in lv.report["centre_reasons"])
     assert lv.grid.shape == up.sub_grid.shape and lv.grid.lo[1] == pytest.approx(-5.0)
     fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))
-    A, B = lv.values.astype(float), fv.values[(slice(None),) + lv.window].astype(float)
-    Vw = V[lv.window]
-    rng = float(Vw.max() - Vw.min())
-    C, _ = up._constraints(lv.grid, obs, line_pose, 0.0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
-    band = np.concatenate([C > -1.0, np.zeros((1,) + C.shape[1:], bool)])
-    inner = np.zeros(A.shape[1:], bool)
-    inner[lv.interior] = True
-    d = np.abs(A - B)
-    assert d[0][inner & ~band[0]].max() < 0.08 * rng
-    assert d[0][9, 5, :].max() < 0.02 * rng  # e = 0: e_cross node 5 of the window [-5, 13]
-    assert np.mean([d[k][inner & ~band[k]].mean() for k in range(len(lv.times))]) < 0.02 * rng
+    A, Vw, rng = _agrees_with_full(up, lv, fv, obs, V, (9, 5))  # e = 0: e_cross node 5 of [-5, 13]
     # the obstacle raised V in its footprint (e_along 6..10, e_cross 3..5.5 at t0)
     cv = lv.grid.coordinate_vectors
     blk = np.ix_(np.flatnonzero((cv[0] > 6.5) & (cv[0] < 9.5)), np.flatnonzero((cv[1] > 3.5) & (cv[1] < 5)),
@@ -204,3 +200,41 @@ def test_obstacle_beside_the_slot_uses_a_side_window(setup):
         plain.update(obs, line_pose, 0.0, np.zeros(3))
     with pytest.raises(ValueError, match="side_shift"):
         LocalUpdater(up.problem, grid, V, discount=DISCOUNT, dynamics=up.dynamics, side_shift=-1)
+
+
+def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
+    """An obstacle the slot itself runs into: the window of the centred one's shape shifted back
+    along the path (a sixth of its nodes: 3 m here), so a vehicle that falls behind its slot while it
+    detours stays inside the updated region (docs/design.md sec. 10.16); its horizon runs until the
+    obstacle is behind the rear window's region; it agrees with the re-solve on the whole grid as
+    the centred window does. An obstacle beside the path, or an error ahead of the rear window,
+    keeps the windows as before."""
+    sc, problem, grid, V, up0 = setup
+    up = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
+                      dynamics=up0.dynamics, on_overflow="report")
+    up.warmup(full=False)
+    obs = box(6, -2, 10, 2)
+    lv = up.update(obs, line_pose, 0.0, np.zeros(3))
+    assert lv.stats["grid"] == "rear" and lv.report["window"] == "rear" and lv.report["blocks_slot"]
+    assert lv.report["fits"] and lv.grid.shape == up.sub_grid.shape
+    assert lv.grid.lo[0] == pytest.approx(-12.0) and lv.grid.hi[0] == pytest.approx(6.0)
+    # the grown obstacle's front (x = 11) more than 9 m (the rear interior edge) behind the slot:
+    # after 20 s, sampled every 0.25 s, in whole 2 s chunks (the centred window: 18 s)
+    assert lv.stats["horizon_s"] == pytest.approx(22.0)
+    # the reference: the whole grid over the same 22 s
+    same = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
+                        dynamics=up0.dynamics, horizon=22.0, rear_shift=0)
+    fv = same.full_resolve(obs, line_pose, 0.0, np.zeros(3))
+    _agrees_with_full(up, lv, fv, obs, V, (12, 9))  # e = 0: e_along node 12 of the window [-12, 6]
+    # the vehicle 8 m behind its slot: inside the rear window's interior, outside the centred one's
+    assert lv.inside(np.array([[-8.0, 0.0, 0.0]]))[0] and not up0.update(obs, line_pose, 0.0).inside(
+        np.array([[-8.0, 0.0, 0.0]]))[0]
+    # a vehicle 5 m ahead of its slot is outside the rear window's interior (<= 3 m): the centred one
+    ahead = up.update(obs, line_pose, 0.0, np.array([5.0, 0.0, 0.0]))
+    assert ahead.stats["grid"] == "sub" and ahead.stats["horizon_s"] == pytest.approx(18.0)
+    # beside the path the slot never enters the obstacle: the side window, as without a rear window
+    side = up.update(box(6, 3, 10, 5.5), line_pose, 0.0, np.zeros(3))
+    assert side.stats["grid"] == "side+" and not up.blocks_slot(
+        box(6, 3, 10, 5.5), *up._horizon(box(6, 3, 10, 5.5), (line_pose,), 0.0)[2:], 30.0, 0.0)
+    with pytest.raises(ValueError, match="rear_shift"):
+        LocalUpdater(problem, grid, V, discount=DISCOUNT, dynamics=up0.dynamics, rear_shift=-1)

@@ -172,7 +172,8 @@ class LocalUpdater:
     layer : nodes held at the old ``V`` on each non-periodic side of the window (the stencil width
         of the scheme: 3 for eno3/weno5).
     constraint_scale : penalty slope ``s`` (cost per metre of penetration); default
-        ``2 max(V on the window) / min(dx)`` (one cell inside costs twice the largest table value).
+        ``2 max(V on the window) / min(dx)`` (one cell inside costs twice the largest table value;
+        each side window its own, the rear window the centred one's).
     fit_margin : metres of room the swept obstacle must leave to the updated region's lateral
         edges (default: ``layer`` cells).
     side_shift : nodes by which the two side windows (same shape as the centred one) are shifted
@@ -180,6 +181,15 @@ class LocalUpdater:
         ``0``: no side windows. When the centred window does not fit, the first side window that
         does (``e0`` and the swept obstacle, same test) is used (``stats["grid"]``: ``"side-"`` /
         ``"side+"``); each is compiled at :meth:`warmup`.
+    rear_shift : nodes by which the *rear window* (same shape as the centred one) is shifted back
+        along the path (axis 0); ``None``: a sixth of the window's nodes on that axis (8 of 49 on
+        the default grid: 4 m; measured, docs/design.md sec. 10.16); ``0``: no rear window. It is
+        used first, when ``e0`` and the swept obstacle fit it, for an obstacle the vehicle's own
+        slot runs into (the slot point enters the grown obstacle within the horizon): a vehicle
+        that detours around an obstacle on its slot's path falls behind its slot, out of a window
+        centred at ``e = 0`` (docs/design.md sec. 10.16). Its horizon runs until the obstacle is
+        behind the rear window's region (``pass_margin`` from its rear edge) and ``stats["grid"]``
+        is ``"rear"``.
     on_overflow : what :meth:`update` does when ``e0`` or the obstacle's swept region fits neither
         the window nor a side window: ``"full"`` (re-solve on the full table grid, compiled at :meth:`warmup`),
         ``"report"`` (update the window anyway, ``report["fits"] = False``), ``"raise"``
@@ -191,7 +201,7 @@ class LocalUpdater:
                  pass_margin: Optional[float] = None, settings: hjb.SolverSettings = hjb.SolverSettings(),
                  constraint_scale: Optional[float] = None, layer: int = 3, fit_margin: Optional[float] = None,
                  on_overflow: str = "full", samples_per_cell: float = 2.0, dynamics=None,
-                 side_shift: Optional[int] = None):
+                 side_shift: Optional[int] = None, rear_shift: Optional[int] = None):
         if not isinstance(grid, hjb.Grid):
             raise ValueError("grid: expected a reachmpc.hjb.Grid (the table grid)")
         V = np.asarray(V)
@@ -246,11 +256,7 @@ class LocalUpdater:
         w1, n1 = self.window[1], grid.shape[1]
         m1 = w1.stop - w1.start
         shift = m1 // 4 if side_shift is None else int(side_shift)
-        for name, sgn in (("side-", -1), ("side+", 1)):
-            i0 = min(max(w1.start + sgn * shift, 0), n1 - m1)
-            if shift == 0 or i0 == w1.start:
-                continue
-            win = (self.window[0], slice(i0, i0 + m1)) + tuple(self.window[2:])
+        def add_window(name, win):
             g = subgrid(grid, win)
             Vw = np.ascontiguousarray(V[win])
             cvw = g.coordinate_vectors
@@ -259,6 +265,22 @@ class LocalUpdater:
             # the same exact-penalty rule on this window's own values (unless a slope was given)
             cs = self.constraint_scale if scale_given else 2.0 * max(float(np.max(Vw)), 1e-6) / self.dx_pos
             self._windows[name] = (win, g, Vw, lo, hi, cs)
+
+        for name, sgn in (("side-", -1), ("side+", 1)):
+            i0 = min(max(w1.start + sgn * shift, 0), n1 - m1)
+            if shift == 0 or i0 == w1.start:
+                continue
+            add_window(name, (self.window[0], slice(i0, i0 + m1)) + tuple(self.window[2:]))
+        if rear_shift is not None and not (isinstance(rear_shift, (int, np.integer)) and rear_shift >= 0):
+            raise ValueError(f"rear_shift: an integer number of nodes >= 0, got {rear_shift!r}")
+        w0 = self.window[0]
+        i0 = max(w0.start - ((w0.stop - w0.start) // 6 if rear_shift is None else int(rear_shift)), 0)
+        if i0 != w0.start:
+            # the centred window's penalty slope: the rear window's largest values sit in its far
+            # rear corners, not near the obstacle; its own slope made every detour wider
+            # (triangle + obstacle C 7,549 against 7,256 with this one; docs/design.md sec. 10.16)
+            add_window("rear", (slice(i0, i0 + w0.stop - w0.start),) + tuple(self.window[1:]))
+            self._windows["rear"] = self._windows["rear"][:5] + (self.constraint_scale,)
         self._warm = {k: False for k in (*self._windows, "full")}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -299,10 +321,12 @@ class LocalUpdater:
         return self._windows[which][5] if which in self._windows else self.constraint_scale
 
     # -- the update ----------------------------------------------------------------------------
-    def _horizon(self, obstacle, slot_poses, t0) -> tuple[float, bool, np.ndarray, list, list]:
+    def _horizon(self, obstacle, slot_poses, t0, pass_margin=None) -> tuple[float, bool, np.ndarray, list, list]:
         """``H`` (a whole number of chunks), whether it was capped, and the sampled poses of every
         member (``slot_poses[0]`` the vehicle's own slot): the obstacle must have left the region
-        behind the slot in every member's slot frame (its images, sec. 7.1.1 of docs/design.md)."""
+        behind the slot in every member's slot frame (its images, sec. 7.1.1 of docs/design.md),
+        ``pass_margin`` metres behind it (default: the updater's)."""
+        pass_margin = self.pass_margin if pass_margin is None else float(pass_margin)
         verts = np.asarray(shapely.get_coordinates(obstacle), np.float64)
         cap = self.horizon_max if self.horizon == "auto" else min(float(self.horizon), self.horizon_max)
         ds = max(self.chunk / 8.0, 0.05)
@@ -312,7 +336,7 @@ class LocalUpdater:
         along = np.max([points_to_slot(verts, p, psi)[..., 0].max(axis=1) for p, psi in zip(ps, psis)], axis=0)
         capped = False
         if self.horizon == "auto":
-            behind = np.flatnonzero(along < -self.pass_margin)
+            behind = np.flatnonzero(along < -pass_margin)
             if behind.size:
                 H = taus[behind[0]] - t0
             else:
@@ -475,7 +499,7 @@ class LocalUpdater:
         """The first side window that ``e0`` and the swept obstacle fit, with its fit report (the
         centred window's reasons kept as ``centre_reasons``); ``(None, report)`` when none does."""
         for which in self._windows:
-            if which == "sub":
+            if which in ("sub", "rear"):  # the rear window only for a blocked slot (_rear_window)
                 continue
             rep = self._fit(obstacle, e0, *poses, H, t0, which)
             if self._fits(rep, e0):
@@ -485,6 +509,28 @@ class LocalUpdater:
                     rep["reasons"] += [r for r in report["reasons"] if "horizon capped" in r]
                 return which, rep
         return None, report
+
+    def blocks_slot(self, obstacle, taus, p, psi, H, t0) -> bool:
+        """Whether the vehicle's own slot point enters ``obstacle`` (grown) within ``[t0, t0 + H]``
+        (``p[0]``, ``psi[0]``: the own slot's poses sampled at ``taus``)."""
+        keep = taus <= t0 + H + 1e-9
+        return bool(swept_footprint(obstacle, p[0][keep], psi[0][keep]).intersects(shapely.Point(0.0, 0.0)))
+
+    def _rear_window(self, obstacle, e0, t0, slots, report):
+        """The rear window's horizon and fit report if it applies (an obstacle on the own slot's
+        path, ``e0`` and the swept obstacle fit it), else ``(None, None)``."""
+        if "rear" not in self._windows:
+            return None, None
+        lo = self._windows["rear"][3]
+        H, capped, taus, p, psi = self._horizon(obstacle, slots, t0, pass_margin=-lo[0])
+        if not self.blocks_slot(obstacle, taus, p, psi, H, t0):
+            return None, None
+        rep = self._fit(obstacle, e0, taus, p, psi, H, t0, "rear")
+        if not self._fits(rep, e0) or capped:
+            return None, None
+        rep.update(horizon_capped=False, window="rear", members=report["members"], blocks_slot=True,
+                   centre_reasons=list(report["reasons"]))
+        return H, rep
 
     def update(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0,
                image_margin=0.0) -> LocalValue:
@@ -516,6 +562,9 @@ class LocalUpdater:
         obstacle, e0, H, report, poses, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight,
                                                               image_margin)
         w = (float(image_weight), float(image_margin))
+        H_rear, rear = self._rear_window(obstacle, e0, float(t0), slots, report)
+        if rear is not None:  # an obstacle on the slot's own path: the window behind the slot
+            return self._march("rear", obstacle, slots, float(t0), H_rear, rear, wall0, *w)
         fits = self._fits(report, e0)
         if not fits:  # an obstacle beside the slot: a side window of the same shape, if one fits
             which, side = self._side_window(obstacle, e0, H, float(t0), report, poses)
