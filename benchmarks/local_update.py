@@ -115,10 +115,11 @@ def main(argv=None):
     images = [concurrent_updates(up, sc, ob, t0, images=True) for _ in range(reps)]
     recompiled = hjb.compiled_count() - n_comp
 
-    A, B = lv.values.astype(float), up.window_of(fv).astype(float)
-    Vw = V[up.window].astype(float)
+    # the leader's window (the rear one for an obstacle on its slot's path) against the full grid
+    A, B = lv.values.astype(float), fv.values[(slice(None),) + lv.window].astype(float)
+    Vw = V[lv.window].astype(float)
     rng = float(Vw.max() - Vw.min())
-    C, _ = up._constraints(up.sub_grid, ob.grown, pose, t0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
+    C, _ = up._constraints(lv.grid, ob.grown, pose, t0, lv.stats["horizon_s"], lv.stats["chunks"], np.float64)
     dx = up.dx_pos
     band = np.concatenate([C > -dx, np.zeros((1,) + C.shape[1:], bool)])
     inner = np.zeros(A.shape[1:], bool)
@@ -129,7 +130,8 @@ def main(argv=None):
     d_t0 = d[0][inner & ~band[0]]
     v_e0 = (float(lv.value(t0, e0[None])[0]), float(fv.value(t0, e0[None])[0]))
     res = {
-        "grid": list(setup.grid.shape), "window": list(up.sub_shape), "region_nodes": up.sub_grid.size,
+        "grid": list(setup.grid.shape), "window": list(up.sub_shape), "leader_window": lv.stats["grid"],
+        "region_nodes": up.sub_grid.size,
         "region_fraction": up.region_fraction, "chunk_s": a.chunk, "horizon_s": lv.stats["horizon_s"],
         "chunks": lv.stats["chunks"], "steps": lv.stats["steps"], "samples_per_chunk": lv.stats["samples_per_chunk"],
         "constraint_scale": up.constraint_scale, "fits": lv.report["fits"], "reasons": lv.report["reasons"],
@@ -151,7 +153,7 @@ def main(argv=None):
     worst = max(u["wall_s"] for rnd in conc for u in rnd)
     worst_img = max(u["wall_s"] for rnd in images for u in rnd)
     res["goals"] = [
-        {"goal": "every vehicle's update on a window (centred or side), no full-grid fallback",
+        {"goal": "every vehicle's update on a window (centred, side or rear), no full-grid fallback",
          "met": all(u["grid"] != "full" for rnd in conc for u in rnd),
          "detail": ", ".join(f"vehicle {u['vehicle']}: {u['grid']}" for u in conc[0])},
         {"goal": f"each update below its {BUDGET_S:g} s budget, the three at once (threads)", "met": worst < BUDGET_S,
@@ -165,7 +167,7 @@ def main(argv=None):
     r = lambda x: f"{x:.3g}"
     print(f"local value update, triangle scenario, vehicle 0, t0 = {t0:g} s ({'quick' if a.quick else 'full'})")
     print(f"table {'x'.join(map(str, res['grid']))} ({tinfo['table_solve_s']:.1f} s to solve), window "
-          f"{'x'.join(map(str, res['window']))} = {res['region_fraction']:.1%} of the nodes, horizon "
+          f"{'x'.join(map(str, res['window']))} ({res['leader_window']}) = {res['region_fraction']:.1%} of the nodes, horizon "
           f"{res['horizon_s']:g} s = {res['chunks']} chunks x {a.chunk:g} s, {res['steps']} steps; "
           f"fits: {res['fits']}; recompiles during updates: {recompiled}")
     print(f"| {'':18} | {'wall s (median)':>15} | {'min':>7} | {'constraint s':>12} | {'solve s':>8} |")

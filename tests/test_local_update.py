@@ -221,10 +221,8 @@ def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
     # the grown obstacle's front (x = 11) more than 9 m (the rear interior edge) behind the slot:
     # after 20 s, sampled every 0.25 s, in whole 2 s chunks (the centred window: 18 s)
     assert lv.stats["horizon_s"] == pytest.approx(22.0)
-    # the reference: the whole grid over the same 22 s
-    same = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
-                        dynamics=up0.dynamics, horizon=22.0, rear_shift=0)
-    fv = same.full_resolve(obs, line_pose, 0.0, np.zeros(3))
+    fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))  # the reference: the same 22 s, whole grid
+    assert fv.stats["horizon_s"] == pytest.approx(22.0)
     _agrees_with_full(up, lv, fv, obs, V, (12, 9))  # e = 0: e_along node 12 of the window [-12, 6]
     # the vehicle 8 m behind its slot: inside the rear window's interior, outside the centred one's
     assert lv.inside(np.array([[-8.0, 0.0, 0.0]]))[0] and not up0.update(obs, line_pose, 0.0).inside(

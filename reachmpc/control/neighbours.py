@@ -227,9 +227,16 @@ class NeighbourModel:
             prm = self.__dict__.get("_prm")
             if prm is None:
                 prm = self._prm = packed_params(self.params)
-            # every plan segment has the same substep and count (_build_segments); the tail its own
-            h, n = np.full(len(segs), segs[0][1]), np.full(len(segs), float(segs[0][2]))
-            h[-1], n[-1] = segs[-1][1], segs[-1][2]
+            # every plan segment has the same substep and count (_build_segments); the tail its own;
+            # the same from one message to the next (same plan length and period): kept, read-only
+            key = (len(segs), segs[0][1], segs[0][2], segs[-1][1], segs[-1][2])
+            hn = self.__dict__.get("_hn")
+            if hn is None or hn[0] != key:
+                h, n = np.full(len(segs), segs[0][1]), np.full(len(segs), float(segs[0][2]))
+                h[-1], n[-1] = segs[-1][1], segs[-1][2]
+                h.flags.writeable = n.flags.writeable = False
+                hn = self._hn = (key, h, n)
+            h, n = hn[1], hn[2]
             tau = (np.concatenate((self.plan, self.plan[-1:])) if self.plan is not None
                    else np.asarray(segs[-1][3], float).reshape(1, NU))
             arr = self._arrays = (h, n, tau, prm)

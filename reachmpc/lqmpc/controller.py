@@ -218,6 +218,12 @@ class LQMPC(Controller):
         self._plan_shift = {}  # since -> flat indices of the shifted plan (_shifted_plan)
         self._Xf, self._Uf = self.X.ravel(), self.U.ravel()  # flat indices of the states, inputs
         self._XUf = np.concatenate([self._Xf, self._Uf])
+        self._no_normals = np.zeros((self.nV, self.N, 0, 2))
+        self._no_normals.flags.writeable = False
+        # without obstacle slots every bound of the QP is finite when the boxes are (the obstacle
+        # rows' are +-inf until an obstacle is seen): OSQP's clip to its infinity can be skipped
+        self._finite_bounds = not self.nO and bool(np.isfinite(np.concatenate(
+            [self.xb_lb, self.xb_ub, np.ravel(p.tau_lb), np.ravel(p.tau_ub)])).all())
 
     def _current_changed(self, current):
         """:meth:`Controller.set_current`: the nominal rollout and its linearisation (each step),
@@ -386,7 +392,7 @@ class LQMPC(Controller):
         xbar, tau_nom, Phi, Psi = roll(x0, target, tau_shift, self.K_T, p, self.current, self.T, **extra)
         t1 = time.perf_counter()
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
-        self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm))
+        self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm), finite=self._finite_bounds)
         z0 = y0 = None
         if self.warm_start == "shifted" and self._z is not None:
             # the previous solution shifted by `since` periods: duals and slacks shifted, the
@@ -435,6 +441,8 @@ class LQMPC(Controller):
         nz = self.nz
         q, l, u = np.empty(nz), np.empty(nz), np.empty(nz)
         qp_vectors(xbar, tau_nom, self.xref, self.tref, self._dref, self._inc, m, *self._qv_args, q, l, u)
+        if not self.nO:  # no obstacle rows: no normals (an empty array, read only)
+            return q, l, u, self._no_normals
         nrm = np.zeros((self.nV, self.N, self.nO, 2))
         if any(ob is not None for ob in self.obstacles):
             self._obstacle_rows(m, xbar, l, nrm)

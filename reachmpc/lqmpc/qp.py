@@ -252,12 +252,13 @@ class SparseQP:
             Ax[self._pos_n1] = nrm[..., 1].ravel()
         return Ax
 
-    def update(self, q, l, u, Ax):
+    def update(self, q, l, u, Ax, finite: bool = False):
         """New vectors and matrix values (same pattern). ``l, u`` are clipped to OSQP's
-        infinity, as its Python wrapper does."""
-        inf = self._infty
-        l = np.maximum(l, -inf)
-        u = np.minimum(u, inf)
+        infinity, as its Python wrapper does, unless the caller knows them finite (``finite``)."""
+        if not finite:
+            inf = self._infty
+            l = np.maximum(l, -inf)
+            u = np.minimum(u, inf)
         self._ext.update_data_vec(q=q, l=l, u=u)
         saved, sys.stdout = sys.stdout, self._quiet.sink  # OSQP's C errors print here (module doc)
         try:

@@ -586,11 +586,14 @@ class LocalUpdater:
 
     def full_resolve(self, obstacle, slot_pose: Callable, t0: float, e0=None, members=(), image_weight=1.0,
                      image_margin=0.0) -> LocalValue:
-        """The same chunked computation (same horizon, chunks, constraint, held layer) on the whole
-        table grid: the reference for the window, and the ``on_overflow="full"`` fallback."""
+        """The same chunked computation (same horizon as :meth:`update` would use, rear window
+        included; chunks, constraint, held layer) on the whole table grid: the reference for the
+        windows, and the ``on_overflow="full"`` fallback."""
         wall0 = time.perf_counter()
         obstacle, e0, H, report, _, slots = self._prepare(obstacle, slot_pose, t0, e0, members, image_weight,
                                                           image_margin)
+        H_rear, _ = self._rear_window(obstacle, e0, float(t0), slots, report)
+        H = H if H_rear is None else H_rear
         return self._march("full", obstacle, slots, float(t0), H, report, wall0, float(image_weight),
                            float(image_margin))
 
