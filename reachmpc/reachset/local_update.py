@@ -188,8 +188,8 @@ class LocalUpdater:
         slot runs into (the slot point enters the grown obstacle within the horizon): a vehicle
         that detours around an obstacle on its slot's path falls behind its slot, out of a window
         centred at ``e = 0`` (docs/design.md sec. 10.16). Its horizon runs until the obstacle is
-        behind the rear window's region (``pass_margin`` from its rear edge) and ``stats["grid"]``
-        is ``"rear"``.
+        ``pass_margin`` behind the rear window's rear edge instead of the centred one's, and
+        ``stats["grid"]`` is ``"rear"``.
     on_overflow : what :meth:`update` does when ``e0`` or the obstacle's swept region fits neither
         the window nor a side window: ``"full"`` (re-solve on the full table grid, compiled at :meth:`warmup`),
         ``"report"`` (update the window anyway, ``report["fits"] = False``), ``"raise"``
@@ -256,14 +256,15 @@ class LocalUpdater:
         w1, n1 = self.window[1], grid.shape[1]
         m1 = w1.stop - w1.start
         shift = m1 // 4 if side_shift is None else int(side_shift)
-        def add_window(name, win):
+        def add_window(name, win, cs=None):
             g = subgrid(grid, win)
             Vw = np.ascontiguousarray(V[win])
             cvw = g.coordinate_vectors
             lo = np.array([c[0] if p else c[layer] for c, p in zip(cvw, g.periodic)])
             hi = np.array([c[-1] if p else c[-1 - layer] for c, p in zip(cvw, g.periodic)])
             # the same exact-penalty rule on this window's own values (unless a slope was given)
-            cs = self.constraint_scale if scale_given else 2.0 * max(float(np.max(Vw)), 1e-6) / self.dx_pos
+            if cs is None:
+                cs = self.constraint_scale if scale_given else 2.0 * max(float(np.max(Vw)), 1e-6) / self.dx_pos
             self._windows[name] = (win, g, Vw, lo, hi, cs)
 
         for name, sgn in (("side-", -1), ("side+", 1)):
@@ -279,8 +280,7 @@ class LocalUpdater:
             # the centred window's penalty slope: the rear window's largest values sit in its far
             # rear corners, not near the obstacle; its own slope made every detour wider
             # (triangle + obstacle C 7,549 against 7,256 with this one; docs/design.md sec. 10.16)
-            add_window("rear", (slice(i0, i0 + w0.stop - w0.start),) + tuple(self.window[1:]))
-            self._windows["rear"] = self._windows["rear"][:5] + (self.constraint_scale,)
+            add_window("rear", (slice(i0, i0 + w0.stop - w0.start),) + tuple(self.window[1:]), self.constraint_scale)
         self._warm = {k: False for k in (*self._windows, "full")}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -521,8 +521,9 @@ class LocalUpdater:
         path, ``e0`` and the swept obstacle fit it), else ``(None, None)``."""
         if "rear" not in self._windows:
             return None, None
-        lo = self._windows["rear"][3]
-        H, capped, taus, p, psi = self._horizon(obstacle, slots, t0, pass_margin=-lo[0])
+        # the pass margin counted from the rear window's rear edge instead of the centred one's
+        margin = self.pass_margin + float(self._int_lo[0] - self._windows["rear"][3][0])
+        H, capped, taus, p, psi = self._horizon(obstacle, slots, t0, pass_margin=margin)
         if not self.blocks_slot(obstacle, taus, p, psi, H, t0):
             return None, None
         rep = self._fit(obstacle, e0, taus, p, psi, H, t0, "rear")
