@@ -72,8 +72,8 @@ def test_batched_discretisation_matches_single():
 
 def test_compiled_discretisation_matches_numpy():
     """discretize_into (compiled, structured 6 x 9 Taylor) agrees with linearize + zoh to 1e-12
-    on the operating range; zoh_single (the lower layer's) is bit-identical to zoh."""
-    from reachmpc.vehicle.discretize import discretize_into, zoh_single
+    on the operating range."""
+    from reachmpc.vehicle.discretize import discretize_into
     from reachmpc.vehicle.model import REMUS100, packed_params
 
     rng = np.random.default_rng(5)
@@ -89,7 +89,3 @@ def test_compiled_discretisation_matches_numpy():
                 np.testing.assert_allclose(Phi, ref.Phi, rtol=0, atol=1e-12)
                 np.testing.assert_allclose(Psi, ref.Psi, rtol=0, atol=1e-12)
                 np.testing.assert_allclose(g, ref.gamma, rtol=1e-12, atol=1e-12)
-                lin = linearize(x, tau, p, (0.1, -0.2))
-                one, batched = zoh_single(*lin, h), zoh(*lin, h)
-                for a, b in zip(one, batched):
-                    np.testing.assert_array_equal(a, b)

@@ -45,9 +45,10 @@ def test_inner_loop_rejects_a_disturbance():
     assert err_c < 0.75 * err_o
 
 
-def test_compiled_command_bit_identical_to_numpy():
-    """PlanTracker.command (compiled) equals command_reference (plan_frame_error, K @ e, clip,
-    NumPy ZOH and loop) bit for bit, including saturated commands and wrapped headings."""
+def test_compiled_command_matches_numpy():
+    """PlanTracker.command (compiled: one ZOH + plan call, the gain law) equals command_reference
+    (NumPy linearize + zoh and loop, plan_frame_error, K @ e, clip) to 1e-11, including saturated
+    commands and wrapped headings; the planned states to 1e-12 m."""
     rng = np.random.default_rng(3)
     for _ in range(20):
         fast, ref = (PlanTracker(LAUV, DT, T, R) for _ in range(2))
@@ -57,27 +58,16 @@ def test_compiled_command_bit_identical_to_numpy():
         ref.plan(0.0, x0, taus)
         for k in range(10):
             x = x0 + rng.normal(size=6) * [1.0, 1.0, 3.5, 0.2, 0.2, 0.2]
-            np.testing.assert_array_equal(fast.command(k * DT, x), ref.command_reference(k * DT, x))
-        np.testing.assert_array_equal(fast.xs, ref.xs)
+            np.testing.assert_allclose(fast.command(k * DT, x), ref.command_reference(k * DT, x), rtol=0, atol=1e-11)
+        np.testing.assert_allclose(fast.xs, ref.xs, rtol=0, atol=1e-12)
 
 
-def test_compiled_linearisation_and_cached_gain_bit_identical():
-    """The lower layer's linearisation (compiled Jacobians and f, NumPy's einsum for c) equals
-    discretize.linearize bit for bit over random states, inputs and currents of every vehicle;
-    the per-process gain cache hands out copies equal to a fresh DARE solution."""
-    from reachmpc.control.lowlevel import _linearize, cruise_lqr_gain, cruise_lqr_gain_uncached
-    from reachmpc.vehicle.discretize import linearize
-    from reachmpc.vehicle.model import PARAMETER_SETS, packed_params
+def test_cached_gain_equals_a_fresh_solution():
+    """The per-process gain cache hands out copies equal to a fresh DARE solution."""
+    from reachmpc.control.lowlevel import cruise_lqr_gain, cruise_lqr_gain_uncached
+    from reachmpc.vehicle.model import PARAMETER_SETS
 
-    rng = np.random.default_rng(8)
     for p in PARAMETER_SETS.values():
-        prm = packed_params(p)
-        for _ in range(300):
-            x = rng.normal(size=6) * [50, 50, 4, 1, 0.5, 0.5] + [0, 0, 0, 1, 0, 0]
-            tau = rng.uniform(-20, 20, 2)
-            cur = tuple(rng.normal(size=2) * 0.2)
-            for a, b in zip(linearize(x, tau, p, cur), _linearize(x, tau, prm, cur)):
-                np.testing.assert_array_equal(a, b)
         K = cruise_lqr_gain(p, DT, R)
         np.testing.assert_array_equal(K, cruise_lqr_gain_uncached(p, DT, R))
         K[:] = 0.0  # a caller's copy: the cache is untouched

@@ -128,12 +128,75 @@ def test_compiled_simulator_bit_identical_to_numpy_path(monkeypatch):
     assert sc.obstacles[0].appear_time < 45.0
     make = factory("lqmpc")
     fast = simulate(sc, make(sc), seed=7)
+    monkeypatch.setattr(S, "BATCHED", False)  # every substep through the hooks below
     monkeypatch.setattr(S, "rk4_all", lambda x, tau, dt, p, cur, acc, prm: rk4_step(x, tau, dt, p, cur, acc))
     monkeypatch.setattr(PlanTracker, "command", PlanTracker.command_reference)
     ref = simulate(sc, make(sc), seed=7)
+    np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-9)  # the plan's ZOH: compiled vs NumPy, 1e-12
+    np.testing.assert_allclose(fast.tau, ref.tau, rtol=0, atol=1e-9)
+    assert abs(fast.min_obstacle_distance - ref.min_obstacle_distance) < 1e-9
+
+
+@pytest.mark.parametrize("nav,mode", [("acoustic_fix", "acoustic"), ("acoustic_fix", "delay"), ("fix", "ideal"),
+                                      ("dead_reckoning", "none")])
+def test_batched_substeps_bit_identical_to_the_per_step_path(monkeypatch, nav, mode):
+    """The compiled run of the substeps between fixes (simulate._substeps) gives the closed loop of
+    the per-step path bit for bit: states, inputs, the navigation's errors and fix counts, under a
+    held random current, a lossy delayed jittered fix channel and fix errors (LQ MPC: it uses the
+    shared PlanTracker and is deterministic)."""
+    from dataclasses import replace
+
+    import reachmpc.sim.simulate as S
+    from reachmpc.control.registry import factory
+    from reachmpc.mission.scenario import LossSection, scenario_path
+
+    base = load_scenario(scenario_path("side_by_side")).with_(duration=20.0)
+    sc = base.with_(noise=replace(base.noise, mean=0.05, variance=0.05, entry="velocity"),
+                    channel=replace(base.channel, mode=mode, jitter_std=0.05, loss=LossSection(kind="bernoulli", p=0.3)),
+                    navigation=replace(base.navigation, kind=nav, fix_std=0.2))
+    make = factory("lqmpc")
+    calls = []
+    monkeypatch.setattr(S, "_substeps", lambda *a, _f=S._substeps: calls.append(a[1] - a[0]) or _f(*a))
+    fast = simulate(sc, make(sc), seed=4)
+    assert sum(calls) > 0.5 * fast.tau.shape[0]  # most substeps ran compiled
+    monkeypatch.setattr(S, "BATCHED", False)
+    ref = simulate(sc, make(sc), seed=4)
     np.testing.assert_array_equal(fast.x, ref.x)
     np.testing.assert_array_equal(fast.tau, ref.tau)
-    assert fast.min_obstacle_distance == ref.min_obstacle_distance
+    assert fast.navigation == ref.navigation
+
+
+def test_batched_substeps_stop_before_a_non_finite_estimate():
+    """_substeps hands a step whose estimate is not finite back to the guarded per-step path: it
+    returns that step and leaves the state, the log and the navigation untouched."""
+    import reachmpc.sim.simulate as S
+    from reachmpc.control.lowlevel import PlanTracker
+    from reachmpc.vehicle.model import LAUV, packed_params
+
+    n, Sn, dt = 2, 10, 0.05
+    trs = [PlanTracker(LAUV, dt, 0.5, (0.02, 0.2)) for _ in range(n)]
+    x = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0], [0.0, 5.0, 0.0, 1.0, 0.0, 0.0]])
+    for tr, xi in zip(trs, x):
+        tr.plan(0.0, xi, np.array([[LAUV.trim_thrust(1.0), 0.3]]))
+    plans = [tr.period_plan() for tr in trs]
+    t0, XS, TAUS = np.array([q[0] for q in plans]), np.stack([q[1] for q in plans]), np.stack([q[2] for q in plans])
+    K = np.stack([tr.K for tr in trs])
+    xs, taus, acc = np.zeros((Sn + 1, n, 6)), np.zeros((Sn, n, 2)), np.zeros((Sn, n, 6))
+    z3, z2 = np.zeros((1, 1, 2)), np.zeros((1, 2))
+    args = (dt, t0, XS, TAUS, K, LAUV.tau_lb, LAUV.tau_ub, np.ones(n, bool))
+    xa = x.copy()
+    assert S._substeps(0, 4, *args, xa, np.empty((n, 6)), xs, taus, acc, 0, packed_params(LAUV), 0.0, 0.0,
+                       0, z3, z2, z2, False, z2, xa, z3) == 4
+    assert np.all(xs[1:5] != 0.0) and not np.array_equal(xa, x)
+    xb = x.copy()
+    xh = x.copy()
+    xh[1, 0] = np.nan
+    xs[:] = 0.0
+    assert S._substeps(0, 4, *args, xb, np.empty((n, 6)), xs, taus, acc, 0, packed_params(LAUV), 0.0, 0.0,
+                       1, np.zeros((11, n, 2)), x[:, :2].copy(), np.zeros((n, 2)), False, np.zeros((n, 2)), xh,
+                       np.zeros((11, n, 2))) == 0
+    np.testing.assert_array_equal(xb, x)
+    assert np.all(xs == 0.0)
 
 
 def test_reference_states_memo_and_shared_setups():

@@ -19,9 +19,9 @@ import numba as nb
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from reachmpc.vehicle.discretize import linearize, zoh, zoh_single
+from reachmpc.vehicle.discretize import discretize_into, linearize, zoh
 from reachmpc.vehicle.frames import wrap_angle
-from reachmpc.vehicle.model import NX, VehicleParams, dynamics_into, jacobians_into, packed_params
+from reachmpc.vehicle.model import NX, VehicleParams, packed_params
 
 DEFAULT_Q_INNER = (1.0, 1.0, 10.0, 5.0, 1.0, 1.0)
 
@@ -88,32 +88,33 @@ def track_all(tk, dt, t0, XS, TAUS, K, lb, ub, x_hat, use, out):
 
 @nb.njit(cache=True, nogil=True)
 def _plan_states(Phi, Psi, gamma, x0, taus, xs):
-    """``xs[k + 1] = Phi xs[k] + Psi taus[k] + gamma`` from ``xs[0] = x0`` (same BLAS calls and
-    sums as the NumPy loop it replaces, so bit-identical)."""
-    x = x0.copy()
-    xs[0] = x
+    """``xs[k + 1] = Phi xs[k] + Psi taus[k] + gamma`` from ``xs[0] = x0`` (the products as
+    explicit sums: no BLAS call per planned step)."""
+    n, m = Phi.shape[0], Psi.shape[1]
+    for i in range(n):
+        xs[0, i] = x0[i]
     for k in range(taus.shape[0]):
-        x = np.dot(Phi, x) + np.dot(Psi, taus[k]) + gamma
-        xs[k + 1] = x
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Phi[i, j] * xs[k, j]
+            for j in range(m):
+                s += Psi[i, j] * taus[k, j]
+            xs[k + 1, i] = s + gamma[i]
 
 
 @nb.njit(cache=True, nogil=True)
-def _lin_parts(x0, tau0, prm, cx, cy, A, B, f):
-    """``A, B`` (:func:`reachmpc.vehicle.model.jacobians`) and ``f`` (``dynamics``) of one
-    vehicle through their compiled twins (bit-identical to the NumPy definitions, tested in
-    tests/test_model_compiled.py); :func:`_linearize` forms ``c`` as :func:`linearize` does."""
-    jacobians_into(x0, prm, A, B)
-    dynamics_into(x0, tau0, prm, cx, cy, f)
-
-
-def _linearize(x0, tau0, prm, current):
-    """:func:`reachmpc.vehicle.discretize.linearize` of one vehicle, bit for bit: the Jacobians
-    and ``f`` compiled, ``c = f - A x0 - B tau0`` with the same two ``einsum`` calls (their
-    summation order is NumPy's), about 8 us against 41 us."""
-    A, B, f = np.empty((NX, NX)), np.empty((NX, 2)), np.empty(NX)
-    _lin_parts(x0, tau0, prm, float(current[0]), float(current[1]), A, B, f)
-    c = f - np.einsum("...ij,...j->...i", A, x0) - np.einsum("...ij,...j->...i", B, tau0)
-    return A, B, c
+def _predict_into(x0, taus, dt, prm, cx, cy, xs):
+    """The period's planned states in one compiled call: (2.1) linearised about ``(x0, taus[0])``
+    and discretised exactly over ``dt`` (:func:`reachmpc.vehicle.discretize.discretize_into`,
+    the LQ MPC's own ZOH, eq. 2.4), then :func:`_plan_states` into ``xs`` (S+1, 6). About 13 us
+    against 100-130 us for the linearisation, the BLAS-based ZOH and the loop as separate calls
+    (2-core AMD EPYC dev box, issue 10 item 4)."""
+    Phi = np.empty((NX, NX))
+    Psi = np.empty((NX, 2))
+    gamma = np.empty(NX)
+    discretize_into(x0, taus[0], dt, prm, cx, cy, Phi, Psi, gamma)
+    _plan_states(Phi, Psi, gamma, x0, taus, xs)
 
 
 #: Discount of the fallback LQR design for vehicles whose cruise linearisation has an
@@ -205,12 +206,11 @@ class PlanTracker:
                 x = d.Phi @ x + d.Psi @ self.taus[k] + d.gamma
                 xs[k + 1] = x
             self.xs = xs
-        else:  # compiled, bit-identical (tests/test_lowlevel.py)
-            d = zoh_single(*_linearize(self._state0, np.ascontiguousarray(self.taus[0]), self._prm, self.current),
-                           self.dt)
-            self.xs = np.empty((self.n + 1, NX))
-            _plan_states(np.ascontiguousarray(d.Phi), np.ascontiguousarray(d.Psi), d.gamma,
-                         self._state0, np.ascontiguousarray(self.taus), self.xs)
+        else:  # compiled (tests/test_lowlevel.py: the reference's states to 1e-12)
+            xs = np.empty((self.n + 1, NX))
+            _predict_into(self._state0, np.ascontiguousarray(self.taus), self.dt, self._prm,
+                          float(self.current[0]), float(self.current[1]), xs)
+            self.xs = xs
         self._stale = False
 
     def command(self, t: float, state) -> np.ndarray:

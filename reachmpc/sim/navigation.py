@@ -99,6 +99,16 @@ def _estimate(raw, k, offset, x, xh, diff):
             diff[k, i, j] = xh[i, j] - x[i, j]
 
 
+@nb.njit(cache=True, nogil=True)
+def _dead_reckon_estimate(raw, k, x, prev, disturbance, dt, chat, est, offset, xh, diff):
+    """:func:`_dead_reckon` then :func:`_estimate` in one call, for a step at which no fix is
+    sent or can arrive (the same operations: bit-identical to the two calls; one dispatch instead
+    of two plus the Python between them, about 20 -> 6 us per step of two vehicles, issue 10
+    item 4)."""
+    _dead_reckon(raw, k, x, prev, disturbance, dt, chat, est)
+    _estimate(raw, k, offset, x, xh, diff)
+
+
 class Navigation:
     """On-board position estimates of all ``n`` vehicles over one run.
 
@@ -187,13 +197,46 @@ class Navigation:
         d = _ZERO_DISTURBANCE if disturbance is None else np.asarray(disturbance, dtype=float)
         if d.shape != x.shape:
             d = np.broadcast_to(d, x.shape)
-        _dead_reckon(self.raw, k, x, self._prev, d, self.dt, self.current_hat, self.estimates_current)
-        if self.channel is not None:
-            self._fixes(k, x)
         xh = np.empty_like(x)
-        _estimate(self.raw, k, self.offset, x, xh, self._diff)
+        ch = self.channel
+        if ch is None or (k * self.dt < self._quiet and not (k % self.stride == 0 and ch.config.enabled)):
+            # no fix sent and none can arrive at this step (_fixes would return at once)
+            _dead_reckon_estimate(self.raw, k, x, self._prev, d, self.dt, self.current_hat,
+                                  self.estimates_current, self.offset, xh, self._diff)
+        else:
+            _dead_reckon(self.raw, k, x, self._prev, d, self.dt, self.current_hat, self.estimates_current)
+            self._fixes(k, x)
+            _estimate(self.raw, k, self.offset, x, xh, self._diff)
         self._error = None
         self._x = xh
+
+    def quiet_steps(self, k0: int, k1: int) -> int:
+        """The first step ``k`` in ``[k0, k1)`` whose :meth:`propagate` must handle fixes (one is
+        due to be sent, or one may arrive: :meth:`reachmpc.sim.channel.AcousticChannel.quiet_until`);
+        ``k1`` if none. Before it, :func:`propagate_steps` may advance the estimate in a compiled
+        loop: what :meth:`propagate` does at those steps is :func:`_dead_reckon_estimate` alone."""
+        ch = self.__dict__.get("channel")
+        if ch is None:
+            return k1
+        for k in range(k0, k1):
+            if not (k * self.dt < self._quiet and not (k % self.stride == 0 and ch.config.enabled)):
+                return k
+        return k1
+
+    def compiled_state(self, x):
+        """``(mode, raw, prev, current_hat, estimates_current, offset, x_hat, diff)`` for
+        :func:`propagate_steps`: ``mode`` 0 for ``fix`` (the estimate is the true state ``x``, the
+        buffer ``x_hat`` is ``x`` itself), 1 otherwise. After the loop, :meth:`adopt` the buffer."""
+        if self.kind == "fix":
+            z2, z3 = np.zeros((1, 1, 2)), np.zeros((1, 1, 2))
+            return 0, z3, z2[0], z2[0], False, z2[0], x, z3
+        return 1, self.raw, self._prev, self.current_hat, self.estimates_current, self.offset, \
+            np.array(self._x, dtype=float), self._diff
+
+    def adopt(self, x_hat) -> None:
+        """Take ``x_hat`` (the buffer :func:`propagate_steps` wrote) as the estimate now."""
+        self._x = x_hat
+        self._error = None
 
     def propagate_reference(self, k: int, x, disturbance=None) -> None:
         """:meth:`propagate` as NumPy statements (the reference of the tests)."""

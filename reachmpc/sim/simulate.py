@@ -35,7 +35,7 @@ from reachmpc.sim.channel import (AcousticChannel, Bernoulli, ChannelConfig, Cha
                                   GilbertElliott, LinkStats, NoLoss)
 from reachmpc.control.interface import Controller, Setup
 from reachmpc.control.lowlevel import track_all
-from reachmpc.sim.navigation import Navigation
+from reachmpc.sim.navigation import Navigation, _dead_reckon_estimate
 from reachmpc.sim.noise import process_noise
 from reachmpc.vehicle.model import NX, packed_params, rk4_into
 
@@ -55,6 +55,46 @@ def _all_finite(x) -> bool:
             if not math.isfinite(x[i, j]):
                 return False
     return True
+
+
+#: The compiled run of the substeps between fixes (:func:`_substeps`); the tests turn it off to
+#: run every substep through the per-step path, whose hooks (:func:`rk4_all`,
+#: :meth:`Navigation.propagate`, :meth:`PlanTracker.command`) they swap for the NumPy definitions.
+BATCHED = True
+
+
+@nb.njit(cache=True, nogil=True)
+def _substeps(k0, k1, dt, t0, XS, TAUS, K, lb, ub, use0, x, tmp, xs, taus, accel, s0, prm, cx, cy,
+              mode, raw, prev, chat, est, offset, xh, diff):
+    """Simulation steps ``k0 .. k1 - 1`` of one period in one compiled call (issue 10 item 4):
+    per step the fast layer of every vehicle (:func:`track_all` on the estimates ``xh``, into
+    ``taus[k]``), the RK4 of (2.1) (:func:`rk4_into` with ``accel[s0 + k - k0]``, into ``x`` in
+    place, ``xs[k + 1]``) and, with ``mode`` 1, the navigation's dead reckoning and estimate
+    (:func:`reachmpc.sim.navigation._dead_reckon_estimate`; ``mode`` 0: ``xh`` is ``x``, the
+    ``fix`` estimate). The same calls in the same order as the per-step path, so the same bits
+    (tested). Returns the first step not taken: ``k1``, or the step at which an estimate or
+    command is not finite or the state would become non-finite, which the caller then takes on
+    its guarded per-step path (nothing of that step has been written but ``taus[k]``)."""
+    use = use0.copy()
+    for k in range(k0, k1):
+        tk = k * dt
+        for i in range(use.shape[0]):
+            use[i] = use0[i]
+        if track_all(tk, dt, t0, XS, TAUS, K, lb, ub, xh, use, taus[k]):
+            return k
+        acc = accel[s0 + k - k0]
+        rk4_into(x, taus[k], dt, prm, cx, cy, acc, tmp)
+        if not _all_finite(tmp):
+            return k
+        for i in range(x.shape[0]):
+            for j in range(x.shape[1]):
+                x[i, j] = tmp[i, j]
+        if mode == 1:
+            _dead_reckon_estimate(raw, k + 1, x, prev, acc, dt, chat, est, offset, xh, diff)
+        for i in range(x.shape[0]):
+            for j in range(x.shape[1]):
+                xs[k + 1, i, j] = x[i, j]
+    return k1
 
 
 class _FastLayer:
@@ -208,7 +248,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
     taus = np.empty((K, n, 2))
     step_times = np.empty((M, n))
     infos, msg_bytes, fallbacks, local_updates, msg_times = [], [], [], [], []
-    x = sc.initial_states()
+    x = np.array(sc.initial_states(), dtype=float)  # private: the batched substeps write it in place
     xs[0] = x
     # navigation (issue 11): controllers see nav.x_hat, never x (reachmpc/sim/navigation.py)
     nav = Navigation.for_scenario(sc, x, np.random.default_rng(ss.spawn(1)[0]), channel_config(sc))
@@ -245,6 +285,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
         return tau
 
     fast_layer = _FastLayer(n, S)
+    tmp = np.empty((n, NX))
     for m in iterator:
         t = m * T
         cmd = np.empty((n, 2))
@@ -276,8 +317,22 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
         # dt (track_all, bit-identical to the tracker's command); the others, and any non-finite
         # command, through their guarded inner() as before
         fast, slow = fast_layer.period(ctrls, S, dt)
-        for s in range(S):
+        s = 0
+        while s < S:
             k = m * S + s
+            if BATCHED and fast is not None and not slow:
+                # the steps up to the next one whose navigation handles fixes, compiled
+                k_end = nav.quiet_steps(k + 1, m * S + S + 1) - 1
+                if k_end > k:
+                    mode, raw, prev, chat, est, off, xh, diff = nav.compiled_state(x)
+                    k = _substeps(k, k_end, dt, fast.t0, fast.xs, fast.taus, fast.K, lb, ub, fast.use, x, tmp,
+                                  xs, taus, np.ascontiguousarray(accel), s, prm, current[0], current[1], mode, raw, prev, chat, est,
+                                  off, xh, diff)
+                    nav.adopt(xh)
+                    s = k - m * S
+                    if s >= S:
+                        break
+            # one step on the guarded per-step path
             tk = k * dt
             tau = taus[k]  # filled in place: the fast layer's command of every vehicle
             x_hat = nav.x_hat
@@ -294,6 +349,7 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
                 raise ControllerError(f"state became non-finite at t={tk + dt:.2f} s")
             nav.propagate(k + 1, x, acc)  # navigation: the estimate the controllers see next
             xs[k + 1] = x
+            s += 1
         if obstacles:  # the period's S states at once, each against the obstacles present by then
             ks = np.arange(m * S, m * S + S)
             t_after = ks * dt + dt  # the same float operations as tk + dt per step

@@ -98,7 +98,6 @@ import numba as _nb  # noqa: E402
 
 from reachmpc.vehicle.model import dynamics_into, jacobians_into  # noqa: E402
 
-_NA = NX + NU + 1  # columns of the augmented generator
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
@@ -191,54 +190,3 @@ def discretize_into(x0, tau0, T, prm, cx, cy, Phi, Psi, gamma):
             bt += B[i, j] * tau0[j]
         c[i] = s - ax - bt
     zoh_into(A, B, c, T, Phi, Psi, gamma)
-
-
-@_nb.njit(cache=True, nogil=True)
-def _pairwise_rowsum(a):
-    # NumPy's pairwise sum for 8 <= n <= 128: eight accumulators, then the rest in order
-    if a.shape[0] < 8:
-        s = 0.0
-        for i in range(a.shape[0]):
-            s += a[i]
-        return s
-    r = a[:8].copy()
-    i = 8
-    while i + 8 <= a.shape[0]:
-        for j in range(8):
-            r[j] += a[i + j]
-        i += 8
-    s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-    for j in range(i, a.shape[0]):
-        s += a[j]
-    return s
-
-
-@_nb.njit(cache=True, nogil=True)
-def expm_single(M, order=12):
-    """Compiled :func:`expm_batched` of one ``(n, n)`` matrix (``n <= 128``): the same
-    operations, the products through the same BLAS ``dgemm`` as NumPy's ``@``, so the result is
-    bit-identical (tested)."""
-    n = M.shape[0]
-    norm = 0.0
-    for i in range(n):
-        norm = max(norm, _pairwise_rowsum(np.abs(M[i])))
-    sq = max(0, int(math.ceil(math.log2(norm / 0.5)))) if norm > 0.5 else 0
-    A = M / 2.0**sq
-    eye = np.eye(n)
-    E = eye + A / order
-    for k in range(order - 1, 0, -1):
-        E = eye + np.dot(A, E) / k
-    for _ in range(sq):
-        E = np.dot(E, E)
-    return E
-
-
-def zoh_single(A, B, c, T: float) -> DiscreteModel:
-    """:func:`zoh` of one (unbatched) model through :func:`expm_single`: bit-identical, about
-    ten times faster than the NumPy dispatch for a single 9 x 9 generator."""
-    M = np.zeros((_NA, _NA))
-    M[:NX, :NX] = A
-    M[:NX, NX : NX + NU] = B
-    M[:NX, -1] = c
-    E = expm_single(T * M)
-    return DiscreteModel(E[:NX, :NX], E[:NX, NX : NX + NU], E[:NX, -1])
