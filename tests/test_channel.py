@@ -557,3 +557,30 @@ def test_quiet_until_bounds_every_receive():
         if np.isfinite(q) and rng.random() < 0.3:  # at the bound the earliest message arrives
             got = [m for r in range(3) for m in ch.receive(r, q)]
             assert got and min(m.arrival_time for m in got) == q
+
+
+def test_first_prediction_after_a_reset_compiled_equals_the_segment_path():
+    """NeighbourModel.predict's first query after a reset (one compiled call) returns the bits of
+    the general path (segment list, node cache, partial step), with and without a plan, plan
+    periods that are and are not multiples of dt_sim, queries on a node, between nodes, within
+    the tolerance of a node, at the stamp and past the plan's end; later queries from its node
+    cache agree too."""
+    rng = np.random.default_rng(12)
+    for trial in range(60):
+        state = rng.normal(size=6) * [20, 20, 2, 0.3, 0.2, 0.2] + [0, 0, 0, 1.0, 0, 0]
+        stamp = round(float(rng.uniform(0, 50)), 2)
+        P = int(rng.integers(0, 5))
+        plan = rng.uniform([-1.0, -5.0], [14.0, 5.0], size=(P, 2)) if P else None  # some outside the box
+        plan_dt = float(rng.choice([0.5, 0.37])) if P else None
+        dt_sim = float(rng.choice([0.05, 0.1]))
+        cur = tuple(rng.normal(size=2) * 0.1)
+        for dt_q in (0.0, 0.5, 0.5 + 3e-10, 0.73, 2.2, 4.05):
+            t = stamp + dt_q
+            a, b = NeighbourModel(LAUV, dt_sim, cur), NeighbourModel(LAUV, dt_sim, cur)
+            a.reset(stamp, state, plan, plan_dt)
+            b.reset(stamp, state, plan, plan_dt)
+            b._segs()  # built: b takes the segment path
+            np.testing.assert_array_equal(a.predict(t), b.predict(t))
+            assert a._cache[:2] == b._cache[:2]
+            np.testing.assert_array_equal(a._cache[2], b._cache[2])
+            np.testing.assert_array_equal(a.predict(t + 0.61), b.predict(t + 0.61))

@@ -14,6 +14,7 @@ from reachmpc.vehicle.model import NU, NX, VehicleParams, packed_params, rk4_int
 from reachmpc.vehicle.model import rk4_step_compiled as rk4_step  # bit-identical to model.rk4_step
 
 _NO_ACCEL = np.zeros((1, NX))
+_NO_PLAN = np.zeros((0, NU))
 _TIME_TOL = 1e-9  # s; query times this close to an integration node snap onto it
 
 
@@ -46,6 +47,67 @@ def _advance(x, seg_h, seg_n, seg_tau, k, j, k_t, j_t, prm, cx, cy, acc, out):
         rk4_into(x, seg_tau[k:k + 1], seg_h[k], prm, cx, cy, acc, out)
         x[0, :] = out[0, :]
         j += 1
+    return k, j
+
+
+@numba.njit(cache=True)
+def _predict_from_stamp(stamp, state, plan, plan_dt, tail_tau, dt_sim, t, prm, cx, cy, acc, node, x_out):
+    """:meth:`NeighbourModel.predict`'s first query after a reset, compiled (issue 10: the
+    segment list, its arrays and the segment search were about 30 us of Python per message):
+    the segments of :meth:`NeighbourModel._build_segments` (``plan`` (P, 2), ``P = 0`` without a
+    plan, then the tail with ``tail_tau``), the segment of ``t`` as :meth:`_segment_of` finds it,
+    :func:`_advance` from the stamp to the last node at or before ``t`` (written to ``node``) and
+    the partial step to ``t`` (``x_out``). The same operations in the same order, so the same bits
+    (tested). Returns the reached ``(k, j)`` for the model's node cache."""
+    P = plan.shape[0]
+    nseg = P + 1
+    seg_h = np.empty(nseg)
+    seg_n = np.empty(nseg)
+    seg_tau = np.empty((nseg, 2))
+    seg_t0 = np.empty(nseg)
+    if P > 0:
+        n = max(1, math.ceil(plan_dt / dt_sim - 1e-9))
+        h = plan_dt / n
+        for k in range(P):
+            seg_t0[k] = stamp + k * plan_dt
+            seg_h[k] = h
+            seg_n[k] = n
+            seg_tau[k, 0] = plan[k, 0]
+            seg_tau[k, 1] = plan[k, 1]
+        seg_t0[P] = stamp + P * plan_dt
+    else:
+        seg_t0[P] = stamp
+    seg_h[P] = dt_sim
+    seg_n[P] = math.inf
+    seg_tau[P, 0] = tail_tau[0]
+    seg_tau[P, 1] = tail_tau[1]
+    k_t = 0
+    if P > 0:
+        k_t = min(max(int((t - stamp) / plan_dt), 0), nseg - 1)
+    while k_t + 1 < nseg and t >= seg_t0[k_t + 1] - _TIME_TOL:
+        k_t += 1
+    while k_t > 0 and t < seg_t0[k_t] - _TIME_TOL:
+        k_t -= 1
+    t0, h = seg_t0[k_t], seg_h[k_t]
+    q = math.floor((t - t0 + _TIME_TOL) / h)
+    j_t = int(q) if q < seg_n[k_t] else int(seg_n[k_t])
+    z = np.empty((1, 6))
+    for c in range(6):
+        z[0, c] = state[c]
+    out = np.empty((1, 6))
+    k, j = 0, 0
+    if k_t > 0 or j_t > 0:
+        k, j = _advance(z, seg_h, seg_n, seg_tau, 0, 0, k_t, j_t, prm, cx, cy, acc, out)
+    for c in range(6):
+        node[c] = z[0, c]
+    rem = t - (t0 + j_t * h)
+    if rem > _TIME_TOL:
+        rk4_into(z, seg_tau[k_t:k_t + 1], rem, prm, cx, cy, acc, out)
+        for c in range(6):
+            x_out[c] = out[0, c]
+    else:
+        for c in range(6):
+            x_out[c] = z[0, c]
     return k, j
 
 
@@ -186,6 +248,17 @@ class NeighbourModel:
         self._require()
         if t < self.stamp - _TIME_TOL:
             raise ValueError(f"cannot predict backwards: t={t} < stamp={self.stamp}")
+        if self._cache is None and self._segments is None:  # the first query after a reset: compiled
+            plan = self.plan if self.plan is not None else _NO_PLAN
+            tail = plan[-1] if self.plan is not None else self._trim_tail()
+            prm = self.__dict__.get("_prm")
+            if prm is None:
+                prm = self._prm = packed_params(self.params)
+            node, x = np.empty(NX), np.empty(NX)
+            k, j = _predict_from_stamp(self.stamp, self.state, plan, self.plan_dt or 1.0, tail, self.dt_sim,
+                                       float(t), prm, self.current[0], self.current[1], _NO_ACCEL, node, x)
+            self._cache = (k, j, node)
+            return x
         segs = self._segs()
         k_t = self._segment_of(t)
         t0, h, n, tau = segs[k_t]
@@ -244,7 +317,7 @@ class NeighbourModel:
 
     def _build_segments(self):
         """``(t_start, substep, n_substeps, tau)`` per plan period, then an open-ended tail."""
-        p, segs = self.params, []
+        segs = []
         if self.plan is not None:
             n = max(1, math.ceil(self.plan_dt / self.dt_sim - 1e-9))
             h = self.plan_dt / n
@@ -253,11 +326,15 @@ class NeighbourModel:
             tail_tau = self.plan[-1]
             tail_t0 = self.stamp + len(self.plan) * self.plan_dt
         else:
-            tau_u = float(np.clip(p.trim_thrust(self.state[3]), p.tau_u_min, p.tau_u_max))
-            tail_tau = np.array([tau_u, 0.0])
+            tail_tau = self._trim_tail()
             tail_t0 = self.stamp
         segs.append((tail_t0, self.dt_sim, math.inf, tail_tau))
         return segs
+
+    def _trim_tail(self):
+        """The input without a plan: straight-cruise trim at the stamp's surge, in the box."""
+        p = self.params
+        return np.array([float(np.clip(p.trim_thrust(self.state[3]), p.tau_u_min, p.tau_u_max)), 0.0])
 
     def _segment_of(self, t: float) -> int:
         """Index of the segment containing ``t`` (nodes within the tolerance go right)."""
