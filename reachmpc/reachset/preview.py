@@ -37,7 +37,7 @@ import numpy as np
 from reachmpc.reachset.lqr_core import discrete_recursion, slot_model, slot_motion, state_weight
 from reachmpc.vehicle.discretize import zoh
 from reachmpc.vehicle.frames import to_slot
-from reachmpc.vehicle.model import rk4_step
+from reachmpc.vehicle.model import NX, packed_params, rk4_into
 
 #: the defect's components that enter the preview: (e_along, e_cross, e_psi, u, v, r) without v
 DEFECT_ROWS = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 1.0])
@@ -57,8 +57,16 @@ def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray
     # the vehicle can follow it, not as the unbounded linear model would
     tau = np.clip(np.asarray(tau_ref[:-1], dtype=float), params.tau_lb, params.tau_ub)
     sub = max(1, int(round(T / dt)))
+    # every sample and slot as one row of the compiled RK4 (elementwise: the bits of rk4_step on
+    # the whole array, tests/test_model_compiled.py), 17 -> 0.3 ms per reset on a 200 s pair
+    shape = x.shape
+    rows, tau_rows = np.ascontiguousarray(x.reshape(-1, NX)), np.ascontiguousarray(tau.reshape(-1, 2))
+    out, acc = np.empty_like(rows), np.zeros_like(rows)
+    prm = packed_params(params)
     for _ in range(sub):
-        x = rk4_step(x, tau, T / sub, params)
+        rk4_into(rows, tau_rows, T / sub, prm, 0.0, 0.0, acc, out)
+        rows, out = out, rows
+    x = rows.reshape(shape)
     g = np.zeros(np.shape(x_ref), dtype=float)
     g[:-1] = to_slot(x, x_ref[1:])
     g[:-1, :, 3:] -= x_ref[1:, :, 3:]

@@ -229,6 +229,8 @@ class TableSpec:
         def same(a, b):
             if isinstance(a, str) or isinstance(b, str) or a is None or b is None:
                 return a == b
+            if type(a) in (float, int) and type(b) in (float, int):  # np.allclose's test, for scalars
+                return a == b or abs(a - b) <= 1e-12 + 1e-9 * abs(b)
             a, b = np.asarray(a, float), np.asarray(b, float)
             return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=1e-12))
 
