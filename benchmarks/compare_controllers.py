@@ -193,8 +193,11 @@ def throughput_section(ctrls, quick, out):
     (compilation and the per-process caches: its wall is reported apart): per controller the wall
     time of a mission (median of 3, 1 with ``--quick``), the sum of its upper-layer steps (the
     timed ``decide`` calls) and the rest (simulator: RK4 of (2.1), the fast layer of every
-    vehicle, navigation, channel, checks). The line-of-sight law's near-free step shows the
-    simulator alone. Limited by the controller where its steps are at least half the wall."""
+    vehicle, navigation, channel, checks; also the controllers' ``reset``, shown apart as
+    ``reset_s`` and not counted as controller time in the share). The line-of-sight law's
+    near-free step shows the simulator alone (it has no plan tracker, so its substeps take the
+    per-step path, :data:`reachmpc.sim.simulate.BATCHED`). Limited by the controller where its
+    steps are at least half the wall."""
     sc = load_scenario(scenario_path("side_by_side"))
     sc = sc.with_(duration=60.0 if quick else sc.duration)
     reps = 1 if quick else 3
@@ -203,25 +206,27 @@ def throughput_section(ctrls, quick, out):
         t0 = time.perf_counter()
         simulate(sc, make(sc), seed=0)  # warm: compilation, the per-process caches (cores per turn rate)
         first = time.perf_counter() - t0
-        walls, steps = [], []
+        walls, steps, resets = [], [], []
         for _ in range(reps):
             c = make(sc)
             t0 = time.perf_counter()
             res = simulate(sc, c, seed=0)
             walls.append(time.perf_counter() - t0)
             steps.append(float(res.step_times.sum()))
+            resets.append(res.reset_s)
         k = int(np.argsort(walls)[len(walls) // 2])
-        w, st = walls[k], steps[k]
-        rows[name] = {"wall_s": w, "controller_s": st, "simulator_s": w - st, "missions_per_s": 1.0 / w,
-                      "controller_share": st / w, "first_mission_s": first}
+        w, st, rs = walls[k], steps[k], resets[k]
+        rows[name] = {"wall_s": w, "controller_s": st, "simulator_s": w - st, "reset_s": rs,
+                      "missions_per_s": 1.0 / w, "controller_share": st / w, "first_mission_s": first}
     out["throughput"] = {"mission": sc.name, "duration_s": sc.duration, "vehicles": sc.n, "repeats": reps,
                          "controllers": rows}
     print(f"\nthroughput: {sc.name}, {sc.n} vehicles, {sc.duration:g} s, serial (median of {reps})")
-    print(f"{'controller':<12}{'missions/s':>11}{'wall s':>9}{'steps s':>9}{'rest s':>8}{'steps share':>13}"
-          f"{'first s':>9}")
+    print(f"{'controller':<12}{'missions/s':>11}{'wall s':>9}{'steps s':>9}{'rest s':>8}{'of it reset':>12}"
+          f"{'steps share':>13}{'first s':>9}")
     for name, r in rows.items():
         print(f"{name:<12}{r['missions_per_s']:>11.2f}{r['wall_s']:>9.3f}{r['controller_s']:>9.3f}"
-              f"{r['simulator_s']:>8.3f}{100 * r['controller_share']:>12.0f}%{r['first_mission_s']:>9.2f}")
+              f"{r['simulator_s']:>8.3f}{r['reset_s']:>12.3f}{100 * r['controller_share']:>12.0f}%"
+              f"{r['first_mission_s']:>9.2f}")
 
 
 def throughput_goals(out):

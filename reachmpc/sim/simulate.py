@@ -171,6 +171,7 @@ class SimResult:
     collisions: int = 0
     navigation: dict = field(default_factory=dict)  # Navigation.summary() (estimate errors, fixes)
     faults: dict = field(default_factory=dict)  # FaultyChannel.fault_counts() when faults were injected
+    reset_s: float = 0.0  # wall seconds of every controller's reset (set-up before the first step)
 
     @property
     def n(self) -> int:
@@ -232,8 +233,10 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
     # controller derives from it (the sampled reference, reference_states) is computed once per
     # run, not once per vehicle (Setup.for_vehicle copies the scenario: O(n^2) at n = 50)
     setup0 = Setup.for_vehicle(sc, 0)
+    t_reset = time.perf_counter()
     for i, c in enumerate(ctrls):
         c.reset(setup0 if i == 0 else replace(setup0, index=i))
+    reset_s = time.perf_counter() - t_reset
     ss = np.random.SeedSequence(sc.seed if seed is None else seed)
     rng_noise, rng_chan = (np.random.default_rng(s) for s in ss.spawn(2))
     channel = AcousticChannel(channel_config(sc), rng_chan)
@@ -384,4 +387,5 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
         collisions=collisions,
         navigation=nav.summary(),
         faults=channel.fault_counts() if faults is not None else {},
+        reset_s=reset_s,
     )
