@@ -112,9 +112,10 @@ def test_tracker_converges_without_noise():
     assert np.all(err < 1.0)
 
 
-def test_compiled_simulator_bit_identical_to_numpy_path(monkeypatch):
-    """The closed loop with the compiled RK4 and lower layer equals, bit for bit, the loop on the
-    NumPy definitions (model.rk4_step, PlanTracker.command_reference), noise and obstacle on; the
+def test_compiled_simulator_matches_the_numpy_path(monkeypatch):
+    """The closed loop with the compiled substeps, RK4 and lower layer equals the per-step loop on
+    the NumPy definitions (model.rk4_step, PlanTracker.command_reference) to 1e-9 (the plan's
+    compiled ZOH agrees with NumPy's zoh to 1e-12, not to the bit), noise and obstacle on; the
     LQ MPC is the controller (it uses the shared PlanTracker and is deterministic)."""
     import reachmpc.sim.simulate as S
     from reachmpc.control.lowlevel import PlanTracker
