@@ -130,9 +130,10 @@ def main(argv=None):
     d_t0 = d[0][inner & ~band[0]]
     v_e0 = (float(lv.value(t0, e0[None])[0]), float(fv.value(t0, e0[None])[0]))
     res = {
-        "grid": list(setup.grid.shape), "window": list(up.sub_shape), "leader_window": lv.stats["grid"],
-        "region_nodes": up.sub_grid.size,
-        "region_fraction": up.region_fraction, "chunk_s": a.chunk, "horizon_s": lv.stats["horizon_s"],
+        # the leader's own window (centred, side or rear: they differ in shape), and the centred one
+        "grid": list(setup.grid.shape), "window": list(lv.grid.shape), "leader_window": lv.stats["grid"],
+        "centred_window": list(up.sub_shape), "region_nodes": lv.grid.size,
+        "region_fraction": lv.grid.size / setup.grid.size, "chunk_s": a.chunk, "horizon_s": lv.stats["horizon_s"],
         "chunks": lv.stats["chunks"], "steps": lv.stats["steps"], "samples_per_chunk": lv.stats["samples_per_chunk"],
         "constraint_scale": up.constraint_scale, "fits": lv.report["fits"], "reasons": lv.report["reasons"],
         "warmup_compile_s": warm, "recompiled_during_updates": recompiled, "repeats": reps,

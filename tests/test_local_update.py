@@ -203,12 +203,13 @@ def test_obstacle_beside_the_slot_uses_a_side_window(setup):
 
 
 def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
-    """An obstacle the slot itself runs into: the window of the centred one's shape shifted back
-    along the path (a sixth of its nodes: 3 m here), so a vehicle that falls behind its slot while it
-    detours stays inside the updated region (docs/design.md sec. 10.16); its horizon runs until the
-    obstacle is behind the rear window's region; it agrees with the re-solve on the whole grid as
-    the centred window does. An obstacle beside the path, or an error ahead of the rear window,
-    keeps the windows as before."""
+    """An obstacle the slot itself runs into: the centred window extended back along the path (a
+    sixth of its nodes: 3 m here; the front edge the centred one's), so a vehicle that falls behind
+    its slot while it detours stays inside the updated region (docs/design.md sec. 10.16-10.17);
+    its horizon runs until the obstacle is behind the rear window's region; it agrees with the
+    re-solve on the whole grid as the centred window does. An error ahead of the slot keeps the
+    rear window (its front is the centred one's); an obstacle beside the path keeps the windows as
+    before."""
     sc, problem, grid, V, up0 = setup
     up = LocalUpdater(problem, grid, V, discount=DISCOUNT, sub_shape=(19, 19, None), settings=SETTINGS,
                       dynamics=up0.dynamics, on_overflow="report")
@@ -216,20 +217,23 @@ def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
     obs = box(6, -2, 10, 2)
     lv = up.update(obs, line_pose, 0.0, np.zeros(3))
     assert lv.stats["grid"] == "rear" and lv.report["window"] == "rear" and lv.report["blocks_slot"]
-    assert lv.report["fits"] and lv.grid.shape == up.sub_grid.shape
-    assert lv.grid.lo[0] == pytest.approx(-12.0) and lv.grid.hi[0] == pytest.approx(6.0)
+    assert lv.report["fits"] and lv.grid.shape == (22,) + up.sub_grid.shape[1:]
+    assert lv.grid.lo[0] == pytest.approx(-12.0) and lv.grid.hi[0] == pytest.approx(up.sub_grid.hi[0]) == 9.0
     # the grown obstacle's front (x = 11) more than 9 m (the rear interior edge) behind the slot:
     # after 20 s, sampled every 0.25 s, in whole 2 s chunks (the centred window: 18 s)
     assert lv.stats["horizon_s"] == pytest.approx(22.0)
     fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))  # the reference: the same 22 s, whole grid
     assert fv.stats["horizon_s"] == pytest.approx(22.0)
-    _agrees_with_full(up, lv, fv, obs, V, (12, 9))  # e = 0: e_along node 12 of the window [-12, 6]
+    _agrees_with_full(up, lv, fv, obs, V, (12, 9))  # e = 0: e_along node 12 of the window [-12, 9]
     # the vehicle 8 m behind its slot: inside the rear window's interior, outside the centred one's
     assert lv.inside(np.array([[-8.0, 0.0, 0.0]]))[0] and not up0.update(obs, line_pose, 0.0).inside(
         np.array([[-8.0, 0.0, 0.0]]))[0]
-    # a vehicle 5 m ahead of its slot is outside the rear window's interior (<= 3 m): the centred one
+    # a vehicle 5 m ahead of its slot: inside the rear window's interior (<= 6 m, as the centred one)
     ahead = up.update(obs, line_pose, 0.0, np.array([5.0, 0.0, 0.0]))
-    assert ahead.stats["grid"] == "sub" and ahead.stats["horizon_s"] == pytest.approx(18.0)
+    assert ahead.stats["grid"] == "rear" and ahead.stats["horizon_s"] == pytest.approx(22.0)
+    # 7 m ahead: outside both interiors; on_overflow="report" updates the centred window, unfit
+    far = up.update(obs, line_pose, 0.0, np.array([7.0, 0.0, 0.0]))
+    assert far.stats["grid"] == "sub" and not far.report["fits"]
     # beside the path the slot never enters the obstacle: the side window, as without a rear window
     side = up.update(box(6, 3, 10, 5.5), line_pose, 0.0, np.zeros(3))
     assert side.stats["grid"] == "side+" and not up.blocks_slot(

@@ -181,10 +181,10 @@ class LocalUpdater:
         ``0``: no side windows. When the centred window does not fit, the first side window that
         does (``e0`` and the swept obstacle, same test) is used (``stats["grid"]``: ``"side-"`` /
         ``"side+"``); each is compiled at :meth:`warmup`.
-    rear_shift : nodes by which the *rear window* (same shape as the centred one) is shifted back
-        along the path (axis 0); ``None``: a sixth of the window's nodes on that axis (8 of 49 on
-        the default grid: 4 m; measured, docs/design.md sec. 10.16); ``0``: no rear window. It is
-        used first, when ``e0`` and the swept obstacle fit it, for an obstacle the vehicle's own
+    rear_shift : nodes by which the *rear window* extends the centred one back along the path
+        (axis 0; its front edge is the centred window's); ``None``: a sixth of the window's nodes
+        on that axis (8 of 49 on the default grid: 4 m, so 57 x 49 x 48 nodes; measured,
+        docs/design.md sec. 10.16-10.17); ``0``: no rear window. It is used first, when ``e0`` and the swept obstacle fit it, for an obstacle the vehicle's own
         slot runs into (the slot point enters the grown obstacle within the horizon): a vehicle
         that detours around an obstacle on its slot's path falls behind its slot, out of a window
         centred at ``e = 0`` (docs/design.md sec. 10.16). Its horizon runs until the obstacle is
@@ -277,10 +277,12 @@ class LocalUpdater:
         w0 = self.window[0]
         i0 = max(w0.start - ((w0.stop - w0.start) // 6 if rear_shift is None else int(rear_shift)), 0)
         if i0 != w0.start:
-            # the centred window's penalty slope: the rear window's largest values sit in its far
-            # rear corners, not near the obstacle; its own slope made every detour wider
-            # (triangle + obstacle C 7,549 against 7,256 with this one; docs/design.md sec. 10.16)
-            add_window("rear", (slice(i0, i0 + w0.stop - w0.start),) + tuple(self.window[1:]), self.constraint_scale)
+            # extended back, not shifted: a shifted window's front edge (held at the table's value,
+            # which knows no obstacle) sat 8 m ahead of the slot, and a vehicle ran for it (stress
+            # mission 38: C 15,299 shifted, 5,582 extended; docs/design.md sec. 10.17). The centred
+            # window's penalty slope: the rear window's largest values sit in its far rear corners,
+            # not near the obstacle; its own slope made every detour wider (sec. 10.16)
+            add_window("rear", (slice(i0, w0.stop),) + tuple(self.window[1:]), self.constraint_scale)
         self._warm = {k: False for k in (*self._windows, "full")}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -314,7 +316,9 @@ class LocalUpdater:
     def _target(self, which):
         if which in self._windows:
             _, g, Vw, *_ = self._windows[which]
-            return g, Vw, self.mask_sub  # the side windows have the centred one's shape
+            if g.shape == self.sub_grid.shape:  # the side windows have the centred one's shape
+                return g, Vw, self.mask_sub
+            return g, Vw, layer_mask(g.shape, g.periodic, self.layer)
         return self.grid, self.V, self.mask_full
 
     def _scale(self, which) -> float:

@@ -329,8 +329,8 @@ def simulate(scenario, controllers, seed: int | None = None, progress: bool | st
                 if k_end > k:
                     mode, raw, prev, chat, est, off, xh, diff = nav.compiled_state(x)
                     k = _substeps(k, k_end, dt, fast.t0, fast.xs, fast.taus, fast.K, lb, ub, fast.use, x, tmp,
-                                  xs, taus, np.ascontiguousarray(accel), s, prm, current[0], current[1], mode, raw, prev, chat, est,
-                                  off, xh, diff)
+                                  xs, taus, np.ascontiguousarray(accel), s, prm, current[0], current[1],
+                                  mode, raw, prev, chat, est, off, xh, diff)
                     nav.adopt(xh)
                     s = k - m * S
                     if s >= S:
