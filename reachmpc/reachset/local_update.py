@@ -279,7 +279,7 @@ class LocalUpdater:
         if i0 != w0.start:
             # extended back, not shifted: a shifted window's front edge (held at the table's value,
             # which knows no obstacle) sat 8 m ahead of the slot, and a vehicle ran for it (stress
-            # mission 38: C 15,299 shifted, 5,582 extended; docs/design.md sec. 10.17). The centred
+            # mission 38: C 15,299 shifted, 5,581.5 extended; docs/design.md sec. 10.17). The centred
             # window's penalty slope: the rear window's largest values sit in its far rear corners,
             # not near the obstacle; its own slope made every detour wider (sec. 10.16)
             add_window("rear", (slice(i0, w0.stop),) + tuple(self.window[1:]), self.constraint_scale)
