@@ -103,8 +103,8 @@ def _estimate(raw, k, offset, x, xh, diff):
 def _dead_reckon_estimate(raw, k, x, prev, disturbance, dt, chat, est, offset, xh, diff):
     """:func:`_dead_reckon` then :func:`_estimate` in one call, for a step at which no fix is
     sent or can arrive (the same operations: bit-identical to the two calls; one dispatch instead
-    of two plus the Python between them, about 20 -> 6 us per step of two vehicles, issue 10
-    item 4)."""
+    of two and the Python between them: 2.4 us for two vehicles on the 2-core dev box, issue 10
+    item 4). Also the navigation part of :func:`reachmpc.sim.simulate._substeps`."""
     _dead_reckon(raw, k, x, prev, disturbance, dt, chat, est)
     _estimate(raw, k, offset, x, xh, diff)
 
@@ -198,9 +198,7 @@ class Navigation:
         if d.shape != x.shape:
             d = np.broadcast_to(d, x.shape)
         xh = np.empty_like(x)
-        ch = self.channel
-        if ch is None or (k * self.dt < self._quiet and not (k % self.stride == 0 and ch.config.enabled)):
-            # no fix sent and none can arrive at this step (_fixes would return at once)
+        if self._fix_free(k):  # no fix sent and none can arrive at this step
             _dead_reckon_estimate(self.raw, k, x, self._prev, d, self.dt, self.current_hat,
                                   self.estimates_current, self.offset, xh, self._diff)
         else:
@@ -210,31 +208,37 @@ class Navigation:
         self._error = None
         self._x = xh
 
+    def _fix_free(self, k: int) -> bool:
+        """Whether :meth:`_fixes` has nothing to do at step ``k``: no fix is due to be sent and
+        none can arrive (:meth:`reachmpc.sim.channel.AcousticChannel.quiet_until`; only this
+        object uses its channel, so its state is that of the last :meth:`_fixes`)."""
+        ch = self.__dict__.get("channel")  # unset for "fix"
+        return ch is None or (k * self.dt < self._quiet and not (k % self.stride == 0 and ch.config.enabled))
+
     def quiet_steps(self, k0: int, k1: int) -> int:
-        """The first step ``k`` in ``[k0, k1)`` whose :meth:`propagate` must handle fixes (one is
-        due to be sent, or one may arrive: :meth:`reachmpc.sim.channel.AcousticChannel.quiet_until`);
-        ``k1`` if none. Before it, :func:`propagate_steps` may advance the estimate in a compiled
-        loop: what :meth:`propagate` does at those steps is :func:`_dead_reckon_estimate` alone."""
-        ch = self.__dict__.get("channel")
-        if ch is None:
-            return k1
+        """The first step ``k`` in ``[k0, k1)`` whose :meth:`propagate` must handle fixes, ``k1``
+        if none. Up to it, :func:`reachmpc.sim.simulate._substeps` may advance the estimate in its
+        compiled loop: what :meth:`propagate` does at those steps is :func:`_dead_reckon_estimate`
+        alone."""
         for k in range(k0, k1):
-            if not (k * self.dt < self._quiet and not (k % self.stride == 0 and ch.config.enabled)):
+            if not self._fix_free(k):
                 return k
         return k1
 
     def compiled_state(self, x):
         """``(mode, raw, prev, current_hat, estimates_current, offset, x_hat, diff)`` for
-        :func:`propagate_steps`: ``mode`` 0 for ``fix`` (the estimate is the true state ``x``, the
-        buffer ``x_hat`` is ``x`` itself), 1 otherwise. After the loop, :meth:`adopt` the buffer."""
+        :func:`reachmpc.sim.simulate._substeps`: ``mode`` 0 for ``fix`` (the estimate is the true
+        state ``x``: the buffer ``x_hat`` is ``x`` itself, the other arrays unused placeholders), 1
+        otherwise (``x_hat`` a copy of the estimate now). After the loop, :meth:`adopt` the buffer."""
         if self.kind == "fix":
-            z2, z3 = np.zeros((1, 1, 2)), np.zeros((1, 1, 2))
-            return 0, z3, z2[0], z2[0], False, z2[0], x, z3
+            v, r = np.zeros((1, 2)), np.zeros((1, 1, 2))
+            return 0, r, v, v, False, v, x, r
         return 1, self.raw, self._prev, self.current_hat, self.estimates_current, self.offset, \
             np.array(self._x, dtype=float), self._diff
 
     def adopt(self, x_hat) -> None:
-        """Take ``x_hat`` (the buffer :func:`propagate_steps` wrote) as the estimate now."""
+        """Take ``x_hat`` (the buffer :func:`reachmpc.sim.simulate._substeps` wrote) as the
+        estimate now."""
         self._x = x_hat
         self._error = None
 
