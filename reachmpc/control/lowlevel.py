@@ -107,9 +107,9 @@ def _plan_states(Phi, Psi, gamma, x0, taus, xs):
 def _predict_into(x0, taus, dt, prm, cx, cy, xs):
     """The period's planned states in one compiled call: (2.1) linearised about ``(x0, taus[0])``
     and discretised exactly over ``dt`` (:func:`reachmpc.vehicle.discretize.discretize_into`,
-    the LQ MPC's own ZOH, eq. 2.4), then :func:`_plan_states` into ``xs`` (S+1, 6). About 13 us
-    against 100-130 us for the linearisation, the BLAS-based ZOH and the loop as separate calls
-    (2-core AMD EPYC dev box, issue 10 item 4)."""
+    the LQ MPC's own ZOH, eq. 2.4), then :func:`_plan_states` into ``xs`` (S+1, 6). The whole
+    :meth:`PlanTracker._predict` 5.5 us against 127 us with the linearisation, a BLAS-based ZOH
+    and the loop as separate calls (2-core AMD EPYC dev box, issue 10 item 4)."""
     Phi = np.empty((NX, NX))
     Psi = np.empty((NX, 2))
     gamma = np.empty(NX)
