@@ -58,7 +58,7 @@ def reference_defects(x_ref, tau_ref, T: float, dt: float, params) -> np.ndarray
     tau = np.clip(np.asarray(tau_ref[:-1], dtype=float), params.tau_lb, params.tau_ub)
     sub = max(1, int(round(T / dt)))
     # every sample and slot as one row of the compiled RK4 (elementwise: the bits of rk4_step on
-    # the whole array, tests/test_model_compiled.py), 17 -> 0.3 ms per reset on a 200 s pair
+    # the whole array, tests/test_model_compiled.py): 8.6 -> 2 ms per reset on a 200 s pair (2-core dev box)
     shape = x.shape
     rows, tau_rows = np.ascontiguousarray(x.reshape(-1, NX)), np.ascontiguousarray(tau.reshape(-1, 2))
     out, acc = np.empty_like(rows), np.zeros_like(rows)
