@@ -43,21 +43,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from reachmpc.sim.experiments import use_jax_compilation_cache  # noqa: E402
 
-def _jax_compilation_cache() -> None:
-    """JAX's persistent compilation cache for this run and its worker processes (inherited
-    through the environment; set before anything imports JAX; a user's own setting wins):
-    ``$XDG_CACHE_HOME/reachmpc/jax`` (default ``~/.cache/reachmpc/jax``), every compilation kept.
-    The reach-set MPC's local value update compiles in every process that meets an obstacle
-    (about 5 s of the 13.7 s of a cold triangle + obstacle run on the 2-core box, 8.5 s with
-    the cache); a cached executable is the same XLA program, so no result changes."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(base, "reachmpc", "jax"))
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
-
-_jax_compilation_cache()
+use_jax_compilation_cache()  # before JAX is imported (the local value update's programs)
 
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.experiments import (  # noqa: E402
@@ -78,6 +66,10 @@ def get_table(args) -> str:
     print(f"table: {folder} ({'reused' if reused else 'built'})")
     return str(folder)
 
+
+#: --quick: mission length of the cells, dropouts and nonlinear missions, s (CI time; triangle +
+#: obstacle keeps its 150 s: the obstacle appears at 40 s)
+QUICK_S = 30.0
 
 #: formation-in-value tables (docs/design.md sec. 7.1): position weight Q + m L for the Laplacian
 #: eigenvalues m of the missions' local formation graphs (pair: 2, triangle: 3, chain: 1 and 3)
@@ -127,7 +119,7 @@ def run_missions(ctrls_of, names, seeds, jobs, quick, sweep=None):
     for name in names:
         sc = load_scenario(scenario_path(name))
         if quick:
-            sc = sc.with_(duration=min(sc.duration, 60.0))
+            sc = sc.with_(duration=min(sc.duration, QUICK_S))
         for cname, make in ctrls_of(name).items():
             tasks += [(name, cname, s, make, sc) for s in seeds]
     runs = run_tasks(_mission_run, [(run_key(name, controller_id(make), s, sc), (make, sc, s))
@@ -760,7 +752,8 @@ def full6_goals(f6) -> list:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
-                    help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 60 s missions (CI)")
+                    help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 30 s missions "
+                         "(triangle + obstacle: all 150 s) (CI)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes for the Table 2.1 cells")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
@@ -779,7 +772,7 @@ def main(argv=None):
     except ValueError as exc:
         ap.error(str(exc))
     seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 10)))
-    duration = 60.0 if args.quick else None
+    duration = QUICK_S if args.quick else None
     cells = table_cells(no_prediction=False)
     if args.quick:
         cells = [cells[0], Cell("none", (0.0, 0.1)), Cell("ideal", (0.0, 0.25)), Cell("delay", (0.1, 0.02))]
@@ -844,7 +837,7 @@ def main(argv=None):
     for name in ("triangle_obstacle", "dropouts"):
         sc = load_scenario(scenario_path(name))
         if args.quick and name == "dropouts":
-            sc = sc.with_(duration=60.0)
+            sc = sc.with_(duration=QUICK_S)
         mtasks += [(name, cname, make, sc) for cname, make in ctrls_m.items()]
     recs = run_tasks(mission, [(run_key(name, controller_id(make), 0, sc), (make, sc)) for name, _, make, sc in mtasks],
                      args.jobs, cost=expected_run_s, **{k: v for k, v in sweep.items() if k != "log"})

@@ -30,6 +30,10 @@ from matplotlib.figure import Figure
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from reachmpc.sim.experiments import use_jax_compilation_cache  # noqa: E402
+
+use_jax_compilation_cache()  # before JAX is imported (the local value update's programs)
+
 from reachmpc.control.registry import factory  # noqa: E402
 from reachmpc.sim.metrics import metrics  # noqa: E402
 from reachmpc.sim.experiments import Interpretation  # noqa: E402
@@ -62,7 +66,7 @@ def figure_2_2(out: Path, duration: float | None) -> Path:
     base = load_scenario(scenario_path("side_by_side"))
     base = base.with_(channel=replace(base.channel, mode="ideal"))
     if duration:
-        base = base.with_(duration=duration)
+        base = base.with_(duration=min(duration, 40.0))
     fig = Figure(figsize=(11, 8))
     axes = fig.subplots(1, 2, sharey=True)
     for ax, (mean, var) in zip(axes, ((0.0, 0.25), (0.1, 0.02))):
@@ -131,7 +135,7 @@ def figure_2_3(out: Path, duration: float | None) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="figures", help="output folder (default: figures)")
-    ap.add_argument("--quick", action="store_true", help="100 s missions for the pair")
+    ap.add_argument("--quick", action="store_true", help="short missions (CI): the pair of Fig. 2.2 40 s, the dropouts 100 s")
     ap.add_argument("--controller", choices=("lqmpc", "reachset", "both"), default="both")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
                     help="reach-set table (reused if valid, else built with the default config)")
@@ -140,7 +144,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     FORMAT["fmt"] = args.format
     out = Path(args.out)
-    duration = 100.0 if args.quick else None
+    duration = 100.0 if args.quick else None  # dropouts: the outage is at 60-90 s
     names = ("lqmpc", "reachset") if args.controller == "both" else (args.controller,)
     written = []
     for name in names:

@@ -82,12 +82,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="41 x 41 x 24 table (1 m cells) instead of 81 x 81 x 48")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    ap.add_argument("--repeats", type=int, default=None, help="timed repeats (default 2 quick, 3 full)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed repeats (default 1 quick, 3 full)")
     ap.add_argument("--sub-fraction", type=float, default=0.6, help="window size per position axis")
     ap.add_argument("--chunk", type=float, default=2.0, help="seconds per solver call")
     a = ap.parse_args(argv)
     n_pos, n_psi = (41, 24) if a.quick else (81, 48)
-    reps = a.repeats or (2 if a.quick else 3)
+    reps = a.repeats or (1 if a.quick else 3)
 
     setup, V, tinfo = build_table(n_pos, n_psi, 20.0)
     sc = setup.scenario

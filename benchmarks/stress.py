@@ -34,6 +34,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from reachmpc.sim.experiments import use_jax_compilation_cache  # noqa: E402
+
+use_jax_compilation_cache()  # before JAX is imported (the local value update's programs)
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from compare_controllers import controllers, cost_parts, get_table, get_value_tables  # noqa: E402

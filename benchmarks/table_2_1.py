@@ -180,7 +180,7 @@ def reachset_factory(table):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="2 seeds, 20 s missions, short timing")
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 20 s missions, the first interpretation and the default only, short timing")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 2)")
     ap.add_argument("--duration", type=float, default=None,
                     help="mission length, s (default: the scenario's 200 s; quick 20 s)")
@@ -189,7 +189,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-speed", action="store_true", help="skip the step-time section")
     ap.add_argument("--interpretations", nargs="+", default=None, metavar="NAV/ENTRY/HOLD",
                     help="interpretations to run with the LQ MPC (default: "
-                         + " ".join(i.label for i in INTERPRETATIONS) + ")")
+                         + " ".join(i.label for i in INTERPRETATIONS) + "; --quick: the first; the "
+                         "default interpretation is always added)")
     ap.add_argument("--controllers", nargs="+", choices=("lqmpc", "reachset"), default=["lqmpc", "reachset"],
                     help="the reach-set MPC runs under the default interpretation only")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"), help="reach-set table folder")
@@ -200,7 +201,8 @@ def main(argv=None) -> int:
     if args.duration is not None and not args.duration > 0:
         ap.error(f"--duration must be > 0 s, got {args.duration}")
     try:
-        ips = [Interpretation.parse(t) for t in args.interpretations] if args.interpretations else list(INTERPRETATIONS)
+        ips = ([Interpretation.parse(t) for t in args.interpretations] if args.interpretations else
+               list(INTERPRETATIONS[:1]) if args.quick else list(INTERPRETATIONS))
         for ip in ips:
             Cell("ideal", interpretation=ip).scenario(load_scenario(scenario_path("side_by_side")))
         sweep = sweep_options(args)

@@ -7,7 +7,8 @@ decentralised LQ MPC (section 2.3) and the HJB reach-set MPC (section 2.4), on o
 Importing the package points numba's on-disk cache (``NUMBA_CACHE_DIR``) at a per-user cache
 folder, ``$XDG_CACHE_HOME/reachmpc/numba/<source digest>`` (default ``~/.cache/reachmpc/numba/...``),
 unless the user set ``NUMBA_CACHE_DIR``: compiled kernels never land in site-packages or the source
-tree, and a changed source file never leaves a stale kernel behind (:func:`_source_fingerprint`).
+tree, a changed source file never leaves a stale kernel behind (:func:`_source_fingerprint`), and
+the same source installed twice compiles once (:mod:`reachmpc.numba_cache`).
 """
 
 import os as _os
@@ -16,19 +17,25 @@ __version__ = "0.1.0"
 
 
 def _source_fingerprint() -> str:
-    """A digest of every module's path, size and modification time. numba's cache checks only the
-    file of the function it compiled, not the files of the kernels that function calls
+    """A digest of every module's path inside the package and content. numba's cache checks only
+    the file of the function it compiled, not the files of the kernels that function calls
     (``kernels.fused_costs`` calls ``discretize``/``model`` twins in other modules): keying the
-    cache folder by the whole package makes any edit recompile every kernel that may depend on it."""
+    cache folder by the whole package makes any edit recompile every kernel that may depend on it.
+    By content, not modification time, so that the same source installed elsewhere (the wheel
+    built from a checkout) shares the folder (:mod:`reachmpc.numba_cache`); about 2 ms (0.8 MB)."""
     import hashlib
 
     h = hashlib.sha256(__version__.encode())
     root = _os.path.dirname(_os.path.abspath(__file__))
-    for d, _, files in sorted(_os.walk(root)):
+    for d, dirs, files in _os.walk(root):
+        dirs.sort()
         for f in sorted(files):
             if f.endswith(".py"):
-                st = _os.stat(_os.path.join(d, f))
-                h.update(f"{_os.path.relpath(_os.path.join(d, f), root)}:{st.st_size}:{st.st_mtime_ns};".encode())
+                path = _os.path.join(d, f)
+                with open(path, "rb") as fh:
+                    body = fh.read()
+                rel = _os.path.relpath(path, root).replace(_os.sep, "/")
+                h.update(f"{rel}:{len(body)}:".encode() + hashlib.sha256(body).digest())
     return h.hexdigest()[:16]
 
 
@@ -39,3 +46,9 @@ def _numba_cache_dir() -> str:
 
 if not _os.environ.get("NUMBA_CACHE_DIR"):
     _os.environ["NUMBA_CACHE_DIR"] = _numba_cache_dir()
+    if not _os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):  # one cache per content (reachmpc.numba_cache)
+        _os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = ("reachmpc.numba_cache.PackageLocator,UserProvidedCacheLocator,"
+                                                      "InTreeCacheLocator,UserWideCacheLocator,IPythonCacheLocator,"
+                                                      "ZipCacheLocator")
+    if "numba" in __import__("sys").modules:  # imported before us: have it read the variables again
+        __import__("numba").core.config.reload_config()

@@ -282,3 +282,27 @@ def test_every_vehicle_controller_scenario_runs_or_is_refused(small, vehicle, co
     assert not safe, safe[:3]  # no step error, no invalid command: the controller really ran
     err = np.linalg.norm(res.x[-1, :, :2] - res.x_ref[-1, :, :2], axis=-1)
     assert np.all(err < 10.0), err  # and tracked its slot
+
+
+def test_reusing_a_table_does_not_import_jax(small):
+    """Checking a config and reusing its table (what ``reachmpc run`` / ``simulate`` and every
+    benchmark do before a mission) needs no JAX: a fresh process that does it, then runs the
+    reach-set MPC for a few steps on that table, never imports it (3.7 s of its start otherwise)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys\n"
+        "from reachmpc.reachset.precompute import ensure_table, load_config\n"
+        "from reachmpc.mission.scenario import load_scenario, scenario_path\n"
+        "from reachmpc.control.registry import make_controllers\n"
+        "from reachmpc.sim.simulate import simulate\n"
+        f"cfg = load_config({CONFIG!r}, json.loads({json.dumps(json.dumps(SMALL))}))\n"
+        f"folder, reused = ensure_table(cfg, {str(small)!r}, progress=False, log=lambda *a: None)\n"
+        "assert reused, 'the small table was not reused'\n"
+        "sc = load_scenario(scenario_path('side_by_side')).with_(duration=2.0)\n"
+        "simulate(sc, make_controllers('reachset', sc, table=str(folder)))\n"
+        "print('jax' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=str(ROOT))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "False", "JAX was imported"

@@ -82,3 +82,23 @@ def test_finite_horizon_table_refuses_a_scenario_with_another_time_to_go():
         msg = str(exc.value)
         assert msg.startswith(f"solver.horizon: the table tables/x holds the value over a {h:g} s time-to-go")
         assert "--set solver.horizon=9.5 --out tables/x" in msg and "\n" not in msg
+
+
+def test_values_close_is_numpy_allclose_for_numbers_lists_and_arrays():
+    """The one settings comparison of table checks (its plain-Python path for scalars and lists)
+    against NumPy's allclose on random values near each other, at both tolerance pairs in use;
+    strings and None compare by equality, different shapes are not close."""
+    from reachmpc.reachset.spec import values_close
+
+    rng = np.random.default_rng(3)
+    for rtol, atol in ((1e-5, 1e-8), (1e-9, 1e-12)):
+        for _ in range(400):
+            b = float(rng.choice([0.0, 1.0, -3.5, 1e3, 1e-6]) * rng.uniform(0.5, 2.0))
+            a = b + float(rng.choice([0.0, 1.0, -1.0])) * (atol + rtol * abs(b)) * float(rng.uniform(0.0, 2.0))
+            want = bool(np.allclose(a, b, rtol=rtol, atol=atol))
+            assert values_close(a, b, rtol, atol) == want
+            assert values_close([a, b], [b, b], rtol, atol) == want
+            assert values_close(np.array([a, b]), np.array([b, b]), rtol, atol) == want
+    assert values_close("LAUV", "LAUV") and not values_close("LAUV", "REMUS100")
+    assert values_close(None, None) and not values_close(None, 1.0)
+    assert not values_close([1.0, 2.0], [1.0, 2.0, 3.0]) and not values_close(np.ones(2), np.ones((2, 1)))

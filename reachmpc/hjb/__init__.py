@@ -12,19 +12,34 @@ Quick start::
 See docs/hjb_solver.md for the conventions.
 """
 
-from .boundary import BoundaryCondition, pad_axis
-from .control import ControlLaw, optimal_control
-from .dynamics import ControlAffineDynamics, Dynamics
-from .grid import Grid
-from .hamiltonian import Dissipation, lax_friedrichs_rate
-from .interpolation import Outside, interpolate
-from .schemes import Scheme, one_sided_derivatives
-from .solver import Solution, SolverSettings, compiled_count, make_rate, solve, tabulate
-from .time_integration import tvd_rk_step
+import importlib as _importlib
 
-__all__ = [
-    "BoundaryCondition", "ControlAffineDynamics", "ControlLaw", "Dissipation", "Dynamics", "Grid",
-    "Outside", "Scheme", "Solution", "SolverSettings", "compiled_count", "interpolate",
-    "lax_friedrichs_rate", "make_rate", "one_sided_derivatives", "optimal_control", "pad_axis",
-    "solve", "tabulate", "tvd_rk_step",
-]
+#: public name -> the submodule defining it; imported on first use (PEP 562), so that
+#: ``reachmpc.hjb.settings`` (a config check, a table's digest) is read without importing JAX
+_WHERE = {
+    "BoundaryCondition": "boundary", "pad_axis": "boundary",
+    "ControlLaw": "control", "optimal_control": "control",
+    "ControlAffineDynamics": "dynamics", "Dynamics": "dynamics",
+    "Grid": "grid",
+    "Dissipation": "hamiltonian", "lax_friedrichs_rate": "hamiltonian",
+    "Outside": "interpolation", "interpolate": "interpolation",
+    "Scheme": "options", "one_sided_derivatives": "schemes",
+    "SolverSettings": "settings",
+    "Solution": "solver", "compiled_count": "solver", "make_rate": "solver", "solve": "solver",
+    "tabulate": "solver",
+    "tvd_rk_step": "time_integration",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        value = getattr(_importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

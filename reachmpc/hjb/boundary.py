@@ -10,9 +10,6 @@ from __future__ import annotations
 
 import enum
 
-import jax.numpy as jnp
-from jax import lax
-
 from .options import parse_option
 
 
@@ -53,6 +50,9 @@ class BoundaryCondition(enum.Enum):
 
 def pad_axis(v, axis: int, width: int, bc: BoundaryCondition):
     """Return ``v`` with ``width`` ghost cells added at both ends of ``axis`` (JAX arrays)."""
+    import jax.numpy as jnp  # here, not at the top: a Grid (a table's axes) is made without JAX
+    from jax import lax
+
     n = v.shape[axis]
     if width == 0:
         return v

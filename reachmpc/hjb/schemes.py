@@ -11,39 +11,13 @@ five differences in mirrored order.
 
 from __future__ import annotations
 
-import enum
 import math
 
 import jax.numpy as jnp
 from jax import lax
 
 from .boundary import BoundaryCondition
-from .options import parse_option
-
-
-class Scheme(enum.Enum):
-    """Spatial upwind scheme (value = its name in :class:`~reachmpc.hjb.SolverSettings`)."""
-
-    UPWIND1 = "upwind1"
-    ENO2 = "eno2"
-    MINMOD2 = "minmod2"  # ENO2's stencils, the second-difference correction limited by minmod
-    ENO3 = "eno3"
-    WENO5 = "weno5"
-
-    @property
-    def half_width(self) -> int:
-        """Ghost cells needed on each side of an axis."""
-        return {"upwind1": 1, "eno2": 2, "minmod2": 2, "eno3": 3, "weno5": 3}[self.value]
-
-    @property
-    def order(self) -> int:
-        """Formal order on smooth data."""
-        return {"upwind1": 1, "eno2": 2, "minmod2": 2, "eno3": 3, "weno5": 5}[self.value]
-
-    @classmethod
-    def parse(cls, value) -> "Scheme":
-        return parse_option(cls, value, "scheme", "scheme",
-                            aliases={"first_order": "upwind1", "upwind": "upwind1", "weno": "weno5"})
+from .options import Scheme, parse_option  # noqa: F401  (Scheme: defined with the option parsers)
 
 
 def _minabs(a, b):

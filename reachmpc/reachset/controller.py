@@ -268,7 +268,10 @@ class ReachSetController(Controller):
         self._zero2 = np.zeros(2)
         # the navigation estimates the current (set_current each step): its gains computed in reset
         self._estimated_current = bool(getattr(sc.navigation, "estimate_current", False))
-        self.ref_times, x_given, self.tau_ref = sc.sampled_reference
+        self.ref_times, x_given, tau_ref = sc.sampled_reference
+        # own writable copies, as _cover_reference makes them: the kernels compile per argument
+        # type, and a read-only array is another type (a second 15-20 s compilation of fused_step)
+        self.tau_ref = np.array(tau_ref)
         self.x_ref = self._turn_sway(x_given)
         self._preview_reset(x_given)
         self.R = np.asarray(sc.cost.R, float)
@@ -476,10 +479,11 @@ class ReachSetController(Controller):
         at :meth:`VehicleParams.steady_sway` ``(u, r)``; the core's velocity error, the neighbours'
         predicted errors and the mode centres are taken about that motion, so the value's minimum
         is the slot itself, not a cross offset beside it (the preview's defects keep the reference
-        as given, :meth:`_preview_reset`). A copy; ``turn_sway=False``: as given."""
+        as given, :meth:`_preview_reset`). A writable copy either way (``turn_sway=False``: the
+        reference as given), so the kernels see one argument type."""
+        x_ref = np.array(x_ref, dtype=float)
         if not self.turn_sway:
             return x_ref
-        x_ref = np.array(x_ref, dtype=float)
         x_ref[..., 4] = self.params.steady_sway(x_ref[..., 3], x_ref[..., 5])
         return x_ref
 

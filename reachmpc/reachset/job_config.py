@@ -48,11 +48,11 @@ def _coerce_axis(value, axis, where: str):
 
 
 def _solver_settings(s):
-    from reachmpc import hjb
+    from reachmpc.hjb.settings import SolverSettings  # without JAX: a config check stays cheap
 
     try:
         kw = {} if s.hamiltonian is None else {"hamiltonian": s.hamiltonian}
-        return hjb.SolverSettings(scheme=s.scheme, rk_order=s.rk_order, cfl=s.cfl, dtype=s.dtype, **kw)
+        return SolverSettings(scheme=s.scheme, rk_order=s.rk_order, cfl=s.cfl, dtype=s.dtype, **kw)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -13,18 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from reachmpc.reachset.kernels import interp_table
-
-
-def _close(a, b) -> bool:
-    """``np.allclose(a, b)`` (default tolerances) of two scalars or equal-length flat lists, in
-    Python for plain floats (a reset checks a dozen of them per table; NumPy's call is 0.1 ms)."""
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
-        pairs = list(zip(a, b))
-    else:
-        pairs = [(a, b)]
-    if all(type(x) in (float, int) and type(y) in (float, int) for x, y in pairs):
-        return all(x == y or abs(x - y) <= 1e-8 + 1e-5 * abs(y) for x, y in pairs)
-    return bool(np.allclose(a, b))
+from reachmpc.reachset.spec import values_close
 
 
 @dataclass
@@ -167,8 +156,8 @@ class OnlineTable:
                        ("cost.Q" + (f" ({what})" if what else ""), list(spec.Q), wantQ),
                        ("cost.R", list(spec.R), list(sc.cost.R))]
         for field, have, want in checks:
-            same = (_close(have, want) if isinstance(want, (float, list)) and have is not None
-                    and np.shape(have) == np.shape(want) else have == want)
+            same = (values_close(have, want) if isinstance(want, (float, list)) and have is not None
+                    else have == want)
             if not same:
                 raise ConfigError(
                     f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "

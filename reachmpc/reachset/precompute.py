@@ -81,6 +81,17 @@ def make_spec(cfg: PrecomputeConfig, sc, problem, settings, discount: float, dig
         config_digest=digest, scenario=sc.name, horizon=cfg.solver.horizon)
 
 
+def config_digest(cfg: PrecomputeConfig, sc=None) -> str:
+    """The digest a table's manifest records of the config it was built from (and of the scenario
+    it names, ``sc``: loaded from ``cfg`` when not given; the ``[job]`` section and the config's
+    folder left out). :meth:`Setup.digest`; computed alone, without the problem, grid or JAX, to
+    check whether a table can be reused (:func:`ensure_table`)."""
+    sc = cfg.load_scenario() if sc is None else sc
+    blob = json.dumps({"cfg": as_dict(replace(cfg, base_dir="", job=JobSection())), "scenario": as_dict(sc)},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def make_setup(cfg: PrecomputeConfig) -> Setup:
     from reachmpc.reachset.problems import scenario_turn_rate
 
@@ -97,9 +108,7 @@ def make_setup(cfg: PrecomputeConfig) -> Setup:
     # the default discount 1 / (N_p T) of the stationary value; a finite-horizon table (solver.horizon,
     # design 7.3) is undiscounted unless told otherwise, like the LQ MPC's cost
     discount = s.discount if s.discount is not None else (0.0 if s.horizon is not None else 1.0 / (sc.mpc.horizon * sc.mpc.T))
-    blob = json.dumps({"cfg": as_dict(replace(cfg, base_dir="", job=JobSection())), "scenario": as_dict(sc)},
-                      sort_keys=True, default=str)
-    digest = hashlib.sha256(blob.encode()).hexdigest()
+    digest = config_digest(cfg, sc)
     spec = make_spec(cfg, sc, problem, settings, float(discount), digest)
     grid = spec.grid()
     return Setup(cfg, sc, problem, grid, problem.hjb_dynamics(), settings, float(discount), digest, spec,
@@ -635,7 +644,7 @@ def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print, rebuil
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--table {out}: an existing file, not a table folder; choose another path")
-    digest = make_setup(cfg).digest
+    digest = config_digest(cfg)
     if out.is_dir() and any(out.iterdir()):
         why = None
         try:

@@ -25,6 +25,23 @@ from typing import Optional
 SPEC_VERSION = 1
 
 
+def values_close(a, b, rtol: float = 1e-5, atol: float = 1e-8) -> bool:
+    """Whether two recorded settings agree: ``np.allclose(a, b, rtol, atol)`` for numbers and
+    arrays of one shape (different shapes: not close), ``==`` for strings and None. Plain floats
+    and equal-length lists of them are compared in Python (a reset checks a dozen such settings per
+    table, and NumPy's call costs 0.1 ms): the same test, ``|a - b| <= atol + rtol |b|``."""
+    if isinstance(a, str) or isinstance(b, str) or a is None or b is None:
+        return a == b
+    pairs = list(zip(a, b)) if (isinstance(a, (list, tuple)) and isinstance(b, (list, tuple))
+                                and len(a) == len(b)) else [(a, b)]
+    if all(type(x) in (float, int) and type(y) in (float, int) for x, y in pairs):
+        return all(x == y or abs(x - y) <= atol + rtol * abs(y) for x, y in pairs)
+    import numpy as np
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=rtol, atol=atol))
+
+
 @dataclass(frozen=True)
 class AxisSpec:
     """One value-table axis: ``n`` nodes on ``[lo, hi]`` (periodic: ``hi = lo + period`` excluded)."""
@@ -214,8 +231,6 @@ class TableSpec:
         differs from the table's is not refused: the online step adds its displacement over the
         step to every endpoint, exactly (docs/design.md sec. 9).
         """
-        import numpy as np
-
         from reachmpc.mission.config import ConfigError
         from reachmpc.reachset.problems import scenario_turn_rate
 
@@ -227,12 +242,7 @@ class TableSpec:
             raise ConfigError(f"{field}: {where} was built for {have!r}, the scenario has {want!r}; {fix}")
 
         def same(a, b):
-            if isinstance(a, str) or isinstance(b, str) or a is None or b is None:
-                return a == b
-            if type(a) in (float, int) and type(b) in (float, int):  # np.allclose's test, for scalars
-                return a == b or abs(a - b) <= 1e-12 + 1e-9 * abs(b)
-            a, b = np.asarray(a, float), np.asarray(b, float)
-            return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=1e-12))
+            return values_close(a, b, rtol=1e-9, atol=1e-12)
 
         sp = scenario.params.as_dict()
         if not same(self.vehicle, sp.get("name")):

@@ -326,6 +326,22 @@ class RunLog:
         self.close()
 
 
+def use_jax_compilation_cache() -> str:
+    """JAX's persistent compilation cache for this process and the worker processes it starts
+    (inherited through the environment; call it before anything imports JAX; a user's own
+    ``JAX_COMPILATION_CACHE_DIR`` wins): ``$XDG_CACHE_HOME/reachmpc/jax`` (default
+    ``~/.cache/reachmpc/jax``), every compilation kept. Returns the folder. The reach-set MPC's
+    local value update compiles in every process that meets an obstacle (about 5 s of the 13.7 s
+    of a cold triangle + obstacle run on the 2-core dev box, 8.5 s with the cache); a cached
+    executable is the same XLA program, so no result changes. The benchmarks that run missions
+    use it; those that report compile times do not."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(base, "reachmpc", "jax"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
+
+
 @contextlib.contextmanager
 def parallel_backend(backend: str = "loky", jobs: int = 2, scheduler: str | None = None):
     """joblib's backend for the sweeps: ``loky`` (default) or ``dask`` on a ``LocalCluster`` of
