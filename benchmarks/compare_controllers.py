@@ -753,7 +753,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="1 seed, 4 cells (the refinement and value-read sections: the first 2), 30 s missions "
-                         "(triangle + obstacle: all 150 s) (CI)")
+                         "(triangle + obstacle: all 150 s), no saturation mission and speed range "
+                         "(tables of their own) (CI)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 10, quick 1)")
     ap.add_argument("--jobs", type=int, default=2, help="parallel processes for the Table 2.1 cells")
     ap.add_argument("--table", default=str(ROOT / "tables" / "default"),
@@ -786,8 +787,11 @@ def main(argv=None):
     vtabs = get_value_tables(args)
     ctrls_fv = controllers(table, vtabs)  # cells: formation in the value
     ctrls_m = controllers(table, vtabs, los=True)  # missions: also the line-of-sight baseline
+    # --quick leaves out the missions with tables of their own (saturation: three more tables to
+    # build, 30 s of a 150 s CI run on the 2-core box; the full run has them)
+    nl_names = [n for n, v in NONLINEAR_MISSIONS.items() if not (args.quick and v)]
     mission_tables = {n: ((_ensure(v[0]), tuple(_ensure(x) for x in v[1])) if v else (table, vtabs))
-                      for n, v in NONLINEAR_MISSIONS.items()}
+                      for n, v in NONLINEAR_MISSIONS.items() if n in nl_names}
     t0 = time.perf_counter()
     out = {"seeds": seeds, "duration": duration, "table": table, "cells": {}, "missions": {}, "speed": {},
            "section_wall_s": {}}
@@ -860,7 +864,7 @@ def main(argv=None):
     # with the one step everywhere beside the default (its second step beyond 1 m; docs/design.md 10.13)
     nl = run_missions(lambda n: {**controllers(*mission_tables[n], los=True), "rs_1step": factory(
         "reachset", table=mission_tables[n][0], value_tables=mission_tables[n][1], second_step=0)},
-                      list(NONLINEAR_MISSIONS), seeds, args.jobs, args.quick, sweep)
+                      nl_names, seeds, args.jobs, args.quick, sweep)
     print(f"\nnonlinear missions, mean over seeds {seeds[0]}..{seeds[-1]}; C = tracking + effort + formation")
     print(f"{'mission':<15}{'ctrl':>9}{'TM':>8}{'FM':>8}{'CM':>8}{'C':>10}{'C trk':>9}{'C eff':>8}{'C frm':>9}"
           f"{'med ms':>8}")
