@@ -12,6 +12,7 @@ the same source installed twice compiles once (:mod:`reachmpc.numba_cache`).
 """
 
 import os as _os
+import sys as _sys
 
 __version__ = "0.1.0"
 
@@ -50,5 +51,5 @@ if not _os.environ.get("NUMBA_CACHE_DIR"):
         _os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = ("reachmpc.numba_cache.PackageLocator,UserProvidedCacheLocator,"
                                                       "InTreeCacheLocator,UserWideCacheLocator,IPythonCacheLocator,"
                                                       "ZipCacheLocator")
-    if "numba" in __import__("sys").modules:  # imported before us: have it read the variables again
-        __import__("numba").core.config.reload_config()
+    if "numba" in _sys.modules:  # imported before us: have it read the variables again
+        _sys.modules["numba"].core.config.reload_config()

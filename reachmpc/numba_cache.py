@@ -23,11 +23,6 @@ from numba.core.caching import UserProvidedCacheLocator
 
 _ROOT = os.path.dirname(os.path.abspath(__file__))
 
-#: the value reachmpc gives ``NUMBA_CACHE_LOCATOR_CLASSES``: this locator, then numba's defaults
-LOCATORS = ("reachmpc.numba_cache.PackageLocator,UserProvidedCacheLocator,InTreeCacheLocator,"
-            "UserWideCacheLocator,IPythonCacheLocator,ZipCacheLocator")
-
-
 def _module_dir(py_file: str) -> str | None:
     """``py_file``'s folder relative to the package root, or None outside the package."""
     d = os.path.dirname(os.path.abspath(py_file))
