@@ -279,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     _figure_args(r)
     r.set_defaults(func=cmd_run)
 
-    w = sub.add_parser("warmup", help="compile the controllers' kernels into numba's cache (once per install)")
+    w = sub.add_parser("warmup", help="compile the controllers' kernels into numba's cache (once per source)")
     w.add_argument("--table", default=None,
                    help="reach-set table to compile for (default: a tiny table of the default job, built in a "
                         "temporary folder: same kernels as the default table)")

@@ -1,7 +1,7 @@
 """Compile the controllers' numba kernels into the on-disk cache before a mission.
 
-A cold cache (a fresh install, or any edit of the package: the cache folder is keyed by the
-package's source, :mod:`reachmpc`) makes the first mission compile every kernel it meets: about
+A cold cache (a first install, or any edit of the package: the cache folder is keyed by the
+package's source, :mod:`reachmpc`; installs of the same source share it, :mod:`reachmpc.numba_cache`) makes the first mission compile every kernel it meets: about
 30 s for the LQ MPC and 45 s for the reach-set MPC on the 2-core development box (AMD EPYC, no
 GPU; measured 2026-12-24, side_by_side, 77.8 s for both in one process). The two controllers'
 kernels are mostly disjoint, so :func:`warm_kernels` compiles them in two processes at once, each
@@ -111,8 +111,8 @@ def warm_kernels(table: str | os.PathLike | None = None, *, parts=PARTS, log=pri
     if not cold or cache_dir() is None:
         return []
     t0 = time.perf_counter()
-    log(f"compiling the controllers' kernels into {cache_dir()} ({', '.join(cold)}; once per install "
-        f"or source change)")
+    log(f"compiling the controllers' kernels into {cache_dir()} ({', '.join(cold)}; once per source of the "
+        f"package, shared by its installs)")
     # the child must import this very copy of the package (numba's cache entries are per source
     # file): `python -m` would put the working directory first, and from a source checkout that
     # is the tree, not the installed copy this process runs
