@@ -156,9 +156,7 @@ class OnlineTable:
                        ("cost.Q" + (f" ({what})" if what else ""), list(spec.Q), wantQ),
                        ("cost.R", list(spec.R), list(sc.cost.R))]
         for field, have, want in checks:
-            same = (values_close(have, want) if isinstance(want, (float, list)) and have is not None
-                    else have == want)
-            if not same:
+            if not values_close(have, want):
                 raise ConfigError(
                     f"{field}: the reach-set table was built for {have!r}, the scenario has {want!r}; "
                     f"precompute a table for this scenario ({rebuild or 'reachmpc precompute CONFIG.toml --out DIR'})")

@@ -656,8 +656,8 @@ def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print, rebuil
             why = "built from another config"
         except TableError as exc:
             why = str(exc)
-        make_setup(cfg)  # a config that cannot be built says so first (ConfigError), as before the digest alone
         if not (rebuild or _built_by_run(out)):
+            make_setup(cfg)  # a config that cannot be built says so (ConfigError) before the folder's verdict
             raise TableError(f"{out}: not a table reachmpc run built ({why.split(';')[0]}); it is left as it is: "
                              f"pass --rebuild to replace it, or --table another folder")
         log(f"{out}: {why.split(';')[0]}; recomputing")
