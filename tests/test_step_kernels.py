@@ -378,3 +378,41 @@ def test_kept_effort_and_the_candidate_payload_equal_a_fresh_computation(table):
         ref, size = encode_state(t, x, c.plan, c.T / c.S)
         np.testing.assert_array_equal(d.message, ref)
         assert d.size_bytes == size
+
+
+@pytest.mark.parametrize("mode_shift", ["position", "state"])
+def test_second_step_in_one_call_equals_one_pass_per_row(table, mode_shift):
+    """kernels.fused_second_step (the second step's passes in one compiled call, the neighbours
+    predicted once) gives for each row the minimum of the costs of fused_step's pass from that
+    start, bit for bit: a neighbour's message predicted over several periods, the obstacle
+    rejection on, rows in any order; empty rows write nothing."""
+    from reachmpc.control.messages import Message, encode_state
+    from reachmpc.mission.scenario import Obstacle
+    from reachmpc.reachset.kernels import fused_second_step
+
+    sc, c = pair_controller(table, mode_shift=mode_shift)
+    rng = np.random.default_rng(12)
+    for trial in range(4):
+        t = 0.5 * (6 + 5 * trial)
+        k_ref = int(round(t / c.T))
+        stamp = t - c.T * int(rng.integers(1, 4))
+        xn = c.x_ref[int(round(stamp / c.T)), 0] + rng.normal(scale=[1.0, 1.0, 0.2, 0.1, 0.05, 0.05])
+        payload, size = encode_state(stamp, xn, c.table.controls[int(rng.integers(len(c.table.controls)))], c.T / c.S)
+        c._read_inbox([Message(0, 1, stamp, payload, size, stamp + 0.1)])
+        x = c.x_ref[k_ref, 1] + rng.normal(scale=[1.5, 1.5, 0.3, 0.1, 0.05, 0.05])
+        w2, _, _ = c.endpoints(x)
+        ym = float(np.median(w2[:, 1]))
+        ob = Obstacle(polygon=shapely.box(x[0] - 3.0, ym + 0.5, x[0] + 3.0, ym + 4.0), appear_time=0.0,
+                      safety_radius=0.01)
+        obstacles = (ob,) if trial % 2 else ()
+        starts = c.fused_costs(t, x, obstacles)[2].copy()
+        rows = rng.choice(len(starts), size=5, replace=False).astype(np.int64)
+        t1 = t + c.T
+        want = [float(np.min(c.fused_costs(t1, starts[k], obstacles)[0])) for k in rows]
+        got = np.full(len(rows), np.nan)
+        fused_second_step(rows, starts, got, *c._pass_args(t1, obstacles))
+        np.testing.assert_array_equal(got, want)
+        assert np.isfinite(got).all()
+        none = np.full(1, -7.0)
+        fused_second_step(np.empty(0, np.int64), starts, none, *c._pass_args(t1, obstacles))
+        assert none[0] == -7.0

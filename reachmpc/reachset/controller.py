@@ -40,8 +40,9 @@ from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.background import UPDATE_NICE, BackgroundUpdate
-from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table, local_increment,
-                                       neighbour_data, workspace, workspace_buffers, workspace_views)
+from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_second_step, fused_step,
+                                       interp_table, local_increment, neighbour_data, workspace, workspace_buffers,
+                                       workspace_views)
 from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
                                             pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
@@ -257,6 +258,7 @@ class ReachSetController(Controller):
         if self.comm:
             self._msg_buf[1] = self._msg_dt
         self._msg_t = None
+        self._second_warm = not self.second_step  # the second step's compiled passes loaded (step)
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=self.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
@@ -944,6 +946,8 @@ class ReachSetController(Controller):
             return self._twin_step(t, state, obstacles)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        if not self._second_warm:  # load the second step's compiled passes now, not at their first use
+            self._warm_second(t, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
         stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
         for lv in self.local_values:
@@ -1006,6 +1010,15 @@ class ReachSetController(Controller):
             d.local_update = self._local_update
         return d
 
+    def _warm_second(self, t, obstacles):
+        """Load (or compile) :func:`reachmpc.reachset.kernels.fused_second_step` for this mission's
+        argument types at its first step, with no rows (no work, nothing written): its first use is
+        otherwise wherever the vehicle first falls ``second_step_beyond`` behind, mid-mission (the
+        load from numba's cache alone is tens of milliseconds inside that step). The pass's
+        arguments are the step's own, rebuilt (the same values)."""
+        self._second_warm = True
+        fused_second_step(np.empty(0, np.int64), self._world, np.empty(0), *self._pass_args(t, obstacles))
+
     def _far(self, e0) -> bool:
         """Whether the step looks a second step ahead (:meth:`_second_step`): the tracking cost
         rate ``e' Q e`` of the slot-frame error ``e0`` (the cost's own weights on along, cross and
@@ -1043,14 +1056,19 @@ class ReachSetController(Controller):
         J2 = np.full(K, np.inf)
         t1 = t + self.T
         self._cover_reference(sample_index(t1, self.T))  # the second pass reads the slot one sample further
-        for k in top.tolist():
-            if not math.isfinite(J1[k]):
-                continue
-            Jn = self.fused_costs(t1, world[k], obstacles)[0]
-            for lv in self.local_values:
-                if lv.active(t1 + self.T):
-                    self._add_local(lv, t1 + self.T, Jn)
-            J2[k] = stage[k] + self.beta * float(np.min(Jn))
+        live = [k for k in top.tolist() if math.isfinite(J1[k])]
+        if any(lv.active(t1 + self.T) for lv in self.local_values):
+            for k in live:  # the local values' increments are added between a pass and its minimum
+                Jn = self.fused_costs(t1, world[k], obstacles)[0]
+                for lv in self.local_values:
+                    if lv.active(t1 + self.T):
+                        self._add_local(lv, t1 + self.T, Jn)
+                J2[k] = stage[k] + self.beta * float(np.min(Jn))
+        elif live:  # every pass in one compiled call (the same values as one fused_costs per row)
+            rows = np.array(live, np.int64)
+            jmin = np.empty(len(live))
+            fused_second_step(rows, world, jmin, *self._pass_args(t1, obstacles))
+            J2[rows] = stage[rows] + self.beta * jmin
         self._kbest = -1
         if not np.isfinite(J2).any():
             return J1, excess, world
@@ -1174,13 +1192,23 @@ class ReachSetController(Controller):
         pass (:func:`reachmpc.reachset.kernels.fused_costs`) over the workspace bound in
         :meth:`reset`. Returns ``(J, excess, world, velocity_clamped, n_rejected)``; the arrays are
         the workspace's (valid until the next call)."""
+        args = self._pass_args(t, obstacles)
+        # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
+        nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
+            np.asarray(state, float), self._msg_t, self._msg_buf, *args)
+        return self._J, self._excess, self._world, bool(clamped), int(nrej)
+
+    def _pass_args(self, t, obstacles):
+        """The arguments of a compiled pass at ``t`` (:func:`reachmpc.reachset.kernels.fused_step`
+        after its ``msg``, :func:`~reachmpc.reachset.kernels.fused_second_step` after its ``jmin``):
+        the sample's reference, neighbours, speed group, current, cores and preview, and the
+        workspace; sets ``_msg_t`` (the sample's time) and ``_step_data``."""
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
-        state = np.asarray(state, float)
         x_ref = self.x_ref
         s1 = x_ref[k_ref + 1, i]
         nb_on = self._nb_fused
-        if nb_on:  # predicted inside the compiled call below, the mode centres from them there too
+        if nb_on:  # predicted inside the compiled call, the mode centres from them there too
             self._nb_prepare(t)
             nbr_pos, nbr_d = self._nbr_pos, self._dref[k_ref + 1]
             shifts = self._shifts if self._sh_mode else self._zero_shifts
@@ -1198,19 +1226,15 @@ class ReachSetController(Controller):
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
         self._ws, self._J, self._excess, self._world, wsb = _scratch(len(tb.controls), len(self._shape))
-        J, excess, world = self._J, self._excess, self._world
-        # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
-        self._msg_t = t_step = k_ref * self.T  # the message in _msg_buf is of this step's state
-        nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
-            *self._vax, self._cidx, self._cw, self._ends_flat, state, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
-            tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
-            tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T, J,
-            excess, world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1], self._obstacle_rings(obstacles), self._VU3,
-            self._drift, cshift, self.lookahead, self._cores(s1), coupling, self._effort,
-            self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par, x_ref[k_ref + 1], self._nbr_err,
-            self._nbr_buf, t_step, self._plan16, self._msg_buf, self._preview_q(k_ref),
-            self._sh_mode if nb_on else 0, self._neg_coef, self._et)
-        return J, excess, world, bool(clamped), int(nrej)
+        self._msg_t = k_ref * self.T  # the message in _msg_buf is of this step's state
+        return (*self._vax, self._cidx, self._cw, self._ends_flat, x_ref[k_ref, i], s1, self.tau_ref[k_ref, i],
+                tb.controls, self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
+                tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L, self._form_T,
+                self._J, self._excess, self._world, self._zcols, shifts, self.mode_scale, wsb[0], wsb[1],
+                self._obstacle_rings(obstacles), self._VU3, self._drift, cshift, self.lookahead, self._cores(s1),
+                coupling, self._effort, self._eff_key, nb_on, self._nb_int, self._nb_flt, self._nb_par,
+                x_ref[k_ref + 1], self._nbr_err, self._nbr_buf, self._plan16, self._preview_q(k_ref),
+                self._sh_mode if nb_on else 0, self._neg_coef, self._et)
 
     def batch_costs(self, t, state, plans, obstacles=()):
         """Cost (2.7) of arbitrary input sequences ``plans`` (B, S, 2) from ``state``, endpoints

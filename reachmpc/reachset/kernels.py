@@ -361,6 +361,32 @@ def _core_add(za, zc, zp, bu, bv, br, sne, cse, P, a, m0, m1, m2, m3, m4, m5, U,
         vsum[k] += a * q
 
 
+@numba.njit(cache=True, inline="always")
+def _blend(ends_flat, cells, cw, Ef, n):
+    """``Ef[i] = sum_c cw[c] ends_flat[cells[c]].flat[i]``, the sum from 0.0 in the cells' order.
+    Eight cells (a velocity state inside the grid): one pass over the eight streams (issue 10: the
+    sums stay in registers); fewer: cell-major passes. The same sums in the same order, so the same
+    values either way."""
+    m = cells.shape[0]
+    if m == 8:
+        s0, s1, s2, s3 = (ends_flat[cells[0]].reshape(-1), ends_flat[cells[1]].reshape(-1),
+                          ends_flat[cells[2]].reshape(-1), ends_flat[cells[3]].reshape(-1))
+        s4, s5, s6, s7 = (ends_flat[cells[4]].reshape(-1), ends_flat[cells[5]].reshape(-1),
+                          ends_flat[cells[6]].reshape(-1), ends_flat[cells[7]].reshape(-1))
+        w0, w1, w2, w3, w4, w5, w6, w7 = cw[0], cw[1], cw[2], cw[3], cw[4], cw[5], cw[6], cw[7]
+        for i in range(n):
+            Ef[i] = ((((((((0.0 + w0 * s0[i]) + w1 * s1[i]) + w2 * s2[i]) + w3 * s3[i]) + w4 * s4[i])
+                       + w5 * s5[i]) + w6 * s6[i]) + w7 * s7[i])
+        return
+    for i in range(n):
+        Ef[i] = 0.0
+    for c in range(m):  # cell-major: one contiguous stream per cell
+        src = ends_flat[cells[c]].reshape(-1)
+        wgt = cw[c]
+        for i in range(n):
+            Ef[i] += wgt * src[i]
+
+
 @numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
@@ -423,13 +449,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     ang, sne, cse = ws[11][:K], ws[12][:K], ws[13][:K]
     soa = ws[16]
     zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
-    E[:] = 0.0
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
-    for ci in range(cells.shape[0]):  # cell-major: one contiguous (K * 6) stream per cell
-        src = ends_flat[cells[ci]].reshape(-1)
-        wgt = cw[ci]
-        for i in range(K * 6):
-            Ef[i] += wgt * src[i]
+    _blend(ends_flat, cells, cw, Ef, K * 6)
     for k in range(K):
         e = E[k]
         wx = state[0] + c * e[0] - s * e[1] + drift[0]
@@ -914,11 +935,45 @@ def mode_centres(s1, pos, d, err, negcoef, et, out, state):
 
 
 @numba.njit(cache=True)
-def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+def _predict(ends_flat, ax0, ax1, ax2, s1, nbr_pos, nbr_d, mshift, drift, nb_on, nb_int, nb_flt, nb_par, slots,
+             nbr_err, nb_buf, sh_mode, negcoef, et):
+    """The neighbours' part of a pass (:func:`fused_step`): with ``nb_on`` their predictions into
+    ``nbr_pos`` (:func:`neighbour_data`), with ``sh_mode`` 1 / 2 the formation modes' centres
+    ``mshift`` from them (:func:`mode_centres`; 2 with the heading and velocity columns)."""
+    if nb_on:
+        neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
+    if sh_mode > 0:
+        mode_centres(s1, nbr_pos, nbr_d, nbr_err, negcoef, et, mshift, sh_mode == 2)
+
+
+@numba.njit(cache=True)
+def _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+               Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
+               lookahead, Pq, coupling, effort, eff_key, pvq):
+    """The candidates' costs ``J`` from ``state`` (:func:`fused_step` without the neighbours and
+    the argmin): the velocity cells (:func:`cell3`), :func:`fused_costs` and the reference preview
+    ``pvq``. Returns ``(n_rejected, velocity_clamped)``."""
+    cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
+    nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
+                       Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                       nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
+                       cshift, lookahead, Pq, coupling, effort, eff_key)
+    if pvq[0] != 0.0:
+        soa = ws[16]
+        q0, q1, q2, q3, q4, q5, qc = pvq[1], pvq[2], pvq[3], pvq[4], pvq[5], pvq[6], pvq[7]
+        for k in range(J.shape[0]):
+            J[k] += (q0 * soa[0, k] + q1 * soa[1, k] + q2 * soa[2, k] + q3 * soa[3, k] + q4 * soa[4, k]
+                     + q5 * soa[5, k]) - qc
+    return nrej, clamped
+
+
+@numba.njit(cache=True)
+def fused_step(state, t, msg, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_ref, controls, Q, R, T, beta,
                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift, cshift,
                lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
-               t, plan16, msg, pvq, sh_mode, negcoef, et):
+               plan16, pvq, sh_mode, negcoef, et):
     """The online step's compiled part in one call (issue 10: one dispatch instead of four):
     with ``nb_on``, first the neighbours' predictions into ``nbr_pos`` (:func:`neighbour_data` with
     ``nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf``; only where the mode shifts ``mshift`` do
@@ -933,24 +988,16 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
     core coordinates ``x`` (the structure-of-arrays rows: slot-frame errors, body velocities), i.e.
     ``2 beta q' (x - (0, 0, 0, U, V, W))``, before the argmin. ``sh_mode`` 1 / 2: the formation
     modes' centres ``mshift`` from the predictions just made (:func:`mode_centres`; 2 with the
-    heading and velocity columns, ``mode_shift="state"``), 0: ``mshift`` as given. Returns ``(n_rejected,
-    velocity_clamped, k, J[k], excess[k] > 0)``."""
+    heading and velocity columns, ``mode_shift="state"``), 0: ``mshift`` as given. The arguments
+    after ``msg`` are :func:`fused_second_step`'s. Returns ``(n_rejected, velocity_clamped, k, J[k],
+    excess[k] > 0)``."""
     ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])  # the workspace (workspace_buffers)
-    if nb_on:
-        neighbour_data(ends_flat, ax0, ax1, ax2, nb_int, nb_flt, nb_par, drift, slots, nbr_pos, nbr_err, nb_buf)
-    if sh_mode > 0:
-        mode_centres(s1, nbr_pos, nbr_d, nbr_err, negcoef, et, mshift, sh_mode == 2)
-    cnt, clamped = cell3(ax0, ax1, ax2, state[3], state[4], state[5], cidx, cwt)
-    nrej = fused_costs(ends_flat, cidx[:cnt], cwt[:cnt], state, s0, s1, tau_ref, controls, Q, R, T, beta,
-                       Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                       nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift,
-                       cshift, lookahead, Pq, coupling, effort, eff_key)
-    if pvq[0] != 0.0:
-        soa = ws[16]
-        q0, q1, q2, q3, q4, q5, qc = pvq[1], pvq[2], pvq[3], pvq[4], pvq[5], pvq[6], pvq[7]
-        for k in range(J.shape[0]):
-            J[k] += (q0 * soa[0, k] + q1 * soa[1, k] + q2 * soa[2, k] + q3 * soa[3, k] + q4 * soa[4, k]
-                     + q5 * soa[5, k]) - qc
+    _predict(ends_flat, ax0, ax1, ax2, s1, nbr_pos, nbr_d, mshift, drift, nb_on, nb_int, nb_flt, nb_par, slots,
+             nbr_err, nb_buf, sh_mode, negcoef, et)
+    nrej, clamped = _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
+                               Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                               nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3,
+                               drift, cshift, lookahead, Pq, coupling, effort, eff_key, pvq)
     k = np.argmin(J)
     if msg.shape[0] > 0:  # encode_state's payload of candidate k: stamp, period (preset), float32 state, plan
         msg[0] = np.rint(t * 1000.0) / 1000.0
@@ -959,3 +1006,30 @@ def fused_step(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
         for c in range(plan16.shape[1]):
             msg[8 + c] = plan16[k, c]
     return nrej, clamped, k, J[k], excess[k] > 0.0
+
+
+@numba.njit(cache=True)
+def fused_second_step(rows, starts, jmin, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_ref, controls, Q, R, T,
+                      beta, Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                      nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift,
+                      cshift, lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err,
+                      nb_buf, plan16, pvq, sh_mode, negcoef, et):
+    """The second reach step's passes in one call (docs/design.md 10.13; issue 10: one dispatch and
+    one neighbour prediction instead of one of each per expanded candidate): ``jmin[r] = min J``
+    of :func:`fused_step`'s pass from ``starts[rows[r]]`` (the arguments after ``jmin`` are
+    :func:`fused_step`'s after its ``msg``, the sample one period on), the passes in the order of
+    ``rows``, so the same values as :func:`fused_step` called once per row (tested). The
+    neighbours' predictions and mode centres depend on the sample alone: made once. Writes
+    neither a message nor an argmin; ``J``, ``excess`` and ``world`` hold the last row's pass.
+    Empty ``rows``: returns before any work (loads the compiled code)."""
+    if rows.shape[0] == 0:
+        return
+    ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])
+    _predict(ends_flat, ax0, ax1, ax2, s1, nbr_pos, nbr_d, mshift, drift, nb_on, nb_int, nb_flt, nb_par, slots,
+             nbr_err, nb_buf, sh_mode, negcoef, et)
+    for r in range(rows.shape[0]):
+        _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, starts[rows[r]], s0, s1, tau_ref, controls, Q, R, T, beta,
+                   Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                   nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3,
+                   drift, cshift, lookahead, Pq, coupling, effort, eff_key, pvq)
+        jmin[r] = np.min(J)
