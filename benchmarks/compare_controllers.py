@@ -5,7 +5,7 @@ the triangle meeting an obstacle (Fig. 2.3 left), the pair with dropouts (Fig. 2
 nonlinear missions of issue 9 (large initial error, sharp-turn survey, thrust saturation, five
 vehicles; docs/design.md sec. 10.2; with the line-of-sight baseline as a third controller); then the
 per-vehicle step time of each, warm (median, p99, max, ratio; the LQ MPC's phases and OSQP's own
-solve time) for n = 2, 5, 10, 20, 50 (two neighbours each), with and without an obstacle in view,
+solve time; the reach-set step's compiled pass, second step and the rest) for n = 2, 5, 10, 20, 50 (two neighbours each), with and without an obstacle in view,
 at least 1000 warm steps per size, obstacle setting and controller (:func:`speed_plan`: 40 s x 7
 rounds at n = 2 down to 10 s x 2 at n = 50). Per-section wall times go to ``section_wall_s``.
 Prints TM, FM, CM, C of both beside the seed's numbers, and the goals: reach-set C lower than LQ
@@ -305,6 +305,15 @@ def _summary(runs):
                                               for t, inf in solved])
         it = [inf["iters"] for _, inf in solved]
         out["osqp_iters"] = {"median": float(np.median(it)), "p99": float(np.percentile(it, 99))}
+    passed = [(t, inf) for t, inf in zip(st, infos) if "t_pass_ms" in inf]
+    if passed:  # the reach-set step: its compiled pass, its second step where it ran, the rest
+        second = [inf["t_second_ms"] for _, inf in passed if "t_second_ms" in inf]
+        out["phases"] = {"t_pass_ms": _stats([inf["t_pass_ms"] for _, inf in passed]),
+                         "t_other_ms": _stats([t - inf["t_pass_ms"] - inf.get("t_second_ms", 0.0)
+                                               for t, inf in passed])}
+        if second:
+            out["phases"]["t_second_ms"] = _stats(second)
+        out["second_step_share"] = len(second) / len(passed)
     return out
 
 
@@ -312,7 +321,9 @@ def step_times(make, n, duration, seed=0, obstacle=False):
     """Per-vehicle upper-layer step time (wall, ms) on :func:`speed_scenario`: median / p99 / max
     over every vehicle and step but the first (``first_step_ms``: one-off set-up, reported apart),
     and for the LQ MPC its phases (``phases``: rollout + ZOH, QP update, solve call, OSQP's own
-    solve and matrix-update times, the rest) and OSQP iterations."""
+    solve and matrix-update times, the rest) and OSQP iterations; for the reach-set MPC its phases
+    (the first compiled pass with its arguments, the second step where it ran, the rest: the
+    validated boundary, messages, the plan's hand-over) and the share of steps with a second step."""
     return _summary([_timed_run(make, n, duration, seed, obstacle)])
 
 
@@ -436,6 +447,11 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
         print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
             f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in ph.items())
               + f"; OSQP iterations median {out['speed'][n]['lqmpc']['osqp_iters']['median']:.0f}")
+        rs = out["speed"][n]["reachset"]
+        if "phases" in rs:
+            print(f"reach-set phases at n = {n} (median ms): " + ", ".join(
+                f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in rs["phases"].items())
+                  + f" (second step in {100 * rs['second_step_share']:.1f} % of the steps)")
 
 
 def _p99_split(rows) -> str:

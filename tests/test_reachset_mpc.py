@@ -387,6 +387,24 @@ def test_second_step_runs_only_beyond_its_radius(table):
     assert err[0].max() > 1.0  # the 3 m start is beyond the radius
 
 
+def test_step_reports_its_phases_inside_its_wall_time(table):
+    """Each step's info carries the wall time of its compiled pass and, where the second step ran,
+    of the second step (the speed benchmark's phases, issue 10 item 5): positive, and together
+    within the step's own wall time as the simulator measured it; no second-step time without
+    the second step."""
+    from reachmpc.mission.scenario import scenario_path
+
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=6.0)
+    for beyond in (0.0, 1e6):
+        res = simulate(sc, [ReachSetController(table, second_step=4, second_step_beyond=beyond) for _ in range(2)],
+                       seed=1)
+        for m, row in enumerate(res.infos):
+            for i, inf in enumerate(row):
+                assert inf["t_pass_ms"] > 0.0
+                assert ("t_second_ms" in inf) == bool(inf.get("second_step")) == (beyond == 0.0)
+                assert inf["t_pass_ms"] + inf.get("t_second_ms", 0.0) <= 1e3 * res.step_times[m, i]
+
+
 def test_second_step_stage_is_the_step_cost_without_the_value(table):
     """The stage the second step keeps (:meth:`ReachSetController._stage_costs`) is the cost (2.7)
     over the first period alone: the effort of each candidate's inputs about the slot's

@@ -945,7 +945,9 @@ class ReachSetController(Controller):
         if self._twin is not None and self._stall_guard(t, state, k_ref):
             return self._twin_step(t, state, obstacles)
         # one compiled pass (same arithmetic as candidate_costs + _reject, tested against them)
+        tp = time.perf_counter()
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
+        info["t_pass_ms"] = 1e3 * (time.perf_counter() - tp)  # the pass with its arguments (issue 10 item 5)
         if not self._second_warm:  # load the second step's compiled passes now, not at their first use
             self._warm_second(t, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
@@ -955,9 +957,11 @@ class ReachSetController(Controller):
                 self._add_local(lv, t + self.T, J)
                 k = -1
         if stage is not None:
+            tp = time.perf_counter()
             J, excess, world = self._second_step(t, obstacles, J, excess, world, stage)
             k = -1
             info["second_step"] = True
+            info["t_second_ms"] = 1e3 * (time.perf_counter() - tp)
         if obstacles:
             info["rejected"] = nrej
             if not (k >= 0 and math.isfinite(Jk)) and not np.isfinite(J).any():
