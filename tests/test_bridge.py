@@ -147,9 +147,12 @@ def test_closed_loop_on_loopback_udp_reaches_the_slots(tmp_path):
         assert err[tv >= 20.0].max() < 1.5, f"vehicle {i}: {err[tv >= 20.0].max():.2f} m off its slot"
         if i == 0:
             assert err[0] > 3.9
-        # the state the bridge used is one the vehicle published (through IMC and WGS-84), to 1 cm
+        # the state the bridge used is one the vehicle published (through IMC and WGS-84), to 1 cm,
+        # no older than the watchdog lets it be (on a loaded box the fake vehicle's thread catches up
+        # in bursts: its newest state may be more than a period old at the bridge's tick)
+        age = bridges[i].cfg.stale_after * RATE  # mission seconds
         for t, xb in zip(rep.t[1:], rep.state[1:]):
-            win = (tv > t - 0.5) & (tv <= t + 1e-9)
+            win = (tv > t - age) & (tv <= t + 1e-9)
             assert np.min(np.linalg.norm(xv[win, :2] - xb[:2], axis=1)) < 0.01
         # the LSF log read back: every state received, every setpoint sent, the same values
         path = str(tmp_path / f"bridge{i}.lsf")
