@@ -156,7 +156,10 @@ def main(argv=None):
     res["goals"] = [
         {"goal": "every vehicle's update on a window (centred, side or rear), no full-grid fallback",
          "met": all(u["grid"] != "full" for rnd in conc for u in rnd),
-         "detail": ", ".join(f"vehicle {u['vehicle']}: {u['grid']}" for u in conc[0])},
+         "detail": ", ".join(f"vehicle {u['vehicle']}: {u['grid']}" + (
+             f" (swept obstacle over e_cross {u['swept_cross_range']} m: no window leaves room at "
+             f"{up.dx_pos:g} m cells)" if u["grid"] == "full" and u.get("swept_cross_range") else "")
+             for u in conc[0])},
         {"goal": f"each update below its {BUDGET_S:g} s budget, the three at once (threads)", "met": worst < BUDGET_S,
          "detail": f"worst {worst:.2f} s over {reps} rounds"},
         {"goal": "nothing compiles during the updates", "met": recompiled == 0, "detail": f"{recompiled} programs"},

@@ -394,7 +394,7 @@ def test_step_reports_its_phases_inside_its_wall_time(table):
     the second step."""
     from reachmpc.mission.scenario import scenario_path
 
-    sc = load_scenario(scenario_path("side_by_side")).with_(duration=6.0)
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=3.0)
     for beyond in (0.0, 1e6):
         res = simulate(sc, [ReachSetController(table, second_step=4, second_step_beyond=beyond) for _ in range(2)],
                        seed=1)

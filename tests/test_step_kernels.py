@@ -382,13 +382,13 @@ def test_kept_effort_and_the_candidate_payload_equal_a_fresh_computation(table):
 
 @pytest.mark.parametrize("mode_shift", ["position", "state"])
 def test_second_step_in_one_call_equals_one_pass_per_row(table, mode_shift):
-    """kernels.fused_second_step (the second step's passes in one compiled call, the neighbours
-    predicted once) gives for each row the minimum of the costs of fused_step's pass from that
-    start, bit for bit: a neighbour's message predicted over several periods, the obstacle
-    rejection on, rows in any order; empty rows write nothing."""
+    """kernels.fused_step with rows (the second step's passes in one compiled call, the neighbours
+    predicted once) gives for each row the minimum of the costs of its one pass from that start,
+    bit for bit: a neighbour's message predicted over several periods, the obstacle rejection on
+    and off, rows in any order; no message written."""
     from reachmpc.control.messages import Message, encode_state
     from reachmpc.mission.scenario import Obstacle
-    from reachmpc.reachset.kernels import fused_second_step
+    from reachmpc.reachset.kernels import fused_step
 
     sc, c = pair_controller(table, mode_shift=mode_shift)
     rng = np.random.default_rng(12)
@@ -410,9 +410,7 @@ def test_second_step_in_one_call_equals_one_pass_per_row(table, mode_shift):
         t1 = t + c.T
         want = [float(np.min(c.fused_costs(t1, starts[k], obstacles)[0])) for k in rows]
         got = np.full(len(rows), np.nan)
-        fused_second_step(rows, starts, got, *c._pass_args(t1, obstacles))
+        msg = np.full(10, -7.0)
+        out = fused_step(starts[rows[0]], t1, msg, rows, starts, got, *c._pass_args(t1, obstacles))
         np.testing.assert_array_equal(got, want)
-        assert np.isfinite(got).all()
-        none = np.full(1, -7.0)
-        fused_second_step(np.empty(0, np.int64), starts, none, *c._pass_args(t1, obstacles))
-        assert none[0] == -7.0
+        assert np.isfinite(got).all() and (msg == -7.0).all() and out[2] == -1

@@ -40,9 +40,8 @@ from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.background import UPDATE_NICE, BackgroundUpdate
-from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_second_step, fused_step,
-                                       interp_table, local_increment, neighbour_data, workspace, workspace_buffers,
-                                       workspace_views)
+from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table,
+                                       local_increment, neighbour_data, workspace, workspace_buffers, workspace_views)
 from reachmpc.reachset.step_kernels import (flow_steps, nearest_control, neg_polygon_distance, no_obstacles,
                                             pack_obstacles)
 from reachmpc.reachset.online_table import OnlineTable
@@ -258,7 +257,8 @@ class ReachSetController(Controller):
         if self.comm:
             self._msg_buf[1] = self._msg_dt
         self._msg_t = None
-        self._second_warm = not self.second_step  # the second step's compiled passes loaded (step)
+        # fused_step's second-step arguments when it makes one pass (no rows), and no message
+        self._no_rows, self._no_jmin, self._no_msg = np.empty(0, np.int64), np.empty(0), np.empty(0)
         self.low = PlanTracker(p, sc.dt, self.T, sc.cost.R, current=self.current, enabled=self.inner_loop)
         # the mission's reference on the sampling grid, and d^ij there (known before the mission)
         # issue 9 item 5: the water current displaces every one-step endpoint by (c - c_table) Delta
@@ -948,8 +948,6 @@ class ReachSetController(Controller):
         tp = time.perf_counter()
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         info["t_pass_ms"] = 1e3 * (time.perf_counter() - tp)  # the pass with its arguments (issue 10 item 5)
-        if not self._second_warm:  # load the second step's compiled passes now, not at their first use
-            self._warm_second(t, obstacles)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
         stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
         for lv in self.local_values:
@@ -1014,15 +1012,6 @@ class ReachSetController(Controller):
             d.local_update = self._local_update
         return d
 
-    def _warm_second(self, t, obstacles):
-        """Load (or compile) :func:`reachmpc.reachset.kernels.fused_second_step` for this mission's
-        argument types at its first step, with no rows (no work, nothing written): its first use is
-        otherwise wherever the vehicle first falls ``second_step_beyond`` behind, mid-mission (the
-        load from numba's cache alone is tens of milliseconds inside that step). The pass's
-        arguments are the step's own, rebuilt (the same values)."""
-        self._second_warm = True
-        fused_second_step(np.empty(0, np.int64), self._world, np.empty(0), *self._pass_args(t, obstacles))
-
     def _far(self, e0) -> bool:
         """Whether the step looks a second step ahead (:meth:`_second_step`): the tracking cost
         rate ``e' Q e`` of the slot-frame error ``e0`` (the cost's own weights on along, cross and
@@ -1071,7 +1060,7 @@ class ReachSetController(Controller):
         elif live:  # every pass in one compiled call (the same values as one fused_costs per row)
             rows = np.array(live, np.int64)
             jmin = np.empty(len(live))
-            fused_second_step(rows, world, jmin, *self._pass_args(t1, obstacles))
+            fused_step(world[rows[0]], t1, self._no_msg, rows, world, jmin, *self._pass_args(t1, obstacles))
             J2[rows] = stage[rows] + self.beta * jmin
         self._kbest = -1
         if not np.isfinite(J2).any():
@@ -1199,12 +1188,12 @@ class ReachSetController(Controller):
         args = self._pass_args(t, obstacles)
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
         nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
-            np.asarray(state, float), self._msg_t, self._msg_buf, *args)
+            np.asarray(state, float), self._msg_t, self._msg_buf, self._no_rows, self._world, self._no_jmin, *args)
         return self._J, self._excess, self._world, bool(clamped), int(nrej)
 
     def _pass_args(self, t, obstacles):
         """The arguments of a compiled pass at ``t`` (:func:`reachmpc.reachset.kernels.fused_step`
-        after its ``msg``, :func:`~reachmpc.reachset.kernels.fused_second_step` after its ``jmin``):
+        after its ``jmin``):
         the sample's reference, neighbours, speed group, current, cores and preview, and the
         workspace; sets ``_msg_t`` (the sample's time) and ``_step_data``."""
         tb, i = self.table, self.setup.index

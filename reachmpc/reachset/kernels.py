@@ -969,8 +969,8 @@ def _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, cont
 
 
 @numba.njit(cache=True)
-def fused_step(state, t, msg, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_ref, controls, Q, R, T, beta,
-               Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+def fused_step(state, t, msg, rows, starts, jmin, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_ref, controls, Q, R,
+               T, beta, Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift, cshift,
                lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err, nb_buf,
                plan16, pvq, sh_mode, negcoef, et):
@@ -988,12 +988,25 @@ def fused_step(state, t, msg, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_r
     core coordinates ``x`` (the structure-of-arrays rows: slot-frame errors, body velocities), i.e.
     ``2 beta q' (x - (0, 0, 0, U, V, W))``, before the argmin. ``sh_mode`` 1 / 2: the formation
     modes' centres ``mshift`` from the predictions just made (:func:`mode_centres`; 2 with the
-    heading and velocity columns, ``mode_shift="state"``), 0: ``mshift`` as given. The arguments
-    after ``msg`` are :func:`fused_second_step`'s. Returns ``(n_rejected, velocity_clamped, k, J[k],
-    excess[k] > 0)``."""
+    heading and velocity columns, ``mode_shift="state"``), 0: ``mshift`` as given. Returns ``(n_rejected,
+    velocity_clamped, k, J[k], excess[k] > 0)``.
+
+    With ``rows`` not empty, the second reach step's passes instead (docs/design.md 10.13, 10.19):
+    ``jmin[r] = min J`` of the pass from ``starts[rows[r]]``, in the rows' order (the neighbours'
+    predictions and mode centres, which depend on the sample alone, made once), the same values as
+    one call per row; ``state`` unread, no argmin, no message; returns ``(0, False, -1, inf,
+    False)``. One kernel for both, so one compilation."""
     ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])  # the workspace (workspace_buffers)
     _predict(ends_flat, ax0, ax1, ax2, s1, nbr_pos, nbr_d, mshift, drift, nb_on, nb_int, nb_flt, nb_par, slots,
              nbr_err, nb_buf, sh_mode, negcoef, et)
+    if rows.shape[0] > 0:
+        for r in range(rows.shape[0]):
+            _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, starts[rows[r]], s0, s1, tau_ref, controls, Q, R, T, beta,
+                       Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
+                       nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3,
+                       drift, cshift, lookahead, Pq, coupling, effort, eff_key, pvq)
+            jmin[r] = np.min(J)
+        return 0, False, -1, np.inf, False
     nrej, clamped = _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                                Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                                nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3,
@@ -1006,30 +1019,3 @@ def fused_step(state, t, msg, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_r
         for c in range(plan16.shape[1]):
             msg[8 + c] = plan16[k, c]
     return nrej, clamped, k, J[k], excess[k] > 0.0
-
-
-@numba.njit(cache=True)
-def fused_second_step(rows, starts, jmin, ax0, ax1, ax2, cidx, cwt, ends_flat, s0, s1, tau_ref, controls, Q, R, T,
-                      beta, Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                      nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, wsF, wsI, obstacles, VU3, drift,
-                      cshift, lookahead, Pq, coupling, effort, eff_key, nb_on, nb_int, nb_flt, nb_par, slots, nbr_err,
-                      nb_buf, plan16, pvq, sh_mode, negcoef, et):
-    """The second reach step's passes in one call (docs/design.md 10.13; issue 10: one dispatch and
-    one neighbour prediction instead of one of each per expanded candidate): ``jmin[r] = min J``
-    of :func:`fused_step`'s pass from ``starts[rows[r]]`` (the arguments after ``jmin`` are
-    :func:`fused_step`'s after its ``msg``, the sample one period on), the passes in the order of
-    ``rows``, so the same values as :func:`fused_step` called once per row (tested). The
-    neighbours' predictions and mode centres depend on the sample alone: made once. Writes
-    neither a message nor an argmin; ``J``, ``excess`` and ``world`` hold the last row's pass.
-    Empty ``rows``: returns before any work (loads the compiled code)."""
-    if rows.shape[0] == 0:
-        return
-    ws = workspace_views(wsF, wsI, wsI.shape[0] // 7, shape.shape[0])
-    _predict(ends_flat, ax0, ax1, ax2, s1, nbr_pos, nbr_d, mshift, drift, nb_on, nb_int, nb_flt, nb_par, slots,
-             nbr_err, nb_buf, sh_mode, negcoef, et)
-    for r in range(rows.shape[0]):
-        _cost_pass(ax0, ax1, ax2, cidx, cwt, ends_flat, starts[rows[r]], s0, s1, tau_ref, controls, Q, R, T, beta,
-                   Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
-                   nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3,
-                   drift, cshift, lookahead, Pq, coupling, effort, eff_key, pvq)
-        jmin[r] = np.min(J)
