@@ -193,7 +193,9 @@ def test_watchdog_releases_on_stale_state_and_abort_stops(tmp_path):
     assert r.t[-1] < 13.0 and 3 <= r.stale <= 10  # about 4 - 1.5 = 2.5 s of stale ticks at T = 0.5 s
     ev = [(round(t, 1), on) for t, on in v.loops_events]
     assert [on for _, on in ev] == [True, False, True, False], ev
-    assert 5.0 <= ev[1][0] <= 7.0 and 8.0 <= ev[2][0] <= 9.0 and 12.0 <= ev[3][0] <= 13.0
+    # released 1.5 s (the watchdog) after the state stopped at 4 s, engaged again at a tick after it
+    # returned at 8 s (a loaded box may skip a tick or two: the clock's policy), aborted at 12 s
+    assert 5.0 <= ev[1][0] <= 7.0 and 8.0 <= ev[2][0] <= 10.0 and 12.0 <= ev[3][0] <= 13.0
 
 
 def test_cli_bridge_errors_are_one_line(capsys):

@@ -1192,10 +1192,9 @@ class ReachSetController(Controller):
         return self._J, self._excess, self._world, bool(clamped), int(nrej)
 
     def _pass_args(self, t, obstacles):
-        """The arguments of a compiled pass at ``t`` (:func:`reachmpc.reachset.kernels.fused_step`
-        after its ``jmin``):
-        the sample's reference, neighbours, speed group, current, cores and preview, and the
-        workspace; sets ``_msg_t`` (the sample's time) and ``_step_data``."""
+        """The arguments of a compiled pass at ``t`` (:func:`reachmpc.reachset.kernels.fused_step`'s
+        after its ``jmin``): the sample's reference, neighbours, speed group, current, cores and
+        preview, and the workspace; sets ``_msg_t`` (the sample's time) and ``_step_data``."""
         tb, i = self.table, self.setup.index
         k_ref = int(round(t / self.T))
         x_ref = self.x_ref
