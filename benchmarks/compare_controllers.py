@@ -5,7 +5,8 @@ the triangle meeting an obstacle (Fig. 2.3 left), the pair with dropouts (Fig. 2
 nonlinear missions of issue 9 (large initial error, sharp-turn survey, thrust saturation, five
 vehicles; docs/design.md sec. 10.2; with the line-of-sight baseline as a third controller); then the
 per-vehicle step time of each, warm (median, p99, max, ratio; the LQ MPC's phases and OSQP's own
-solve time; the reach-set step's compiled pass, second step and the rest) for n = 2, 5, 10, 20, 50 (two neighbours each), with and without an obstacle in view,
+solve time; the reach-set step's compiled pass, second step and the rest) for n = 2, 5, 10, 20,
+50 (two neighbours each), with and without an obstacle in view,
 at least 1000 warm steps per size, obstacle setting and controller (:func:`speed_plan`: 40 s x 7
 rounds at n = 2 down to 10 s x 2 at n = 50). Per-section wall times go to ``section_wall_s``.
 Prints TM, FM, CM, C of both beside the seed's numbers, and the goals: reach-set C lower than LQ
