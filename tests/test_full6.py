@@ -75,8 +75,13 @@ def test_boundary_key_leaves_older_digests_alone():
         load_config("precompute/default.toml", {"solver.boundary": "mirror"})
 
 
+# the shipped full6 setting in the default run; the other Hamiltonian and the Riccati ghost cells with
+# -m slow (CI time, 15 s; both are also checked against the Riccati value on the 4-state problem,
+# tests/test_hjb_validation.py)
 @pytest.mark.parametrize("hamiltonian,boundary,mean_tol,max_tol", [
-    ("local_lf", "linear", 0.06, 0.16), ("local_local_lf", "linear", 0.03, 0.1), ("local_lf", "riccati", 0.025, 0.1)])
+    ("local_lf", "linear", 0.06, 0.16),
+    pytest.param("local_local_lf", "linear", 0.03, 0.1, marks=pytest.mark.slow),
+    pytest.param("local_lf", "riccati", 0.025, 0.1, marks=pytest.mark.slow)])
 def test_tiny_full6_value_is_the_six_state_riccati_value_near_cruise(tmp_path, hamiltonian, boundary, mean_tol, max_tol):
     """Independent check of the 6-D solve (the shipped scheme, minmod2 + RK2, float32, with both
     LF variants): near the straight cruise the value is the discounted LQR cost-to-go ``x' P6 x``

@@ -92,3 +92,46 @@ def test_run_reverifies_a_table_before_reuse(tmp_path, capsys, monkeypatch):
     assert pc.ensure_table(cfg, out, progress=False, log=logs.append) == (out, False)
     assert "table_digest" in logs[0] and len(built) == 2
     load_table(out)
+
+
+def test_two_jobs_that_need_one_table_at_once_build_it_once(monkeypatch, tmp_path):
+    """Two callers of ensure_table on one folder at once (the main job beside a benchmark, CI's
+    two lanes): the second waits for the first's build (it says so) and reuses that table, instead
+    of both building into the same folder. Threads: each opens the lock file itself, so the flock
+    excludes them like two processes."""
+    import threading
+
+    import reachmpc.reachset.precompute as pc
+    from small_table import ROOT, SMALL
+    from reachmpc.reachset.job_config import load_config
+
+    real, inside, most, built = pc.run_precompute, [0], [0], []
+    first_in = threading.Event()
+
+    def counting(cfg, out, **kw):
+        inside[0] += 1
+        most[0] = max(most[0], inside[0])
+        first_in.set()
+        try:
+            built.append(out)
+            return real(cfg, out, **kw)
+        finally:
+            inside[0] -= 1
+
+    monkeypatch.setattr(pc, "run_precompute", counting)
+    cfg = load_config(ROOT / "precompute/default.toml", SMALL)
+    out, results, logs = tmp_path / "t", {}, []
+
+    def job(name, log):
+        results[name] = pc.ensure_table(cfg, out, progress=False, log=log)
+
+    a = threading.Thread(target=job, args=("a", lambda *m: None))
+    a.start()
+    assert first_in.wait(60), "the first job never started its build"
+    b = threading.Thread(target=job, args=("b", logs.append))
+    b.start()
+    a.join(120)
+    b.join(120)
+    assert results == {"a": (out, False), "b": (out, True)} and built == [out] and most[0] == 1, (results, built)
+    assert any("another process is building" in m for m in logs), logs
+    load_table(out)

@@ -30,6 +30,7 @@ import resource
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -618,6 +619,33 @@ def run_precompute(cfg: PrecomputeConfig, out, *, resume=False, max_chunks=None,
 RUN_COMMAND = "reachmpc run --table"
 
 
+@contextmanager
+def table_lock(out: Path, log=print):
+    """One process at a time reuses or builds the table at ``out`` (:func:`ensure_table`): two
+    jobs that need the same table at once (two ``reachmpc run`` in one folder, a benchmark beside
+    the main job, a sweep's workers) would otherwise both build it into the same folder, each
+    reading the other's half-written files. The second waits for the first and then reuses its
+    table. An advisory ``flock`` on a file in the temporary folder named by the folder's absolute
+    path (nothing is written beside the table); released when the holder ends, also when it dies.
+    Without ``fcntl`` (not POSIX) there is no lock."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    key = hashlib.sha256(str(Path(out).resolve()).encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"reachmpc-table-{key}.lock", "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"{out}: another process is building or checking this table; waiting for it")
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def _built_by_run(out: Path) -> bool:
     """Whether the table at ``out`` was written by :func:`ensure_table` (``reachmpc run``): its
     manifest's ``command`` (also readable when the table no longer verifies) says so."""
@@ -639,11 +667,16 @@ def ensure_table(cfg: PrecomputeConfig, out, *, progress=True, log=print, rebuil
     config, made by ``reachmpc precompute``, or not a table at all) is never replaced unless
     ``rebuild``: :class:`reachmpc.reachset.tables.TableError` says so instead.
     """
-    from reachmpc.reachset.tables import TableError, load_table
-
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--table {out}: an existing file, not a table folder; choose another path")
+    with table_lock(out, log):
+        return _ensure_table(cfg, out, progress, log, rebuild, scenario)
+
+
+def _ensure_table(cfg, out, progress, log, rebuild, scenario):
+    from reachmpc.reachset.tables import TableError, load_table
+
     digest = config_digest(cfg)
     if out.is_dir() and any(out.iterdir()):
         why = None
