@@ -34,6 +34,7 @@ import argparse
 import gc
 from dataclasses import replace
 import json
+import math
 import os
 import sys
 import time
@@ -360,6 +361,31 @@ def hot_loop(make, calls=2000):
     return out
 
 
+def _ref_loop(n=1000):
+    acc = 0.0
+    for i in range(n):
+        acc += math.sqrt(i) * 0.5
+    return acc
+
+
+def machine_reference(rounds=25):
+    """The box's speed at two fixed workloads, so step times from different machines (or hours:
+    the 2-core dev box's speed swung 2-3x between sessions, docs/design.md 10.20) can be set side
+    by side: a 1,000-iteration pure-Python loop (``python_loop_us``) and one small NumPy round
+    trip, six floats to an array and back (``numpy_call_us``); medians over ``rounds``."""
+    x = [0.1, 0.2, 0.3, 1.0, 0.0, 0.0]
+    py, nc = np.empty(rounds), np.empty(rounds)
+    for r in range(rounds):
+        t0 = time.perf_counter()
+        _ref_loop()
+        t1 = time.perf_counter()
+        for _ in range(100):
+            np.array(x, dtype=float).tolist()
+        t2 = time.perf_counter()
+        py[r], nc[r] = (t1 - t0) * 1e6, (t2 - t1) * 1e4
+    return {"python_loop_us": float(np.median(py)), "numpy_call_us": float(np.median(nc))}
+
+
 def speed_section(ctrls, quick, out, repeats=None):
     """Both controllers, the same missions, serial and interleaved (per n and obstacle setting,
     rounds of LQ MPC then reach-set, times pooled) so they meet the same machine load; durations
@@ -414,6 +440,9 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
     out["speed_hot_loop"] = hot = hot_loop(rs_noupd)
     print("\nreach-set step in a hot loop (pair, one message; median / min us): " + ", ".join(
         f"{k[:-3]} {v['median']:.1f} / {v['min']:.1f}" for k, v in hot.items()))
+    ref = machine_reference()
+    print(f"machine reference (median): 1,000-iteration Python loop {ref['python_loop_us']:.1f} us, "
+          f"a small NumPy round trip {ref['numpy_call_us']:.2f} us")
     print(f"\nper-vehicle step time [ms], line abreast, 2 neighbours each, missions (s x rounds) "
           + ", ".join(f"n = {n}: {d:g} x {r}" for n, (d, r) in plans.items())
           + f", warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
@@ -442,7 +471,7 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
     out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                             "repeats": {n: r for n, (_, r) in plans.items()},
                             "duration_s": {n: d for n, (d, _) in plans.items()},
-                            "wall_s": time.perf_counter() - t_start}
+                            "wall_s": time.perf_counter() - t_start, "reference": ref}
     for n in (ns[0], ns[-1]):
         ph = out["speed"][n]["lqmpc"]["phases"]
         print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
