@@ -142,6 +142,8 @@ def test_bad_options_raise():
         LQMPC(u_bounds=(1.0, 0.0))
     with pytest.raises(ValueError, match="obstacle_margin"):
         LQMPC(obstacle_margin=-1.0)
+    with pytest.raises(ValueError, match="scaling must be 'once' or 'osqp'"):
+        LQMPC(scaling="ruiz")
 
 
 # --- issue 10: the compiled path against the reference path -----------------------------------
@@ -267,8 +269,9 @@ def test_shifted_warm_start_moves_each_step_forward():
 
 @pytest.mark.parametrize("scenario,noise", [("side_by_side", (0.0, 0.25)), ("triangle_obstacle", (0.0, 0.1))])
 def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
-    """The new path (compiled rollout, shifted warm start, OSQP_SETTINGS) against the old one
-    (NumPy rollout, zero primal warm start, the old settings) on a fixed seed: both solve every
+    """The new path (compiled rollout, shifted warm start, OSQP_SETTINGS, the equilibration
+    computed once) against the old one (NumPy rollout, zero primal warm start, the old settings,
+    OSQP's equilibration at every update) on a fixed seed: both solve every
     QP to the same tolerance (1e-4), so trajectories agree to well below the formation scale
     and the metrics to 0.1 %."""
     from reachmpc.lqmpc.controller import OSQP_SETTINGS_BEFORE
@@ -276,7 +279,7 @@ def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
 
     sc = load_scenario(scenario_path(scenario)).with_(duration=50.0, noise=NoiseSection(*noise))
     new = simulate(sc, lambda i: LQMPC(), seed=3)
-    old = simulate(sc, lambda i: LQMPC(rollout="reference", warm_start="zero",
+    old = simulate(sc, lambda i: LQMPC(rollout="reference", warm_start="zero", scaling="osqp",
                                       osqp_settings=OSQP_SETTINGS_BEFORE), seed=3)
     assert new.fallback_count == old.fallback_count == 0
     assert np.max(np.abs(new.x[..., :2] - old.x[..., :2])) < 1e-2
@@ -285,6 +288,59 @@ def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
     for k in mn:
         assert abs(mn[k] - mo[k]) <= 1e-3 * abs(mo[k]) + 1e-9, (k, mn[k], mo[k])
     assert new.collisions == old.collisions
+
+
+def test_ruiz_equilibration_balances_the_kkt_columns():
+    """qp.ruiz_equilibration, the scaling the LQ MPC's QP is set up with once: on a problem whose
+    variables and rows span twelve orders of magnitude, the passes drive every column of the
+    scaled KKT matrix ``[[c D P D, D A' E], [E A D, 0]]`` and every row of ``E A D`` to unit
+    infinity norm (the fixed point of Ruiz's iteration), with ``P``'s mean column norm 1."""
+    import scipy.sparse as sps
+
+    from reachmpc.lqmpc.qp import ruiz_equilibration
+
+    rng = np.random.default_rng(0)
+    n, m = 30, 40
+    s = 10.0 ** rng.uniform(-3, 3, n)
+    M = rng.normal(size=(n, n))
+    P = (M @ M.T) * np.outer(s, s)
+    A = sps.random(m, n, density=0.2, random_state=1).toarray() * 10.0 ** rng.uniform(-3, 3, (m, 1)) * s
+
+    def spread(passes):
+        D, E, c = ruiz_equilibration(sps.csc_matrix(P), sps.csc_matrix(A), passes)
+        assert np.all(D > 0) and np.all(E > 0) and c > 0
+        Ps, As = c * D[:, None] * P * D[None, :], E[:, None] * A * D[None, :]
+        col = np.maximum(np.abs(Ps).max(0), np.abs(As).max(0))
+        row = np.abs(As).max(1)[np.abs(A).max(1) > 0]
+        assert np.mean(np.abs(Ps).max(0)) == pytest.approx(1.0)
+        return col, row
+
+    col0 = np.maximum(np.abs(P).max(0), np.abs(A).max(0))
+    assert col0.max() / col0.min() > 1e5
+    col, row = spread(40)
+    assert 0.9 < col.min() and col.max() < 1.2
+    assert 0.8 < row.min() and row.max() < 1.0 + 1e-9
+    col3, _ = spread(3)  # the passes the controller uses: already within a factor of 20
+    assert col3.max() / col3.min() < 20.0
+
+
+@pytest.mark.parametrize("scenario", ["side_by_side", "triangle_obstacle"])
+def test_fixed_equilibration_returns_the_unscaled_solution_and_duals(scenario):
+    """The QP scaled once at setup (``scaling="once"``, the default) and OSQP's own equilibration
+    at every update (``"osqp"``) solve the same first QP of a mission, solved tightly, to the
+    same primal and dual solution: the fixed scaling is undone on the way out, duals included."""
+    sc = load_scenario(scenario_path(scenario))
+    tight = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polishing=True)
+    out = {}
+    for s in ("once", "osqp"):
+        c = LQMPC(osqp_settings=tight, scaling=s)
+        c.reset(Setup.for_vehicle(sc, 0))
+        d = c.step(0.0, sc.initial_states()[0], [])
+        assert not d.fallback
+        out[s] = c.qp_data()[-1], c.qp_dual(), c.qp.prescale
+    assert out["once"][2] and not out["osqp"][2]
+    np.testing.assert_allclose(out["once"][0], out["osqp"][0], atol=1e-6)
+    np.testing.assert_allclose(out["once"][1], out["osqp"][1], atol=1e-5 * max(1.0, np.abs(out["osqp"][1]).max()))
 
 
 # ------------------------------------------------------------------ issue 13: OSQP's C output

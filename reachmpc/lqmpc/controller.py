@@ -25,7 +25,8 @@ the shifted plan plus a fixed LQR correction towards it (:meth:`LQMPC._solve`). 
 written in deviations ``dx_k = x_k - xbar_k``, ``dtau_k = tau_k - taubar_k`` (``dx_0 = 0``,
 ``dx_{k+1} = Phi_k dx_k + Psi_k dtau_k``); heading errors ``psibar - psi_ref`` are wrapped.
 
-Solver. OSQP on the sparse (non-condensed) form, set up once in :meth:`LQMPC.reset`; each step
+Solver. OSQP on the sparse (non-condensed) form, set up once in :meth:`LQMPC.reset` and
+equilibrated there once (``scaling="once"``, :mod:`reachmpc.lqmpc.qp`); each step
 updates ``q, l, u`` and the values ``Ax`` of the fixed sparsity pattern (``P`` is constant) and
 warm-starts. State bounds and obstacle half-planes carry free slacks with a large quadratic
 penalty, so disturbances cannot make the QP infeasible. A step whose status is not ``solved``
@@ -125,6 +126,10 @@ class LQMPC(Controller):
         the plain solve has not converged in :data:`reachmpc.lqmpc.qp.PLAIN_FIRST_ITERS`
         iterations), at every step, or never (the path before: plain ADMM to
         ``osqp_settings``' tolerance). docs/lqmpc.md, "The obstacle QP".
+    scaling : {"once", "osqp"}
+        The QP's equilibration: OSQP's Ruiz passes computed once at setup on the reference
+        linearisation and kept (default; :mod:`reachmpc.lqmpc.qp`, "Equilibration"), or OSQP's
+        own, recomputed at every matrix update (the path before).
     sqp_iterations : int
         Linearise-solve passes per step (steps 4-6). 1 (default): the seed's one linearisation
         along the nominal per step (sec. 2.3). ``n > 1``: each further pass re-linearises (2.4)
@@ -139,7 +144,7 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted", polish="obstacles", sqp_iterations=1):
+                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once"):
         if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
             raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.sqp_iterations = int(sqp_iterations)
@@ -167,6 +172,9 @@ class LQMPC(Controller):
             raise ValueError(f"warm_start must be 'shifted' or 'zero', got {warm_start!r}")
         if polish not in ("obstacles", "always", "never"):
             raise ValueError(f"polish must be 'obstacles', 'always' or 'never', got {polish!r}")
+        if scaling not in ("once", "osqp"):
+            raise ValueError(f"scaling must be 'once' or 'osqp', got {scaling!r}")
+        self.scaling = scaling
         self.rollout, self.warm_start, self.polish = rollout, warm_start, polish
         self.osqp_settings = dict(OSQP_SETTINGS)
         self.osqp_settings.update(osqp_settings or {})
@@ -257,7 +265,7 @@ class LQMPC(Controller):
         sc = self.sc
         Phi, Psi = self._linearise_reference(0)
         self.qp = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
-                           self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings)
+                           self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings, prescale=self.scaling == "once")
         self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
 
     def _linearise_reference(self, m):

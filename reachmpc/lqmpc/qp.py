@@ -8,6 +8,17 @@ indices, the input box on ``U``'s, ``dx - s`` within the state box on ``Sb``'s a
 ``n . dp + s >= b`` on ``So``'s. The sparsity pattern and the cost Hessian ``P`` are fixed at
 setup; every step writes the values ``Ax`` of the pattern and ``q, l, u`` and warm-starts.
 
+Equilibration. OSQP rescales a problem by a modified Ruiz equilibration (diagonal ``D`` on the
+variables, ``E`` on the rows, ``c`` on the cost; Stellato et al., "OSQP: an operator splitting
+solver for quadratic programs", Math. Prog. Comp. 12, 2020, sec. 5.1, Algorithm 2) and recomputes
+it on every matrix update. Here ``A`` changes at every step only by the re-linearisation, so by
+default (``prescale=True``) :func:`ruiz_equilibration` computes ``D, E, c`` once at setup, OSQP
+gets the scaled problem with its own scaling off, and each step multiplies the new values by the
+fixed factors: the same passes, the same iterates to within the drift of ``A`` over a mission,
+and a matrix update about half as long (docs/lqmpc.md, "Solver settings"). The solution and
+duals are returned unscaled; OSQP's residuals (``info.prim_res`` etc., and the termination test)
+are then those of the scaled problem.
+
 OSQP's C code prints its errors (e.g. ``new KKT matrix is not quasidefinite`` when a matrix
 update cannot be factorised) through ``PySys_WriteStdout``, i.e. to Python's ``sys.stdout``;
 with ``verbose=False`` nothing else is printed. :func:`quiet_osqp` points ``sys.stdout`` at a sink
@@ -90,6 +101,32 @@ class quiet_osqp:
 KKT_FAILED = "kkt_not_quasidefinite"
 
 
+def ruiz_equilibration(P, A, passes: int):
+    """``(D, E, c)`` of ``passes`` rounds of the modified Ruiz equilibration of OSQP's paper (see the
+    module docstring): each round divides every variable by the square root of the infinity norm
+    of its column of the KKT matrix ``[[P, A'], [A, 0]]`` and every row of ``A`` by that of its own
+    row, then scales the cost so that the mean column norm of ``P`` is 1. Norms below 1e-4 count as
+    1 (an empty row or column is left alone), above 1e4 as 1e4. The scaled problem is
+    ``c D P D``, ``c D q``, ``E A D``, ``E l``, ``E u``; its solution ``x~, y~`` is ``x = D x~``,
+    ``y = E y~ / c``. ``P`` the full symmetric matrix, both sparse."""
+    def norm(v):
+        v = np.asarray(v).ravel()
+        return np.minimum(np.where(v < 1e-4, 1.0, v), 1e4)
+
+    Ps, As = sp.csc_matrix(P, dtype=float), sp.csc_matrix(A, dtype=float)
+    D, E, c = np.ones(Ps.shape[0]), np.ones(As.shape[0]), 1.0
+    for _ in range(passes):
+        col = np.maximum(abs(Ps).max(axis=0).toarray(), abs(As).max(axis=0).toarray())
+        dx = 1.0 / np.sqrt(norm(col))
+        dy = 1.0 / np.sqrt(norm(abs(As).max(axis=1).toarray()))
+        Ps = sp.diags(dx) @ Ps @ sp.diags(dx)
+        As = sp.diags(dy) @ As @ sp.diags(dx)
+        D, E = D * dx, E * dy
+        g = 1.0 / norm(np.mean(abs(Ps).max(axis=0).toarray()))[0]
+        Ps, c = Ps * g, c * g
+    return D, E, c
+
+
 class SparseQP:
     """Layout, fixed pattern and OSQP solver of the LQ MPC's QP (see the module docstring).
 
@@ -107,9 +144,13 @@ class SparseQP:
         ``(nV, N, 6, 6)``, ``(nV, N, 6, 2)``: the matrix values OSQP is set up with.
     settings : dict
         OSQP settings.
+    prescale : bool
+        Equilibrate once at setup (:func:`ruiz_equilibration` with ``settings["scaling"]`` passes,
+        OSQP's default 10 if absent) and hand OSQP the scaled problem with its scaling off; False:
+        OSQP's own equilibration, recomputed at every update (the path before).
     """
 
-    def __init__(self, N, nV, nO, edges, Q, R, L, w_slack, w_obs, Phi, Psi, settings):
+    def __init__(self, N, nV, nO, edges, Q, R, L, w_slack, w_obs, Phi, Psi, settings, prescale=True):
         self.N, self.nV, self.nO = N, nV, nO
         n, X, U, Sb, So = self._layout()
         self.nz, self.X, self.U, self.Sb, self.So = n, X, U, Sb, So
@@ -194,10 +235,21 @@ class SparseQP:
                 self._shift_width[idx.ravel()] = w
         # initial matrix values (the caller's linearisation, no obstacle normals yet)
         self._Ax = self.A_values(Phi, Psi, np.zeros((nV, N, max(self.nO, 0), 2)))
+        self.prescale = bool(prescale)
+        P_osqp, A_osqp = self._P, sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n))
+        if self.prescale:  # module docstring, "Equilibration"
+            passes = int(settings.get("scaling", 10))
+            self._D, self._E, self._c = ruiz_equilibration(P, A_osqp, passes)
+            col = np.repeat(np.arange(n), np.diff(A.indptr))  # the column of every stored entry
+            self._fac = self._E[A.indices] * self._D[col]  # A~x = Ax * fac
+            self._cD = self._c * self._D
+            self._cE = self._c / self._E  # y~ = y * cE; y = y~ / cE
+            P_osqp = sp.triu(sp.diags(self._cD) @ P @ sp.diags(self._D), format="csc")
+            A_osqp = sp.csc_matrix((self._Ax * self._fac, A.indices, A.indptr), shape=(n, n))
+            settings = {**settings, "scaling": 0}
         self.solver = osqp.OSQP()
         with quiet_osqp():
-            self.solver.setup(self._P, np.zeros(n), sp.csc_matrix((self._Ax, A.indices, A.indptr), shape=(n, n)),
-                              -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
+            self.solver.setup(P_osqp, np.zeros(n), A_osqp, -np.inf * np.ones(n), np.inf * np.ones(n), **settings)
         self._ext = self.solver._solver  # the compiled solver: skips the wrapper's per-call checks
         self._infty = float(self.solver.constant("OSQP_INFTY"))
         #: OSQP status of every solve (its status string) and failed matrix updates
@@ -259,10 +311,17 @@ class SparseQP:
             inf = self._infty
             l = np.maximum(l, -inf)
             u = np.minimum(u, inf)
-        self._ext.update_data_vec(q=q, l=l, u=u)
+        if self.prescale:  # the fixed equilibration (module docstring); E > 0 keeps +-inf as they are
+            E = self._E
+            qs, ls, us, Axs = self._cD * q, E * l, E * u, Ax * self._fac
+            if not finite:
+                ls, us = np.maximum(ls, -inf), np.minimum(us, inf)
+        else:
+            qs, ls, us, Axs = q, l, u, Ax
+        self._ext.update_data_vec(q=qs, l=ls, u=us)
         saved, sys.stdout = sys.stdout, self._quiet.sink  # OSQP's C errors print here (module doc)
         try:
-            flag = self._ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+            flag = self._ext.update_data_mat(P_x=None, P_i=None, A_x=Axs, A_i=None)
         finally:
             sys.stdout = saved
         self.update_ok = not flag
@@ -313,7 +372,12 @@ class SparseQP:
             # the next solve starts from zero duals, not from this data's iterates
             self._ext.warm_start(np.zeros(self.nz), np.zeros(self.nz))
             return None, None, self._ext.info
-        self._ext.warm_start(np.zeros(self.nz) if x0 is None else x0, y0)
+        if x0 is None:
+            x0 = np.zeros(self.nz)
+        if self.prescale:
+            x0 = x0 / self._D
+            y0 = None if y0 is None else y0 * self._cE
+        self._ext.warm_start(x0, y0)
         info, done = None, False
         if polish and first_plain > 0:
             self._apply({"max_iter": int(first_plain)})
@@ -339,7 +403,10 @@ class SparseQP:
             self.last_time += info.solve_time
             self.last_stage = len(POLISH_STAGES) if polish else 0
         sol = self._ext.solution
-        self._z, self._y = np.array(sol.x), np.array(sol.y)
+        if self.prescale:
+            self._z, self._y = self._D * sol.x, sol.y / self._cE
+        else:
+            self._z, self._y = np.array(sol.x), np.array(sol.y)
         self.statuses[info.status] += 1
         return self._z, self._y, info
 
