@@ -311,9 +311,9 @@ class SparseQP:
             inf = self._infty
             l = np.maximum(l, -inf)
             u = np.minimum(u, inf)
-        if self.prescale:  # the fixed equilibration (module docstring); E > 0 keeps +-inf as they are
-            E = self._E
-            qs, ls, us, Axs = self._cD * q, E * l, E * u, Ax * self._fac
+        if self.prescale:  # the fixed equilibration (module docstring); the scaled bounds clipped
+            # again, so an infinite bound stays OSQP's infinity whatever E
+            qs, ls, us, Axs = self._cD * q, self._E * l, self._E * u, Ax * self._fac
             if not finite:
                 ls, us = np.maximum(ls, -inf), np.minimum(us, inf)
         else:
@@ -374,9 +374,10 @@ class SparseQP:
             return None, None, self._ext.info
         if x0 is None:
             x0 = np.zeros(self.nz)
-        if self.prescale:
+        elif self.prescale:  # into the scaled problem's variables (module docstring)
             x0 = x0 / self._D
-            y0 = None if y0 is None else y0 * self._cE
+        if self.prescale and y0 is not None:
+            y0 = y0 * self._cE
         self._ext.warm_start(x0, y0)
         info, done = None, False
         if polish and first_plain > 0:
