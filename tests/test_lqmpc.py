@@ -39,7 +39,7 @@ def test_batched_expm_matches_scipy():
 def test_qp_matches_brute_force():
     """OSQP (tight tolerances) and SLSQP agree on the same small QP with active bounds."""
     sc = side_by_side(initial_error=(0.0, 6.0, 0.8), mpc=MPCSection(horizon=3, T=0.5))
-    c = LQMPC(osqp_settings=dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True))
+    c = LQMPC(solver="osqp", osqp_settings=dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True))
     c.reset(Setup.for_vehicle(sc, 0))
     d = c.step(0.0, sc.initial_states()[0], [])
     assert not d.fallback
@@ -62,7 +62,7 @@ def test_qp_matches_brute_force():
 
 def test_fallback_uses_shifted_plan_and_counts():
     sc = side_by_side()
-    c = LQMPC(osqp_settings=dict(max_iter=1))
+    c = LQMPC(solver="osqp", osqp_settings=dict(max_iter=1))
     c.reset(Setup.for_vehicle(sc, 0))
     x = sc.initial_states()[0]
     d0 = c.step(0.0, x, [])
@@ -72,7 +72,7 @@ def test_fallback_uses_shifted_plan_and_counts():
     d1 = c.step(sc.mpc.T, x, [])
     assert d1.fallback and d1.info["n_fallback"] == 2
     np.testing.assert_allclose(d1.tau, np.clip(prev[0, 1], LAUV.tau_lb, LAUV.tau_ub))
-    res = simulate(sc.with_(duration=5.0), lambda i: LQMPC(osqp_settings=dict(max_iter=1)))
+    res = simulate(sc.with_(duration=5.0), lambda i: LQMPC(solver="osqp", osqp_settings=dict(max_iter=1)))
     assert sum(bool(fb) for step in res.fallbacks for fb in step) == 2 * len(res.infos)
     assert res.fallback_count == 2 * len(res.infos)
     assert np.all(np.isfinite(res.x))
@@ -204,7 +204,7 @@ def test_vectorised_qp_vectors_match_loops():
     """The vectorised q, l, u (triangle: three edges, obstacle seen) equal the per-edge and
     per-block loops, and the in-place matrix write equals the permuted concatenation."""
     sc = load_scenario(scenario_path("triangle_obstacle"))
-    c = LQMPC()
+    c = LQMPC(solver="osqp")
     c.reset(Setup.for_vehicle(sc, 0))
     rng = np.random.default_rng(2)
     m = 90  # the obstacle is in view at t = 45 s
@@ -231,7 +231,7 @@ def test_compiled_qp_vectors_equal_the_numpy_statement(scenario, vehicle):
     sc = load_scenario(scenario_path(scenario))
     if vehicle == 1:  # one vehicle, no formation edge
         sc = sc.with_(formation=type(sc.formation)(offsets=((0.0, 0.0),), edges=(), weight=sc.formation.weight))
-    c = LQMPC()
+    c = LQMPC(solver="osqp")
     c.reset(Setup.for_vehicle(sc, 0))
     rng = np.random.default_rng(7 + vehicle)
     m = 90
@@ -257,7 +257,7 @@ def test_compiled_qp_vectors_equal_the_numpy_statement(scenario, vehicle):
 
 def test_shifted_warm_start_moves_each_step_forward():
     sc = side_by_side(mpc=MPCSection(horizon=4, T=0.5))
-    c = LQMPC()
+    c = LQMPC(solver="osqp")
     c.reset(Setup.for_vehicle(sc, 0))
     z = np.arange(c.nz, dtype=float)
     for s in (1, 2, 9):
@@ -278,9 +278,16 @@ def test_closed_loop_unchanged_within_qp_tolerance(scenario, noise):
     from reachmpc.mission.scenario import NoiseSection
 
     sc = load_scenario(scenario_path(scenario)).with_(duration=50.0, noise=NoiseSection(*noise))
-    new = simulate(sc, lambda i: LQMPC(), seed=3)
-    old = simulate(sc, lambda i: LQMPC(rollout="reference", warm_start="zero", scaling="osqp",
+    new = simulate(sc, lambda i: LQMPC(solver="osqp"), seed=3)
+    old = simulate(sc, lambda i: LQMPC(solver="osqp", rollout="reference", warm_start="zero", scaling="osqp",
                                       osqp_settings=OSQP_SETTINGS_BEFORE), seed=3)
+    assert_closed_loops_agree(new, old)
+
+
+def assert_closed_loops_agree(new, old):
+    """Two runs of the same mission and seed whose QPs are solved to within 1e-4 of each other:
+    no fallback, positions within 1 cm, headings within 1 mrad, every metric within 0.1 %, the
+    same collisions."""
     assert new.fallback_count == old.fallback_count == 0
     assert np.max(np.abs(new.x[..., :2] - old.x[..., :2])) < 1e-2
     assert np.max(np.abs(new.x[..., 2] - old.x[..., 2])) < 1e-3
@@ -333,7 +340,7 @@ def test_fixed_equilibration_returns_the_unscaled_solution_and_duals(scenario):
     tight = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polishing=True)
     out = {}
     for s in ("once", "osqp"):
-        c = LQMPC(osqp_settings=tight, scaling=s)
+        c = LQMPC(solver="osqp", osqp_settings=tight, scaling=s)
         c.reset(Setup.for_vehicle(sc, 0))
         d = c.step(0.0, sc.initial_states()[0], [])
         assert not d.fallback
@@ -345,7 +352,7 @@ def test_fixed_equilibration_returns_the_unscaled_solution_and_duals(scenario):
 
 # ------------------------------------------------------------------ issue 13: OSQP's C output
 def _lq(sc):
-    c = LQMPC()
+    c = LQMPC(solver="osqp")
     c.reset(Setup.for_vehicle(sc, 0))
     return c
 

@@ -31,7 +31,10 @@ def kkt_residuals(P, q, A, l, u, z, y):
 
 
 class Recording(LQMPC):
-    """Keeps the dense QP, OSQP's primal and dual and the info of every solve."""
+    """Keeps the dense QP, OSQP's primal and dual and the info of every solve (OSQP's path)."""
+
+    def __init__(self, **kw):
+        super().__init__(**{"solver": "osqp", **kw})
 
     def reset(self, setup):
         super().reset(setup)
@@ -51,7 +54,7 @@ def triangle():
 
 def test_polished_solutions_satisfy_kkt(triangle):
     ctrls = {}
-    res = simulate(triangle, lambda i: ctrls.setdefault(i, Recording() if i == 0 else LQMPC()), seed=0)
+    res = simulate(triangle, lambda i: ctrls.setdefault(i, Recording() if i == 0 else LQMPC(solver="osqp")), seed=0)
     assert res.fallback_count == 0 and res.collisions == 0
     log = ctrls[0].log
     assert len(log) >= 20  # the leader's nominal cut the grown obstacle for at least 10 s
@@ -66,8 +69,8 @@ def test_polished_solutions_satisfy_kkt(triangle):
 
 
 def test_polished_closed_loop_equals_plain_within_qp_tolerance(triangle):
-    new = simulate(triangle, lambda i: LQMPC(), seed=0)
-    old = simulate(triangle, lambda i: LQMPC(polish="never"), seed=0)
+    new = simulate(triangle, lambda i: LQMPC(solver="osqp"), seed=0)
+    old = simulate(triangle, lambda i: LQMPC(solver="osqp", polish="never"), seed=0)
     assert new.fallback_count == old.fallback_count == 0
     assert new.collisions == old.collisions == 0
     assert np.max(np.abs(new.x[..., :2] - old.x[..., :2])) < 1e-2
@@ -84,7 +87,7 @@ def test_polished_closed_loop_equals_plain_within_qp_tolerance(triangle):
 
 def test_polish_option_checked():
     with pytest.raises(ValueError, match="polish"):
-        LQMPC(polish="sometimes")
+        LQMPC(solver="osqp", polish="sometimes")
 
 
 def test_polish_always_is_the_exact_solution_of_the_plain_qp():
@@ -96,7 +99,7 @@ def test_polish_always_is_the_exact_solution_of_the_plain_qp():
     sc = load_scenario(scenario_path("side_by_side")).with_(initial_error=(0.0, 6.0, 0.8))
     out = {}
     for mode in ("obstacles", "always"):
-        c = LQMPC(polish=mode)
+        c = LQMPC(solver="osqp", polish=mode)
         c.reset(Setup.for_vehicle(sc, 0))
         d = c.step(0.0, sc.initial_states()[0], [])
         assert d.fallback is None

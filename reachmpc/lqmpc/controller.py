@@ -78,6 +78,7 @@ from reachmpc.vehicle.model import NU, NX, packed_params
 from reachmpc.lqmpc.obstacles import HalfPlaneObstacle, starboard_normal
 from reachmpc.lqmpc.qp import (KKT_FAILED, OSQP_SETTINGS, OSQP_SETTINGS_BEFORE, PLAIN_FIRST_ITERS,  # noqa: F401
                                SparseQP)
+from reachmpc.lqmpc.condensed import CondensedQP
 from reachmpc.lqmpc.rollout import nominal_rollout, nominal_rollout_reference
 from reachmpc.lqmpc.assembly import compiled_vectors_args, qp_vectors
 from reachmpc.mission.paths import as_state, sample_index
@@ -130,6 +131,12 @@ class LQMPC(Controller):
         The QP's equilibration: OSQP's Ruiz passes computed once at setup on the reference
         linearisation and kept (default; :mod:`reachmpc.lqmpc.qp`, "Equilibration"), or OSQP's
         own, recomputed at every matrix update (the path before).
+    solver : {"osqp", "daqp"}
+        The QP's solver: OSQP on the sparse QP (default; :class:`reachmpc.lqmpc.qp.SparseQP`,
+        with the settings, equilibration, warm start and polish above), or the same QP condensed
+        onto the inputs and solved exactly by DAQP's dual active-set method, the soft rows
+        added lazily (:class:`reachmpc.lqmpc.condensed.CondensedQP`; ``osqp_settings``,
+        ``warm_start``, ``polish`` and ``scaling`` do not apply). docs/lqmpc.md, "Solver choice".
     sqp_iterations : int
         Linearise-solve passes per step (steps 4-6). 1 (default): the seed's one linearisation
         along the nominal per step (sec. 2.3). ``n > 1``: each further pass re-linearises (2.4)
@@ -144,7 +151,7 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once"):
+                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="daqp"):
         if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
             raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.sqp_iterations = int(sqp_iterations)
@@ -174,6 +181,9 @@ class LQMPC(Controller):
             raise ValueError(f"polish must be 'obstacles', 'always' or 'never', got {polish!r}")
         if scaling not in ("once", "osqp"):
             raise ValueError(f"scaling must be 'once' or 'osqp', got {scaling!r}")
+        if solver not in ("osqp", "daqp"):
+            raise ValueError(f"solver must be 'osqp' or 'daqp', got {solver!r}")
+        self.solver = solver
         self.scaling = scaling
         self.rollout, self.warm_start, self.polish = rollout, warm_start, polish
         self.osqp_settings = dict(OSQP_SETTINGS)
@@ -261,8 +271,14 @@ class LQMPC(Controller):
 
     def _build_qp(self):
         """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
-        linearisation; its index arrays ``X, U, Sb, So`` locate the variables."""
+        linearisation, or its condensed form (``solver="daqp"``); the index arrays ``X, U, Sb,
+        So`` locate the variables of the sparse layout either way."""
         sc = self.sc
+        if self.solver == "daqp":
+            self.qp = CondensedQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+                                  self.w_slack, self.w_obs)
+            self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
+            return
         Phi, Psi = self._linearise_reference(0)
         self.qp = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
                            self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings, prescale=self.scaling == "once")
@@ -402,7 +418,7 @@ class LQMPC(Controller):
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
         self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm), finite=self._finite_bounds)
         z0 = y0 = None
-        if self.warm_start == "shifted" and self._z is not None:
+        if self.warm_start == "shifted" and self._z is not None and self.solver == "osqp":
             # the previous solution shifted by `since` periods: duals and slacks shifted, the
             # primal states and inputs at the nominal (dz = 0), which is the shifted plan rolled
             # from the current state (docs/lqmpc.md, "Solver settings")
@@ -537,12 +553,19 @@ class LQMPC(Controller):
     # Introspection (tests)
     # ---------------------------------------------------------------------------------------
 
+    def _sparse_only(self, what):
+        if self.solver != "osqp":
+            raise ValueError(f"{what}: the sparse QP is OSQP's (solver='osqp'); with solver='daqp' "
+                             "see LQMPC.qp.condensed()")
+
     def qp_dual(self):
         """OSQP's dual solution ``y`` of the last QP (rows of :meth:`qp_data`'s ``A``; ``y > 0``
         at an active upper bound, ``y < 0`` at an active lower bound)."""
+        self._sparse_only("qp_dual")
         return self.qp._y.copy()
 
     def qp_data(self):
         """The last QP ``min 0.5 z'Pz + q'z, l <= Az <= u`` (dense arrays, P symmetric) and
         OSQP's solution ``z``. Index arrays ``X, U, Sb, So`` locate the variables in ``z``."""
+        self._sparse_only("qp_data")
         return self.qp.data()

@@ -101,6 +101,37 @@ class quiet_osqp:
 KKT_FAILED = "kkt_not_quasidefinite"
 
 
+def layout(N: int, nV: int, nO: int) -> tuple:
+    """``(nz, X, U, Sb, So)``: the number of variables and the index arrays ``(nV, N, width)`` of
+    the states ``dx_{k+1}``, inputs ``dtau_k``, velocity-bound slacks and obstacle slacks (module
+    docstring); the rows mirror the variables."""
+    nb = N * (NX + NU + NB + nO)  # variables (and rows) per block
+    base = np.arange(nV)[:, None, None] * nb
+    X = base + np.arange(N * NX).reshape(N, NX)
+    U = base + N * NX + np.arange(N * NU).reshape(N, NU)
+    Sb = base + N * (NX + NU) + np.arange(N * NB).reshape(N, NB)
+    So = base + N * (NX + NU + NB) + np.arange(N * nO).reshape(N, nO)
+    return nb * nV, X, U, Sb, So
+
+
+def state_hessian(nV: int, edges, Q, L) -> np.ndarray:
+    """The cost Hessian of one prediction step's states ``(nV 6, nV 6)`` (``0.5 dx' W dx``): ``2 Q``
+    on each block's ``(x, y, psi)`` and the formation term ``2 L`` of every edge on the positions
+    (the state block of :class:`SparseQP`'s ``P``, the same at every step)."""
+    Q, L = np.asarray(Q, float), np.asarray(L, float)
+    W = np.zeros((nV * NX, nV * NX))
+    for b in range(nV):
+        W[b * NX + np.arange(3), b * NX + np.arange(3)] += 2 * Q
+    for a, b in edges:
+        for d in range(2):
+            ia, ib = a * NX + d, b * NX + d
+            W[ia, ia] += 2 * L[d]
+            W[ib, ib] += 2 * L[d]
+            W[ia, ib] -= 2 * L[d]
+            W[ib, ia] -= 2 * L[d]
+    return W
+
+
 def ruiz_equilibration(P, A, passes: int):
     """``(D, E, c)`` of ``passes`` rounds of the modified Ruiz equilibration of OSQP's paper (see the
     module docstring): each round divides every variable by the square root of the infinity norm
@@ -270,14 +301,7 @@ class SparseQP:
         self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
 
     def _layout(self):
-        N, nO, nV = self.N, self.nO, self.nV
-        nb = N * (NX + NU + NB + nO)  # variables (and rows) per block
-        base = np.arange(nV)[:, None, None] * nb
-        X = base + np.arange(N * NX).reshape(N, NX)
-        U = base + N * NX + np.arange(N * NU).reshape(N, NU)
-        Sb = base + N * (NX + NU) + np.arange(N * NB).reshape(N, NB)
-        So = base + N * (NX + NU + NB) + np.arange(N * nO).reshape(N, nO)
-        return nb * nV, X, U, Sb, So  # row layout mirrors the variable layout
+        return layout(self.N, self.nV, self.nO)
 
     def A_values(self, Phi, Psi, nrm):
         """Constraint values in the order of the pattern's construction, permuted to CSC order."""
