@@ -259,7 +259,10 @@ def speed_plan(n: int, T: float, quick: bool) -> tuple[float, int]:
     return dur, repeats
 #: An 8 m x 8 m box across the middle of the formation, 20 m ahead, in view from the first step.
 SPEED_OBSTACLE = ((20.0, -4.0), (28.0, -4.0), (28.0, 4.0), (20.0, 4.0))
-#: Per-phase keys of the LQ MPC's step info (reachmpc.lqmpc.controller.LQMPC._solve), in ms.
+#: Per-phase keys of the LQ MPC's step info (reachmpc.lqmpc.controller.LQMPC._solve), in ms. The
+#: ``t_osqp_*`` keys keep their names (the JSON's shape) and hold the QP solver's own times whichever
+#: solver the LQ MPC uses: DAQP by default (its factorisation and active-set solve, with the lazily
+#: added soft rows; ``t_osqp_update_ms`` the condensing), OSQP with ``solver="osqp"``.
 LQ_PHASES = ("t_linearise_ms", "t_update_ms", "t_solve_ms", "t_osqp_ms", "t_osqp_update_ms")
 
 
@@ -447,7 +450,7 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
           + ", ".join(f"n = {n}: {d:g} x {r}" for n, (d, r) in plans.items())
           + f", warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
           f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs")
-    print(f"{'n':>4}{'obst':>5}{'steps':>7}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'OSQP med':>10}{'RS med':>9}"
+    print(f"{'n':>4}{'obst':>5}{'steps':>7}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'QP med':>10}{'RS med':>9}"
           f"{'RS p99':>9}{'RS max':>9}{'RS/LQ':>8}")
     obst_runs = {}
     for n in ns:
@@ -468,7 +471,11 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
             print(f"{n:>4}{'yes' if obstacle else 'no':>5}{b['steps']:>7d}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
                   f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
     out["speed_obstacle"] = obst_runs
+    from reachmpc.lqmpc.controller import LQMPC
+
+    lq_opts = dict(getattr(makers["lqmpc"], "options", ()))
     out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                            "lq_qp_solver": lq_opts.get("solver", LQMPC().solver),
                             "repeats": {n: r for n, (_, r) in plans.items()},
                             "duration_s": {n: d for n, (d, _) in plans.items()},
                             "wall_s": time.perf_counter() - t_start, "reference": ref}
@@ -476,7 +483,7 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
         ph = out["speed"][n]["lqmpc"]["phases"]
         print(f"LQ MPC phases at n = {n} (median ms): " + ", ".join(
             f"{k[2:-3]} {v['median_ms']:.3f}" for k, v in ph.items())
-              + f"; OSQP iterations median {out['speed'][n]['lqmpc']['osqp_iters']['median']:.0f}")
+              + f"; QP solver iterations median {out['speed'][n]['lqmpc']['osqp_iters']['median']:.0f}")
         rs = out["speed"][n]["reachset"]
         if "phases" in rs:
             print(f"reach-set phases at n = {n} (median ms): " + ", ".join(

@@ -1,28 +1,26 @@
-"""Is OSQP on the sparse QP the fastest way to solve the LQ MPC's QP? (issue 10 item 1: a strong
-baseline; docs/lqmpc.md "Solver choice").
+"""The LQ MPC's QP solved by OSQP (sparse) and by DAQP, ProxQP and PIQP (condensed), side by side
+(issue 10 item 1: the LQ MPC at its real cost; docs/lqmpc.md "Solver choice").
 
-The LQ MPC (:mod:`reachmpc.lqmpc.controller`) hands OSQP the sparse QP of (2.3)-(2.6): 440
-variables and rows for a pair at ``N_p = 20``, a new constraint matrix at every step (the
-re-linearised ``Phi_k, Psi_k`` of 2.4), warm-started ADMM to 1e-4. The textbook alternative for a
-small linear MPC is the condensed QP over the inputs alone (80 variables; states eliminated by the
-dynamics, :mod:`reachmpc.lqmpc.condensed`) with a dense solver that is exact on its active set.
-This benchmark captures the LQ MPC's own QPs (vehicle 0, every step) on three missions and solves
-each again, side by side:
+The LQ MPC's QP (2.3)-(2.6) has 440 variables and rows in its sparse form for a pair at
+``N_p = 20`` (states, inputs and slacks; a new constraint matrix every step, the re-linearised
+``Phi_k, Psi_k`` of 2.4), 80 in its condensed form over the inputs
+(:mod:`reachmpc.lqmpc.condensed`). This benchmark captures the QPs of vehicle 0 at every step of
+three missions, run by the LQ MPC with OSQP (``LQMPC(solver="osqp")``, the sparse QP in hand), and
+solves each again:
 
-* ``osqp (in loop)``: what the LQ MPC spends per step, measured inside the step: its QP data
-  written and OSQP's matrix update (``t_update_ms``) plus the solve call (``t_solve_ms``);
-* ``daqp``, ``proxqp``, ``piqp``: the condensed QP with its input box, built by
-  :func:`reachmpc.lqmpc.condensed.condense` (timed, added to each), solved by DAQP (dual active
-  set, workspace updated per step), ProxQP (dense, box constraints, warm start from the previous
-  result) and PIQP (dense, interior point), each at tight tolerance.
+* ``osqp (in loop)``: what that LQ MPC spent on it inside its step: the QP data written, OSQP's
+  matrix update (``t_update_ms``) and the solve call (``t_solve_ms``), warm-started, to 1e-4;
+* ``daqp (LQ MPC)``: the default LQ MPC's path (:class:`reachmpc.lqmpc.condensed.CondensedQP`):
+  condensing, DAQP on the input box plus the soft rows added lazily; its working set carried
+  from QP to QP as in the controller. Exact: its inputs are compared with a tight reference
+  (OSQP at 1e-9, polished, on the sparse QP) on every QP;
+* ``daqp``, ``proxqp``, ``piqp`` (box only): the condensed QP with the input box alone, built by
+  :func:`reachmpc.lqmpc.condensed.condense` (its time added to each), each solver at tight
+  tolerance with its workspace updated per QP. Where the box-only optimum violates a soft row
+  (velocity box, obstacle half-plane; ``soft rows bind``) it is not the full QP's optimum and
+  its time is a lower bound; the accuracy column covers the other QPs.
 
-The condensed problems here carry the input box only; the sparse QP's soft velocity bounds and
-obstacle half-planes are 120 to 160 dense rows of the condensed form. Where the box-only optimum
-satisfies them (checked per QP, reported as ``soft rows bind``) it is the optimum of the full QP;
-where it does not, the condensed solvers would need those rows too, so their times are lower
-bounds there. Accuracy: the largest input difference from a tight reference (OSQP at 1e-9,
-polished, on the sparse QP). Peers that are not installed are skipped with a note
-(``pip install ".[bench]"``).
+Peers that are not installed are skipped with a note (``pip install ".[bench]"``).
 
     python benchmarks/qp_solvers.py [--quick] [--json out.json]
 """
@@ -55,10 +53,13 @@ TIGHT = 1e-9
 
 
 class CapturingLQMPC(LQMPC):
-    """The LQ MPC, recording vehicle 0's QP after every solve (its data, OSQP's solution and the
-    step's own QP timings); the control law is the LQ MPC's."""
+    """The LQ MPC with OSQP on the sparse QP, recording vehicle 0's QP after every solve (its data,
+    OSQP's solution and the step's own QP timings); the control law is that LQ MPC's."""
 
     name = "lqmpc_capture"
+
+    def __init__(self, **kw):
+        super().__init__(**{"solver": "osqp", **kw})
 
     def reset(self, setup):
         super().reset(setup)
@@ -97,7 +98,13 @@ def pieces(qp: dict, blocks) -> dict:
             Psi[b, k] = A[np.ix_(X[b, k], U[b, k])]
             if k:
                 Phi[b, k] = -A[np.ix_(X[b, k], X[b, k - 1])] / A[X[b, k, 0], X[b, k, 0]]
-    return {"Phi": Phi, "Psi": Psi, "qX": np.ascontiguousarray(q[X]), "qU": np.ascontiguousarray(q[U]),
+    So = blocks["So"]
+    nrm = np.zeros((nV, N, So.shape[2], 2))
+    for b in range(nV):
+        for k in range(N):
+            for o in range(So.shape[2]):
+                nrm[b, k, o] = A[So[b, k, o], X[b, k, :2]]
+    return {"Phi": Phi, "Psi": Psi, "nrm": nrm, "qX": np.ascontiguousarray(q[X]), "qU": np.ascontiguousarray(q[U]),
             "lb": l[U].ravel(), "ub": u[U].ravel()}
 
 
@@ -186,43 +193,54 @@ def blocks_of(qp: dict, ctrl_qp) -> dict:
     return {"X": X, "U": U, "Sb": Sb, "So": So, "W": W, "PU": np.diag(P)[U[0, 0]].copy()}
 
 
-def soft_rows_of(G, qp: dict, blocks: dict):
+def soft_rows_of(G, nrm, qp: dict, blocks: dict):
     """The sparse QP's soft rows (velocity box, obstacle half-planes in view) as rows over the
     condensed inputs, with their bounds: ``(rows, lo, hi)``."""
     from reachmpc.lqmpc.condensed import soft_rows
 
-    X, Sb, So = blocks["X"], blocks["Sb"], blocks["So"]
-    nV, N, nO = X.shape[0], X.shape[1], So.shape[2]
-    A = qp["A"]
-    nrm = np.zeros((nV, N, nO, 2))
-    for b in range(nV):
-        for k in range(N):
-            for o in range(nO):
-                nrm[b, k, o] = A[So[b, k, o], X[b, k, :2]]
-    rows = np.zeros((nV * N * (3 + nO), G.shape[2] * nV * G.shape[4]))
+    Sb, So = blocks["Sb"], blocks["So"]
+    nV, N = G.shape[0], G.shape[1]
+    rows = np.zeros((nV * N * (3 + So.shape[2]), nV * N * G.shape[4]))
     soft_rows(G, nrm, rows)
     lo = np.concatenate([qp["l"][Sb].ravel(), qp["l"][So].ravel()])
     hi = np.concatenate([qp["u"][Sb].ravel(), qp["u"][So].ravel()])
     return rows, lo, hi
 
 
-def run_mission(qps: list, blocks: dict, peers: list) -> dict:
-    """Every captured QP of one mission solved by every peer (module docstring)."""
+def run_mission(qps: list, blocks: dict, peers: list, ctrl) -> dict:
+    """Every captured QP of one mission solved by the default LQ MPC's path and every peer
+    (module docstring); ``ctrl`` the capturing controller (its formation edges and weights)."""
+    from reachmpc.lqmpc.condensed import CondensedQP
+
     X, U = blocks["X"], blocks["U"]
     nV, N, nx, nu = X.shape[0], X.shape[1], X.shape[2], U.shape[2]
     nw = nV * N * nu
+    sc = ctrl.sc
+    cq = CondensedQP(N, nV, blocks["So"].shape[2], ctrl.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+                     ctrl.w_slack, ctrl.w_obs)
+    if not np.array_equal(cq.W, blocks["W"]):
+        raise AssertionError("CondensedQP's state Hessian differs from the sparse QP's")
     H, f, G = np.zeros((nw, nw)), np.zeros(nw), np.zeros((nV, N, N, nx, nu))
     solvers = {p: _Peer(p) for p in peers}
-    t_cond, bind, du_osqp = [], 0, 0.0
+    t_cond, t_lq, rows_lq, du_lq, bind, du_osqp = [], [], [], 0.0, 0, 0.0
     rec = {p: {"t": [], "iters": [], "ok": True, "du": 0.0} for p in peers}
     for r in qps:
         pc = pieces(r, blocks)
+        uref = tight_reference(r)[U.ravel()]
+        du_osqp = max(du_osqp, float(np.abs(r["z"][U.ravel()] - uref).max()))
+        t0 = time.perf_counter()
+        cq.write_A(pc["Phi"], pc["Psi"], pc["nrm"])
+        cq.update(r["q"], r["l"], r["u"])
+        z, _, info = cq.solve()
+        t_lq.append(1e3 * (time.perf_counter() - t0))
+        rows_lq.append(cq.last_rows)
+        if info.status != "solved":
+            raise AssertionError(f"the LQ MPC's DAQP path did not solve a captured QP: {info.status}")
+        du_lq = max(du_lq, float(np.abs(z[U.ravel()] - uref).max()))
         t0 = time.perf_counter()
         condense(pc["Phi"], pc["Psi"], blocks["W"], blocks["PU"], pc["qX"], pc["qU"], H, f, G)
         t_cond.append(1e3 * (time.perf_counter() - t0))
-        uref = tight_reference(r)[U.ravel()]
-        du_osqp = max(du_osqp, float(np.abs(r["z"][U.ravel()] - uref).max()))
-        rows, lo, hi = soft_rows_of(G, r, blocks)
+        rows, lo, hi = soft_rows_of(G, pc["nrm"], r, blocks)
         binds = False
         for p, s in solvers.items():
             t0 = time.perf_counter()
@@ -238,7 +256,9 @@ def run_mission(qps: list, blocks: dict, peers: list) -> dict:
     out = {"qps": len(qps), "variables_sparse": int(qps[0]["q"].size), "variables_condensed": nw,
            "osqp_in_loop": _stats([r["t_loop_ms"] for r in qps]),
            "osqp_iters_median": float(np.median([r["iters"] for r in qps])),
-           "osqp_max_du_vs_tight": du_osqp, "condense": _stats(t_cond), "soft_rows_bind": bind}
+           "osqp_max_du_vs_tight": du_osqp, "condense": _stats(t_cond), "soft_rows_bind": bind,
+           "daqp_lqmpc": {**_stats(t_lq), "max_du_vs_tight": du_lq, "soft_rows_median": float(np.median(rows_lq)),
+                          "soft_rows_max": int(max(rows_lq))}}
     for p in peers:
         out[p] = {**_stats(np.add(t_cond, rec[p]["t"])), "solver_alone": _stats(rec[p]["t"]),
                   "iters_median": float(np.median(rec[p]["iters"])), "all_solved": rec[p]["ok"],
@@ -260,8 +280,8 @@ def main(argv=None) -> int:
         simulate(sc, ctrls, seed=1)
         qps = ctrls[0].captured[1:]  # the first step of a fresh process compiles: left out
         blocks = blocks_of(qps[0], ctrls[0].qp)
-        run_mission(qps[:2], blocks, peers)  # compile condense, load the peers (not timed)
-        res["missions"][name] = run_mission(qps, blocks, peers)
+        run_mission(qps[:2], blocks, peers, ctrls[0])  # compile condense, load the peers (not timed)
+        res["missions"][name] = run_mission(qps, blocks, peers, ctrls[0])
     print(f"LQ MPC's QP (vehicle 0, every step), per QP [ms], median / p99; {res['machine']}")
     for name, m in res["missions"].items():
         print(f"\n{name}: {m['qps']} QPs, sparse {m['variables_sparse']} variables, condensed "
@@ -269,10 +289,13 @@ def main(argv=None) -> int:
         print(f"  {'solver':<22}{'median':>9}{'p99':>9}{'alone':>9}{'iters':>7}{'max |du|':>10}")
         print(f"  {'osqp (in loop)':<22}{m['osqp_in_loop']['median_ms']:>9.3f}{m['osqp_in_loop']['p99_ms']:>9.3f}"
               f"{'':>9}{m['osqp_iters_median']:>7.0f}{m['osqp_max_du_vs_tight']:>10.1e}")
+        d = m["daqp_lqmpc"]
+        print(f"  {'daqp (LQ MPC)':<22}{d['median_ms']:>9.3f}{d['p99_ms']:>9.3f}{'':>9}{'':>7}{d['max_du_vs_tight']:>10.1e}"
+              f"  soft rows in the QP: median {d['soft_rows_median']:.0f}, max {d['soft_rows_max']}")
         print(f"  {'condense (ours)':<22}{m['condense']['median_ms']:>9.3f}{m['condense']['p99_ms']:>9.3f}")
         for p in peers:
             r = m[p]
-            print(f"  {p + ' (condensed)':<22}{r['median_ms']:>9.3f}{r['p99_ms']:>9.3f}"
+            print(f"  {p + ' (box only)':<22}{r['median_ms']:>9.3f}{r['p99_ms']:>9.3f}"
                   f"{r['solver_alone']['median_ms']:>9.3f}{r['iters_median']:>7.0f}{r['max_du_vs_tight']:>10.1e}"
                   + ("" if r["all_solved"] else "  (not all solved)"))
     for p, why in missing.items():

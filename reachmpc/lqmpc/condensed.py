@@ -181,6 +181,56 @@ def predicted_states(G, w, dx):
                 dx[b, k, r] = s
 
 
+@nb.njit(cache=True, nogil=True)
+def gather(q, l, u, X, U, Sb, So, qX, qU, lb, ub, lo, hi):
+    """The sparse QP's ``q, l, u`` in the condensed problem's order: the linear terms ``qX``
+    ``(nV, N, 6)``, ``qU`` ``(nV, N, 2)``, the input box ``lb, ub`` (variable order) and the soft
+    rows' bounds ``lo, hi`` (row order of :func:`soft_rows`), overwritten."""
+    nV, N, nO = X.shape[0], X.shape[1], So.shape[2]
+    off = nV * N * 3
+    for b in range(nV):
+        for k in range(N):
+            for r in range(NX):
+                qX[b, k, r] = q[X[b, k, r]]
+            for c in range(NU):
+                i = U[b, k, c]
+                qU[b, k, c] = q[i]
+                lb[(b * N + k) * NU + c] = l[i]
+                ub[(b * N + k) * NU + c] = u[i]
+            for c in range(3):
+                lo[(b * N + k) * 3 + c] = l[Sb[b, k, c]]
+                hi[(b * N + k) * 3 + c] = u[Sb[b, k, c]]
+            for o in range(nO):
+                lo[off + (b * N + k) * nO + o] = l[So[b, k, o]]
+                hi[off + (b * N + k) * nO + o] = u[So[b, k, o]]
+
+
+@nb.njit(cache=True, nogil=True)
+def expand(G, w, nrm, lo, hi, X, U, Sb, So, dx, v, z):
+    """From the condensed solution ``w``: the predicted states ``dx``, every soft row's value
+    ``v`` and the sparse QP's variables ``z`` (inputs, states, and the slacks the violations of
+    the soft rows), overwritten."""
+    predicted_states(G, w, dx)
+    nV, N, nO = X.shape[0], X.shape[1], So.shape[2]
+    off = nV * N * 3
+    for b in range(nV):
+        for k in range(N):
+            for r in range(NX):
+                z[X[b, k, r]] = dx[b, k, r]
+            for c in range(NU):
+                z[U[b, k, c]] = w[(b * N + k) * NU + c]
+            for c in range(3):
+                i = (b * N + k) * 3 + c
+                x = dx[b, k, 3 + c]
+                v[i] = x
+                z[Sb[b, k, c]] = x - min(max(x, lo[i]), hi[i])
+            for o in range(nO):
+                i = off + (b * N + k) * nO + o
+                x = nrm[b, k, o, 0] * dx[b, k, 0] + nrm[b, k, o, 1] * dx[b, k, 1]
+                v[i] = x
+                z[So[b, k, o]] = max(0.0, lo[i] - x) if np.isfinite(lo[i]) else 0.0
+
+
 class _Info:
     """What :meth:`CondensedQP.solve` reports (the fields of OSQP's info the controller reads)."""
 
@@ -224,9 +274,11 @@ class CondensedQP:
         self.H, self.f = np.zeros((self.nw, self.nw)), np.zeros(self.nw)
         self.G = np.zeros((nV, N, N, NX, NU))
         self._dx = np.zeros((nV, N, NX))
+        self._v = np.zeros(self.nsoft)
+        self._qX, self._qU = np.zeros((nV, N, NX)), np.zeros((nV, N, NU))
+        self._lb, self._ub = np.zeros(self.nw), np.zeros(self.nw)
+        self._lo, self._hi = np.zeros(self.nsoft), np.zeros(self.nsoft)
         self._rows = np.zeros((self.nsoft, self.nw))
-        self._Uf, self._Xf = self.U.ravel(), self.X.ravel()
-        self._Sbf, self._Sof = self.Sb.ravel(), self.So.ravel()
         self.max_rounds, self.tol = int(max_rounds), float(tol)
         self._box = None  # DAQP workspace of the box-only problem, set up at the first solve
         self._active = np.zeros(0, np.int64)  # soft rows that bound at the last step
@@ -240,7 +292,10 @@ class CondensedQP:
         Phi0, Psi0 = np.zeros((nV, N, NX, NX)), np.zeros((nV, N, NX, NU))
         condense(Phi0, Psi0, self.W, self.PU, np.zeros((nV, N, NX)), np.zeros((nV, N, NU)), self.H, self.f, self.G)
         soft_rows(self.G, np.zeros((nV, N, nO, 2)), self._rows)
-        predicted_states(self.G, self.f, self._dx)
+        z = np.zeros(self.nz)
+        gather(z, z, z, self.X, self.U, self.Sb, self.So, self._qX, self._qU, self._lb, self._ub, self._lo, self._hi)
+        expand(self.G, self.f, np.zeros((nV, N, nO, 2)), self._lo, self._hi, self.X, self.U, self.Sb, self.So,
+               self._dx, self._v, z)
         self.statuses = Counter()
         self.update_ok = True
         self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
@@ -254,23 +309,9 @@ class CondensedQP:
     def update(self, q, l, u, _Ax=None, finite: bool = False):
         """The step's linear cost and bounds (the sparse QP's ``q, l, u``): condensed here."""
         t0 = time.perf_counter()
-        self._q, self._l, self._u = q, l, u
-        condense(self._Phi, self._Psi, self.W, self.PU, np.ascontiguousarray(q[self.X]),
-                 np.ascontiguousarray(q[self.U]), self.H, self.f, self.G)
-        self._lb, self._ub = l[self._Uf], u[self._Uf]
-        lo = np.concatenate([l[self._Sbf], l[self._Sof]])
-        hi = np.concatenate([u[self._Sbf], u[self._Sof]])
-        self._lo, self._hi = lo, hi
+        gather(q, l, u, self.X, self.U, self.Sb, self.So, self._qX, self._qU, self._lb, self._ub, self._lo, self._hi)
+        condense(self._Phi, self._Psi, self.W, self.PU, self._qX, self._qU, self.H, self.f, self.G)
         self._update_time = time.perf_counter() - t0
-
-    def _values(self, w):
-        """Every soft row's value at inputs ``w``, and the predicted states."""
-        predicted_states(self.G, w, self._dx)
-        vel = self._dx[..., 3:].ravel()
-        if not self.nO:
-            return vel
-        obs = np.einsum("bkoc,bkc->bko", self._nrm, self._dx[..., :2]).ravel()
-        return np.concatenate([vel, obs])
 
     def _solve_rows(self, rows):
         """DAQP on the box plus the soft ``rows`` (explicit slacks): ``(w, iterations, flag)``."""
@@ -311,14 +352,18 @@ class CondensedQP:
             rounds += 1
             if flag not in DAQP_SOLVED:
                 break
-            v = self._values(w)
-            new = np.setdiff1d(np.flatnonzero((v < self._lo - self.tol) | (v > self._hi + self.tol)), rows)
+            z = np.empty(self.nz)
+            expand(self.G, w, self._nrm, self._lo, self._hi, self.X, self.U, self.Sb, self.So, self._dx, self._v, z)
+            v = self._v
+            bad = (v < self._lo - self.tol) | (v > self._hi + self.tol)
+            bad[rows] = False  # the rows in the problem hold by construction (soft, with their slack)
+            new = np.flatnonzero(bad)
             if new.size == 0:
                 break
             if rounds >= self.max_rounds:
                 exceeded = True
                 break
-            rows = np.union1d(rows, new)
+            rows = np.sort(np.concatenate([rows, new]))
         solved = flag in DAQP_SOLVED and not exceeded
         if solved:
             status = "solved"
@@ -330,16 +375,8 @@ class CondensedQP:
             status = "row_rounds_exceeded" if exceeded else DAQP_STATUS.get(int(flag), f"daqp_exitflag_{int(flag)}")
             self._active = np.zeros(0, np.int64)
         self.last_rows = int(rows.size)
-        z = np.zeros(self.nz)
-        z[self._Uf] = w
-        z[self._Xf] = self._dx.ravel()
-        vel = self._dx[..., 3:].ravel()
-        nb = vel.size
-        z[self._Sbf] = vel - np.minimum(np.maximum(vel, self._lo[:nb]), self._hi[:nb])  # the violations
-        if self.nO:
-            obs = np.einsum("bkoc,bkc->bko", self._nrm, self._dx[..., :2]).ravel()
-            lo_o = self._lo[nb:]
-            z[self._Sof] = np.where(np.isfinite(lo_o), np.maximum(0.0, lo_o - obs), 0.0)
+        if not solved:
+            z = np.zeros(self.nz)
         self.last_iters, self.last_time = int(iters), time.perf_counter() - t0
         self.last_stage, self.last_polished = 0, False
         self.statuses[status] += 1
