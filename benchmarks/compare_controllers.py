@@ -310,6 +310,7 @@ def _summary(runs):
                                               for t, inf in solved])
         it = [inf["iters"] for _, inf in solved]
         out["osqp_iters"] = {"median": float(np.median(it)), "p99": float(np.percentile(it, 99))}
+        out["qp_solvers"] = sorted({inf.get("qp_solver", "osqp") for _, inf in solved})
     passed = [(t, inf) for t, inf in zip(st, infos) if "t_pass_ms" in inf]
     if passed:  # the reach-set step: its compiled pass, its second step where it ran, the rest
         second = [inf["t_second_ms"] for _, inf in passed if "t_second_ms" in inf]
@@ -451,7 +452,7 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
           + f", warm (compile + first load: LQ {warm['lqmpc']:.1f} s, RS {warm['reachset']:.1f} s); "
           f"load average {load0[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'n':>4}{'obst':>5}{'steps':>7}{'LQ med':>9}{'LQ p99':>9}{'LQ max':>9}{'QP med':>10}{'RS med':>9}"
-          f"{'RS p99':>9}{'RS max':>9}{'RS/LQ':>8}")
+          f"{'RS p99':>9}{'RS max':>9}{'RS/LQ':>8}  LQ MPC's QP solver")
     obst_runs = {}
     for n in ns:
         dur, repeats = plans[n]
@@ -469,13 +470,14 @@ def _speed_rows(makers, rs_noupd, ns, plans, out):
                 out["speed"][n] = row
             osqp = a["phases"]["t_osqp_ms"]["median_ms"]
             print(f"{n:>4}{'yes' if obstacle else 'no':>5}{b['steps']:>7d}{a['median_ms']:>9.3f}{a['p99_ms']:>9.3f}{a['max_ms']:>9.3f}"
-                  f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}")
+                  f"{osqp:>10.3f}{b['median_ms']:>9.3f}{b['p99_ms']:>9.3f}{b['max_ms']:>9.3f}{ratio:>8.3f}  "
+                  + "+".join(a.get("qp_solvers", ())))
     out["speed_obstacle"] = obst_runs
     from reachmpc.lqmpc.controller import LQMPC
 
     lq_opts = dict(getattr(makers["lqmpc"], "options", ()))
     out["speed_machine"] = {"cpus": os.cpu_count(), "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-                            "lq_qp_solver": lq_opts.get("solver", LQMPC().solver),
+                            "lq_qp_solver": lq_opts.get("solver", LQMPC().solver),  # per row: lqmpc.qp_solvers
                             "repeats": {n: r for n, (_, r) in plans.items()},
                             "duration_s": {n: d for n, (d, _) in plans.items()},
                             "wall_s": time.perf_counter() - t_start, "reference": ref}

@@ -140,7 +140,7 @@ def test_lazy_rows_give_the_same_optimum_from_any_starting_set():
     tri = load_scenario(scenario_path("triangle_obstacle"))
     t = 60.0
     xr, _ = tri.reference_at(t)
-    c = LQMPC()
+    c = LQMPC(solver="daqp")
     c.reset(Setup.for_vehicle(tri, 0))
     c.step(t, np.asarray(xr[0], float) + np.array([0.0, 0.3, 0.0, 1.0, 0.0, 0.0]), [], tri.visible_obstacles(t))
     qp = c.qp
@@ -157,7 +157,7 @@ def test_lazy_rows_give_the_same_optimum_from_any_starting_set():
 
 @pytest.mark.parametrize("scenario,noise", [("side_by_side", (0.0, 0.25)), ("triangle_obstacle", (0.0, 0.1))])
 def test_daqp_closed_loop_equals_osqp_within_its_tolerance(scenario, noise):
-    """The default (condensed QP, DAQP) against OSQP on the sparse QP (1e-4) on a fixed seed:
+    """The condensed QP solved by DAQP against OSQP on the sparse QP (1e-4) on a fixed seed:
     the trajectories agree to well below the formation scale and the metrics to 0.1 %."""
     from test_lqmpc import assert_closed_loops_agree
 
@@ -165,7 +165,24 @@ def test_daqp_closed_loop_equals_osqp_within_its_tolerance(scenario, noise):
     from reachmpc.sim.simulate import simulate
 
     sc = load_scenario(scenario_path(scenario)).with_(duration=50.0, noise=NoiseSection(*noise))
-    assert_closed_loops_agree(simulate(sc, lambda i: LQMPC(), seed=3), simulate(sc, lambda i: LQMPC(solver="osqp"), seed=3))
+    assert_closed_loops_agree(simulate(sc, lambda i: LQMPC(solver="daqp"), seed=3),
+                              simulate(sc, lambda i: LQMPC(solver="osqp"), seed=3))
+
+
+def test_auto_takes_daqp_for_a_pair_and_osqp_for_three_blocks():
+    from reachmpc.lqmpc.condensed import CondensedQP
+    from reachmpc.lqmpc.controller import CONDENSED_MAX_VARIABLES
+    from reachmpc.lqmpc.qp import SparseQP
+
+    for name, solver, cls in (("side_by_side", "daqp", CondensedQP), ("triangle_obstacle", "osqp", SparseQP)):
+        sc = load_scenario(scenario_path(name))
+        c = LQMPC()
+        c.reset(Setup.for_vehicle(sc, 0))
+        assert (c.nV * c.N * 2 <= CONDENSED_MAX_VARIABLES) == (solver == "daqp")
+        assert c.qp_solver == solver and isinstance(c.qp, cls)
+    c = LQMPC(solver="daqp")  # forced
+    c.reset(Setup.for_vehicle(sc, 0))
+    assert c.qp_solver == "daqp" and isinstance(c.qp, CondensedQP)
 
 
 def test_solver_option_and_sparse_only_introspection_are_checked():

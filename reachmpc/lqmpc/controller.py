@@ -89,6 +89,14 @@ except ImportError:  # pragma: no cover - NumPy 1.26
     from numpy.core.umath import clip as _clip
 
 
+#: The most condensed inputs (``blocks x N_p x 2``) for which ``solver="auto"`` takes DAQP: its
+#: refactorisation of the dense Hessian at each step took 0.06 / 0.36 / 1.2 ms at 40 / 80 / 120
+#: inputs on the 2-core dev box (session 21), while OSQP's sparse solve grows about linearly in
+#: the blocks; the pair (80) is faster with DAQP, three blocks (120) with OSQP (docs/lqmpc.md,
+#: "Solver choice").
+CONDENSED_MAX_VARIABLES = 80
+
+
 class LQMPC(Controller):
     """Decentralised LQ MPC of seed section 2.3 (see the module docstring).
 
@@ -131,12 +139,15 @@ class LQMPC(Controller):
         The QP's equilibration: OSQP's Ruiz passes computed once at setup on the reference
         linearisation and kept (default; :mod:`reachmpc.lqmpc.qp`, "Equilibration"), or OSQP's
         own, recomputed at every matrix update (the path before).
-    solver : {"osqp", "daqp"}
-        The QP's solver: OSQP on the sparse QP (default; :class:`reachmpc.lqmpc.qp.SparseQP`,
-        with the settings, equilibration, warm start and polish above), or the same QP condensed
-        onto the inputs and solved exactly by DAQP's dual active-set method, the soft rows
-        added lazily (:class:`reachmpc.lqmpc.condensed.CondensedQP`; ``osqp_settings``,
-        ``warm_start``, ``polish`` and ``scaling`` do not apply). docs/lqmpc.md, "Solver choice".
+    solver : {"auto", "osqp", "daqp"}
+        The QP's solver: OSQP on the sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`, with the
+        settings, equilibration, warm start and polish above), or the same QP condensed onto the
+        inputs and solved exactly by DAQP's dual active-set method, the soft rows added lazily
+        (:class:`reachmpc.lqmpc.condensed.CondensedQP`; ``osqp_settings``, ``warm_start``,
+        ``polish`` and ``scaling`` do not apply). ``"auto"`` (default): DAQP while the condensed
+        QP has at most :data:`CONDENSED_MAX_VARIABLES` inputs (a pair at ``N_p = 20``), OSQP
+        above, where DAQP's dense factorisation grows with their cube; the choice is
+        :attr:`qp_solver` after ``reset``. docs/lqmpc.md, "Solver choice".
     sqp_iterations : int
         Linearise-solve passes per step (steps 4-6). 1 (default): the seed's one linearisation
         along the nominal per step (sec. 2.3). ``n > 1``: each further pass re-linearises (2.4)
@@ -151,7 +162,7 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="daqp"):
+                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="auto"):
         if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
             raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.sqp_iterations = int(sqp_iterations)
@@ -181,8 +192,8 @@ class LQMPC(Controller):
             raise ValueError(f"polish must be 'obstacles', 'always' or 'never', got {polish!r}")
         if scaling not in ("once", "osqp"):
             raise ValueError(f"scaling must be 'once' or 'osqp', got {scaling!r}")
-        if solver not in ("osqp", "daqp"):
-            raise ValueError(f"solver must be 'osqp' or 'daqp', got {solver!r}")
+        if solver not in ("auto", "osqp", "daqp"):
+            raise ValueError(f"solver must be 'auto', 'osqp' or 'daqp', got {solver!r}")
         self.solver = solver
         self.scaling = scaling
         self.rollout, self.warm_start, self.polish = rollout, warm_start, polish
@@ -271,10 +282,13 @@ class LQMPC(Controller):
 
     def _build_qp(self):
         """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
-        linearisation, or its condensed form (``solver="daqp"``); the index arrays ``X, U, Sb,
+        linearisation, or its condensed form (``qp_solver == "daqp"``); the index arrays ``X, U, Sb,
         So`` locate the variables of the sparse layout either way."""
         sc = self.sc
-        if self.solver == "daqp":
+        auto = "daqp" if self.nV * self.N * NU <= CONDENSED_MAX_VARIABLES else "osqp"
+        #: the QP solver in use: ``solver``, or what ``"auto"`` chose for this vehicle's QP
+        self.qp_solver = auto if self.solver == "auto" else self.solver
+        if self.qp_solver == "daqp":
             self.qp = CondensedQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
                                   self.w_slack, self.w_obs)
             self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
@@ -418,7 +432,7 @@ class LQMPC(Controller):
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
         self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm), finite=self._finite_bounds)
         z0 = y0 = None
-        if self.warm_start == "shifted" and self._z is not None and self.solver == "osqp":
+        if self.warm_start == "shifted" and self._z is not None and self.qp_solver == "osqp":
             # the previous solution shifted by `since` periods: duals and slacks shifted, the
             # primal states and inputs at the nominal (dz = 0), which is the shifted plan rolled
             # from the current state (docs/lqmpc.md, "Solver settings")
@@ -452,6 +466,7 @@ class LQMPC(Controller):
                                             else str(inf.status)).replace(" ", "_")
         kkt_ok = self.qp.update_ok
         return fallback, {"status": inf.status if kkt_ok else KKT_FAILED, "iters": self.qp.last_iters,
+                          "qp_solver": self.qp_solver,
                           "t_osqp_ms": 1e3 * self.qp.last_time, "polished": self.qp.last_polished,
                           "osqp_stage": self.qp.last_stage,
                           "t_osqp_update_ms": 1e3 * inf.update_time,
@@ -554,9 +569,9 @@ class LQMPC(Controller):
     # ---------------------------------------------------------------------------------------
 
     def _sparse_only(self, what):
-        if self.solver != "osqp":
-            raise ValueError(f"{what}: the sparse QP is OSQP's (solver='osqp'); with solver='daqp' "
-                             "see LQMPC.qp.condensed()")
+        if self.qp_solver != "osqp":
+            raise ValueError(f"{what}: the sparse QP is OSQP's (solver='osqp'); this vehicle's QP is solved by "
+                             "DAQP (solver='daqp' or 'auto' on a small QP): see LQMPC.qp.condensed()")
 
     def qp_dual(self):
         """OSQP's dual solution ``y`` of the last QP (rows of :meth:`qp_data`'s ``A``; ``y > 0``
