@@ -169,7 +169,7 @@ def test_daqp_closed_loop_equals_osqp_within_its_tolerance(scenario, noise):
                               simulate(sc, lambda i: LQMPC(solver="osqp"), seed=3))
 
 
-def test_auto_takes_daqp_for_a_pair_and_osqp_for_three_blocks():
+def test_auto_takes_daqp_for_a_pair_and_osqp_for_three_blocks_but_with_an_obstacle_in_view():
     from reachmpc.lqmpc.condensed import CondensedQP
     from reachmpc.lqmpc.controller import CONDENSED_MAX_VARIABLES
     from reachmpc.lqmpc.qp import SparseQP
@@ -180,6 +180,13 @@ def test_auto_takes_daqp_for_a_pair_and_osqp_for_three_blocks():
         c.reset(Setup.for_vehicle(sc, 0))
         assert (c.nV * c.N * 2 <= CONDENSED_MAX_VARIABLES) == (solver == "daqp")
         assert c.qp_solver == solver and isinstance(c.qp, cls)
+    # the triangle (three blocks) with its obstacle in view: DAQP for that step, OSQP after it
+    t = 60.0
+    xr, _ = sc.reference_at(t)
+    d = c.step(t, np.asarray(xr[0], float), [], sc.visible_obstacles(t))
+    assert d.fallback is None and d.info["qp_solver"] == "daqp" and isinstance(c.qp, CondensedQP)
+    d = c.step(t + 0.5, np.asarray(sc.reference_at(t + 0.5)[0][0], float), [], ())
+    assert d.fallback is None and d.info["qp_solver"] == "daqp"  # the obstacle stays in view once seen
     c = LQMPC(solver="daqp")  # forced
     c.reset(Setup.for_vehicle(sc, 0))
     assert c.qp_solver == "daqp" and isinstance(c.qp, CondensedQP)

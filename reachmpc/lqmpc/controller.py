@@ -64,6 +64,7 @@ from __future__ import annotations
 import math
 import numbers
 import time
+from collections import Counter
 
 import numpy as np
 import osqp
@@ -95,6 +96,11 @@ except ImportError:  # pragma: no cover - NumPy 1.26
 #: the blocks; the pair (80) is faster with DAQP, three blocks (120) with OSQP (docs/lqmpc.md,
 #: "Solver choice").
 CONDENSED_MAX_VARIABLES = 80
+#: ... and up to which ``"auto"`` takes DAQP while an obstacle is in view (OSQP otherwise): with an
+#: obstacle OSQP's ADMM needs tens to hundreds of iterations and a polish, and at 120 inputs (three
+#: blocks) DAQP's step had the lower median and a tail 4-10x shorter (p99 17.5 against 100 ms,
+#: n = 5 line abreast, session 21).
+CONDENSED_MAX_VARIABLES_OBSTACLE = 160
 
 
 class LQMPC(Controller):
@@ -146,8 +152,10 @@ class LQMPC(Controller):
         (:class:`reachmpc.lqmpc.condensed.CondensedQP`; ``osqp_settings``, ``warm_start``,
         ``polish`` and ``scaling`` do not apply). ``"auto"`` (default): DAQP while the condensed
         QP has at most :data:`CONDENSED_MAX_VARIABLES` inputs (a pair at ``N_p = 20``), OSQP
-        above, where DAQP's dense factorisation grows with their cube; the choice is
-        :attr:`qp_solver` after ``reset``. docs/lqmpc.md, "Solver choice".
+        above, where DAQP's dense factorisation grows with their cube, except while an obstacle
+        is in view and the QP has at most :data:`CONDENSED_MAX_VARIABLES_OBSTACLE` inputs (then
+        DAQP again); the solver of the last step is :attr:`qp_solver`. docs/lqmpc.md, "Solver
+        choice".
     sqp_iterations : int
         Linearise-solve passes per step (steps 4-6). 1 (default): the seed's one linearisation
         along the nominal per step (sec. 2.3). ``n > 1``: each further pass re-linearises (2.4)
@@ -263,8 +271,11 @@ class LQMPC(Controller):
 
     @property
     def osqp_statuses(self):
-        """OSQP status -> solves so far (and ``"kkt_not_quasidefinite"`` -> refused matrix updates)."""
-        return self.qp.statuses
+        """QP status -> solves so far, over the vehicle's QP solvers (OSQP's status strings, DAQP's
+        ``"solved"`` and its failures, ``"kkt_not_quasidefinite"`` -> matrix updates OSQP refused)."""
+        if len(self._qps) == 1:
+            return self.qp.statuses
+        return sum((qp.statuses for qp in self._qps.values()), Counter())
 
     def _cover_reference(self, m):
         """Make ``xref, tref, dref`` cover grid steps ``0 .. m + N + 1`` (issue 14 item 8)."""
@@ -281,21 +292,30 @@ class LQMPC(Controller):
                       else np.zeros((0, M, 2)))
 
     def _build_qp(self):
-        """The sparse QP (:class:`reachmpc.lqmpc.qp.SparseQP`), set up on the reference
-        linearisation, or its condensed form (``qp_solver == "daqp"``); the index arrays ``X, U, Sb,
-        So`` locate the variables of the sparse layout either way."""
+        """The QP solver(s) of this vehicle's QP (``solver``, module docstring): the sparse QP
+        (:class:`reachmpc.lqmpc.qp.SparseQP`, set up on the reference linearisation) and/or its
+        condensed form (:class:`reachmpc.lqmpc.condensed.CondensedQP`); the index arrays ``X, U,
+        Sb, So`` locate the variables of the sparse layout either way."""
         sc = self.sc
-        auto = "daqp" if self.nV * self.N * NU <= CONDENSED_MAX_VARIABLES else "osqp"
-        #: the QP solver in use: ``solver``, or what ``"auto"`` chose for this vehicle's QP
-        self.qp_solver = auto if self.solver == "auto" else self.solver
-        if self.qp_solver == "daqp":
-            self.qp = CondensedQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
-                                  self.w_slack, self.w_obs)
-            self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
-            return
-        Phi, Psi = self._linearise_reference(0)
-        self.qp = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
-                           self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings, prescale=self.scaling == "once")
+        nw = self.nV * self.N * NU
+        if self.solver == "auto":
+            kinds = ("daqp",) if nw <= CONDENSED_MAX_VARIABLES else \
+                ("osqp", "daqp") if self.nO and nw <= CONDENSED_MAX_VARIABLES_OBSTACLE else ("osqp",)
+        else:
+            kinds = (self.solver,)
+        self._qps = {}
+        for kind in kinds:
+            if kind == "daqp":
+                self._qps[kind] = CondensedQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R,
+                                              sc.form.weight, self.w_slack, self.w_obs)
+            else:
+                Phi, Psi = self._linearise_reference(0)
+                self._qps[kind] = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+                                           self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings,
+                                           prescale=self.scaling == "once")
+        #: the QP solver of the last step (before the first: of a step without an obstacle in view)
+        self.qp_solver = kinds[0]
+        self.qp = self._qps[kinds[0]]
         self.nz, self.X, self.U, self.Sb, self.So = self.qp.nz, self.qp.X, self.qp.U, self.qp.Sb, self.qp.So
 
     def _linearise_reference(self, m):
@@ -430,6 +450,10 @@ class LQMPC(Controller):
         xbar, tau_nom, Phi, Psi = roll(x0, target, tau_shift, self.K_T, p, self.current, self.T, **extra)
         t1 = time.perf_counter()
         q, l, u, nrm = self._vectors(t, m, xbar, tau_nom)
+        live = any(ob is not None for ob in self.obstacles)
+        # "auto" with two solvers: DAQP while an obstacle is in view, OSQP otherwise (docs/lqmpc.md)
+        self.qp_solver = "daqp" if (live and "daqp" in self._qps) or "osqp" not in self._qps else "osqp"
+        self.qp = self._qps[self.qp_solver]
         self.qp.update(q, l, u, self.qp.write_A(Phi, Psi, nrm), finite=self._finite_bounds)
         z0 = y0 = None
         if self.warm_start == "shifted" and self._z is not None and self.qp_solver == "osqp":
@@ -441,7 +465,6 @@ class LQMPC(Controller):
         # with an obstacle in view: polished at once when the nominal is inside a half-plane (the
         # plain solve then takes hundreds of iterations), else after PLAIN_FIRST_ITERS plain ones
         # (docs/lqmpc.md, "The obstacle QP")
-        live = any(ob is not None for ob in self.obstacles)
         cuts = live and bool(np.any(l[self.So] > 0.0))
         polish = self.polish == "always" or (self.polish == "obstacles" and live)
         first = 0 if (cuts or self.polish == "always") else PLAIN_FIRST_ITERS
