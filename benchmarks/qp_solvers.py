@@ -22,6 +22,12 @@ solves each again:
 
 Peers that are not installed are skipped with a note (``pip install ".[bench]"``).
 
+The ``closed loop`` section then flies whole missions with the LQ MPC under each ``solver``
+option (``osqp``, ``auto``, the default, and ``daqp`` where auto mixes the two): the same
+scenario and seed, C of (2.3), the largest position difference from the OSQP run and the
+per-vehicle step time; the three missions above (the sine also without noise), the triangle +
+obstacle and the thrust saturation mission (docs/lqmpc.md, "In the closed loop").
+
     python benchmarks/qp_solvers.py [--quick] [--json out.json]
 """
 
@@ -84,6 +90,39 @@ def missions(quick: bool) -> dict:
     dur = 15.0 if quick else 60.0
     sine = Cell("ideal", (0.0, 0.25)).scenario(load_scenario(scenario_path("side_by_side")), dur)
     return {"sine (0, 0.25)": sine, "line": speed_scenario(2, dur), "line + obstacle": speed_scenario(2, dur, obstacle=True)}
+
+
+def closed_loop_missions(quick: bool) -> dict:
+    """The closed-loop section's missions: the sine with and without noise (Table 2.1's pair),
+    the speed section's line with and without the obstacle, triangle + obstacle (three blocks per
+    vehicle: ``solver="auto"`` mixes OSQP and DAQP there) and the saturation mission."""
+    from compare_controllers import speed_scenario
+
+    base = load_scenario(scenario_path("side_by_side"))
+    long, short = (20.0, 15.0) if quick else (100.0, 40.0)
+    tri = load_scenario(scenario_path("triangle_obstacle"))
+    return {"sine (0, 0.25)": Cell("ideal", (0.0, 0.25)).scenario(base, long),
+            "sine, no noise": Cell("ideal", (0.0, 0.0)).scenario(base, long),
+            "line": speed_scenario(2, short), "line + obstacle": speed_scenario(2, short, obstacle=True),
+            "triangle + obstacle": tri.with_(duration=60.0) if quick else tri,
+            "saturation": load_scenario(scenario_path("saturation")).with_(duration=short if quick else 60.0)}
+
+
+def closed_loop(sc, seed: int = 1) -> dict:
+    """One mission flown by the LQ MPC under each ``solver`` option: C, the QP solvers used, step
+    times (ms, every step but the first) and the largest position difference from OSQP's run."""
+    from reachmpc.sim.metrics import metrics
+
+    out, xs = {}, {}
+    for solver in ("osqp", "auto", "daqp") if sc.n > 2 else ("osqp", "auto"):
+        res = simulate(sc, [LQMPC(solver=solver) for _ in range(sc.n)], seed=seed)
+        st = res.step_times[1:].ravel() * 1e3
+        out[solver] = {"C": float(metrics(res)["C"]), **_stats(st),
+                       "qp_solvers": sorted({i.get("qp_solver", "-") for row in res.infos[1:] for i in row})}
+        xs[solver] = res.x[..., :2]
+        if solver != "osqp":
+            out[solver]["max_dx_vs_osqp_m"] = float(np.max(np.abs(xs[solver] - xs["osqp"])))
+    return out
 
 
 def pieces(qp: dict, blocks) -> dict:
@@ -300,6 +339,15 @@ def main(argv=None) -> int:
                   + ("" if r["all_solved"] else "  (not all solved)"))
     for p, why in missing.items():
         print(f"{p}: skipped, {why}")
+    res["closed_loop"] = {name: closed_loop(sc) for name, sc in closed_loop_missions(args.quick).items()}
+    print("\nclosed loop, LQ MPC per solver option (seed 1): C; per-vehicle step ms median / p99 / max; "
+          "max |dx| from OSQP's run [m]")
+    print(f"  {'mission':<22}{'solver':<7}{'C':>12}{'median':>9}{'p99':>8}{'max':>8}{'max |dx|':>10}  QP solvers")
+    for name, per in res["closed_loop"].items():
+        for solver, r in per.items():
+            dx = f"{r['max_dx_vs_osqp_m']:>10.1e}" if "max_dx_vs_osqp_m" in r else f"{'':>10}"
+            print(f"  {name:<22}{solver:<7}{r['C']:>12.3f}{r['median_ms']:>9.3f}{r['p99_ms']:>8.2f}"
+                  f"{r['max_ms']:>8.2f}{dx}  {'+'.join(r['qp_solvers'])}")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     return 0

@@ -192,6 +192,25 @@ def test_auto_takes_daqp_for_a_pair_and_osqp_for_three_blocks_but_with_an_obstac
     assert c.qp_solver == "daqp" and isinstance(c.qp, CondensedQP)
 
 
+def test_auto_with_an_obstacle_keeps_daqp_up_to_five_blocks_and_only_osqp_beyond():
+    """The obstacle rule's size limit (CONDENSED_MAX_VARIABLES_OBSTACLE): the centre vehicle of a
+    line abreast with two neighbours each side (five blocks, 200 inputs) keeps both solvers, with
+    three each side (seven blocks, 280 inputs) only OSQP; without an obstacle both only OSQP."""
+    from reachmpc.lqmpc.controller import CONDENSED_MAX_VARIABLES_OBSTACLE
+    from reachmpc.mission.reference import Formation
+    from reachmpc.mission.scenario import FormationSection
+
+    tri = load_scenario(scenario_path("triangle_obstacle"))
+    for n, k, kinds in ((5, 2, {"osqp", "daqp"}), (7, 3, {"osqp"})):
+        line = Formation.line_abreast(n, spacing=10.0, neighbours=k)
+        for obstacles, want in ((tri.obstacles, kinds), ((), {"osqp"})):
+            sc = tri.with_(formation=FormationSection(offsets=line.offsets, edges=line.edges), obstacles=obstacles)
+            c = LQMPC()
+            c.reset(Setup.for_vehicle(sc, n // 2))
+            assert c.nV == 2 * k + 1 and set(c._qps) == want, (n, k, obstacles)
+            assert (c.nV * c.N * 2 <= CONDENSED_MAX_VARIABLES_OBSTACLE) == ("daqp" in kinds)
+
+
 def test_solver_option_and_sparse_only_introspection_are_checked():
     with pytest.raises(ValueError, match="solver"):
         LQMPC(solver="cvxopt")

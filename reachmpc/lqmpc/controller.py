@@ -99,8 +99,9 @@ CONDENSED_MAX_VARIABLES = 80
 #: ... and up to which ``"auto"`` takes DAQP while an obstacle is in view (OSQP otherwise): with an
 #: obstacle OSQP's ADMM needs tens to hundreds of iterations and a polish, and at 120 inputs (three
 #: blocks) DAQP's step had the lower median and a tail 4-10x shorter (p99 17.5 against 100 ms,
-#: n = 5 line abreast, session 21).
-CONDENSED_MAX_VARIABLES_OBSTACLE = 160
+#: n = 5 line abreast, session 21); 200 (five blocks: two neighbours each side) since session 22,
+#: where the centre vehicle's OSQP steps reached 96-116 ms against DAQP's 11 (docs/lqmpc.md).
+CONDENSED_MAX_VARIABLES_OBSTACLE = 200
 
 
 class LQMPC(Controller):
