@@ -504,6 +504,17 @@ def _p99_split(rows) -> str:
             f"{rs['p99_first_vehicle_ms']:.3f} ms; the others {rs['p99_other_vehicles_ms']:.3f} ms)")
 
 
+def _flat_note(sp, ns) -> str:
+    """The flatness beside the first n whose vehicles have the neighbour count of the largest n
+    (a pair's vehicles have one neighbour; from n = 5 on the inner ones have all four of the line's
+    two each side), so the reader sees how much of the growth is the neighbours' messages."""
+    k = next((n for n in ns if n >= 5), None)
+    if k is None or k in (ns[0], ns[-1]):
+        return ""
+    return (f" (n = {ns[-1]} against n = {k}, the first with four-neighbour vehicles: "
+            f"{sp[ns[-1]]['reachset']['median_ms'] / sp[k]['reachset']['median_ms']:.2f}x)")
+
+
 def speed_goals(out, T, wall_s, quick):
     """Issue 10's speed goals, each with its figure (``met`` False where missed)."""
     sp, so = out["speed"], out["speed_obstacle"]
@@ -536,7 +547,7 @@ def speed_goals(out, T, wall_s, quick):
         (f"max controller step time below T = {T:g} s, every mission", shown and worst < 1e3 * T,
          f"{worst:.1f} ms ({covered})"),
         (f"reach-set per-vehicle time flat in n (n = {ns[-1]} within 1.5x of n = {ns[0]})", flat <= 1.5,
-         f"{flat:.2f}x"),
+         f"{flat:.2f}x" + _flat_note(sp, ns)),
     ]
     ups = [u for m in out["missions"].values() for r in m.values() if r is not None for u in r.get("local_updates", [])]
     late = [u for u in ups if not u.get("within_budget", True)]
