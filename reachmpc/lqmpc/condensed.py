@@ -11,8 +11,10 @@ Maciejowski, *Predictive Control with Constraints*, 2002, sec. 3.2; Rawlings, Ma
     min 0.5 dtau' H dtau + f' dtau,  H = Gamma' P_X Gamma + P_U,  f = Gamma' q_X + q_U,
 
 subject to the input box (simple bounds) and the velocity box and obstacle half-planes as *soft*
-rows of ``Gamma`` (the sparse QP's slacks with quadratic weights ``w_slack``, ``w_obs`` become
-DAQP's soft constraints with the same weights). For a pair with ``N_p = 20`` that is 80 variables
+rows of ``Gamma``: the sparse QP's slacks with quadratic weights ``w_slack``, ``w_obs``, added
+lazily as explicit slack variables where a solution violates them (:class:`CondensedQP`; DAQP's
+own soft constraints weigh a row's violation after normalising it, so they are not the same
+penalty). For a pair with ``N_p = 20`` that is 80 variables
 and 120 soft rows against the sparse form's 440 variables and rows. ``H`` and ``f`` are built by
 the backward recursion over the joint state of the blocks (the formation term couples them):
 
@@ -46,12 +48,12 @@ from reachmpc.vehicle.model import NU, NX
 DAQP_INF = 1e30
 #: DAQP exit flags that mean solved (1 optimal, 2 soft constraints violated at the optimum)
 DAQP_SOLVED = (1, 2)
-#: DAQP's exit flags by name (its documentation, "Exit flags")
 #: DAQP iterations per solve (each adds or drops one constraint of the working set; the LQ MPC's
-#: QPs need 1-30)
+#: QPs need 1-30, up to about 140 at five blocks with an obstacle)
 ITER_LIMIT = 2000
 #: the status value the controller reads as solved (OSQP's, so both QPs report alike)
 OSQP_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+#: DAQP's exit flags by name (its documentation, "Exit flags")
 DAQP_STATUS = {1: "solved", 2: "solved_soft_violated", -1: "infeasible", -2: "cycling", -3: "unbounded",
                -4: "iteration_limit", -5: "nonconvex", -6: "initial_working_set_overdetermined"}
 
@@ -292,6 +294,7 @@ class CondensedQP:
         Phi0, Psi0 = np.zeros((nV, N, NX, NX)), np.zeros((nV, N, NX, NU))
         condense(Phi0, Psi0, self.W, self.PU, np.zeros((nV, N, NX)), np.zeros((nV, N, NU)), self.H, self.f, self.G)
         soft_rows(self.G, np.zeros((nV, N, nO, 2)), self._rows)
+        self._rows_stale = True
         z = np.zeros(self.nz)
         gather(z, z, z, self.X, self.U, self.Sb, self.So, self._qX, self._qU, self._lb, self._ub, self._lo, self._hi)
         expand(self.G, self.f, np.zeros((nV, N, nO, 2)), self._lo, self._hi, self.X, self.U, self.Sb, self.So,
@@ -311,6 +314,7 @@ class CondensedQP:
         t0 = time.perf_counter()
         gather(q, l, u, self.X, self.U, self.Sb, self.So, self._qX, self._qU, self._lb, self._ub, self._lo, self._hi)
         condense(self._Phi, self._Psi, self.W, self.PU, self._qX, self._qU, self.H, self.f, self.G)
+        self._rows_stale = True  # the soft rows over the inputs: built when a solve first needs them
         self._update_time = time.perf_counter() - t0
 
     def _solve_rows(self, rows):
@@ -326,7 +330,9 @@ class CondensedQP:
             x, _, flag, info = self._box.solve()
             return x, info["iterations"], flag
         k = rows.size
-        soft_rows(self.G, self._nrm, self._rows)
+        if self._rows_stale:
+            soft_rows(self.G, self._nrm, self._rows)
+            self._rows_stale = False
         n = self.nw + k
         H = np.zeros((n, n))
         H[: self.nw, : self.nw] = self.H
