@@ -289,10 +289,11 @@ def main(argv=None) -> int:
                 f"{v}: median {per[v]['median_ms']:.2f}, p99 {per[v]['p99_ms']:.2f}, max {per[v]['max_ms']:.2f}"
                 for v in veh))
             ph = per["phases"]
+            qp = "+".join(per.get("qp_solvers", ["osqp"])).upper()
             print(f"           phases (median): rollout+ZOH {ph['t_linearise_ms']['median_ms']:.3f}, QP update "
                   f"{ph['t_update_ms']['median_ms']:.3f}, solve call {ph['t_solve_ms']['median_ms']:.3f} "
-                  f"(OSQP alone {ph['t_osqp_ms']['median_ms']:.3f}, its matrix update "
-                  f"{ph['t_osqp_update_ms']['median_ms']:.3f}); OSQP iterations median "
+                  f"({qp} alone {ph['t_osqp_ms']['median_ms']:.3f}, its matrix update "
+                  f"{ph['t_osqp_update_ms']['median_ms']:.3f}); {qp} iterations median "
                   f"{per['osqp_iters']['median']:.0f}, p99 {per['osqp_iters']['p99']:.0f}")
     print(f"total {time.perf_counter() - t0:.0f} s")
     if args.json:

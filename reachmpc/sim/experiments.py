@@ -680,8 +680,9 @@ def _stats(v):
 
 def step_time_benchmark(make, horizons=(10, 20, 40), duration: float = 60.0, seed: int = 0) -> dict:
     """Upper-layer step time (the whole :meth:`step`) of the pair, ideal channel, noise (0, 0.1),
-    per prediction horizon: per vehicle median / p99 / max (ms), the step's phases and OSQP's
-    iterations. Warm: one short run per horizon first (numba compilation, OSQP set-up), and the
+    per prediction horizon: per vehicle median / p99 / max (ms), the step's phases and the QP
+    solver's iterations (``osqp_iters``, the key kept: DAQP's where ``qp_solvers`` names it, i.e.
+    ``LQMPC(solver="auto")`` on a condensed QP of at most 80 inputs). Warm: one short run per horizon first (numba compilation, OSQP set-up), and the
     first step of the timed run (controller set-up) is reported apart as ``first_step_ms``."""
     base = load_scenario(scenario_path("side_by_side"))
     out = {}
@@ -696,6 +697,7 @@ def step_time_benchmark(make, horizons=(10, 20, 40), duration: float = 60.0, see
         per["phases"] = {k: _stats([inf[k] for inf in infos]) for k in PHASES}
         per["osqp_iters"] = {"median": float(np.median([inf["iters"] for inf in infos])),
                              "p99": float(np.percentile([inf["iters"] for inf in infos], 99))}
+        per["qp_solvers"] = sorted({inf.get("qp_solver", "osqp") for inf in infos})
         per["first_step_ms"] = float(res.step_times[0].max() * 1e3)
         out[int(N)] = per
     return out
