@@ -155,6 +155,30 @@ def test_lazy_rows_give_the_same_optimum_from_any_starting_set():
         np.testing.assert_allclose(z, sols[0], atol=1e-7)
 
 
+def test_rows_beyond_max_rounds_fail_the_qp_and_the_step_falls_back_to_the_shifted_plan():
+    """With the re-solves capped below what the QP needs (soft rows binding from an empty start),
+    the condensed QP reports ``row_rounds_exceeded`` instead of a wrong optimum, and the
+    controller falls back as for any unsolved QP: named reason, the shifted previous plan, finite
+    and inside the input box; the next solvable step solves again."""
+    tri = load_scenario(scenario_path("triangle_obstacle"))
+    t = 60.0
+    xr, _ = tri.reference_at(t)
+    c = LQMPC(solver="daqp")
+    c.reset(Setup.for_vehicle(tri, 0))
+    x = np.asarray(xr[0], float) + np.array([0.0, 0.3, 0.0, 1.0, 0.0, 0.0])
+    d = c.step(t, x, [], tri.visible_obstacles(t))
+    assert d.fallback is None
+    before = c.plan_tau.copy()
+    c.qp.max_rounds, c.qp._active = 1, np.zeros(0, np.int64)  # one box-only solve: violates soft rows
+    d = c.step(t + c.T, x, [], tri.visible_obstacles(t + c.T))
+    assert d.fallback == "qp_row_rounds_exceeded" and c.qp.statuses["row_rounds_exceeded"] == 1
+    np.testing.assert_array_equal(c.plan_tau[:, :-1], before[:, 1:])  # the previous plan, one period on
+    assert np.all(np.isfinite(d.tau)) and np.all(np.isfinite(c.plan_tau))
+    assert np.all(c.plan_tau >= c._lb - 1e-12) and np.all(c.plan_tau <= c._ub + 1e-12)
+    c.qp.max_rounds = 8
+    assert c.step(t + 2 * c.T, x, [], tri.visible_obstacles(t + 2 * c.T)).fallback is None
+
+
 @pytest.mark.parametrize("scenario,noise", [("side_by_side", (0.0, 0.25)), ("triangle_obstacle", (0.0, 0.1))])
 def test_daqp_closed_loop_equals_osqp_within_its_tolerance(scenario, noise):
     """The condensed QP solved by DAQP against OSQP on the sparse QP (1e-4) on a fixed seed:
