@@ -17,11 +17,42 @@ from reachmpc.reachset.tables import TableError
 
 
 def _controllers(name: str, scenario, **options):
-    """:func:`reachmpc.control.registry.make_controllers`, an unknown name being a user error."""
+    """:func:`reachmpc.control.registry.make_controllers`, an unknown name or a value the
+    controller refuses (its constructor's ``ValueError``) being a user error."""
     try:
         return make_controllers(name, scenario, **options)
     except UnknownController:
         raise ConfigError(f"--controller: unknown controller '{name}', choose one of {list(CONTROLLERS)}") from None
+    except (ValueError, TypeError) as exc:
+        if not options.keys() - {"table"}:
+            raise
+        raise ConfigError(f"--option: {name}: {str(exc).strip().splitlines()[0]}") from None
+
+
+def parse_options(pairs, controller: str) -> dict:
+    """``--option KEY=VALUE`` pairs as the controller's constructor keywords. ``VALUE`` is read as
+    a TOML value (``2``, ``1e3``, ``true``, ``[0.0, 1.4]``, ``"text"``), else taken as a bare
+    string (``solver=osqp``); a key the controller does not take is refused with its list."""
+    import tomllib
+
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"--controller: unknown controller '{controller}', choose one of {list(CONTROLLERS)}")
+    names = CONTROLLERS[controller].option_names()
+    out = {}
+    for pair in pairs or ():
+        key, eq, text = pair.partition("=")
+        key = key.strip()
+        if not eq or not key:
+            raise ConfigError(f"--option {pair!r}: expected KEY=VALUE (e.g. --option solver=osqp)")
+        if key not in names:
+            raise ConfigError(f"--option {key}: not an option of {controller}; its options: {', '.join(names)}")
+        if key in out:
+            raise ConfigError(f"--option {key}: given twice")
+        try:
+            out[key] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = text.strip()
+    return out
 
 
 def write_json_atomic(path, data) -> Path:
@@ -91,14 +122,17 @@ def cmd_simulate(args) -> int:
         raise ConfigError(f"--seed: must be an integer >= 0, got {args.seed}")
     _check_animate(args)
     out = _out_folder(args.out)
+    opts = parse_options(args.option, args.controller)
     sc = _resolve_scenario(args.scenario)
-    opts = {"table": args.table} if args.controller == "reachset" else {}
+    if args.controller == "reachset":
+        opts["table"] = args.table
     if args.controller == "reachset":
         prepare_table(args.table, sc, rebuild=args.rebuild, quiet=args.quiet, use_any_valid=True)
     res = simulate(sc, _controllers(args.controller, sc, **opts), seed=args.seed,
                    progress=False if args.quiet else f"simulate {sc.name} / {args.controller}")
     out = Path(args.out)
-    written = write_results(out, sc.name, {args.controller: res})  # issue 14 item 2: shared writer
+    user = {k: v for k, v in opts.items() if k != "table"}
+    written = write_results(out, sc.name, {args.controller: res}, options={args.controller: user})  # shared writer
     figs = _figures(args, {args.controller: res}, out, "trajectories", [f"{sc.name}: {args.controller}"])
     print(format_table({f"{sc.name} / {args.controller}": written["data"]["metrics"]}))
     print(format_run_facts(written["data"]["controllers"]))
@@ -294,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
                         f"table, as run does) if missing (default: {DEFAULT_TABLE})")
     s.add_argument("--out", required=True, help="output folder for metrics.json and trajectories.png")
     s.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
+    s.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="a constructor option of the controller, repeatable (e.g. --option solver=osqp for "
+                        "lqmpc, --option second_step=0 for reachset; VALUE read as TOML, else as text)")
     s.add_argument("--rebuild", action="store_true",
                    help="reachset: rebuild the default table into --table even if run did not build it")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

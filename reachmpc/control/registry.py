@@ -52,9 +52,24 @@ class ControllerFactory:
     def kwargs(self) -> dict:
         return dict(self.options)
 
+    @classmethod
+    def controller_class(cls) -> type:
+        """The controller class this factory builds (imported on first use)."""
+        raise NotImplementedError
+
+    @classmethod
+    def option_names(cls) -> tuple:
+        """The controller's constructor keywords: the options a factory may hold (the reach-set
+        MPC's table is the factory's own ``table``, not among them)."""
+        import inspect
+
+        sig = inspect.signature(cls.controller_class().__init__)
+        return tuple(n for n, p in list(sig.parameters.items())[1:]
+                     if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "table")
+
     def build(self):
         """One controller (a fresh instance)."""
-        raise NotImplementedError
+        return self.controller_class()(**self.kwargs)
 
     def __call__(self, scenario) -> list:
         return [self.build() for _ in range(scenario.n)]
@@ -66,10 +81,11 @@ class LQMPCFactory(ControllerFactory):
 
     name = "lqmpc"
 
-    def build(self):
+    @classmethod
+    def controller_class(cls) -> type:
         from reachmpc.lqmpc.controller import LQMPC
 
-        return LQMPC(**self.kwargs)
+        return LQMPC
 
 
 @dataclass(frozen=True)
@@ -78,10 +94,11 @@ class LOSFactory(ControllerFactory):
 
     name = "los"
 
-    def build(self):
+    @classmethod
+    def controller_class(cls) -> type:
         from reachmpc.control.los import SlotTracker
 
-        return SlotTracker(**self.kwargs)
+        return SlotTracker
 
 
 @dataclass(frozen=True)
@@ -97,10 +114,14 @@ class ReachSetFactory(ControllerFactory):
     def from_options(cls, table=DEFAULT_TABLE, **options) -> "ReachSetFactory":
         return cls(options=tuple(sorted(options.items())), table=str(table))
 
-    def build(self):
+    @classmethod
+    def controller_class(cls) -> type:
         from reachmpc.reachset.controller import ReachSetController
 
-        return ReachSetController(online_table(self.table), **self.kwargs)
+        return ReachSetController
+
+    def build(self):
+        return self.controller_class()(online_table(self.table), **self.kwargs)
 
     def __call__(self, scenario) -> list:
         online_table(self.table)  # load before building: a bad folder fails once, early

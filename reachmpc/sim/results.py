@@ -192,10 +192,11 @@ def load_trajectory(path):
     return ds
 
 
-def write_results(out, scenario_name: str, results: dict, fmt: str | None = None) -> dict:
+def write_results(out, scenario_name: str, results: dict, fmt: str | None = None, options: dict | None = None) -> dict:
     """``results = {controller: SimResult}`` -> ``out/metrics.json`` (``{"scenario", "units",
-    "controllers": {name: summary + "trajectory"}}``; with one controller its block is also at the
-    top level with ``"controller"``) and one trajectory file per controller.
+    "controllers": {name: summary + "trajectory"}}``, and ``"options"`` where ``options`` gives a
+    controller's constructor options; with one controller its block is also at the top level with
+    ``"controller"``) and one trajectory file per controller.
     Returns ``{"metrics": path, "trajectories": {name: path}, "data": the JSON data}``."""
     out = Path(out)
     data = {"scenario": scenario_name, "units": UNITS, "controllers": {}}
@@ -203,6 +204,8 @@ def write_results(out, scenario_name: str, results: dict, fmt: str | None = None
     for name, res in results.items():
         paths[name] = write_trajectory(res, out / f"trajectory_{name}", fmt)
         data["controllers"][name] = {**summary(res), "trajectory": paths[name].name}
+        if options and options.get(name):
+            data["controllers"][name]["options"] = dict(options[name])
     if len(results) == 1:
         (name, block), = data["controllers"].items()
         data = {**data, "controller": name, **block}
