@@ -55,6 +55,22 @@ def parse_options(pairs, controller: str) -> dict:
     return out
 
 
+def parse_run_options(pairs, controllers) -> dict:
+    """``run --option CONTROLLER.KEY=VALUE`` pairs as ``{controller: options}``
+    (:func:`parse_options` for each of ``controllers``)."""
+    per = {c: [] for c in controllers}
+    for pair in pairs or ():
+        head, eq, _ = pair.partition("=")
+        name, dot, _ = head.partition(".")
+        name = name.strip()
+        if not eq or not dot:
+            raise ConfigError(f"--option {pair!r}: expected CONTROLLER.KEY=VALUE (e.g. --option lqmpc.solver=osqp)")
+        if name not in per:
+            raise ConfigError(f"--option {pair!r}: {name!r} is not among --controllers ({', '.join(controllers)})")
+        per[name].append(pair.split(".", 1)[1])  # the first "." is the head's: it comes before the "="
+    return {c: parse_options(p, c) for c, p in per.items()}
+
+
 def write_json_atomic(path, data) -> Path:
     """Write JSON through a temporary file and rename, so a reader never sees half a file
     (strict JSON, normal file mode: :func:`reachmpc.sim.results.write_json`)."""
@@ -163,6 +179,7 @@ def cmd_run(args) -> int:
     from reachmpc.sim.simulate import simulate
 
     _check_animate(args)
+    user = parse_run_options(args.option, args.controllers)
     out = _out_folder(args.out)
     sc = _resolve_scenario(args.scenario)
     if "reachset" in args.controllers:
@@ -170,10 +187,10 @@ def cmd_run(args) -> int:
     _warm_for(args.controllers, args.table, args.quiet)
     results = {}
     for k, name in enumerate(args.controllers, 1):
-        opts = {"table": args.table} if name == "reachset" else {}
+        opts = {**user[name], **({"table": args.table} if name == "reachset" else {})}
         results[name] = simulate(sc, _controllers(name, sc, **opts), progress=False if args.quiet else
                                  f"[{k}/{len(args.controllers)}] simulate {sc.name} / {name}")
-    written = write_results(out, sc.name, results)  # issue 14 item 2: the writer simulate uses
+    written = write_results(out, sc.name, results, options=user)  # issue 14 item 2: the writer simulate uses
     blocks = written["data"]["controllers"]
     figs = _figures(args, results, out, sc.name, [f"{sc.name}: {c}" for c in args.controllers])
     table = format_comparison({name: {**b["metrics"], **b["step_time"]} for name, b in blocks.items()})
@@ -310,6 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rebuild", action="store_true",
                    help="replace the --table folder even if run did not build it (default: refuse)")
     r.add_argument("--quiet", action="store_true", help="no progress bars")
+    r.add_argument("--option", action="append", metavar="CONTROLLER.KEY=VALUE",
+                   help="a constructor option of one of the controllers, repeatable (e.g. --option lqmpc.solver=osqp; "
+                        "VALUE read as TOML, else as text)")
     _figure_args(r)
     r.set_defaults(func=cmd_run)
 

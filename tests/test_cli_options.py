@@ -72,3 +72,26 @@ def test_simulate_refuses_a_value_the_controller_refuses_in_one_line(tmp_path, c
     assert main(["simulate", str(_short(tmp_path)), "--out", str(tmp_path / "d"), "--quiet",
                  "--controller", "los", "--option", "second_step=0"]) == 2
     assert "not an option of los" in capsys.readouterr().err
+
+
+def test_run_options_go_to_the_named_controller():
+    from reachmpc.cli import parse_run_options
+
+    got = parse_run_options(["lqmpc.solver=osqp", "los.k_u=0.5", "lqmpc.u_bounds=[0.0, 1.4]"], ["lqmpc", "los"])
+    assert got == {"lqmpc": {"solver": "osqp", "u_bounds": [0.0, 1.4]}, "los": {"k_u": 0.5}}
+    assert parse_run_options(None, ["lqmpc", "reachset"]) == {"lqmpc": {}, "reachset": {}}
+    with pytest.raises(ConfigError, match="not among --controllers"):
+        parse_run_options(["reachset.second_step=0"], ["lqmpc", "los"])
+    with pytest.raises(ConfigError, match="expected CONTROLLER.KEY=VALUE"):
+        parse_run_options(["solver=osqp"], ["lqmpc"])
+    with pytest.raises(ConfigError, match="not an option of los"):
+        parse_run_options(["los.solver=osqp"], ["lqmpc", "los"])
+
+
+def test_run_records_each_controllers_options(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["run", str(_short(tmp_path)), "--controllers", "lqmpc", "los", "--out", str(out), "--quiet",
+                 "--option", "lqmpc.plan_steps=4"]) == 0
+    d = json.loads((out / "metrics.json").read_text())
+    assert d["controllers"]["lqmpc"]["options"] == {"plan_steps": 4} and "options" not in d["controllers"]["los"]
+    assert d["controllers"]["lqmpc"]["max_message_bytes"] == 48  # a 4-input plan in each message
