@@ -25,17 +25,22 @@ the shifted plan plus a fixed LQR correction towards it (:meth:`LQMPC._solve`). 
 written in deviations ``dx_k = x_k - xbar_k``, ``dtau_k = tau_k - taubar_k`` (``dx_0 = 0``,
 ``dx_{k+1} = Phi_k dx_k + Psi_k dtau_k``); heading errors ``psibar - psi_ref`` are wrapped.
 
-Solver. OSQP on the sparse (non-condensed) form, set up once in :meth:`LQMPC.reset` and
-equilibrated there once (``scaling="once"``, :mod:`reachmpc.lqmpc.qp`); each step
-updates ``q, l, u`` and the values ``Ax`` of the fixed sparsity pattern (``P`` is constant) and
-warm-starts. State bounds and obstacle half-planes carry free slacks with a large quadratic
-penalty, so disturbances cannot make the QP infeasible. A step whose status is not ``solved``
-(infeasible, max-iter, ...) falls back to the shifted previous plan, clipped to the bounds, and
-is counted: ``Decision.fallback`` names the failed solve (``"qp_"`` and OSQP's status, e.g.
-``"qp_maximum_iterations_reached"``, ``"qp_kkt_not_quasidefinite"`` for a matrix update OSQP
-could not factorise, or ``"qp_non_finite"``), ``Decision.info["n_fallback"]`` counts them and
-``Decision.info["osqp_statuses"]`` (also :attr:`LQMPC.osqp_statuses`) counts every OSQP status so
-far; OSQP's own C-level messages are kept off the terminal (:mod:`reachmpc.lqmpc.qp`).
+Solver (``solver``, docs/lqmpc.md "Solver choice"). Either OSQP on the sparse (non-condensed)
+form, set up once in :meth:`LQMPC.reset` and equilibrated there once (``scaling="once"``,
+:mod:`reachmpc.lqmpc.qp`; each step updates ``q, l, u`` and the values ``Ax`` of the fixed
+sparsity pattern, ``P`` constant, and warm-starts), or the same QP condensed onto the inputs and
+solved exactly by DAQP (:mod:`reachmpc.lqmpc.condensed`); ``"auto"``, the default, takes DAQP for
+a pair and, with an obstacle in view, up to five blocks (:data:`CONDENSED_MAX_VARIABLES`,
+:data:`CONDENSED_MAX_VARIABLES_OBSTACLE`), OSQP otherwise. State bounds and obstacle half-planes
+carry free slacks with a large quadratic penalty, so disturbances cannot make the QP infeasible.
+A step whose status is not ``solved`` (infeasible, max-iter, ...) falls back to the shifted
+previous plan, clipped to the bounds, and is counted: ``Decision.fallback`` names the failed
+solve (``"qp_"`` and the solver's status, e.g. ``"qp_maximum_iterations_reached"``,
+``"qp_kkt_not_quasidefinite"`` for a matrix update OSQP could not factorise,
+``"qp_row_rounds_exceeded"`` for DAQP's lazy soft rows, or ``"qp_non_finite"``),
+``Decision.info["n_fallback"]`` counts them and ``Decision.info["osqp_statuses"]`` (also
+:attr:`LQMPC.osqp_statuses`) counts every status so far, ``info["qp_solver"]`` names the step's
+solver; OSQP's own C-level messages are kept off the terminal (:mod:`reachmpc.lqmpc.qp`).
 
 Neighbour data (steps 2-3). Every step sends the own state and the first ``plan_steps`` planned
 inputs (:func:`reachmpc.control.messages.encode_state`, 64 bytes for 8 steps: one EvoLogics instant
