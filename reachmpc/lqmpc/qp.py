@@ -183,7 +183,7 @@ class SparseQP:
 
     def __init__(self, N, nV, nO, edges, Q, R, L, w_slack, w_obs, Phi, Psi, settings, prescale=True):
         self.N, self.nV, self.nO = N, nV, nO
-        n, X, U, Sb, So = self._layout()
+        n, X, U, Sb, So = layout(N, nV, nO)
         self.nz, self.X, self.U, self.Sb, self.So = n, X, U, Sb, So
         # rows: dynamics on X's indices, input box on U's, state box on Sb's, obstacles on So's
         Rd, Ru, Rs, Ro = X, U, Sb, So
@@ -210,24 +210,22 @@ class SparseQP:
             raise AssertionError("duplicate entries in the QP constraint pattern")
         self._perm = A.data.astype(np.int64) - 1  # CSC position -> entry of our value order
         self._A = A
-        # constant cost Hessian (0.5 z'Pz): 2Q on outputs, 2L on formation, 2R, 2w on slacks
-        Q, R, L = np.asarray(Q), np.asarray(R), np.asarray(L)
+        # constant cost Hessian (0.5 z'Pz): every step's state block W (2Q on outputs, 2L on
+        # formation: state_hessian), 2R on inputs, 2w on slacks
+        R = np.asarray(R)
         pr, pc, pv = [], [], []
 
         def addp(r, c, v):
             r, c, v = np.broadcast_arrays(r, c, v)
             pr.append(r.ravel()), pc.append(c.ravel()), pv.append(v.ravel().astype(float))
 
-        addp(X[:, :, :3], X[:, :, :3], 2 * Q)
+        W = state_hessian(nV, edges, Q, L)
+        wr, wc = np.nonzero(W)
+        Xk = X.transpose(1, 0, 2).reshape(N, nV * NX)  # step k's states, in W's order (b 6 + r)
+        addp(Xk[:, wr], Xk[:, wc], W[wr, wc])
         addp(U, U, 2 * R)
         addp(Sb, Sb, 2 * w_slack)
         addp(So, So, 2 * w_obs)
-        for a, b in edges:
-            for d in range(2):
-                addp(X[a, :, d], X[a, :, d], 2 * L[d])
-                addp(X[b, :, d], X[b, :, d], 2 * L[d])
-                addp(X[a, :, d], X[b, :, d], -2 * L[d])
-                addp(X[b, :, d], X[a, :, d], -2 * L[d])
         P = sp.csc_matrix((np.concatenate(pv), (np.concatenate(pr), np.concatenate(pc))), shape=(n, n))
         self._P = sp.triu(P, format="csc")
         self._Pfull = P
@@ -299,9 +297,6 @@ class SparseQP:
         #: the capped plain solve, ``len(POLISH_STAGES)`` the plain solve after the stages, 0 for
         #: a plain call) and whether a polish was accepted
         self.last_iters, self.last_time, self.last_stage, self.last_polished = 0, 0.0, 0, False
-
-    def _layout(self):
-        return layout(self.N, self.nV, self.nO)
 
     def A_values(self, Phi, Psi, nrm):
         """Constraint values in the order of the pattern's construction, permuted to CSC order."""
