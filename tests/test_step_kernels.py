@@ -109,6 +109,48 @@ def test_reject_inside_agrees_with_shapely():
     np.testing.assert_array_equal(np.isinf(J), want)
 
 
+def test_reject_inside_near_the_boundary_agrees_with_shapely():
+    """The raster's boundary cells (reference point, crossings of the cell's edges) decide as
+    shapely does where the candidates of a vehicle skimming a grown obstacle lie: points within a
+    few cm of the boundary of a rounded box, a rotated concave polygon with a hole, a
+    multipolygon, and the vertices' own neighbourhoods; and the same with the rasters off (the
+    even-odd test over every edge)."""
+    rot = shapely.affinity.rotate(shapely.Polygon([(0, 0), (10, 0), (10, 10), (5, 4), (0, 10)],
+                                                  holes=[[(3, 1), (6, 1), (6, 2.5), (3, 2.5)]]), 23.0)
+    polys = [shapely.box(20, -4, 28, 4).buffer(2.0, quad_segs=4), rot,
+             shapely.MultiPolygon([shapely.box(-20, -20, -15, -15), shapely.box(-12, -20, -10, -15)])]
+    rng = np.random.default_rng(11)
+    pts = []
+    for g in polys:
+        b = g.boundary
+        d = rng.uniform(0, b.length, 3000)
+        on = shapely.get_coordinates(shapely.line_interpolate_point(b, d))
+        pts.append(on + rng.normal(0, 0.03, on.shape))  # within a few cm either side
+        v = shapely.get_coordinates(b)
+        pts.append(np.repeat(v, 20, 0) + rng.normal(0, 1e-3, (20 * len(v), 2)))
+    pts = np.vstack(pts)
+    world = np.zeros((len(pts), 6))
+    world[:, :2] = pts
+    state = world[0, :].copy()  # midpoints: between the first point and each
+    mid = 0.5 * (state[:2] + pts)
+    want = np.zeros(len(pts), bool)
+    for g in polys:
+        want |= shapely.contains_xy(g, pts[:, 0], pts[:, 1]) | shapely.contains_xy(g, mid[:, 0], mid[:, 1])
+    # a point within 1e-9 m of an edge may go either way (boundary points aside, as shapely's)
+    near = np.zeros(len(pts), bool)
+    for g in polys:
+        near |= shapely.distance(g.boundary, shapely.points(pts)) < 1e-9
+        near |= shapely.distance(g.boundary, shapely.points(mid)) < 1e-9
+    for raster in (True, False):
+        packed = pack_obstacles(polys, raster=raster)
+        assert (packed[7].shape[0] > 100) == raster  # boundary cells only with rasters
+        J = np.zeros(len(pts))
+        reject_inside(packed, state, world, J, 0.0)
+        np.testing.assert_array_equal(np.isinf(J)[~near], want[~near])
+        assert want.sum() > 1000 and (~want).sum() > 1000
+    assert pack_obstacles(polys) is pack_obstacles(list(polys))  # one packing per process
+
+
 def test_step_with_obstacle_equals_the_reference_path(table):
     """With an obstacle in view the compiled step gives the costs of candidate_costs + _reject
     (the NumPy/shapely reference): same rejected set, same finite costs to 1e-9."""

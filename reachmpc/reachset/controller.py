@@ -1312,7 +1312,7 @@ class ReachSetController(Controller):
         """The first visible obstacle's own polygon packed for the boxed-in rule (cached per obstacle)."""
         ob = obstacles[0]
         if self._packed_first[0] is not ob:
-            self._packed_first = (ob, pack_obstacles([ob.polygon]))
+            self._packed_first = (ob, pack_obstacles([ob.polygon], raster=False))
         return self._packed_first[1]
 
     def _add_local(self, lv, t, J, ws=None):

@@ -579,7 +579,8 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         J[k] = beta * vsum[k] + effort[k] + hT * (q0 + q1s[k]) + Tf * form[k]
     if eff_keep and not eff_hit:
         eff_key[0], eff_key[1], eff_key[2] = 1.0, tau_ref[0], tau_ref[1]
-    return reject_inside(obstacles, state, world, J, lookahead)
+    # the heading-error scratch (ang, sin, cos) is free again after the core: the rejection's
+    return _reject(obstacles, state, world, J, lookahead, ang, sne, cse)
 
 
 def workspace(K: int, d: int) -> tuple:
@@ -846,7 +847,7 @@ def neg_polygon_distance(packed, world, out):
     (the candidate that ends farthest out), without creating a shapely point per candidate
     (issue 10: 812 points and the collections they triggered were the slow steps with an
     obstacle in view)."""
-    xy, ptr, owner, box = packed
+    xy, ptr, owner = packed[0], packed[1], packed[2]
     for k in range(world.shape[0]):
         x, y = world[k, 0], world[k, 1]
         inside = _inside(xy, ptr, owner, 0, x, y)
@@ -867,37 +868,87 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
     """``J[k] = inf`` for every candidate whose endpoint ``world[k, :2]`` or path midpoint (halfway
     from ``state``) lies inside a packed obstacle (even-odd rule over every ring: what
     ``shapely.contains_xy`` decides, boundary points aside); returns how many. Bounding boxes
-    first."""
-    xy, ptr, owner, box = obstacles
+    first, then each obstacle's classification raster (:func:`reachmpc.reachset.step_kernels.pack_obstacles`):
+    a point in a cell wholly outside or inside is decided there, one in a cell the boundary
+    crosses by the even-odd test (the same decisions; issue 10: the test over every edge for each
+    point in a box was most of a pass's extra time with an obstacle in view). The raster look-up
+    is written out here, not called: numba's calls, even inlined ones, pass the arrays with
+    reference counting, which cost more than the look-up itself (measured: 60 against 3 us for
+    812 points). The coasting points' headings' sines and cosines are computed for all candidates
+    at once (:func:`sincos_many`, vectorised: libm's pair per candidate near a box was most of the
+    rejection's time, measured 120 of 215 us in a second reach step with an obstacle in view)."""
+    K = world.shape[0]
+    return _reject(obstacles, state, world, J, lookahead, np.empty(K), np.empty(K), np.empty(K))
+
+
+@numba.njit(cache=True)
+def _reject(obstacles, state, world, J, lookahead, ang, sn, cs):
+    """:func:`reject_inside` with its scratch arrays (K,) (the workspace's in the step: no
+    allocation)."""
+    xy, ptr, owner, box, grid, cptr, cells, bref, eptr, bedge = obstacles
     n = 0
     P = box.shape[0]
     if P == 0:
         return 0
+    trig_all = False  # the headings' sin / cos, for every candidate at once when one first needs them
     for k in range(world.shape[0]):
         ex, ey = world[k, 0], world[k, 1]
         mx, my = 0.5 * (state[0] + ex), 0.5 * (state[1] + ey)
         # where the endpoint coasts in `lookahead` seconds (its world velocity held): within
-        # `rad` of the endpoint (margin for rounding), so its cos / sin are computed only for a
-        # candidate whose endpoint comes that near a box (the same decisions, issue 10)
+        # `rad` of the endpoint (margin for rounding), so it is computed only for a candidate
+        # whose endpoint comes that near a box (the same decisions, issue 10)
         u, v = world[k, 3], world[k, 4]
         rad = lookahead * math.sqrt(u * u + v * v) * (1.0 + 1e-9) + 1e-9
         trig = False
         lx = ly = 0.0
+        hit = False
         for p in range(P):
             b0, b1, b2, b3 = box[p, 0], box[p, 1], box[p, 2], box[p, 3]
-            hit = False
-            if b0 <= ex <= b2 and b1 <= ey <= b3:
-                hit = _inside(xy, ptr, owner, p, ex, ey)
-            if not hit and b0 <= mx <= b2 and b1 <= my <= b3:
-                hit = _inside(xy, ptr, owner, p, mx, my)
-            if (not hit and lookahead > 0.0 and b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad):
-                if not trig:
-                    cp, sp = np.cos(world[k, 2]), np.sin(world[k, 2])
-                    lx = ex + lookahead * (cp * u - sp * v)
-                    ly = ey + lookahead * (sp * u + cp * v)
-                    trig = True
-                if b0 <= lx <= b2 and b1 <= ly <= b3:
-                    hit = _inside(xy, ptr, owner, p, lx, ly)
+            if not ((b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad)
+                    or (b0 <= mx <= b2 and b1 <= my <= b3)):
+                continue  # no point of the three in the box (the coasting one is within rad of the end)
+            for q in range(3):  # the endpoint, the midpoint, the coasting point, in that order
+                if q == 0:
+                    x, y = ex, ey
+                elif q == 1:
+                    x, y = mx, my
+                else:
+                    if not (lookahead > 0.0 and b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad):
+                        break
+                    if not trig_all:
+                        for kk in range(world.shape[0]):
+                            ang[kk] = world[kk, 2]
+                        sincos_many(ang[:world.shape[0]], sn, cs)
+                        trig_all = True
+                    if not trig:
+                        cp, sp = cs[k], sn[k]
+                        lx = ex + lookahead * (cp * u - sp * v)
+                        ly = ey + lookahead * (sp * u + cp * v)
+                        trig = True
+                    x, y = lx, ly
+                if not (b0 <= x <= b2 and b1 <= y <= b3):
+                    continue
+                gnx, gny = grid[p, 4], grid[p, 5]
+                fx = (x - grid[p, 0]) * grid[p, 2]
+                fy = (y - grid[p, 1]) * grid[p, 3]
+                if not (gnx > 0.0 and 0.0 <= fx < gnx and 0.0 <= fy < gny):  # the box's far edges
+                    hit = _inside(xy, ptr, owner, p, x, y)
+                else:
+                    b = cells[cptr[p] + int(fy) * int(gnx) + int(fx)]
+                    if b < 0:  # -1 outside, -2 inside
+                        hit = b == -2
+                    else:  # a boundary cell: its reference point's status, flipped per edge crossed
+                        ax, ay = bref[b, 0], bref[b, 1]
+                        hit = bref[b, 2] != 0.0
+                        ux, uy = x - ax, y - ay
+                        for e in range(eptr[b], eptr[b + 1]):
+                            c0, c1, d0, d1 = bedge[e, 0], bedge[e, 1], bedge[e, 2], bedge[e, 3]
+                            if (ux * (c1 - ay) - uy * (c0 - ax) >= 0.0) != (ux * (d1 - ay) - uy * (d0 - ax) >= 0.0):
+                                vx, vy = d0 - c0, d1 - c1
+                                if (vx * (ay - c1) - vy * (ax - c0) > 0.0) != (vx * (y - c1) - vy * (x - c0) > 0.0):
+                                    hit = not hit
+                if hit:
+                    break
             if hit:
                 J[k] = np.inf
                 n += 1
