@@ -151,6 +151,26 @@ def test_reject_inside_near_the_boundary_agrees_with_shapely():
     assert pack_obstacles(polys) is pack_obstacles(list(polys))  # one packing per process
 
 
+def test_reject_inside_crowded_cell_takes_the_even_odd_test():
+    """A cell whose four reference offsets all lie on the boundary (a notch drawn through them)
+    is marked for the even-odd test, and points in it are still decided as shapely does."""
+    offs = [(0.2713, 0.7187), (0.3299, 0.3101), (0.5371, 0.4629), (0.7919, 0.2281)]
+    notch = [(10.0 + fx, 10.0 + fy) for fx, fy in offs]  # cell (10, 10) of the 64 x 64 raster
+    poly = shapely.Polygon([(0, 0), (64, 0), (64, 64), (0, 64), *notch])
+    assert poly.is_valid and poly.bounds == (0.0, 0.0, 64.0, 64.0)
+    packed = pack_obstacles([poly])
+    assert packed[6][10 * 64 + 10] == -3
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(10.0, 11.0, size=(4000, 2))
+    world = np.zeros((len(pts), 6))
+    world[:, :2] = pts
+    J = np.zeros(len(pts))
+    reject_inside(packed, np.array([-100.0, -100.0, 0, 0, 0, 0]), world, J, 0.0)  # midpoints outside
+    want = shapely.contains_xy(poly, pts[:, 0], pts[:, 1])
+    assert 100 < want.sum() < len(pts) - 100
+    np.testing.assert_array_equal(np.isinf(J), want)
+
+
 def test_step_with_obstacle_equals_the_reference_path(table):
     """With an obstacle in view the compiled step gives the costs of candidate_costs + _reject
     (the NumPy/shapely reference): same rejected set, same finite costs to 1e-9."""

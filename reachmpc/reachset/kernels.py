@@ -931,22 +931,24 @@ def _reject(obstacles, state, world, J, lookahead, ang, sn, cs):
                 gnx, gny = grid[p, 4], grid[p, 5]
                 fx = (x - grid[p, 0]) * grid[p, 2]
                 fy = (y - grid[p, 1]) * grid[p, 3]
-                if not (gnx > 0.0 and 0.0 <= fx < gnx and 0.0 <= fy < gny):  # the box's far edges
-                    hit = _inside(xy, ptr, owner, p, x, y)
-                else:
+                b = -3  # the even-odd test: no raster, or a point on the box's far edges
+                if gnx > 0.0 and 0.0 <= fx < gnx and 0.0 <= fy < gny:
                     b = cells[cptr[p] + int(fy) * int(gnx) + int(fx)]
-                    if b < 0:  # -1 outside, -2 inside
-                        hit = b == -2
-                    else:  # a boundary cell: its reference point's status, flipped per edge crossed
-                        ax, ay = bref[b, 0], bref[b, 1]
-                        hit = bref[b, 2] != 0.0
-                        ux, uy = x - ax, y - ay
-                        for e in range(eptr[b], eptr[b + 1]):
-                            c0, c1, d0, d1 = bedge[e, 0], bedge[e, 1], bedge[e, 2], bedge[e, 3]
-                            if (ux * (c1 - ay) - uy * (c0 - ax) >= 0.0) != (ux * (d1 - ay) - uy * (d0 - ax) >= 0.0):
-                                vx, vy = d0 - c0, d1 - c1
-                                if (vx * (ay - c1) - vy * (ax - c0) > 0.0) != (vx * (y - c1) - vy * (x - c0) > 0.0):
-                                    hit = not hit
+                if b == -3:  # also a cell too crowded with edges for a reference point
+                    hit = _inside(xy, ptr, owner, p, x, y)
+                elif b < 0:  # -1 outside, -2 inside
+                    hit = b == -2
+                else:
+                    # a boundary cell: its reference point's status, flipped per edge crossed
+                    ax, ay = bref[b, 0], bref[b, 1]
+                    hit = bref[b, 2] != 0.0
+                    ux, uy = x - ax, y - ay
+                    for e in range(eptr[b], eptr[b + 1]):
+                        c0, c1, d0, d1 = bedge[e, 0], bedge[e, 1], bedge[e, 2], bedge[e, 3]
+                        if (ux * (c1 - ay) - uy * (c0 - ax) >= 0.0) != (ux * (d1 - ay) - uy * (d0 - ax) >= 0.0):
+                            vx, vy = d0 - c0, d1 - c1
+                            if (vx * (ay - c1) - vy * (ax - c0) > 0.0) != (vx * (y - c1) - vy * (x - c0) > 0.0):
+                                hit = not hit
                 if hit:
                     break
             if hit:

@@ -58,15 +58,17 @@ def _raster(poly, edges: np.ndarray, bounds, n: int = RASTER_CELLS) -> tuple:
     """Classification raster of ``poly`` (edges ``(m, 4)``: ``x0, y0, x1, y1`` of every ring's
     segments) over ``bounds``: ``grid = (x0, y0, n / w, n / h, n, n)`` and ``n * n`` cell codes,
     row-major in y: -1 outside, -2 inside (no edge comes within ``eps`` of the cell: its centre
-    decides for all of it), else ``b >= 0``, a boundary cell with reference point
-    ``ref[b] = (x, y, inside)`` and the edges that may cross it, ``cedges[eptr[b]:eptr[b + 1]]``.
+    decides for all of it), -3 the even-odd test over every edge (a cell so crowded with edges
+    that none of four reference points is clear of them), else ``b >= 0``, a boundary cell with
+    reference point ``ref[b] = (x, y, inside)`` and the edges that may cross it,
+    ``edges[eptr[b]:eptr[b + 1]]`` (the returned edge list).
     A point in cell ``b`` is inside iff ``ref[b]``'s status flips an odd number of times along
     the segment from ``ref[b]`` to it (every edge that crosses that segment meets the cell, so
     it is in the cell's list): one or two edges to test instead of all of them. The edges are cut
     into pieces of at most half a cell, and each piece's box grown by ``eps`` (1e-9 of the box's
     size) marks its cells, so a cell counted free of edges is free of them beyond the rounding of
-    a point's cell index. Reference points sit at a fixed irregular offset in the cell, moved if
-    one lies within ``100 eps`` of an edge."""
+    a point's cell index. Reference points sit at a fixed irregular offset in the cell, the next
+    of four offsets where one lies within ``100 eps`` of the cell's edges."""
     import shapely
 
     x0, y0, x1, y1 = bounds
@@ -103,7 +105,7 @@ def _raster(poly, edges: np.ndarray, bounds, n: int = RASTER_CELLS) -> tuple:
     # reference points: the first offset that lies 100 eps clear of the cell's edges (vectorised
     # over the cells: the distance of each (cell, edge) pair, least per cell)
     ix, iy = bcell % n, bcell // n
-    rx, ry = x0 + hx * (ix + 0.5), y0 + hy * (iy + 0.5)  # a crowded cell's fallback: its centre
+    rx, ry = x0 + hx * (ix + 0.5), y0 + hy * (iy + 0.5)
     todo = np.ones(len(bcell), bool)
     ecell = np.repeat(np.arange(len(bcell)), np.diff(eptr))
     es = edges[pairs[:, 1]]
@@ -116,6 +118,7 @@ def _raster(poly, edges: np.ndarray, bounds, n: int = RASTER_CELLS) -> tuple:
         todo &= ~ok
         if not todo.any():
             break
+    code[bcell[todo]] = -3  # a cell crowded with edges (no offset clear of them): the even-odd test
     ref = np.column_stack([rx, ry, shapely.contains_xy(poly, rx, ry).astype(float)])
     return (np.array([x0, y0, n / w, n / h, float(n), float(n)]), code, ref, eptr, np.ascontiguousarray(es))
 
