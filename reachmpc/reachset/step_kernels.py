@@ -50,7 +50,7 @@ _PACKED_MAX = 32
 #: No obstacle: the packed form of an empty obstacle list (see :func:`pack_obstacles`).
 def no_obstacles():
     return (np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)),
-            np.zeros((0, 6)), np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)),
+            np.zeros((0, 6)), np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros((0, 3)),
             np.zeros(1, np.int64), np.zeros((0, 4)))
 
 
@@ -73,7 +73,7 @@ def _raster(poly, edges: np.ndarray, bounds, n: int = RASTER_CELLS) -> tuple:
 
     x0, y0, x1, y1 = bounds
     w, h = x1 - x0, y1 - y0
-    empty = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros((0, 4)))
+    empty = (np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(1, np.int64), np.zeros((0, 4)))
     if not (w > 0 and h > 0) or len(edges) == 0:
         return (np.array([x0, y0, 0.0, 0.0, 0.0, 0.0]),) + empty
     hx, hy = w / n, h / n
@@ -99,7 +99,7 @@ def _raster(poly, edges: np.ndarray, bounds, n: int = RASTER_CELLS) -> tuple:
     bcell = np.unique(pairs[:, 0])
     cx = x0 + hx * (np.arange(n * n) % n + 0.5)
     cy = y0 + hy * (np.arange(n * n) // n + 0.5)
-    code = np.where(shapely.contains_xy(poly, cx, cy), -2, -1).astype(np.int64)
+    code = np.where(shapely.contains_xy(poly, cx, cy), -2, -1).astype(np.int32)
     code[bcell] = np.arange(len(bcell))
     eptr = np.searchsorted(pairs[:, 0], np.append(bcell, n * n)).astype(np.int64)
     # reference points: the first offset that lies 100 eps clear of the cell's edges (vectorised
@@ -137,7 +137,7 @@ def pack_obstacles(polygons, raster: bool = True) -> tuple:
     ``xy (V, 2), ring_ptr (R + 1,), ring_poly (R,), bbox (P, 4)``: every ring (exterior and holes,
     closed) of polygon ``p`` is ``xy[ring_ptr[r]:ring_ptr[r + 1]]`` with ``ring_poly[r] = p``;
     ``bbox`` rows are ``(minx, miny, maxx, maxy)``; then each polygon's classification raster
-    (:func:`_raster`): ``grid (P, 6)``, ``cell_ptr (P + 1,)`` and ``cells (C,)`` (polygon ``p``'s
+    (:func:`_raster`): ``grid (P, 6)``, ``cell_ptr (P + 1,)`` and ``cells (C,)`` int32 (polygon ``p``'s
     codes ``cells[cell_ptr[p]:cell_ptr[p + 1]]``, its boundary cells' indices global), the
     boundary cells' ``ref (B, 3)``, ``edge_ptr (B + 1,)`` and ``edges (E, 4)``. Issue 10: with a
     grown box in view the even-odd test over every edge was most of a pass's extra time; a
@@ -175,7 +175,7 @@ def pack_obstacles(polygons, raster: bool = True) -> tuple:
         return no_obstacles()
     out = (np.ascontiguousarray(np.concatenate(xy)), np.asarray(ptr, np.int64), np.asarray(owner, np.int64),
            np.asarray(boxes, float).reshape(-1, 4), np.asarray(grids, float).reshape(-1, 6),
-           np.asarray(cptr, np.int64), np.concatenate(cells).astype(np.int64),
+           np.asarray(cptr, np.int64), np.concatenate(cells).astype(np.int32),
            np.concatenate(refs).reshape(-1, 3), np.asarray(eptr, np.int64), np.concatenate(edges).reshape(-1, 4))
     if len(_PACKED) >= _PACKED_MAX:
         _PACKED.pop(next(iter(_PACKED)))
