@@ -48,7 +48,7 @@ def test_cell3_equals_cell_weights(table):
 def test_flow_steps_equals_table_lookup_and_pose_transform(table):
     """n steps of the compiled flow = n times (blend the cells' endpoints, body -> world)."""
     rng = np.random.default_rng(1)
-    ends = np.ascontiguousarray(table.endpoints.reshape((-1,) + table.endpoints.shape[3:]))
+    ends = np.ascontiguousarray(table.endpoints.reshape((-1,) + table.endpoints.shape[3:]).transpose(0, 2, 1))
     ax = [np.asarray(a, float) for a in table.vel_axes]
     K = table.controls.shape[0]
     out = np.empty(6)

@@ -372,8 +372,9 @@ class ReachSetController(Controller):
         """What the compiled step reads for one set of mode tables (one slot speed), in
         ``table_dtype``, built once per process and shared by every controller on them (cached on
         the base table: one copy for any number of vehicles, so more vehicles do not mean more
-        distinct memory to read): ``ends`` ``(cells, K, 6)``, the reach endpoints, one contiguous
-        block per velocity cell; ``V`` per mode ``(M, N)`` (``lqr_core``, docs/design.md 7.2: the
+        distinct memory to read): ``ends`` ``(cells, 6, K)``, the reach endpoints, one contiguous
+        block per velocity cell, each component a contiguous row (structure of arrays: the
+        candidate loop vectorises); ``V`` per mode ``(M, N)`` (``lqr_core``, docs/design.md 7.2: the
         residual ``V - q_table`` of each table on its grid,
         :func:`reachmpc.reachset.lqr_core.residual_table`; the six-state core is added exactly at
         the endpoint, :meth:`_cores`), the optimal commands ``U = (u*_u, u*_r)`` of the
@@ -388,7 +389,8 @@ class ReachSetController(Controller):
         key = (tuple(id(t) for t in tables), self.lqr_core, dt.str, id(residual) if residual is not None else None)
         cache = self.base_table.__dict__.setdefault("_online_reads", {})
         if key not in cache:
-            ends = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]), dtype=dt)
+            ends = np.ascontiguousarray(tb.endpoints.reshape((-1,) + tb.endpoints.shape[3:]).transpose(0, 2, 1),
+                                        dtype=dt)
             if self.lqr_core:
                 from reachmpc.reachset.lqr_core import residual_table
 
@@ -1245,7 +1247,7 @@ class ReachSetController(Controller):
         nbr_pos, nbr_d, shifts = self._step_data
         Pu, Pr = self.velocity_weights
         J, excess, world = np.empty(B), np.empty(B), np.empty((B, 6))
-        fused_costs(body[None], np.zeros(1, np.int64), np.ones(1), state,
+        fused_costs(np.ascontiguousarray(body.T)[None], np.zeros(1, np.int64), np.ones(1), state,
                     self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i], self.tau_ref[k_ref, i], plans,
                     self.Q, self.R, self.T, self.beta, self._Vstack, self._shape, tb.lo, tb.dx, tb.periodic,
                     tb.outside_weight, self._Ustack[0], self._Ustack[1], Pu, Pr, nbr_pos, nbr_d, self.L,

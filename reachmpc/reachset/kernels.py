@@ -388,6 +388,39 @@ def _blend(ends_flat, cells, cw, Ef, n):
 
 
 @numba.njit(cache=True)
+def _endpoint_rows(Es, state, s1, c, s, c1, s1_, drift, Q, q1s, wp_out, soa):
+    """The first candidate loop of :func:`fused_costs` on structure-of-arrays rows: the blended
+    body-frame endpoints ``Es`` (6, K) rotated and translated by the pose (``c, s``: its heading's
+    cos / sin) into the world (``soa[6:8]``, headings ``wp_out``), their slot-frame errors at
+    ``s1`` (``soa[0:3]``, ``c1, s1_``) and tracking term ``q1s``, the velocities copied to
+    ``soa[3:6]``. A function of its own, not inlined: its arrays arrive as arguments, which LLVM
+    may take as not aliasing, so the loop vectorises (the same arithmetic in the same order as
+    the row-major loop it replaced; issue 10)."""
+    e0, e1, e2, e3, e4, e5 = Es[0], Es[1], Es[2], Es[3], Es[4], Es[5]
+    for k in range(Es.shape[1]):
+        wx = state[0] + c * e0[k] - s * e1[k] + drift[0]
+        wy = state[1] + s * e0[k] + c * e1[k] + drift[1]
+        wp = state[2] + e2[k]
+        ddx, ddy = wx - s1[0], wy - s1[1]
+        ea = c1 * ddx + s1_ * ddy
+        ec = -s1_ * ddx + c1 * ddy
+        ep = _wrap_pi(wp - s1[2])
+        q1s[k] = Q[0] * ea * ea + Q[1] * ec * ec + Q[2] * ep * ep
+        wp_out[k] = wp
+        soa[0, k] = ea
+        soa[1, k] = ec
+        soa[2, k] = ep
+        soa[6, k] = wx
+        soa[7, k] = wy
+    # the velocities apart: in the loop above their three more streams kept it from vectorising
+    # (LLVM's run-time overlap checks grow with the streams; measured 3.5 against 0.5 us)
+    K = Es.shape[1]
+    soa[3, :K] = e3
+    soa[4, :K] = e4
+    soa[5, :K] = e5
+
+
+@numba.njit(cache=True)
 def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T, beta,
                 Vstack, shape, lo, dx, periodic, outside_weight, uopt_u, uopt_r, Pu, Pr,
                 nbr_pos, nbr_d, L, Tf, J, excess, world, zcols, mshift, mscale, ws, obstacles, VU3, drift, cshift,
@@ -396,7 +429,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
 
     The same arithmetic as :meth:`reachmpc.reachset.controller.ReachSetController.candidate_costs`
     without local obstacle values (tests check the two agree to 1e-9): blend the velocity cells'
-    body-frame endpoints (``ends_flat[cell, k, :]`` with weights ``cw``), rotate and translate
+    body-frame endpoints (``ends_flat[cell, :, k]``, structure of arrays, with weights ``cw``), rotate and translate
     them by the pose, express them in the slot frame at ``t + Delta``, and add the discounted
     value (with the velocity-consistency term when ``Pu + Pr > 0``), the effort about ``tau_ref``,
     the trapezoidal tracking term and the formation terms. Writes ``J``, ``excess`` (squared
@@ -434,7 +467,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     a candidate whose endpoint or path midpoint lies inside one gets ``J = inf``. Returns the
     number of candidates so rejected.
     """
-    K = ends_flat.shape[1]
+    K = ends_flat.shape[2]
     S = controls.shape[1]
     d = shape.shape[0]
     c, s = np.cos(state[2]), np.sin(state[2])
@@ -451,36 +484,26 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
     zm = zm[:K]  # the workspace may hold more rows than this call's K candidates: never read those
     Ef = E[:K].reshape(-1)  # the workspace may hold more rows than this call's K candidates
     _blend(ends_flat, cells, cw, Ef, K * 6)
+    # the endpoints as structure of arrays (the table is (cells, 6, K)): contiguous rows in and
+    # out, so the first loop vectorises (issue 10; 754 candidates: 1.5 us, and 1.6 us for the
+    # row-major outputs below, against 4.0 us for the one row-major loop before)
+    Es = Ef.reshape(6, K)
+    e3, e4, e5 = Es[3], Es[4], Es[5]
+    _endpoint_rows(Es, state, s1, c, s, c1, s1_, drift, Q, q1s, ang, soa)
+    # the row-major outputs in a loop of their own: the world points (the rejection, the
+    # controller) and the slot-frame errors (the table reads, the local values)
     for k in range(K):
-        e = E[k]
-        wx = state[0] + c * e[0] - s * e[1] + drift[0]
-        wy = state[1] + s * e[0] + c * e[1] + drift[1]
-        wp = state[2] + e[2]
-        world[k, 0] = wx
-        world[k, 1] = wy
-        world[k, 2] = wp
-        world[k, 3] = e[3]
-        world[k, 4] = e[4]
-        world[k, 5] = e[5]
-        ddx, ddy = wx - s1[0], wy - s1[1]
-        ea = c1 * ddx + s1_ * ddy
-        ec = -s1_ * ddx + c1 * ddy
-        ep = _wrap_pi(wp - s1[2])
-        q1s[k] = Q[0] * ea * ea + Q[1] * ec * ec + Q[2] * ep * ep
-        z[k, 0] = ea
-        z[k, 1] = ec
-        z[k, 2] = ep
-        ang[k] = ep
-        soa[0, k] = ea
-        soa[1, k] = ec
-        soa[2, k] = ep
-        soa[3, k] = e[3]
-        soa[4, k] = e[4]
-        soa[5, k] = e[5]
-        soa[6, k] = wx
-        soa[7, k] = wy
+        world[k, 0] = soa[6, k]
+        world[k, 1] = soa[7, k]
+        world[k, 2] = ang[k]
+        world[k, 3] = e3[k]
+        world[k, 4] = e4[k]
+        world[k, 5] = e5[k]
+        z[k, 0] = soa[0, k]
+        z[k, 1] = soa[1, k]
+        z[k, 2] = soa[2, k]
         for a in range(3, d):
-            z[k, a] = e[zcols[a]]
+            z[k, a] = Es[zcols[a], k]
     M = Vstack.shape[0]
     vel = Pu + Pr > 0.0
     vsum[:] = 0.0
@@ -533,7 +556,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
                 wr[k] += tmp[k]
     if Pq.shape[0] == M:  # the linear-regime core (lqr_core, design 7.2): + a x' P6 x per mode
         if coupling == 1:  # cos / sin of every heading error at once (vectorised, sincos_many)
-            sincos_many(ang, sne, cse)
+            sincos_many(soa[2, :K], sne, cse)
         # structure-of-arrays rows of the first loop (issue 10: contiguous loads, so the loop
         # vectorises); the same values as z[k, 0..2] and world[k, 3..5]
         za, zc, zp, bu, bv, br = soa[0, :K], soa[1, :K], soa[2, :K], soa[3, :K], soa[4, :K], soa[5, :K]
@@ -724,7 +747,7 @@ def cell3(ax0, ax1, ax2, q0, q1, q2, idx, w):
 @numba.njit(cache=True)
 def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
     """``n`` steps ``Delta`` of the reach-table flow map from the full state ``x`` (6,): candidate
-    ``k_first`` first, then ``k_then``. ``ends_flat[cell, k, :]``: body-frame endpoints; ``drift``
+    ``k_first`` first, then ``k_then``. ``ends_flat[cell, :, k]``: body-frame endpoints; ``drift``
     (2,): the current's displacement per step. Writes the final state to ``out`` (6,) (``x``
     itself when ``n = 0``)."""
     idx = np.empty(8, np.int64)
@@ -736,14 +759,14 @@ def flow_steps(ends_flat, ax0, ax1, ax2, x, k_first, k_then, n, drift, out):
         cnt, _ = cell3(ax0, ax1, ax2, out[3], out[4], out[5], idx, w)
         b0 = b1 = b2 = b3 = b4 = b5 = 0.0
         for c in range(cnt):
-            e = ends_flat[idx[c], kk]
+            e = ends_flat[idx[c]]
             wc = w[c]
-            b0 += wc * e[0]
-            b1 += wc * e[1]
-            b2 += wc * e[2]
-            b3 += wc * e[3]
-            b4 += wc * e[4]
-            b5 += wc * e[5]
+            b0 += wc * e[0, kk]
+            b1 += wc * e[1, kk]
+            b2 += wc * e[2, kk]
+            b3 += wc * e[3, kk]
+            b4 += wc * e[4, kk]
+            b5 += wc * e[5, kk]
         cs, sn = np.cos(out[2]), np.sin(out[2])
         px, py, pp = out[0], out[1], out[2]
         out[0] = px + cs * b0 - sn * b1 + drift[0]
