@@ -627,6 +627,46 @@ def second_step_section(table, vtabs, cells, seeds, jobs, duration, default_runs
                           "median_ms_every_step": ms_every, "wall_s": time.perf_counter() - t0}
 
 
+#: the rollout variant of docs/design.md 10.23: candidates M, periods H (full run; --quick: fewer)
+ROLLOUT = {"rollout": 32, "rollout_periods": 20}
+ROLLOUT_QUICK = {"rollout": 8, "rollout_periods": 8}
+
+
+def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq_runs, quick, out):
+    """The reach-set MPC with the rollout of docs/design.md 10.23 (``reachmpc/reachset/rollout.py``:
+    while a member of the local formation is more than 1 m off its slot, the step's own choice and
+    the next best candidates by cost (2.7) are flown ``H`` periods under the step itself, and the
+    cheapest closed loop is applied): C beside the default and the LQ MPC, the same cells and
+    seeds, paired differences from the LQ MPC; its step times (median / p99 / max, and the share
+    of steps with a rollout) on one mission of the first cell (``out["rollout"]``). A variant, not
+    the default: a step with a rollout takes a few hundred milliseconds."""
+    t0 = time.perf_counter()
+    opts = ROLLOUT_QUICK if quick else ROLLOUT
+    make = factory("reachset", table=table, value_tables=vtabs, **opts)
+    runs = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), min(duration, 60.0))
+    res = simulate(sc, make(sc), seed=seeds[0])
+    st = res.step_times[1:].ravel() * 1e3
+    share = float(np.mean([("rollout" in inf) for row in res.infos[1:] for inf in row]))
+    print(f"\nthe rollout (M = {opts['rollout']} candidates, H = {opts['rollout_periods']} periods, while a member "
+          f"is > 1 m off its slot), mean C over seeds; its step {np.median(st):.3f} ms median, "
+          f"{np.percentile(st, 99):.1f} ms p99, {st.max():.1f} ms max, a rollout in {100 * share:.1f} % of the steps "
+          f"({cells[0].mode}, {sc.duration:g} s)")
+    print(f"{'cell':<34}{'C rollout':>10}{'C default':>11}{'C LQ MPC':>10}{'ro-LQ':>9}{'SE':>6}")
+    rows, le = {}, 0
+    for label, r in runs.items():
+        d, se = mean_and_se(np.subtract(r.metrics["C"].values, lq_runs[label].metrics["C"].values))
+        rows[label] = {"C_rollout": r.mean("C"), "C_default": default_runs[label].mean("C"),
+                       "C_lqmpc": lq_runs[label].mean("C"), "diff_lqmpc": d, "diff_se": se}
+        le += r.mean("C") <= lq_runs[label].mean("C")
+        w = rows[label]
+        print(f"{label:<34}{w['C_rollout']:>10.2f}{w['C_default']:>11.2f}{w['C_lqmpc']:>10.2f}{d:>+9.2f}{se:>6.2f}")
+    print(f"the rollout at or below the LQ MPC in {le} of {len(rows)} cells")
+    out["rollout"] = {"options": dict(opts), "cells": rows, "cells_at_or_below_lqmpc": int(le),
+                      "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
+                      "max_ms": float(st.max()), "rollout_share": share, "wall_s": time.perf_counter() - t0}
+
+
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
     """Issue 9 item 2, the variants of the value read measured side by side on the same cells and
     seeds (docs/design.md 7.2): the default linear-regime core (``lqr_core``: the table's residual
@@ -895,6 +935,11 @@ def main(argv=None):
     second_step_section(table, vtabs, variant_cells, seeds, args.jobs, duration, res["reachset"], res["lqmpc"], out)
     lap("second_step")
 
+    # --- the rollout variant (docs/design.md 10.23): every cell (--quick: the first two) ------------
+    rollout_section(table, vtabs, cells[:2] if args.quick else cells, seeds, args.jobs, duration, res["reachset"],
+                    res["lqmpc"], args.quick, out)
+    lap("rollout")
+
     estimated_current_section(ctrls_fv, cells, seeds, args.jobs, duration, res, out, sweep)
     lap("estimated_current")
 
@@ -961,6 +1006,9 @@ def main(argv=None):
     lost = [w for w in wins if not w[1]]
     cell_detail = f"{len(wins) - len(lost)}/{len(wins)} cells" + "".join(
         f"; {t}: RS {rs:.1f} vs LQ {lq:.1f} (paired diff SE {se:.1f})" for t, _, rs, lq, se in lost)
+    ro = out["rollout"]
+    cell_detail += (f"; with the rollout variant (docs/design.md 10.23, not the default): {ro['cells_at_or_below_lqmpc']}"
+                    f"/{len(ro['cells'])} cells{' of the first two (--quick)' if args.quick else ''}")
     ms = out["missions"]
     obs = [(n, ms[n]["reachset"]["C"], ms[n]["lqmpc"]["C"]) for n in ("triangle_obstacle", "dropouts")]
     goals = [

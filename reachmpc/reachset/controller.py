@@ -120,7 +120,8 @@ class ReachSetController(Controller):
                  image_weight: float = 1.0, image_margin: float = 0.0, mode_shift: str = "state",
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
-                 second_step_beyond: float = 1.0, stall_guard: float = 0.5):
+                 second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
+                 rollout_periods: int = 20, rollout_beyond: float = 1.0):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -182,6 +183,19 @@ class ReachSetController(Controller):
                              f"got {second_step_beyond!r}")
         if refine_iters or interpolate:  # each replaces the one-step argmin
             second_step = 0
+        # docs/design.md 10.23 (reachset/rollout.py): while a member of the local formation is more
+        # than rollout_beyond metres off its slot, the `rollout` candidates of least cost are
+        # flown rollout_periods periods under the step itself and the cheapest closed loop is
+        # applied; 0: off
+        for name, v in (("rollout", rollout), ("rollout_periods", rollout_periods)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+                raise ValueError(f"{name}: an integer >= 0, got {v!r}")
+        if rollout and not rollout_periods:
+            raise ValueError("rollout_periods: at least 1 period with a rollout")
+        if not (isinstance(rollout_beyond, (int, float)) and not isinstance(rollout_beyond, bool)
+                and math.isfinite(rollout_beyond) and rollout_beyond >= 0):
+            raise ValueError(f"rollout_beyond: metres >= 0 (0: the rollout at every step), got {rollout_beyond!r}")
+        self.rollout, self.rollout_periods, self.rollout_beyond = rollout, rollout_periods, float(rollout_beyond)
         self.second_step, self.second_step_beyond = second_step, float(second_step_beyond)
         self.background_updates = bool(background_updates)
         # issue 10 item 3: the background update's threads run at this much lower priority (nice)
@@ -351,9 +365,14 @@ class ReachSetController(Controller):
         if self.formation_value and self.local_updates and setup.max_obstacles and self.stall_guard > 0:
             # the plain read of the stall guard: this controller without the formation tables, fed
             # the same messages; its local values are this controller's (the same update, the Q table)
-            kw = dict(self._init_options, value_tables=(), local_updates=False, stall_guard=0.0)
+            kw = dict(self._init_options, value_tables=(), local_updates=False, stall_guard=0.0, rollout=0)
             self._twin = ReachSetController(self.base_table, **kw)
             self._twin.reset(setup)
+        self._rollout = None
+        if self.rollout:
+            from reachmpc.reachset.rollout import Rollout
+
+            self._rollout = Rollout(self, setup, self.rollout, self.rollout_periods, self.rollout_beyond)
 
     def _warm_local_increment(self):
         """Compile (or load from numba's cache) the local increment for the updater's value dtype
@@ -951,6 +970,8 @@ class ReachSetController(Controller):
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         info["t_pass_ms"] = 1e3 * (time.perf_counter() - tp)  # the pass with its arguments (issue 10 item 5)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
+        # the rollout ranks the one-step costs (the second step below keeps only its rows finite)
+        first = (J.copy(), excess.copy(), world.copy()) if self._rollout is not None else None
         stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
         for lv in self.local_values:
             if lv.active(t + self.T):
@@ -974,6 +995,14 @@ class ReachSetController(Controller):
             Jk, out_k = float(J[k]), bool(excess[k] > 0)
         else:
             out_k = self._out_best
+        if self._rollout is not None and not obstacles and not self.local_values and math.isfinite(Jk):
+            # the shadows step in this thread, whose scratch J / world they overwrite: copies
+            J, world = J.copy(), world.copy()
+            J1, ex1, w1 = first
+            k2, more = self._rollout.choose(t, state, J1, w1, k)
+            info.update(more)
+            if k2 != k:
+                k, Jk, out_k, J, world = k2, float(J1[k2]), bool(ex1[k2] > 0), J1, w1
         self.plan = tb.controls[k]
         info["vertex"], info["predicted_cost"], info["velocity_clamped"], info["endpoint_outside"] = k, Jk, clamped, out_k
         planned = world[k]

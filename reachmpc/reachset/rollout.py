@@ -1,0 +1,139 @@
+"""A rollout of the reach-set step over its own reach sets (docs/design.md 10.23).
+
+The one step (2.7) reads the cost-to-go from the value table; where that read is flat across
+candidates whose closed loops differ (the initial transient of the Table 2.1 cells, 10.12), a
+rollout asks the closed loop instead (Bertsekas' policy improvement): for each of the ``M``
+candidates with the least cost (2.7), the vehicle's local formation (itself and its neighbours)
+is flown ``H`` periods on the stored reach sets under the reach-set step itself (the *base
+policy*, run by shadow controllers with the same tables), the stage costs of (2.3) are summed at
+the sampling instants, the last state's best cost (2.7) is added as its value, and the candidate
+with the least total is applied. With an exact model the rollout's closed loop is never worse than
+the base policy's; here the model is the reach sets' (the same one the step uses).
+
+It is a fixed look-ahead, not an iterative optimiser: ``M (n H + n + 1)`` shadow steps for a local
+formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot.
+Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
+so a step with the rollout takes about 0.2 s for a pair at ``M = 32, H = 20`` on the 2-core dev
+box (docs/design.md 10.23): inside the 0.5 s period, far above the one step's 0.1 ms.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from reachmpc.control.messages import Message, encode_state
+from reachmpc.vehicle.frames import wrap_angle
+
+
+class Rollout:
+    """The rollout of one vehicle's controller ``owner`` (reset with ``setup``): shadows of itself
+    and of its neighbours, the local formation's edges and the cost weights of (2.3)."""
+
+    def __init__(self, owner, setup, candidates: int, periods: int, beyond: float):
+        from reachmpc.reachset.controller import ReachSetController
+
+        self.M, self.H, self.beyond = int(candidates), int(periods), float(beyond)
+        self.owner, self.setup = owner, setup
+        sc = setup.scenario
+        self.sc, self.T = sc, sc.mpc.T
+        self.i = setup.index
+        self.members = [self.i, *setup.neighbours]
+        kw = dict(owner._init_options, rollout=0, local_updates=False, stall_guard=0.0, second_step=0)
+        self.shadows = {}
+        for j in self.members:
+            s = ReachSetController(owner.base_table, **kw)
+            s.reset(setup if j == self.i else replace(setup, index=j))
+            self.shadows[j] = s
+        grp = set(self.members)
+        self.edges = [(a, b) for a, b in sc.form.edges if a in grp and b in grp]
+        self.Q, self.R = np.asarray(sc.cost.Q, float), np.asarray(sc.cost.R, float)
+        self.L = np.asarray(sc.form.weight, float)
+        self.n_runs = 0
+
+    # -- what the rollout needs of the members -------------------------------------------------
+    def neighbour_states(self, t):
+        """Each neighbour's state at ``t`` and plan, from the owner's neighbour models (their
+        last message, predicted to ``t``); the neighbours with no message yet are left out."""
+        out = {}
+        for j in self.members[1:]:
+            m = self.owner.models.get(j)
+            if m is None or m.stamp is None or m.stamp > t:
+                continue
+            out[j] = (m.predict(t), m.plan if m.plan is not None else np.zeros((1, 2)))
+        return out
+
+    def far(self, t, state, nbr) -> bool:
+        """Whether a member is more than ``beyond`` metres off its slot at ``t``."""
+        xr, _ = self.sc.reference_at(t)
+        pts = [(self.i, state)] + [(j, x) for j, (x, _) in nbr.items()]
+        return any(math.hypot(x[0] - xr[j][0], x[1] - xr[j][1]) > self.beyond for j, x in pts)
+
+    # -- the stage cost of (2.3) over the local formation, at one sampling instant -------------
+    def stage(self, t, xs, taus) -> float:
+        xr, tr = self.sc.reference_at(t)
+        c = 0.0
+        for j, x in xs.items():
+            e = xr[j][:3] - x[:3]
+            e[2] = float(wrap_angle(e[2]))
+            d = taus[j] - tr[j]
+            c += float(np.sum(e * e * self.Q)) + float(np.sum(d * d * self.R))
+        for a, b in self.edges:
+            if a in xs and b in xs:
+                dd = self.sc.form.desired_offset(self.sc.ref, a, b, np.array([t]))[0]
+                f = (xs[a][:2] - xs[b][:2]) - dd
+                c += 2.0 * float(np.sum(f * f * self.L))
+        return self.T * c
+
+    # -- the shadows -----------------------------------------------------------------------------
+    def _shadow(self, j, t, xs, plans):
+        """Member ``j``'s shadow steps at ``t`` from ``xs[j]``, told the other members' states and
+        plans as messages stamped ``t``: its decision and plan."""
+        s = self.shadows[j]
+        for m in s.models.values():  # the shadow's models hold only this instant's messages
+            m.stamp = None
+        inbox = [Message(sender=a, receiver=j, send_time=t, payload=encode_state(t, xs[a], plans[a], s.T / s.S)[0],
+                         size_bytes=0, arrival_time=t) for a in xs if a != j and a in s.models]
+        d = s.step(t, xs[j], inbox)
+        return d, s.plan.copy()
+
+    def cost(self, t, state, nbr, plan_k, end_k) -> float:
+        """The rollout's cost of the owner's candidate with plan ``plan_k`` and endpoint ``end_k``."""
+        i, T = self.i, self.T
+        xs_t = {i: state, **{j: x for j, (x, _) in nbr.items()}}
+        plans_t = {i: plan_k, **{j: p for j, (_, p) in nbr.items()}}
+        xs, plans, taus = {i: end_k}, {i: plan_k}, {i: plan_k[0]}
+        for j in nbr:  # the neighbours' own steps at t, told the candidate
+            d, p = self._shadow(j, t, xs_t, plans_t)
+            xs[j], plans[j], taus[j] = d.planned_state.copy(), p, d.tau
+        total = self.stage(t, xs_t, taus)
+        tt = t + T
+        for _ in range(self.H):
+            new, newp, taus = {}, {}, {}
+            for j in xs:
+                d, p = self._shadow(j, tt, xs, plans)
+                new[j], newp[j], taus[j] = d.planned_state.copy(), p, d.tau
+            total += self.stage(tt, xs, taus)
+            xs, plans = new, newp
+            tt += T
+        d, _ = self._shadow(i, tt, xs, plans)  # the value at the end: the step's best cost there
+        return total + float(d.info["predicted_cost"])
+
+    def choose(self, t, state, J, world, k0) -> tuple[int, dict]:
+        """The candidate to apply: ``k0`` (the step's own choice) unless the rollout runs and finds
+        a cheaper closed loop among ``k0`` and the ``M - 1`` others of least one-step cost ``J``
+        (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself."""
+        nbr = self.neighbour_states(t)
+        if not self.far(t, state, nbr):
+            return k0, {}
+        tb = self.owner.table
+        finite = np.flatnonzero(np.isfinite(J))
+        ranked = finite[np.argsort(J[finite], kind="stable")]
+        top = [int(k0)] + [int(q) for q in ranked[:self.M] if q != k0][:self.M - 1]  # the step's own first
+        costs = [self.cost(t, state, nbr, tb.controls[k], world[k].copy()) for k in top]
+        self.n_runs += 1
+        k = top[int(np.argmin(costs))]
+        return k, {"rollout": {"candidates": int(len(top)), "chosen": k, "changed": k != k0,
+                               "cost": float(min(costs)) if costs else math.inf}}

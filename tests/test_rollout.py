@@ -1,0 +1,77 @@
+"""The rollout of the reach-set step (docs/design.md 10.23, reachmpc/reachset/rollout.py): with
+one candidate it is the step itself; it never applies a candidate whose rollout costs more than
+another's it flew; it needs its neighbours' messages; bad options fail in one line."""
+
+import numpy as np
+import pytest
+
+from reachmpc.mission.scenario import load_scenario, scenario_path
+from reachmpc.reachset.controller import ReachSetController
+from reachmpc.reachset.online_table import OnlineTable
+from reachmpc.sim.simulate import simulate
+from small_table import build_small_table
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    return OnlineTable.from_tables(build_small_table(tmp_path_factory.mktemp("tables") / "small"))
+
+
+def _pair(table, duration=3.0, **kw):
+    sc = load_scenario(scenario_path("side_by_side")).with_(duration=duration)
+    ctrls = [ReachSetController(table, **kw) for _ in range(2)]
+    return sc, simulate(sc, ctrls, seed=0), ctrls
+
+
+def test_one_candidate_is_the_step_itself(table):
+    """rollout = 1 flies the step's own argmin only: the closed loop is the plain step's, bit for
+    bit, and every step reports its rollout."""
+    _, plain, _ = _pair(table)
+    _, one, _ = _pair(table, rollout=1, rollout_periods=2, rollout_beyond=0.0)
+    np.testing.assert_array_equal(one.x, plain.x)
+    runs = [inf["rollout"] for row in one.infos for inf in row if "rollout" in inf]
+    assert len(runs) >= len(one.infos)  # both vehicles at nearly every step (beyond 0)
+    assert all(r["candidates"] == 1 and not r["changed"] for r in runs)
+
+
+def test_the_applied_candidate_has_the_least_rollout_cost(table):
+    """At a mid-transient state the rollout applies the candidate whose flown cost is the least
+    of the M it flew, and that differs from the step's own choice here (the transient of the
+    Table 2.1 pair, vehicle 1 answering vehicle 0's 3 m offset)."""
+    sc, res, ctrls = _pair(table, duration=2.0, rollout=6, rollout_periods=3, rollout_beyond=0.0)
+    c = ctrls[1]
+    ro = c._rollout
+    t = 1.5  # the mission's last step: vehicle 1's model of vehicle 0 is stamped at or before it
+    state = res.x[int(round(t / sc.dt)), 1]
+    J, _, world, _, _ = c.fused_costs(t, state)
+    J, world = J.copy(), world.copy()
+    k0 = int(np.argmin(J))
+    k, info = ro.choose(t, state, J, world, k0)
+    nbr = ro.neighbour_states(t)
+    assert nbr, "vehicle 1 holds vehicle 0's message by then"
+    finite = np.flatnonzero(np.isfinite(J))
+    top = [k0] + [int(q) for q in finite[np.argsort(J[finite], kind="stable")][:6] if q != k0][:5]
+    costs = {q: ro.cost(t, state, nbr, c.table.controls[q], world[q].copy()) for q in top}
+    assert k in costs and costs[k] == min(costs.values())
+    assert info["rollout"]["cost"] == pytest.approx(costs[k], rel=1e-12)
+
+
+def test_far_is_per_member(table):
+    """The rollout runs while any member (the vehicle or a neighbour with data) is more than
+    `rollout_beyond` metres off its slot, and not on the slots."""
+    sc, res, ctrls = _pair(table, duration=1.5, rollout=2, rollout_periods=1, rollout_beyond=1.0)
+    ro = ctrls[1]._rollout
+    xr, _ = sc.reference_at(1.0)
+    assert not ro.far(1.0, xr[1], {0: (xr[0], np.zeros((1, 2)))})
+    off = xr[0].copy()
+    off[1] += 1.5
+    assert ro.far(1.0, xr[1], {0: (off, np.zeros((1, 2)))})
+
+
+@pytest.mark.parametrize("kw, what", [({"rollout": -1}, "rollout"), ({"rollout": 2.5}, "rollout"),
+                                      ({"rollout": 4, "rollout_periods": 0}, "rollout_periods"),
+                                      ({"rollout_beyond": -1.0}, "rollout_beyond"),
+                                      ({"rollout_beyond": float("nan")}, "rollout_beyond")])
+def test_bad_options_are_one_line_errors(table, kw, what):
+    with pytest.raises(ValueError, match=what):
+        ReachSetController(table, **kw)
