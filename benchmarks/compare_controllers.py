@@ -644,7 +644,7 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
     opts = ROLLOUT_QUICK if quick else ROLLOUT
     make = factory("reachset", table=table, value_tables=vtabs, **opts)
     runs = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
-    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), min(duration, 60.0))
+    sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0 if duration is None else min(duration, 60.0))
     res = simulate(sc, make(sc), seed=seeds[0])
     st = res.step_times[1:].ravel() * 1e3
     share = float(np.mean([("rollout" in inf) for row in res.infos[1:] for inf in row]))

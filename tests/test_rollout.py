@@ -58,7 +58,8 @@ def test_the_applied_candidate_has_the_least_rollout_cost(table):
 
 def test_far_is_per_member(table):
     """The rollout runs while any member (the vehicle or a neighbour with data) is more than
-    `rollout_beyond` metres off its slot, and not on the slots."""
+    `rollout_beyond` metres off its slot, and not on the slots; without a neighbour's message it
+    does not run (it could not fly the formation)."""
     sc, res, ctrls = _pair(table, duration=1.5, rollout=2, rollout_periods=1, rollout_beyond=1.0)
     ro = ctrls[1]._rollout
     xr, _ = sc.reference_at(1.0)
@@ -66,6 +67,12 @@ def test_far_is_per_member(table):
     off = xr[0].copy()
     off[1] += 1.5
     assert ro.far(1.0, xr[1], {0: (off, np.zeros((1, 2)))})
+    J = np.zeros(len(ctrls[1].table.controls))
+    J[7] = -1.0
+    for m in ctrls[1].models.values():
+        m.stamp = None  # no message from the neighbour
+    k, info = ro.choose(1.0, xr[1] + np.array([5.0, 0, 0, 0, 0, 0]), J, np.zeros((len(J), 6)), 7)
+    assert (k, info) == (7, {})
 
 
 @pytest.mark.parametrize("kw, what", [({"rollout": -1}, "rollout"), ({"rollout": 2.5}, "rollout"),

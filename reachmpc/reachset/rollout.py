@@ -11,7 +11,8 @@ with the least total is applied. With an exact model the rollout's closed loop i
 the base policy's; here the model is the reach sets' (the same one the step uses).
 
 It is a fixed look-ahead, not an iterative optimiser: ``M (n H + n + 1)`` shadow steps for a local
-formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot.
+formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot
+and every neighbour's state is known (from its messages).
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
 so a step with the rollout takes about 0.2 s for a pair at ``M = 32, H = 20`` on the 2-core dev
 box (docs/design.md 10.23): inside the 0.5 s period, far above the one step's 0.1 ms.
@@ -126,7 +127,10 @@ class Rollout:
         a cheaper closed loop among ``k0`` and the ``M - 1`` others of least one-step cost ``J``
         (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself."""
         nbr = self.neighbour_states(t)
-        if not self.far(t, state, nbr):
+        if len(nbr) < len(self.members) - 1 or not self.far(t, state, nbr):
+            # without every neighbour's state the rollout could not fly the local formation (its
+            # formation terms): the step's own choice (measured: flying the vehicle alone in the
+            # cells without communication cost 0.1-0.2 % more than the step)
             return k0, {}
         tb = self.owner.table
         finite = np.flatnonzero(np.isfinite(J))
