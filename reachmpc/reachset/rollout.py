@@ -130,7 +130,7 @@ class Rollout:
         if len(nbr) < len(self.members) - 1 or not self.far(t, state, nbr):
             # without every neighbour's state the rollout could not fly the local formation (its
             # formation terms): the step's own choice (measured: flying the vehicle alone in the
-            # cells without communication cost 0.1-0.2 % more than the step)
+            # cells without communication changed C by +3.7, +2.2 and -6.4, docs/design.md 10.23)
             return k0, {}
         tb = self.owner.table
         finite = np.flatnonzero(np.isfinite(J))
