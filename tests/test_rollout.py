@@ -75,6 +75,31 @@ def test_far_is_per_member(table):
     assert (k, info) == (7, {})
 
 
+def test_stage_is_the_cost_of_2_3(table):
+    """The rollout's stage cost at a sampling instant is (2.3)'s, as the metrics define it:
+    tracking (wrapped heading), effort about the feed-forward, and each formation edge counted both
+    ways with the desired offset ``d^ij(t)``."""
+    from reachmpc.vehicle.frames import wrap_angle
+
+    sc, _, ctrls = _pair(table, duration=1.0, rollout=2, rollout_periods=1)
+    ro = ctrls[0]._rollout
+    rng = np.random.default_rng(2)
+    t = 0.5
+    xr, tr = sc.reference_at(t)
+    xs = {j: xr[j] + rng.normal(scale=[2.0, 2.0, 3.0, 0.2, 0.1, 0.1]) for j in (0, 1)}
+    taus = {j: tr[j] + rng.normal(scale=[2.0, 1.0]) for j in (0, 1)}
+    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+    want = 0.0
+    for j in (0, 1):
+        e = xr[j][:3] - xs[j][:3]
+        e[2] = wrap_angle(e[2])
+        want += np.sum(e * e * Q) + np.sum((taus[j] - tr[j]) ** 2 * R)
+    for i, j in sc.form.edges:
+        f = (xs[i][:2] - xs[j][:2]) - sc.form.desired_offset(sc.ref, i, j, np.array([t]))[0]
+        want += 2.0 * np.sum(f * f * L)
+    assert ro.stage(t, xs, taus) == pytest.approx(sc.mpc.T * want, rel=1e-12)
+
+
 @pytest.mark.parametrize("kw, what", [({"rollout": -1}, "rollout"), ({"rollout": 2.5}, "rollout"),
                                       ({"rollout": 4, "rollout_periods": 0}, "rollout_periods"),
                                       ({"rollout_beyond": -1.0}, "rollout_beyond"),

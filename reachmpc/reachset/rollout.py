@@ -26,7 +26,6 @@ from dataclasses import replace
 import numpy as np
 
 from reachmpc.control.messages import Message, encode_state
-from reachmpc.vehicle.frames import wrap_angle
 
 
 class Rollout:
@@ -50,8 +49,9 @@ class Rollout:
             self.shadows[j] = s
         grp = set(self.members)
         self.edges = [(a, b) for a, b in sc.form.edges if a in grp and b in grp]
-        self.Q, self.R = np.asarray(sc.cost.Q, float), np.asarray(sc.cost.R, float)
-        self.L = np.asarray(sc.form.weight, float)
+        self._Q = tuple(float(q) for q in sc.cost.Q)
+        self._R = tuple(float(r) for r in sc.cost.R)
+        self._L = tuple(float(w) for w in sc.form.weight)
         self.n_runs = 0
 
     # -- what the rollout needs of the members -------------------------------------------------
@@ -74,18 +74,28 @@ class Rollout:
 
     # -- the stage cost of (2.3) over the local formation, at one sampling instant -------------
     def stage(self, t, xs, taus) -> float:
+        """``T`` times the stage cost of (2.3) at the sampling instant ``t``: every member's
+        tracking (its reference state's position and heading) and effort (about its slot's
+        feed-forward), and the formation term of each edge between members, counted both ways as
+        the metrics count it (the desired offset ``d^ab(t)`` is the difference of the two slots'
+        reference positions). Scalar arithmetic: it runs once per member and period of every
+        rollout."""
         xr, tr = self.sc.reference_at(t)
+        q0, q1, q2 = self._Q
+        r0, r1 = self._R
         c = 0.0
         for j, x in xs.items():
-            e = xr[j][:3] - x[:3]
-            e[2] = float(wrap_angle(e[2]))
-            d = taus[j] - tr[j]
-            c += float(np.sum(e * e * self.Q)) + float(np.sum(d * d * self.R))
+            r, u, f = xr[j], taus[j], tr[j]
+            ex, ey = float(r[0] - x[0]), float(r[1] - x[1])
+            ep = (float(r[2] - x[2]) + math.pi) % (2.0 * math.pi) - math.pi
+            du, dr = float(u[0] - f[0]), float(u[1] - f[1])
+            c += q0 * ex * ex + q1 * ey * ey + q2 * ep * ep + r0 * du * du + r1 * dr * dr
+        l0, l1 = self._L
         for a, b in self.edges:
             if a in xs and b in xs:
-                dd = self.sc.form.desired_offset(self.sc.ref, a, b, np.array([t]))[0]
-                f = (xs[a][:2] - xs[b][:2]) - dd
-                c += 2.0 * float(np.sum(f * f * self.L))
+                fx = float((xs[a][0] - xs[b][0]) - (xr[a][0] - xr[b][0]))
+                fy = float((xs[a][1] - xs[b][1]) - (xr[a][1] - xr[b][1]))
+                c += 2.0 * (l0 * fx * fx + l1 * fy * fy)
         return self.T * c
 
     # -- the shadows -----------------------------------------------------------------------------
