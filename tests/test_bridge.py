@@ -149,10 +149,14 @@ def test_closed_loop_on_loopback_udp_reaches_the_slots(tmp_path):
             assert err[0] > 3.9
         # the state the bridge used is one the vehicle published (through IMC and WGS-84), to 1 cm,
         # no older than the watchdog lets it be (on a loaded box the fake vehicle's thread catches up
-        # in bursts: its newest state may be more than a period old at the bridge's tick)
+        # in bursts: its newest state may be more than a period old at the bridge's tick); and the
+        # tick runs when the bridge's thread gets the CPU, so that newest state may also be one the
+        # vehicle published just after the tick's nominal time (seen once in CI: 0.06 m ahead of
+        # every state logged up to it): up to two of the vehicle's state periods later
         age = bridges[i].cfg.stale_after * RATE  # mission seconds
+        late = 2.0 * veh.state_period
         for t, xb in zip(rep.t[1:], rep.state[1:]):
-            win = (tv > t - age) & (tv <= t + 1e-9)
+            win = (tv > t - age) & (tv <= t + late + 1e-9)
             assert np.min(np.linalg.norm(xv[win, :2] - xb[:2], axis=1)) < 0.01
         # the LSF log read back: every state received, every setpoint sent, the same values
         path = str(tmp_path / f"bridge{i}.lsf")
