@@ -75,6 +75,27 @@ def test_far_is_per_member(table):
     assert (k, info) == (7, {})
 
 
+def test_a_failing_or_diverging_rollout_keeps_the_step(table, monkeypatch):
+    """The rollout is a look-ahead: a rollout that raises, or whose costs are not finite, leaves
+    the step's own choice (and says so), never the vehicle in safe hold."""
+    sc, res, ctrls = _pair(table, duration=2.0, rollout=4, rollout_periods=2, rollout_beyond=0.0)
+    c = ctrls[1]
+    ro = c._rollout
+    state = res.x[int(round(1.5 / sc.dt)), 1]
+    J, _, world, _, _ = c.fused_costs(1.5, state)
+    J, world = J.copy(), world.copy()
+    k0 = int(np.argmin(J))
+    monkeypatch.setattr(ro, "cost", lambda *a: float("nan"))
+    assert ro.choose(1.5, state, J, world, k0)[0] == k0
+
+    def boom(*a):
+        raise ValueError("state must be a finite array")
+
+    monkeypatch.setattr(ro, "cost", boom)
+    k, info = ro.choose(1.5, state, J, world, k0)
+    assert k == k0 and "ValueError" in info["rollout"]["error"]
+
+
 def test_stage_is_the_cost_of_2_3(table):
     """The rollout's stage cost at a sampling instant is (2.3)'s, as the metrics define it:
     tracking (wrapped heading), effort about the feed-forward, and each formation edge counted both

@@ -147,8 +147,12 @@ class Rollout:
         finite = np.flatnonzero(np.isfinite(J))
         ranked = finite[np.argsort(J[finite], kind="stable")]
         top = [int(k0)] + [int(q) for q in ranked[:self.M] if q != k0][:self.M - 1]  # the step's own first
-        costs = [self.cost(t, state, nbr, tb.controls[k], world[k].copy()) for k in top]
+        try:
+            costs = [self.cost(t, state, nbr, tb.controls[k], world[k].copy()) for k in top]
+        except (ValueError, FloatingPointError, ArithmeticError) as exc:  # a look-ahead, never the step's failure
+            return k0, {"rollout": {"error": f"{type(exc).__name__}: {exc}"}}
+        costs = [c if math.isfinite(c) else math.inf for c in costs]  # a diverged rollout never wins
         self.n_runs += 1
-        k = top[int(np.argmin(costs))]
+        k = top[int(np.argmin(costs))] if min(costs) < math.inf else k0
         return k, {"rollout": {"candidates": int(len(top)), "chosen": k, "changed": k != k0,
                                "cost": float(min(costs)) if costs else math.inf}}
