@@ -970,9 +970,10 @@ class ReachSetController(Controller):
         J, excess, world, clamped, nrej = self.fused_costs(t, state, obstacles)
         info["t_pass_ms"] = 1e3 * (time.perf_counter() - tp)  # the pass with its arguments (issue 10 item 5)
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
-        # the rollout ranks the one-step costs (the second step below keeps only its rows finite)
-        first = (J.copy(), excess.copy(), world.copy()) if self._rollout is not None else None
         stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
+        # the rollout ranks the one-step costs, which the second step below rewrites (only its
+        # rows stay finite): kept where it runs
+        first = (J.copy(), excess.copy(), world.copy()) if self._rollout is not None and stage is not None else None
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
@@ -998,7 +999,7 @@ class ReachSetController(Controller):
         if self._rollout is not None and not obstacles and not self.local_values and math.isfinite(Jk):
             # the shadows step in this thread, whose scratch J / world they overwrite: copies
             J, world = J.copy(), world.copy()
-            J1, ex1, w1 = first
+            J1, ex1, w1 = first if first is not None else (J, excess.copy(), world)
             k2, more = self._rollout.choose(t, state, J1, w1, k)
             info.update(more)
             if k2 != k:

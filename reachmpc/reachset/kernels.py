@@ -602,7 +602,7 @@ def fused_costs(ends_flat, cells, cw, state, s0, s1, tau_ref, controls, Q, R, T,
         J[k] = beta * vsum[k] + effort[k] + hT * (q0 + q1s[k]) + Tf * form[k]
     if eff_keep and not eff_hit:
         eff_key[0], eff_key[1], eff_key[2] = 1.0, tau_ref[0], tau_ref[1]
-    # the heading-error scratch (ang, sin, cos) is free again after the core: the rejection's
+    # ang holds the world headings (the first loop); the core's sin / cos scratch is free again
     return _reject(obstacles, state, world, J, lookahead, ang, sne, cse)
 
 
@@ -901,13 +901,15 @@ def reject_inside(obstacles, state, world, J, lookahead=0.0):
     at once (:func:`sincos_many`, vectorised: libm's pair per candidate near a box was most of the
     rejection's time, measured 120 of 215 us in a second reach step with an obstacle in view)."""
     K = world.shape[0]
-    return _reject(obstacles, state, world, J, lookahead, np.empty(K), np.empty(K), np.empty(K))
+    return _reject(obstacles, state, world, J, lookahead, np.ascontiguousarray(world[:, 2]), np.empty(K),
+                   np.empty(K))
 
 
 @numba.njit(cache=True)
-def _reject(obstacles, state, world, J, lookahead, ang, sn, cs):
-    """:func:`reject_inside` with its scratch arrays (K,) (the workspace's in the step: no
-    allocation)."""
+def _reject(obstacles, state, world, J, lookahead, heading, sn, cs):
+    """:func:`reject_inside` with the world points' headings ``heading`` (K,) as a contiguous row
+    (:func:`fused_costs` has them from its first loop) and the scratch ``sn``, ``cs`` (K,) (the
+    workspace's in the step: no allocation)."""
     xy, ptr, owner, box, grid, cptr, cells, bref, eptr, bedge = obstacles
     n = 0
     P = box.shape[0]
@@ -939,9 +941,7 @@ def _reject(obstacles, state, world, J, lookahead, ang, sn, cs):
                     if not (lookahead > 0.0 and b0 - rad <= ex <= b2 + rad and b1 - rad <= ey <= b3 + rad):
                         break
                     if not trig_all:
-                        for kk in range(world.shape[0]):
-                            ang[kk] = world[kk, 2]
-                        sincos_many(ang[:world.shape[0]], sn, cs)
+                        sincos_many(heading[:world.shape[0]], sn, cs)
                         trig_all = True
                     if not trig:
                         cp, sp = cs[k], sn[k]
