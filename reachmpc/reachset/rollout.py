@@ -15,7 +15,7 @@ formation of ``n`` vehicles, run only while a member is more than ``beyond`` met
 and every neighbour's state is known (from its messages).
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
 so a step with the rollout takes about 0.1 s for a pair at ``M = 32, H = 20`` on the 2-core dev
-box (97 ms p99, 100 ms max in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
+box (97-147 ms p99 in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
 far above the one step's 0.1 ms.
 """
 
