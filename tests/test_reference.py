@@ -46,3 +46,17 @@ def test_formations():
     pair = Formation.side_by_side(10.0)
     d = pair.desired_offset(ref, 0, 1, np.array([0.0, 50.0]))
     assert np.allclose(np.linalg.norm(d, axis=-1), 10.0)
+
+
+def test_slot_heading_is_the_reference_states_heading_on_and_off_the_sampling_grid():
+    """Scenario.slot_heading (the message check's slot heading) reads one slot off the grid: it must
+    give exactly reference_states' heading there, and the sampled reference's on the grid."""
+    from reachmpc.mission.scenario import load_scenario, scenario_path
+
+    for name in ("side_by_side", "survey_sharp", "formation5"):
+        sc = load_scenario(scenario_path(name))
+        times = list(np.random.default_rng(1).uniform(0.0, sc.duration, 25)) + [0.0, sc.mpc.T, 7 * sc.mpc.T]
+        for t in times:
+            xr, _ = sc.reference_states(float(t))
+            for j in range(sc.form.n):
+                assert sc.slot_heading(float(t), j) == float(xr[j, 2]), (name, t, j)

@@ -141,8 +141,7 @@ def _near_heading(x, psi_ref: float):
 
 
 def _slot_heading(setup, t: float, j: int) -> float:
-    xr, _ = setup.scenario.reference_at(t)
-    return float(xr[j][2])
+    return setup.scenario.slot_heading(t, j)
 
 
 def check_state(state, setup, t: float) -> np.ndarray:
