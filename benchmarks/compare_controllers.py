@@ -667,6 +667,39 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
                       "max_ms": float(st.max()), "rollout_share": share, "wall_s": time.perf_counter() - t0}
 
 
+def rollout_missions_section(mission_tables, names, seeds, jobs, quick, nl, out, sweep=None):
+    """The rollout variant (docs/design.md 10.23, :data:`ROLLOUT`; ``--quick``:
+    :data:`ROLLOUT_QUICK`) on the nonlinear missions, the same seeds, noise and channel as the
+    missions section (``nl``, whose LQ MPC and default reach-set runs it is compared with, paired by
+    seed): C, the change from the LQ MPC, and its step times (``out["rollout_missions"]``). Kept
+    apart from ``out["missions"]``, whose largest steps are the default controllers' (the max-step
+    goal): a rollout step takes up to a few hundred milliseconds."""
+    t0 = time.perf_counter()
+    opts = ROLLOUT_QUICK if quick else ROLLOUT
+    ro = run_missions(lambda n: {"rs_rollout": factory("reachset", table=mission_tables[n][0],
+                                                       value_tables=mission_tables[n][1], **opts)},
+                      names, seeds, jobs, quick, sweep)
+    print(f"\nthe rollout variant on the nonlinear missions (M = {opts['rollout']}, H = {opts['rollout_periods']}), "
+          f"mean C over seeds {seeds[0]}..{seeds[-1]}, paired with the LQ MPC")
+    print(f"{'mission':<15}{'C rollout':>11}{'C default':>11}{'C LQ MPC':>11}{'ro/LQ %':>9}{'SE':>8}{'med ms':>8}"
+          f"{'max ms':>8}")
+    rows = {}
+    for name in names:
+        r, lq, rs = ro[name]["rs_rollout"], nl[name]["lqmpc"], nl[name]["reachset"]
+        d, se = mean_and_se(np.subtract(r["C_values"], lq["C_values"]))
+        rows[name] = {"C_rollout": r["C"], "C_default": rs["C"], "C_lqmpc": lq["C"],
+                      "pct_lqmpc": 100.0 * (r["C"] / lq["C"] - 1.0), "diff_lqmpc": d, "diff_se": se,
+                      "median_ms": r["median_ms"], "max_ms": r["max_ms"], "finite": r["finite"],
+                      "collisions": r["collisions"]}
+        w = rows[name]
+        print(f"{name:<15}{w['C_rollout']:>11.1f}{w['C_default']:>11.1f}{w['C_lqmpc']:>11.1f}{w['pct_lqmpc']:>+9.1f}"
+              f"{se:>8.1f}{w['median_ms']:>8.3f}{w['max_ms']:>8.1f}")
+    ten = [n for n, w in rows.items() if w["C_rollout"] <= 0.9 * w["C_lqmpc"]]
+    print(f"the rollout at least 10 % below the LQ MPC in {len(ten)} of {len(rows)} missions")
+    out["rollout_missions"] = {"options": dict(opts), "missions": rows, "at_least_10pct_below": ten,
+                               "wall_s": time.perf_counter() - t0}
+
+
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
     """Issue 9 item 2, the variants of the value read measured side by side on the same cells and
     seeds (docs/design.md 7.2): the default linear-regime core (``lqr_core``: the table's residual
@@ -985,6 +1018,8 @@ def main(argv=None):
             print(f"{name:<15}{cname:>9}{r['TM']:>8.2f}{r['FM']:>8.2f}{r['CM']:>8.2f}{r['C']:>10.1f}"
                   f"{r['C_track']:>9.1f}{r['C_effort']:>8.1f}{r['C_form']:>9.1f}{r['median_ms']:>8.3f}")
     lap("nonlinear_missions")
+    rollout_missions_section(mission_tables, nl_names, seeds, args.jobs, args.quick, nl, out, sweep)
+    lap("rollout_missions")
 
     # --- step time and scaling (serial, so the two controllers meet the same machine load) ------
     speed_section(ctrls, args.quick, out)
@@ -1018,7 +1053,9 @@ def main(argv=None):
         ("reach-set C at least 10 % below LQ MPC in each new nonlinear mission",
          all(nl[n]["reachset"]["C"] <= 0.9 * nl[n]["lqmpc"]["C"] for n in nl),
          "; ".join(f"{n}: RS {nl[n]['reachset']['C']:.1f} vs LQ {nl[n]['lqmpc']['C']:.1f} "
-                   f"({100 * (nl[n]['reachset']['C'] / nl[n]['lqmpc']['C'] - 1):+.1f} %)" for n in nl)),
+                   f"({100 * (nl[n]['reachset']['C'] / nl[n]['lqmpc']['C'] - 1):+.1f} %)" for n in nl)
+         + "; with the rollout variant (docs/design.md 10.23, not the default): " + ", ".join(
+             f"{n} {w['pct_lqmpc']:+.1f} %" for n, w in out["rollout_missions"]["missions"].items())),
         ("reach-set C <= line-of-sight C in every mission (LOS runs that collide are not comparable: listed)",
          all(m["reachset"]["C"] <= m["los"]["C"] for m in ms.values() if not m["los"]["collisions"]),
          "; ".join(f"{n}: RS {m['reachset']['C']:.1f} vs LOS {m['los']['C']:.1f}" if not m["los"]["collisions"]
@@ -1038,7 +1075,8 @@ def main(argv=None):
     for g, ok, d in goals:
         print(f"  [{'met' if ok else 'NOT met'}] {g}: {d}")
     finite = all(v[c]["finite"] for v in out["cells"].values() for c in ("lqmpc", "reachset")) and all(
-        m[c]["finite"] for m in nl.values() for c in m)
+        m[c]["finite"] for m in nl.values() for c in m) and all(
+        w["finite"] for w in out["rollout_missions"]["missions"].values())
     out["all_finite"] = finite
     out["wall_s"] = time.perf_counter() - t0
     print(f"\nall runs finite: {finite}; wall {out['wall_s']:.1f} s (" + ", ".join(
