@@ -56,6 +56,24 @@ def test_the_applied_candidate_has_the_least_rollout_cost(table):
     assert info["rollout"]["cost"] == pytest.approx(costs[k], rel=1e-12)
 
 
+def test_the_deadline_flies_the_steps_own_choice_first_and_stops(table):
+    """A deadline already passed leaves only the step's own choice flown: the closed loop is the
+    plain step's, bit for bit, each rollout reports itself truncated after one candidate; with no
+    deadline (None) every candidate is flown, and a 0.8 T deadline this short rollout never meets
+    gives that closed loop exactly."""
+    _, plain, _ = _pair(table, duration=2.0)
+    _, late, _ = _pair(table, duration=2.0, rollout=6, rollout_periods=3, rollout_beyond=0.0, rollout_budget=0.0)
+    np.testing.assert_array_equal(late.x, plain.x)
+    runs = [inf["rollout"] for row in late.infos for inf in row if "rollout" in inf]
+    assert runs and all(r["candidates"] == 1 and r["truncated"] and not r["changed"] for r in runs)
+    _, free, _ = _pair(table, duration=2.0, rollout=6, rollout_periods=3, rollout_beyond=0.0, rollout_budget=None)
+    _, timed, _ = _pair(table, duration=2.0, rollout=6, rollout_periods=3, rollout_beyond=0.0)
+    runs = [inf["rollout"] for row in free.infos for inf in row if "rollout" in inf]
+    assert runs and all(r["candidates"] == 6 and not r["truncated"] for r in runs)
+    assert any(r["changed"] for r in runs)  # so the deadline's closed loop above is a different one
+    np.testing.assert_array_equal(timed.x, free.x)
+
+
 def test_far_is_per_member(table):
     """The rollout runs while any member (the vehicle or a neighbour with data) is more than
     `rollout_beyond` metres off its slot, and not on the slots; without a neighbour's message it
@@ -124,7 +142,10 @@ def test_stage_is_the_cost_of_2_3(table):
 @pytest.mark.parametrize("kw, what", [({"rollout": -1}, "rollout"), ({"rollout": 2.5}, "rollout"),
                                       ({"rollout": 4, "rollout_periods": 0}, "rollout_periods"),
                                       ({"rollout_beyond": -1.0}, "rollout_beyond"),
-                                      ({"rollout_beyond": float("nan")}, "rollout_beyond")])
+                                      ({"rollout_beyond": float("nan")}, "rollout_beyond"),
+                                      ({"rollout_budget": 1.5}, "rollout_budget"),
+                                      ({"rollout_budget": -0.1}, "rollout_budget"),
+                                      ({"rollout_budget": "fast"}, "rollout_budget")])
 def test_bad_options_are_one_line_errors(table, kw, what):
     with pytest.raises(ValueError, match=what):
         ReachSetController(table, **kw)

@@ -121,7 +121,7 @@ class ReachSetController(Controller):
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
-                 rollout_periods: int = 20, rollout_beyond: float = 1.0):
+                 rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -195,6 +195,16 @@ class ReachSetController(Controller):
         if not (isinstance(rollout_beyond, (int, float)) and not isinstance(rollout_beyond, bool)
                 and math.isfinite(rollout_beyond) and rollout_beyond >= 0):
             raise ValueError(f"rollout_beyond: metres >= 0 (0: the rollout at every step), got {rollout_beyond!r}")
+        # the rollout's deadline: the candidates are flown in order (the step's own choice first)
+        # and those not started within rollout_budget x T of the step's start are left out, so a
+        # step with a rollout ends inside its period on a slow or loaded computer; None: no
+        # deadline (every candidate flown whatever it takes: reproducible on any machine)
+        if rollout_budget is not None and not (isinstance(rollout_budget, (int, float))
+                                               and not isinstance(rollout_budget, bool)
+                                               and 0.0 <= rollout_budget <= 1.0):
+            raise ValueError(f"rollout_budget: a fraction of the period T in [0, 1], or None (no deadline), "
+                             f"got {rollout_budget!r}")
+        self.rollout_budget = None if rollout_budget is None else float(rollout_budget)
         self.rollout, self.rollout_periods, self.rollout_beyond = rollout, rollout_periods, float(rollout_beyond)
         self.second_step, self.second_step_beyond = second_step, float(second_step_beyond)
         self.background_updates = bool(background_updates)
@@ -938,6 +948,7 @@ class ReachSetController(Controller):
 
     # ------------------------------------------------------------------ one step of (2.7)
     def step(self, t, state, inbox, obstacles=()):
+        t_start = time.perf_counter()
         i, tb = self.setup.index, self.table
         if (type(state) is np.ndarray and state.dtype == np.float64 and state.shape == (6,)
                 and math.isfinite(sum(state.tolist()))):  # the common case, checked without a NumPy call
@@ -1000,7 +1011,9 @@ class ReachSetController(Controller):
             # the shadows step in this thread, whose scratch J / world they overwrite: copies
             J, world = J.copy(), world.copy()
             J1, ex1, w1 = first if first is not None else (J, excess.copy(), world)
-            k2, more = self._rollout.choose(t, state, J1, w1, k)
+            budget = self.rollout_budget
+            k2, more = self._rollout.choose(t, state, J1, w1, k,
+                                            math.inf if budget is None else t_start + budget * self.T)
             info.update(more)
             if k2 != k:
                 k, Jk, out_k, J, world = k2, float(J1[k2]), bool(ex1[k2] > 0), J1, w1

@@ -16,12 +16,16 @@ and every neighbour's state is known (from its messages).
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
 so a step with the rollout takes about 0.1 s for a pair at ``M = 32, H = 20`` on the 2-core dev
 box (97-147 ms p99 in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
-far above the one step's 0.1 ms.
+far above the one step's 0.1 ms. A deadline (``ReachSetController(rollout_budget=0.8)``, a
+fraction of the period from the step's start) keeps such a step inside its period on a slower or
+loaded computer: the candidates are flown in order, the step's own choice first, and those not
+started by then are left out.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -133,10 +137,12 @@ class Rollout:
         d, _ = self._shadow(i, tt, xs, plans)  # the value at the end: the step's best cost there
         return total + float(d.info["predicted_cost"])
 
-    def choose(self, t, state, J, world, k0) -> tuple[int, dict]:
+    def choose(self, t, state, J, world, k0, deadline=math.inf) -> tuple[int, dict]:
         """The candidate to apply: ``k0`` (the step's own choice) unless the rollout runs and finds
         a cheaper closed loop among ``k0`` and the ``M - 1`` others of least one-step cost ``J``
-        (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself."""
+        (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself.
+        Candidates not started by ``deadline`` (a ``time.perf_counter()`` value) are left out
+        (``truncated`` in the info); the step's own choice is always flown."""
         nbr = self.neighbour_states(t)
         if len(nbr) < len(self.members) - 1 or not self.far(t, state, nbr):
             # without every neighbour's state the rollout could not fly the local formation (its
@@ -147,12 +153,17 @@ class Rollout:
         finite = np.flatnonzero(np.isfinite(J))
         ranked = finite[np.argsort(J[finite], kind="stable")]
         top = [int(k0)] + [int(q) for q in ranked[:self.M] if q != k0][:self.M - 1]  # the step's own first
+        costs, truncated = [], False
         try:
-            costs = [self.cost(t, state, nbr, tb.controls[k], world[k].copy()) for k in top]
+            for k in top:
+                if costs and time.perf_counter() >= deadline:
+                    truncated = True
+                    break
+                costs.append(self.cost(t, state, nbr, tb.controls[k], world[k].copy()))
         except (ValueError, FloatingPointError, ArithmeticError) as exc:  # a look-ahead, never the step's failure
             return k0, {"rollout": {"error": f"{type(exc).__name__}: {exc}"}}
         costs = [c if math.isfinite(c) else math.inf for c in costs]  # a diverged rollout never wins
         self.n_runs += 1
         k = top[int(np.argmin(costs))] if min(costs) < math.inf else k0
-        return k, {"rollout": {"candidates": int(len(top)), "chosen": k, "changed": k != k0,
-                               "cost": float(min(costs)) if costs else math.inf}}
+        return k, {"rollout": {"candidates": int(len(costs)), "chosen": k, "changed": k != k0,
+                               "cost": float(min(costs)), "truncated": truncated}}
