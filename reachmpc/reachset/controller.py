@@ -784,8 +784,8 @@ class ReachSetController(Controller):
         pvq[1:7] = q
         pvq[7] = q[3] * U + q[4] * V + q[5] * W
         rows = self._pvq_rows
-        if len(rows) > 8:  # a step reads its own sample and the next (the second step): keep a few
-            rows.clear()
+        if len(rows) > 64:  # a step reads its own sample and the next (the second step); a rollout's
+            rows.clear()    # shadows read the same H + 2 samples for each of its candidates
         rows[k_ref] = pvq.copy()
         return pvq
 
