@@ -627,28 +627,32 @@ def second_step_section(table, vtabs, cells, seeds, jobs, duration, default_runs
                           "median_ms_every_step": ms_every, "wall_s": time.perf_counter() - t0}
 
 
-#: the rollout variant of docs/design.md 10.23: candidates M, periods H (full run; --quick: fewer)
-ROLLOUT = {"rollout": 32, "rollout_periods": 20}
+#: the rollout variant of docs/design.md 10.23-10.24: candidates M (spread over the actuator box,
+#: the controller's default rollout_spread), periods H (full run; --quick: fewer)
+ROLLOUT = {"rollout": 16, "rollout_periods": 20}
 ROLLOUT_QUICK = {"rollout": 8, "rollout_periods": 8}
 
 
 def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq_runs, quick, out):
-    """The reach-set MPC with the rollout of docs/design.md 10.23 (``reachmpc/reachset/rollout.py``:
+    """The reach-set MPC with the rollout of docs/design.md 10.23-10.24 (``reachmpc/reachset/rollout.py``:
     while a member of the local formation is more than 1 m off its slot, the step's own choice and
-    the next best candidates by cost (2.7) are flown ``H`` periods under the step itself, and the
-    cheapest closed loop is applied): C beside the default and the LQ MPC, the same cells and
+    the next best candidates by cost (2.7), spread over the actuator box, are flown ``H`` periods
+    under the step itself, and the cheapest closed loop is applied): C beside the default and the LQ MPC, the same cells and
     seeds, paired differences from the LQ MPC; its step times (median / p99 / max, and the share
     of steps with a rollout) on one mission of the first cell (``out["rollout"]``). A variant, not
-    the default: a step with a rollout takes a few hundred milliseconds."""
+    the default: a step with a rollout takes up to a few hundred milliseconds."""
     t0 = time.perf_counter()
     opts = ROLLOUT_QUICK if quick else ROLLOUT
     make = factory("reachset", table=table, value_tables=vtabs, **opts)
     runs = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
     sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0 if duration is None else min(duration, 60.0))
-    res = simulate(sc, make(sc), seed=seeds[0])
+    ctrls = make(sc)
+    res = simulate(sc, ctrls, seed=seeds[0])
     st = res.step_times[1:].ravel() * 1e3
     share = float(np.mean([("rollout" in inf) for row in res.infos[1:] for inf in row]))
-    print(f"\nthe rollout (M = {opts['rollout']} candidates, H = {opts['rollout_periods']} periods, while a member "
+    spread = ctrls[0].rollout_spread
+    print(f"\nthe rollout (M = {opts['rollout']} candidates spread {spread:g} apart over the actuator box, "
+          f"H = {opts['rollout_periods']} periods, while a member "
           f"is > 1 m off its slot), mean C over seeds; its step {np.median(st):.3f} ms median, "
           f"{np.percentile(st, 99):.1f} ms p99, {st.max():.1f} ms max, a rollout in {100 * share:.1f} % of the steps "
           f"({cells[0].mode}, {sc.duration:g} s)")
@@ -662,7 +666,7 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
         w = rows[label]
         print(f"{label:<34}{w['C_rollout']:>10.2f}{w['C_default']:>11.2f}{w['C_lqmpc']:>10.2f}{d:>+9.2f}{se:>6.2f}")
     print(f"the rollout at or below the LQ MPC in {le} of {len(rows)} cells")
-    out["rollout"] = {"options": dict(opts), "cells": rows, "cells_at_or_below_lqmpc": int(le),
+    out["rollout"] = {"options": dict(opts), "spread": spread, "cells": rows, "cells_at_or_below_lqmpc": int(le),
                       "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
                       "max_ms": float(st.max()), "rollout_share": share, "wall_s": time.perf_counter() - t0}
 

@@ -49,8 +49,8 @@ def test_the_applied_candidate_has_the_least_rollout_cost(table):
     k, info = ro.choose(t, state, J, world, k0)
     nbr = ro.neighbour_states(t)
     assert nbr, "vehicle 1 holds vehicle 0's message by then"
-    finite = np.flatnonzero(np.isfinite(J))
-    top = [k0] + [int(q) for q in finite[np.argsort(J[finite], kind="stable")][:6] if q != k0][:5]
+    top = ro.candidates(J, k0)  # their choice: test_candidates_spread_over_the_box_in_order_of_cost
+    assert len(top) == 6 and top[0] == k0
     costs = {q: ro.cost(t, state, nbr, c.table.controls[q], world[q].copy()) for q in top}
     assert k in costs and costs[k] == min(costs.values())
     assert info["rollout"]["cost"] == pytest.approx(costs[k], rel=1e-12)
@@ -72,6 +72,35 @@ def test_the_deadline_flies_the_steps_own_choice_first_and_stops(table):
     assert runs and all(r["candidates"] == 6 and not r["truncated"] for r in runs)
     assert any(r["changed"] for r in runs)  # so the deadline's closed loop above is a different one
     np.testing.assert_array_equal(timed.x, free.x)
+
+
+def test_candidates_spread_over_the_box_in_order_of_cost(table):
+    """The candidates flown: the step's own choice, then by the one-step cost those more than
+    ``spread`` from every one taken (inputs over the actuator limits), none skipped without a
+    nearer one taken before it; spread 0: the M of least cost."""
+    sc, _, ctrls = _pair(table, duration=1.0, rollout=8, rollout_periods=2, rollout_spread=0.3)
+    ro, p = ctrls[1]._rollout, sc.params
+    u = table.controls[:, 0, :] / np.array([p.tau_u_max, p.tau_r_max])
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        J = rng.normal(size=len(table.controls))
+        J[rng.random(J.size) < 0.3] = np.inf
+        k0 = int(rng.choice(np.flatnonzero(np.isfinite(J))))
+        top = ro.candidates(J, k0)
+        assert top[0] == k0 and len(top) == len(set(top)) and len(top) <= 8
+        assert all(np.isfinite(J[q]) for q in top)
+        dist = np.hypot(*(u[top][:, None, :] - u[top][None, :, :]).transpose(2, 0, 1))
+        assert np.all(dist[~np.eye(len(top), dtype=bool)] > 0.3)
+        for a, b in zip(top[1:], top[2:]):  # taken in order of cost after the first
+            assert J[a] <= J[b]
+        last = J[top[-1]] if len(top) == 8 else np.inf
+        for q in np.flatnonzero(np.isfinite(J) & (J < last)):  # each cheaper one skipped: too near one taken
+            if q not in top:
+                assert np.min(np.hypot(*(u[top] - u[q]).T)) <= 0.3
+        ro.spread = 0.0
+        ranked = [int(q) for q in np.argsort(J, kind="stable") if np.isfinite(J[q]) and q != k0]
+        assert ro.candidates(J, k0) == [k0] + ranked[:7]
+        ro.spread = 0.3
 
 
 def test_far_is_per_member(table):
@@ -145,7 +174,9 @@ def test_stage_is_the_cost_of_2_3(table):
                                       ({"rollout_beyond": float("nan")}, "rollout_beyond"),
                                       ({"rollout_budget": 1.5}, "rollout_budget"),
                                       ({"rollout_budget": -0.1}, "rollout_budget"),
-                                      ({"rollout_budget": "fast"}, "rollout_budget")])
+                                      ({"rollout_budget": "fast"}, "rollout_budget"),
+                                      ({"rollout_spread": -0.1}, "rollout_spread"),
+                                      ({"rollout_spread": float("inf")}, "rollout_spread")])
 def test_bad_options_are_one_line_errors(table, kw, what):
     with pytest.raises(ValueError, match=what):
         ReachSetController(table, **kw)

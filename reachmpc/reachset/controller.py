@@ -121,7 +121,8 @@ class ReachSetController(Controller):
                  update_nice: int = UPDATE_NICE, preview: bool = True, turn_sway: bool = True,
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
-                 rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8):
+                 rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
+                 rollout_spread: float = 0.1):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -205,6 +206,12 @@ class ReachSetController(Controller):
             raise ValueError(f"rollout_budget: a fraction of the period T in [0, 1], or None (no deadline), "
                              f"got {rollout_budget!r}")
         self.rollout_budget = None if rollout_budget is None else float(rollout_budget)
+        # docs/design.md 10.24: the candidates flown spread over the actuator box (Rollout.candidates)
+        if not (isinstance(rollout_spread, (int, float)) and not isinstance(rollout_spread, bool)
+                and 0.0 <= rollout_spread < 2.0):
+            raise ValueError(f"rollout_spread: a distance in [0, 2) in the actuator box normalised by its limits "
+                             f"(0: the candidates of least one-step cost), got {rollout_spread!r}")
+        self.rollout_spread = float(rollout_spread)
         self.rollout, self.rollout_periods, self.rollout_beyond = rollout, rollout_periods, float(rollout_beyond)
         self.second_step, self.second_step_beyond = second_step, float(second_step_beyond)
         self.background_updates = bool(background_updates)
@@ -382,7 +389,8 @@ class ReachSetController(Controller):
         if self.rollout:
             from reachmpc.reachset.rollout import Rollout
 
-            self._rollout = Rollout(self, setup, self.rollout, self.rollout_periods, self.rollout_beyond)
+            self._rollout = Rollout(self, setup, self.rollout, self.rollout_periods, self.rollout_beyond,
+                                    self.rollout_spread)
 
     def _warm_local_increment(self):
         """Compile (or load from numba's cache) the local increment for the updater's value dtype

@@ -2,8 +2,9 @@
 
 The one step (2.7) reads the cost-to-go from the value table; where that read is flat across
 candidates whose closed loops differ (the initial transient of the Table 2.1 cells, 10.12), a
-rollout asks the closed loop instead (Bertsekas' policy improvement): for each of the ``M``
-candidates with the least cost (2.7), the vehicle's local formation (itself and its neighbours)
+rollout asks the closed loop instead (Bertsekas' policy improvement): for each of ``M``
+candidates (the step's own choice and the next by cost (2.7) spread over the actuator box,
+:meth:`Rollout.candidates`), the vehicle's local formation (itself and its neighbours)
 is flown ``H`` periods on the stored reach sets under the reach-set step itself (the *base
 policy*, run by shadow controllers with the same tables), the stage costs of (2.3) are summed at
 the sampling instants, the last state's best cost (2.7) is added as its value, and the candidate
@@ -37,11 +38,13 @@ class Rollout:
     """The rollout of one vehicle's controller ``owner`` (reset with ``setup``): shadows of itself
     and of its neighbours, the local formation's edges and the cost weights of (2.3)."""
 
-    def __init__(self, owner, setup, candidates: int, periods: int, beyond: float):
+    def __init__(self, owner, setup, candidates: int, periods: int, beyond: float, spread: float = 0.0):
         from reachmpc.reachset.controller import ReachSetController
 
-        self.M, self.H, self.beyond = int(candidates), int(periods), float(beyond)
+        self.M, self.H, self.beyond, self.spread = int(candidates), int(periods), float(beyond), float(spread)
         self.owner, self.setup = owner, setup
+        p = setup.params  # the candidates' first inputs over the actuator limits (CM's normalisation, 2.3)
+        self._unit = np.ascontiguousarray(owner.table.controls[:, 0, :] / np.array([p.tau_u_max, p.tau_r_max]))
         sc = setup.scenario
         self.sc, self.T = sc, sc.mpc.T
         self.i = setup.index
@@ -137,6 +140,30 @@ class Rollout:
         d, _ = self._shadow(i, tt, xs, plans)  # the value at the end: the step's best cost there
         return total + float(d.info["predicted_cost"])
 
+    def candidates(self, J, k0) -> list:
+        """The candidates to fly: the step's own choice ``k0`` first, then greedily the next by
+        the one-step cost ``J`` (finite only) whose first input lies more than ``spread`` from
+        every one taken, in the actuator box normalised by its limits (``tau_u / tau_u_max,
+        tau_r / tau_r_max``, Euclidean), ``M`` in all or fewer where the box runs out. In the
+        transient the one-step costs are flat across neighbouring candidates (docs/design.md
+        10.23), so the ``M`` of least ``J`` are ``k0``'s grid neighbours, whose closed loops hardly
+        differ; spread over the box the same ``M`` fly distinct closed loops (10.24). ``spread =
+        0``: the ``M`` of least ``J``."""
+        finite = np.flatnonzero(np.isfinite(J))
+        ranked = finite[np.argsort(J[finite], kind="stable")]
+        top = [int(k0)]
+        if self.spread <= 0.0:
+            return top + [int(q) for q in ranked[:self.M] if q != k0][:self.M - 1]
+        u, free = self._unit, np.ones(J.shape[0], dtype=bool)
+        while len(top) < self.M:
+            d = u - u[top[-1]]
+            free &= np.hypot(d[:, 0], d[:, 1]) > self.spread
+            rest = ranked[free[ranked]]
+            if rest.size == 0:
+                break
+            top.append(int(rest[0]))
+        return top
+
     def choose(self, t, state, J, world, k0, deadline=math.inf) -> tuple[int, dict]:
         """The candidate to apply: ``k0`` (the step's own choice) unless the rollout runs and finds
         a cheaper closed loop among ``k0`` and the ``M - 1`` others of least one-step cost ``J``
@@ -150,9 +177,7 @@ class Rollout:
             # cells without communication changed C by +3.7, +2.2 and -6.4, docs/design.md 10.23)
             return k0, {}
         tb = self.owner.table
-        finite = np.flatnonzero(np.isfinite(J))
-        ranked = finite[np.argsort(J[finite], kind="stable")]
-        top = [int(k0)] + [int(q) for q in ranked[:self.M] if q != k0][:self.M - 1]  # the step's own first
+        top = self.candidates(J, k0)
         costs, truncated = [], False
         try:
             for k in top:
