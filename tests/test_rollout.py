@@ -1,6 +1,6 @@
 """The rollout of the reach-set step (docs/design.md 10.23, reachmpc/reachset/rollout.py): with
 one candidate it is the step itself; it never applies a candidate whose rollout costs more than
-another's it flew; it needs its neighbours' messages; bad options fail in one line."""
+another's it flew; a neighbour without messages is held at its slot; bad options fail in one line."""
 
 import numpy as np
 import pytest
@@ -106,7 +106,7 @@ def test_candidates_spread_over_the_box_in_order_of_cost(table):
 def test_far_is_per_member(table):
     """The rollout runs while any member (the vehicle or a neighbour with data) is more than
     `rollout_beyond` metres off its slot, and not on the slots; without a neighbour's message it
-    does not run (it could not fly the formation)."""
+    flies the vehicle alone, the neighbour held at its slot (the step's own assumption)."""
     sc, res, ctrls = _pair(table, duration=1.5, rollout=2, rollout_periods=1, rollout_beyond=1.0)
     ro = ctrls[1]._rollout
     xr, _ = sc.reference_at(1.0)
@@ -118,8 +118,33 @@ def test_far_is_per_member(table):
     J[7] = -1.0
     for m in ctrls[1].models.values():
         m.stamp = None  # no message from the neighbour
-    k, info = ro.choose(1.0, xr[1] + np.array([5.0, 0, 0, 0, 0, 0]), J, np.zeros((len(J), 6)), 7)
-    assert (k, info) == (7, {})
+    assert ro.neighbour_states(1.0) == {}
+    assert ro.choose(1.0, xr[1], J, np.zeros((len(J), 6)), 7) == (7, {})  # on its slot: no rollout
+    calls = []
+    orig = ro._shadow
+    ro._shadow = lambda j, *a: calls.append(j) or orig(j, *a)
+    x = xr[1] + np.array([5.0, 0, 0, 0, 0, 0])
+    J, _, world, _, _ = ctrls[1].fused_costs(1.0, x)
+    J, world = J.copy(), world.copy()
+    k, info = ro.choose(1.0, x, J, world, int(np.argmin(J)))
+    assert info["rollout"]["candidates"] == 2 and calls and set(calls) == {1}  # the vehicle alone
+
+
+def test_a_neighbour_without_data_is_at_its_slot_in_the_stage_cost(table):
+    """The formation term of an edge to a member the vehicle has no data of weighs the flown
+    member's offset from its own slot: the same as flying that neighbour exactly on its slot."""
+    sc, _, ctrls = _pair(table, duration=1.0, rollout=2, rollout_periods=1)
+    ro = ctrls[1]._rollout
+    xr, tr = sc.reference_at(1.0)
+    x1 = xr[1] + np.array([0.7, -1.2, 0.1, 0.0, 0.0, 0.0])
+    alone = ro.stage(1.0, {1: x1}, {1: tr[1] + 0.5})
+    on_slot = ro.stage(1.0, {1: x1, 0: xr[0]}, {1: tr[1] + 0.5, 0: tr[0]})
+    assert alone == pytest.approx(on_slot, rel=1e-12)
+    L = np.asarray(sc.form.weight)
+    track = ro.stage(1.0, {1: x1}, {1: tr[1] + 0.5}) - 2.0 * sc.mpc.T * float(np.sum(L * (x1[:2] - xr[1][:2]) ** 2))
+    assert track == pytest.approx(sc.mpc.T * (np.sum(np.asarray(sc.cost.Q)[:2] * (x1[:2] - xr[1][:2]) ** 2)
+                                              + sc.cost.Q[2] * 0.1 ** 2 + np.sum(np.asarray(sc.cost.R) * 0.25)),
+                                  rel=1e-9)
 
 
 def test_a_failing_or_diverging_rollout_keeps_the_step(table, monkeypatch):

@@ -12,8 +12,9 @@ with the least total is applied. With an exact model the rollout's closed loop i
 the base policy's; here the model is the reach sets' (the same one the step uses).
 
 It is a fixed look-ahead, not an iterative optimiser: ``M (n H + n + 1)`` shadow steps for a local
-formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot
-and every neighbour's state is known (from its messages).
+formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot.
+The neighbours flown are those the vehicle has data of (their messages, predicted to ``t``); one
+without data (no communication, or none yet) is held at its slot, as the step itself assumes.
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
 so a step with the rollout takes about 0.1 s for a pair at ``M = 32, H = 20`` on the 2-core dev
 box (97-147 ms p99 in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
@@ -86,7 +87,9 @@ class Rollout:
         tracking (its reference state's position and heading) and effort (about its slot's
         feed-forward), and the formation term of each edge between members, counted both ways as
         the metrics count it (the desired offset ``d^ab(t)`` is the difference of the two slots'
-        reference positions). Scalar arithmetic: it runs once per member and period of every
+        reference positions). A member not in ``xs`` (a neighbour the vehicle has no data of) is at
+        its slot, as the step assumes it (docs/design.md 10.24): its edges weigh the flown member's
+        own offset from its slot. Scalar arithmetic: it runs once per member and period of every
         rollout."""
         xr, tr = self.sc.reference_at(t)
         q0, q1, q2 = self._Q
@@ -103,7 +106,12 @@ class Rollout:
             if a in xs and b in xs:
                 fx = float((xs[a][0] - xs[b][0]) - (xr[a][0] - xr[b][0]))
                 fy = float((xs[a][1] - xs[b][1]) - (xr[a][1] - xr[b][1]))
-                c += 2.0 * (l0 * fx * fx + l1 * fy * fy)
+            elif a in xs or b in xs:  # the other at its slot: (x_a - r_b) - (r_a - r_b) = x_a - r_a
+                m = a if a in xs else b
+                fx, fy = float(xs[m][0] - xr[m][0]), float(xs[m][1] - xr[m][1])
+            else:
+                continue
+            c += 2.0 * (l0 * fx * fx + l1 * fy * fy)
         return self.T * c
 
     # -- the shadows -----------------------------------------------------------------------------
@@ -170,11 +178,8 @@ class Rollout:
         (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself.
         Candidates not started by ``deadline`` (a ``time.perf_counter()`` value) are left out
         (``truncated`` in the info); the step's own choice is always flown."""
-        nbr = self.neighbour_states(t)
-        if len(nbr) < len(self.members) - 1 or not self.far(t, state, nbr):
-            # without every neighbour's state the rollout could not fly the local formation (its
-            # formation terms): the step's own choice (measured: flying the vehicle alone in the
-            # cells without communication changed C by +3.7, +2.2 and -6.4, docs/design.md 10.23)
+        nbr = self.neighbour_states(t)  # those without data stay at their slots (stage)
+        if not self.far(t, state, nbr):
             return k0, {}
         tb = self.owner.table
         top = self.candidates(J, k0)
