@@ -130,6 +130,26 @@ def test_far_is_per_member(table):
     assert info["rollout"]["candidates"] == 2 and calls and set(calls) == {1}  # the vehicle alone
 
 
+def test_no_rollout_while_a_neighbours_data_is_stale(table):
+    """A neighbour's data older than 2 T (a dropout) is an open-loop prediction: the step's own
+    choice stands, however far off the vehicle is; with data within 2 T the rollout runs."""
+    sc, res, ctrls = _pair(table, duration=1.5, rollout=2, rollout_periods=1, rollout_beyond=1.0)
+    c = ctrls[1]
+    ro, m = c._rollout, c.models[0]
+    assert m.stamp is not None
+    t = m.stamp + 2.0 * sc.mpc.T
+    x = sc.reference_at(t)[0][1] + np.array([5.0, 0, 0, 0, 0, 0])
+    J, _, world, _, _ = c.fused_costs(t, x)
+    J, world = J.copy(), world.copy()
+    k0 = int(np.argmin(J))
+    k, info = ro.choose(t, x, J, world, k0)
+    assert "rollout" in info  # 2 T old: within the grace
+    t2 = t + sc.mpc.T
+    J, _, world, _, _ = c.fused_costs(t2, x)
+    assert ro.stale(t2, ro.neighbour_states(t2))
+    assert ro.choose(t2, x, J.copy(), world.copy(), 3) == (3, {})
+
+
 def test_a_neighbour_without_data_is_at_its_slot_in_the_stage_cost(table):
     """The formation term of an edge to a member the vehicle has no data of weighs the flown
     member's offset from its own slot: the same as flying that neighbour exactly on its slot."""

@@ -14,7 +14,8 @@ the base policy's; here the model is the reach sets' (the same one the step uses
 It is a fixed look-ahead, not an iterative optimiser: ``M (n H + n + 1)`` shadow steps for a local
 formation of ``n`` vehicles, run only while a member is more than ``beyond`` metres off its slot.
 The neighbours flown are those the vehicle has data of (their messages, predicted to ``t``); one
-without data (no communication, or none yet) is held at its slot, as the step itself assumes.
+without data (no communication, or none yet) is held at its slot, as the step itself assumes;
+while a neighbour's data is stale (older than ``2 T``) the rollout does not run.
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
 so a step with the rollout takes about 0.1 s for a pair at ``M = 32, H = 20`` on the 2-core dev
 box (97-147 ms p99 in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
@@ -74,6 +75,14 @@ class Rollout:
                 continue
             out[j] = (m.predict(t), m.plan if m.plan is not None else np.zeros((1, 2)))
         return out
+
+    def stale(self, t, nbr) -> bool:
+        """Whether a neighbour's data is older than the step's grace ``2 T`` (a dropout, lost
+        messages): its state at ``t`` is then an open-loop prediction, which a rollout would fly
+        as if it were the neighbour (on the dropouts mission it chased such a prediction 20 s
+        long, docs/design.md 10.24), so the step's own choice stands."""
+        grace = 2.0 * self.T + 1e-9
+        return any(t - self.owner.models[j].stamp > grace for j in nbr)
 
     def far(self, t, state, nbr) -> bool:
         """Whether a member is more than ``beyond`` metres off its slot at ``t``."""
@@ -179,7 +188,7 @@ class Rollout:
         Candidates not started by ``deadline`` (a ``time.perf_counter()`` value) are left out
         (``truncated`` in the info); the step's own choice is always flown."""
         nbr = self.neighbour_states(t)  # those without data stay at their slots (stage)
-        if not self.far(t, state, nbr):
+        if not self.far(t, state, nbr) or self.stale(t, nbr):
             return k0, {}
         tb = self.owner.table
         top = self.candidates(J, k0)
