@@ -225,3 +225,13 @@ def test_stage_is_the_cost_of_2_3(table):
 def test_bad_options_are_one_line_errors(table, kw, what):
     with pytest.raises(ValueError, match=what):
         ReachSetController(table, **kw)
+
+
+def test_the_shadows_fly_under_the_owners_current(table):
+    """A current the navigation estimates reaches the owner (Controller.set_current) and its
+    rollout's shadows alike: the rollout's model is the step's."""
+    _, _, ctrls = _pair(table, duration=1.0, rollout=2, rollout_periods=1)
+    c = ctrls[1]
+    c.set_current((0.07, -0.04))
+    assert c._rollout.shadows and all(s.current == (0.07, -0.04) for s in c._rollout.shadows.values())
+    assert all(np.allclose(s._drift, c._drift) for s in c._rollout.shadows.values())

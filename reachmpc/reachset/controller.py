@@ -1336,6 +1336,9 @@ class ReachSetController(Controller):
         for m in self.models.values():
             m.current = current
         self.low.current = current
+        if getattr(self, "_rollout", None) is not None:  # the rollout's shadows fly under the same current
+            for sh in self._rollout.shadows.values():
+                sh.set_current(current)
 
     def _current_shift(self, s1):
         """``(psi_c, du_c)``: heading offset and surge change that hold the slot against the water
