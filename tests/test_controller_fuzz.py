@@ -38,8 +38,15 @@ def table_dir(tmp_path_factory):
     return build_small_table(tmp_path_factory.mktemp("fuzz") / "small")
 
 
+#: the reach-set MPC with its rollout at every step (docs/design.md 10.23-10.24): the look-ahead flies
+#: the fuzzed neighbour messages it keeps, so it is fuzzed too
+ROLLOUT = {"rollout": 3, "rollout_periods": 2, "rollout_beyond": 0.0}
+
+
 def make(name, table_dir):
-    opts = {"table": str(table_dir)} if name == "reachset" else {}
+    opts = {"table": str(table_dir)} if name.startswith("reachset") else {}
+    if name == "reachset_rollout":
+        name, opts = "reachset", {**opts, **ROLLOUT}
     c = factory(name, **opts)(SC)[0]
     c.reset(Setup.for_vehicle(SC, 0))
     return c
@@ -210,7 +217,7 @@ def _fuzz(name, table_dir, n):
     assert strict["refused"] > 0
 
 
-@pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.parametrize("name", CONTROLLERS + ["reachset_rollout"])
 def test_controller_boundary_fuzz(name, table_dir):
     _fuzz(name, table_dir, 25)
 
