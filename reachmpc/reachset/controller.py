@@ -184,10 +184,10 @@ class ReachSetController(Controller):
                              f"got {second_step_beyond!r}")
         if refine_iters or interpolate:  # each replaces the one-step argmin
             second_step = 0
-        # docs/design.md 10.23 (reachset/rollout.py): while a member of the local formation is more
-        # than rollout_beyond metres off its slot, the `rollout` candidates of least cost are
-        # flown rollout_periods periods under the step itself and the cheapest closed loop is
-        # applied; 0: off
+        # docs/design.md 10.23-10.24 (reachset/rollout.py): while a member of the local formation
+        # is more than rollout_beyond metres off its slot, `rollout` candidates (the step's choice
+        # and the next by cost, rollout_spread apart) are flown rollout_periods periods under the
+        # step itself and the cheapest closed loop is applied; 0: off
         for name, v in (("rollout", rollout), ("rollout_periods", rollout_periods)):
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
                 raise ValueError(f"{name}: an integer >= 0, got {v!r}")

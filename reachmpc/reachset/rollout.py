@@ -17,9 +17,9 @@ The neighbours flown are those the vehicle has data of (their messages, predicte
 without data (no communication, or none yet) is held at its slot, as the step itself assumes;
 while a neighbour's data is stale (older than ``2 T``) the rollout does not run.
 Python-level (the shadows are :class:`reachmpc.reachset.controller.ReachSetController` objects),
-so a step with the rollout takes about 0.1 s for a pair at ``M = 32, H = 20`` on the 2-core dev
-box (97-147 ms p99 in the full benchmark, docs/design.md 10.23): inside the 0.5 s period,
-far above the one step's 0.1 ms. A deadline (``ReachSetController(rollout_budget=0.8)``, a
+so a step with the rollout takes about 50 ms for a pair at ``M = 16, H = 20`` on the 2-core dev
+box (48.5 ms p99 in the full benchmark, 82-89 ms in a slower spell of the box; docs/design.md
+10.24): inside the 0.5 s period, far above the one step's 0.1 ms. A deadline (``ReachSetController(rollout_budget=0.8)``, a
 fraction of the period from the step's start) keeps such a step inside its period on a slower or
 loaded computer: the candidates are flown in order, the step's own choice first, and those not
 started by then are left out.
@@ -183,8 +183,9 @@ class Rollout:
 
     def choose(self, t, state, J, world, k0, deadline=math.inf) -> tuple[int, dict]:
         """The candidate to apply: ``k0`` (the step's own choice) unless the rollout runs and finds
-        a cheaper closed loop among ``k0`` and the ``M - 1`` others of least one-step cost ``J``
-        (endpoints ``world``); and the step's info about it. With ``M = 1`` the step itself.
+        a cheaper closed loop among ``k0`` and the others :meth:`candidates` takes by the one-step
+        cost ``J`` (endpoints ``world``); and the step's info about it. With ``M = 1`` the step
+        itself.
         Candidates not started by ``deadline`` (a ``time.perf_counter()`` value) are left out
         (``truncated`` in the info); the step's own choice is always flown."""
         nbr = self.neighbour_states(t)  # those without data stay at their slots (stage)
