@@ -227,6 +227,16 @@ def test_bad_options_are_one_line_errors(table, kw, what):
         ReachSetController(table, **kw)
 
 
+def test_no_deadline_from_the_command_line(table):
+    """`--option rollout_budget=inf` (TOML has no null) is no deadline, as None is."""
+    from reachmpc.cli import parse_options
+
+    opts = parse_options(["rollout=4", "rollout_budget=inf"], "reachset")
+    assert opts == {"rollout": 4, "rollout_budget": float("inf")}
+    assert ReachSetController(table, **opts).rollout_budget is None
+    assert ReachSetController(table, rollout=4).rollout_budget == 0.8
+
+
 def test_the_shadows_fly_under_the_owners_current(table):
     """A current the navigation estimates reaches the owner (Controller.set_current) and its
     rollout's shadows alike: the rollout's model is the step's."""

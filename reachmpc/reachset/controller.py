@@ -199,11 +199,14 @@ class ReachSetController(Controller):
         # the rollout's deadline: the candidates are flown in order (the step's own choice first)
         # and those not started within rollout_budget x T of the step's start are left out, so a
         # step with a rollout ends inside its period on a slow or loaded computer; None: no
-        # deadline (every candidate flown whatever it takes: reproducible on any machine)
+        # deadline (every candidate flown whatever it takes: reproducible on any machine); inf the
+        # same (the command line's `--option rollout_budget=inf`: TOML has no null)
+        if isinstance(rollout_budget, float) and rollout_budget == math.inf:
+            rollout_budget = None
         if rollout_budget is not None and not (isinstance(rollout_budget, (int, float))
                                                and not isinstance(rollout_budget, bool)
                                                and 0.0 <= rollout_budget <= 1.0):
-            raise ValueError(f"rollout_budget: a fraction of the period T in [0, 1], or None (no deadline), "
+            raise ValueError(f"rollout_budget: a fraction of the period T in [0, 1], or None / inf (no deadline), "
                              f"got {rollout_budget!r}")
         self.rollout_budget = None if rollout_budget is None else float(rollout_budget)
         # docs/design.md 10.24: the candidates flown spread over the actuator box (Rollout.candidates)
