@@ -140,10 +140,6 @@ def _near_heading(x, psi_ref: float):
     return x
 
 
-def _slot_heading(setup, t: float, j: int) -> float:
-    return setup.scenario.slot_heading(t, j)
-
-
 def check_state(state, setup, t: float) -> np.ndarray:
     """The vehicle's state as a float ``(6,)`` array, plausible, heading within ``pi`` of its slot's."""
     try:
@@ -155,7 +151,7 @@ def check_state(state, setup, t: float) -> np.ndarray:
         raise ControllerInputError(f"state: expected shape ({NX},) (x, y, psi, u, v, r), got {x.shape}",
                                    "invalid_state")
     _plausible(x, setup.params, "state", "invalid_state")
-    return _near_heading(x, _slot_heading(setup, t, setup.index))
+    return _near_heading(x, setup.scenario.slot_heading(t, setup.index))
 
 
 def _senders(setup) -> frozenset:
@@ -206,7 +202,7 @@ def check_message(msg, setup, t: float):
     _plausible_values(v[_HEAD:_HEAD + NX], setup.params, f"message state from vehicle {msg.sender}",
                       "implausible_state")
     psi = v[_HEAD + 2]
-    psi_ref = _slot_heading(setup, stamp, msg.sender)
+    psi_ref = setup.scenario.slot_heading(stamp, msg.sender)
     if abs(psi - psi_ref) > math.pi:  # _near_heading
         payload = payload.copy()
         payload[_HEAD + 2] = psi_ref + float(wrap_angle(psi - psi_ref))  # header (stamp, plan period), x, y, psi

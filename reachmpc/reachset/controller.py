@@ -994,8 +994,11 @@ class ReachSetController(Controller):
         k, Jk = self._kbest, self._Jbest  # the kernel's argmin, valid while nothing below changes J
         stage = self._stage_costs(k_ref, J) if self.second_step and self._far(e0) else None
         # the rollout ranks the one-step costs, which the second step below rewrites (only its
-        # rows stay finite): kept where it runs
-        first = (J.copy(), excess.copy(), world.copy()) if self._rollout is not None and stage is not None else None
+        # rows stay finite), and its shadows step in this thread, whose scratch J / world they
+        # overwrite: copies, only where it runs
+        ro_nbr = (self._rollout.running(t, state) if self._rollout is not None and not obstacles
+                  and not self.local_values else None)
+        first = (J.copy(), excess.copy(), world.copy()) if ro_nbr is not None else None
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
@@ -1018,13 +1021,13 @@ class ReachSetController(Controller):
             Jk, out_k = float(J[k]), bool(excess[k] > 0)
         else:
             out_k = self._out_best
-        if self._rollout is not None and not obstacles and not self.local_values and math.isfinite(Jk):
-            # the shadows step in this thread, whose scratch J / world they overwrite: copies
-            J, world = J.copy(), world.copy()
-            J1, ex1, w1 = first if first is not None else (J, excess.copy(), world)
+        if ro_nbr is not None and math.isfinite(Jk):
+            J1, ex1, w1 = first
+            if stage is None:  # J / world are still the scratch the shadows overwrite
+                J, world = J1, w1
             budget = self.rollout_budget
             k2, more = self._rollout.choose(t, state, J1, w1, k,
-                                            math.inf if budget is None else t_start + budget * self.T)
+                                            math.inf if budget is None else t_start + budget * self.T, ro_nbr)
             info.update(more)
             if k2 != k:
                 k, Jk, out_k, J, world = k2, float(J1[k2]), bool(ex1[k2] > 0), J1, w1

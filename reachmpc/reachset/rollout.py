@@ -181,16 +181,25 @@ class Rollout:
             top.append(int(rest[0]))
         return top
 
-    def choose(self, t, state, J, world, k0, deadline=math.inf) -> tuple[int, dict]:
+    def running(self, t, state):
+        """The neighbours to fly (:meth:`neighbour_states`) if the rollout runs at ``t`` from
+        ``state`` (a member more than ``beyond`` off its slot, no stale data), else None; those
+        without data stay at their slots (:meth:`stage`)."""
+        nbr = self.neighbour_states(t)
+        return nbr if self.far(t, state, nbr) and not self.stale(t, nbr) else None
+
+    def choose(self, t, state, J, world, k0, deadline=math.inf, nbr=None) -> tuple[int, dict]:
         """The candidate to apply: ``k0`` (the step's own choice) unless the rollout runs and finds
         a cheaper closed loop among ``k0`` and the others :meth:`candidates` takes by the one-step
         cost ``J`` (endpoints ``world``); and the step's info about it. With ``M = 1`` the step
         itself.
         Candidates not started by ``deadline`` (a ``time.perf_counter()`` value) are left out
-        (``truncated`` in the info); the step's own choice is always flown."""
-        nbr = self.neighbour_states(t)  # those without data stay at their slots (stage)
-        if not self.far(t, state, nbr) or self.stale(t, nbr):
-            return k0, {}
+        (``truncated`` in the info); the step's own choice is always flown. ``nbr``: what
+        :meth:`running` returned at this ``t`` and ``state`` (None: asked here)."""
+        if nbr is None:
+            nbr = self.running(t, state)
+            if nbr is None:
+                return k0, {}
         tb = self.owner.table
         top = self.candidates(J, k0)
         costs, truncated = [], False
