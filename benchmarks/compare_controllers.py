@@ -637,8 +637,8 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
     """The reach-set MPC with the rollout of docs/design.md 10.23-10.24 (``reachmpc/reachset/rollout.py``:
     while a member of the local formation is more than 1 m off its slot, the step's own choice and
     the next best candidates by cost (2.7), spread over the actuator box, are flown ``H`` periods
-    under the step itself, and the cheapest closed loop is applied): C beside the default and the LQ MPC, the same cells and
-    seeds, paired differences from the LQ MPC; its step times (median / p99 / max, and the share
+    under the step itself, and the cheapest closed loop is applied): C beside the default and the
+    LQ MPC, the same cells and seeds, paired differences from the LQ MPC; its step times (median / p99 / max, and the share
     of steps with a rollout) on one mission of the first cell (``out["rollout"]``). A variant, not
     the default: a step with a rollout takes up to a few hundred milliseconds."""
     t0 = time.perf_counter()
