@@ -31,12 +31,13 @@ import concurrent.futures
 import math
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import shapely
 
 from reachmpc.control.neighbours import NeighbourModel
-from reachmpc.control.messages import encode_state
+from reachmpc.control.messages import Message, encode_state
 from reachmpc.control.interface import Controller, Decision
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.background import UPDATE_NICE, BackgroundUpdate
@@ -122,7 +123,7 @@ class ReachSetController(Controller):
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
                  rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
-                 rollout_spread: float = 0.1):
+                 rollout_spread: float = 0.1, stale_policy: bool = True):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -237,6 +238,8 @@ class ReachSetController(Controller):
         self._predict = predict_neighbours
         self.local_updates = local_updates
         self.relax_stale = bool(relax_stale)
+        # a neighbour whose data is older than 2 T flown by its own step (docs/design.md 10.25)
+        self.stale_policy = bool(stale_policy)
         # issue 9 item 6 (docs/design.md 7.1.1): the local value update also carries the obstacle's
         # images in the slot frames of the vehicle's local formation problem (itself and its
         # neighbours), so the members value the same rigid-body detour and pick the same side
@@ -369,6 +372,8 @@ class ReachSetController(Controller):
             self._h = self.T / S / self._nsub
             self._ws_ref = workspace(1 + 4 * S, tb.V.ndim)
         self.n_fallback = 0
+        self._stale_sh, self._stale_x, self._own_now = {}, {}, None  # _stale_model's shadows and states
+        self.n_stale_model = 0
         self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
         self._drop_worker()
@@ -846,7 +851,65 @@ class ReachSetController(Controller):
                 self._nb_refresh(a, m)
             if kind[a] == 3:  # another plan period (LQ MPC): the model's own integration
                 self._nb_flt[a, :6] = m.predict(t_target)
+        if self.stale_policy:
+            for a, x in self._stale_model(t).items():  # the state at t_target, as kind 3 (never relaxed)
+                kind[a] = 3
+                self._nb_flt[a, :6] = x
+                self._nb_flt[a, 6] = t_target
+                seen[a] = -1  # the message's own data back at the next step (_nb_refresh)
         self._nb_par[0] = t_target
+
+    def _stale_model(self, t) -> dict:
+        """The neighbours whose data is older than ``2 T`` at ``t`` (a dropout, lost messages),
+        flown by their own reach-set step: ``{a: state at t + T}`` by neighbour position ``a``.
+
+        The open-loop prediction of stale data (the last message's plan, then trim) drifts off the
+        curving slot, while the neighbour steers back to it; :meth:`_relax` pulls it toward the slot
+        at the value's discount rate. This is the closed-loop model instead, the reach-set
+        counterpart of the LQ MPC's, whose QP carries the neighbour's planned inputs and which
+        starts a neighbour without a new message at its own previous prediction (docs/lqmpc.md):
+        neighbour ``j``'s state at ``t`` (the last message predicted to the first stale step, then
+        this model's own last step) is stepped one period by a shadow of ``j``'s controller (this
+        controller's tables and options, without local updates, second step, rollout or stall
+        guard) told this vehicle's state at ``t`` and its last plan as a message; ``j``'s other
+        neighbours are at their slots for it, as for a step without their data, and no obstacle
+        is in its view. One shadow step (about 60 us on the 2-core dev box) per stale neighbour and
+        period; measured in docs/design.md 10.25."""
+        out, T = {}, self.T
+        if not (self.comm and self.predict):
+            return out
+        grace = 2.0 * T + 1e-9
+        for a, j in enumerate(self.nbrs):
+            m = self.models[j]
+            if m.stamp is None or t - m.stamp <= grace:
+                self._stale_x.pop(j, None)
+                continue
+            prev = self._stale_x.get(j)
+            if prev is not None and prev[0] == m.n_resets and abs(prev[1] - t) < 1e-9:
+                out[a] = prev[3]  # asked again at the same step
+                continue
+            if prev is not None and prev[0] == m.n_resets and abs(prev[1] + T - t) < 1e-9:
+                x = prev[3]  # the model's own last step
+            else:
+                x = m.predict(t)  # the first stale step: the message's open-loop prediction
+            sh = self._stale_sh.get(j)
+            if sh is None:
+                kw = dict(self._init_options, rollout=0, local_updates=False, stall_guard=0.0, second_step=0,
+                          stale_policy=False)
+                sh = self._stale_sh[j] = ReachSetController(self.base_table, **kw)
+                sh.reset(replace(self.setup, index=j))
+            i = self.setup.index
+            for mm in sh.models.values():  # the shadow holds only this instant's message
+                mm.stamp = None
+            inbox = []
+            if i in sh.models and self._own_now is not None:
+                inbox.append(Message(sender=i, receiver=j, send_time=t, size_bytes=0, arrival_time=t,
+                                     payload=encode_state(t, self._own_now, self.plan, T / self.S)[0]))
+            d = sh.step(t, np.asarray(x, float), inbox)
+            self._stale_x[j] = (m.n_resets, t, x, d.planned_state.copy())
+            out[a] = self._stale_x[j][3]
+            self.n_stale_model += 1
+        return out
 
     def _nb_refresh(self, a, m):
         """Copy neighbour ``a``'s model data (after a reset) into the arrays of :meth:`_neighbour_data`."""
@@ -870,8 +933,16 @@ class ReachSetController(Controller):
         the reference the compiled call is tested against."""
         pos, dd = np.empty((len(self.nbrs), 2)), np.empty((len(self.nbrs), 2))
         full = self.mode_shift == "state" and self.formation_value
+        modelled = self._stale_model(t) if self.stale_policy else {}
         for a, j in enumerate(self.nbrs):
-            pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
+            if a in modelled:
+                x, slot = modelled[a], self.x_ref[k_ref + 1, j]
+                pos[a] = x[:2]
+                if full:
+                    self._nbr_err[a] = (((x[2] - slot[2]) + math.pi) % (2.0 * math.pi) - math.pi, x[3] - slot[3],
+                                        x[4] - slot[4], x[5] - slot[5])
+            else:
+                pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
             dd[a] = self.d_ref[j][k_ref + 1]
         return pos, dd
 
@@ -966,6 +1037,7 @@ class ReachSetController(Controller):
             state = state.copy()
         else:
             state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
+        self._own_now = state  # _stale_model tells a stale neighbour's shadow where this vehicle is
         k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
         t = k_ref * self.T
         self._cover_reference(k_ref)
