@@ -447,7 +447,7 @@ def test_second_step_in_one_call_equals_one_pass_per_row(table, mode_shift):
     """kernels.fused_step with rows (the second step's passes in one compiled call, the neighbours
     predicted once) gives for each row the minimum of the costs of its one pass from that start,
     bit for bit: a neighbour's message predicted over several periods, the obstacle rejection on
-    and off, rows in any order; no message written."""
+    and off, rows in any order, either read of the core; no message written."""
     from reachmpc.control.messages import Message, encode_state
     from reachmpc.mission.scenario import Obstacle
     from reachmpc.reachset.kernels import fused_step
@@ -455,6 +455,9 @@ def test_second_step_in_one_call_equals_one_pass_per_row(table, mode_shift):
     sc, c = pair_controller(table, mode_shift=mode_shift)
     rng = np.random.default_rng(12)
     for trial in range(4):
+        # the core's read is decided once per step (_set_near): the same for every start here,
+        # the body-frame read (every start within 100 m) and the slot-frame one (none) in turn
+        c.body_core_within = 100.0 if trial < 2 else 0.0
         t = 0.5 * (6 + 5 * trial)
         k_ref = int(round(t / c.T))
         stamp = t - c.T * int(rng.integers(1, 4))

@@ -33,7 +33,9 @@ def test_turn_sway_changes_nothing_on_a_line(table):
 def test_turn_sway_is_the_model_s_and_removes_the_standing_cross_offset_on_the_sine(table):
     """On the seed's sine the reference carries v = 0 while a vehicle on it slides sideways; the
     controller's slot states carry steady_sway(u, r) of (2.1), and the standing cross-track offset
-    of the plain read (the value's minimum beside the slot) shrinks at least threefold."""
+    of the plain read (the value's minimum beside the slot) shrinks: at least threefold with the
+    core's slot-frame read everywhere (measured 4.0x on this table), at least 2.5x with the
+    default body-frame read near the slot (2.7x: 1.9 against 5.1 cm; docs/design.md 10.25)."""
     sc = _single("sine")
     c = ReachSetController(table)
     res = simulate(sc, [c])
@@ -46,4 +48,7 @@ def test_turn_sway_is_the_model_s_and_removes_the_standing_cross_offset_on_the_s
         k = np.arange(200, len(r.t) - 1, 10)  # after the first 10 s
         return np.mean([to_slot(r.x[j, 0][None], r.x_ref[j, 0])[0, 1] for j in k])
 
-    assert abs(cross(res)) * 3 < abs(cross(off))
+    assert abs(cross(res)) * 2.5 < abs(cross(off))
+    slot_read = simulate(sc, [ReachSetController(table, body_core_within=0.0)])
+    slot_off = simulate(sc, [ReachSetController(table, turn_sway=False, body_core_within=0.0)])
+    assert abs(cross(slot_read)) * 3 < abs(cross(slot_off))

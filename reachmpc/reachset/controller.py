@@ -123,7 +123,8 @@ class ReachSetController(Controller):
                  interpolate: bool = False, residual: str = "vehicle", second_step: int = 4,
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
                  rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
-                 rollout_spread: float = 0.1, stale_policy: bool = True):
+                 rollout_spread: float = 0.1, stale_policy: bool = True,
+                 body_core_within: float = 1.0):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -240,6 +241,11 @@ class ReachSetController(Controller):
         self.relax_stale = bool(relax_stale)
         # a neighbour whose data is older than 2 T flown by its own step (docs/design.md 10.25)
         self.stale_policy = bool(stale_policy)
+        if not (isinstance(body_core_within, (int, float)) and not isinstance(body_core_within, bool)
+                and math.isfinite(body_core_within) and body_core_within >= 0):
+            raise ValueError(f"body_core_within: metres >= 0 (0: the slot-frame read everywhere), got {body_core_within!r}")
+        self.body_core_within = float(body_core_within)
+        self._near_slot = False
         # issue 9 item 6 (docs/design.md 7.1.1): the local value update also carries the obstacle's
         # images in the slot frames of the vehicle's local formation problem (itself and its
         # neighbours), so the members value the same rigid-body detour and pick the same side
@@ -501,9 +507,14 @@ class ReachSetController(Controller):
         """How the six-state core couples position and velocity errors (docs/design.md 7.2): 1,
         with the endpoint's slot-frame velocity error ``R(e_psi) (u, v) - (U, 0)`` (exact
         kinematics, so the coupling keeps its meaning tens of metres and tens of degrees from the
-        slot); 0, with the body-frame velocity deviations, while a local obstacle value is active
-        (the vehicle is then meant to leave its slot's motion: heading across the track to go
-        round the obstacle must not read as a velocity error)."""
+        slot); 0, with the body-frame velocity deviations, the core's own coordinates (its
+        linearisation about the slot), while the vehicle is within ``body_core_within`` of its
+        slot (:meth:`_set_near`; docs/design.md 10.25: under a crab the slot-frame read sees a
+        sway error the vehicle does not have) or a local obstacle value is active (the vehicle is
+        then meant to leave its slot's motion: heading across the track to go round the obstacle
+        must not read as a velocity error)."""
+        if self._near_slot:
+            return 0
         for lv in self.local_values:
             if lv.active(t + self.T):
                 return 0
@@ -1232,6 +1243,7 @@ class ReachSetController(Controller):
         """
         i, tb = self.setup.index, self.table
         k_ref = int(round(t / self.T))
+        self._set_near(t, state)
         s0, s1 = self.x_ref[k_ref, i], self.x_ref[k_ref + 1, i]
         e0 = self._error(state[None, :], s0)[0]
         e1 = self._error(world, s1)
@@ -1311,11 +1323,24 @@ class ReachSetController(Controller):
             J += x @ pvq[1:7] - pvq[7]
         return J, excess
 
+    def _set_near(self, t, state):
+        """Whether the step at ``t`` from ``state`` reads the core in body-frame deviations
+        (:meth:`_coupling`): the vehicle within ``body_core_within`` metres of its slot. Decided
+        once per step, from the step's own state, for every pass of the step."""
+        r = self.body_core_within
+        if r > 0.0:
+            slot = self.x_ref[int(round(t / self.T)), self.setup.index]
+            dx, dy = float(state[0]) - slot[0], float(state[1]) - slot[1]
+            self._near_slot = dx * dx + dy * dy < r * r
+        else:
+            self._near_slot = False
+
     def fused_costs(self, t, state, obstacles=()):
         """:meth:`candidate_costs` and :meth:`_reject` of the table's own endpoints in one compiled
         pass (:func:`reachmpc.reachset.kernels.fused_costs`) over the workspace bound in
         :meth:`reset`. Returns ``(J, excess, world, velocity_clamped, n_rejected)``; the arrays are
         the workspace's (valid until the next call)."""
+        self._set_near(t, state)
         args = self._pass_args(t, obstacles)
         # one compiled call: velocity cells, the cost pass, the argmin (kernels.fused_step)
         nrej, clamped, self._kbest, self._Jbest, self._out_best = fused_step(
@@ -1344,7 +1369,7 @@ class ReachSetController(Controller):
         if len(self._groups) > 1:
             self._speed_group(s1)
         cshift = self._current_shift(s1) if self._has_drift else self._zero2
-        coupling = self._coupling(t) if self.local_values else 1
+        coupling = 0 if self._near_slot else (self._coupling(t) if self.local_values else 1)
         Pu, Pr = self.velocity_weights
         # this thread's scratch (shared by the controllers stepping in it: one copy in the caches
         # for any number of vehicles)
