@@ -81,3 +81,39 @@ def test_without_stale_data_the_closed_loop_is_unchanged(table):
     a = simulate(sc, [ReachSetController(table, stale_policy=True) for _ in range(2)], seed=0)
     b = simulate(sc, [ReachSetController(table, stale_policy=False) for _ in range(2)], seed=0)
     np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_the_stale_model_sees_the_obstacles_the_vehicle_sees(table):
+    """A box on the deaf neighbour's slot path (a line, both vehicles rejecting candidates that
+    enter it, no local value updates): vehicle 0 swerves more than 3 m off its track, and vehicle
+    1's shadow of it, told the same obstacle, swerves with it (measured: 0.27 m mean error, 0.86 m
+    at most; a shadow blind to the obstacle would stay on the slot: 3.5 m mean, 6.8 m at most)."""
+    import shapely
+
+    from reachmpc.control.interface import Setup
+    from reachmpc.mission.scenario import Obstacle, ReferenceSection
+
+    sc = _deaf_pair(24.0, (4.0, 24.0)).with_(initial_error=(0.0, 0.0, 0.0),
+                                             reference=ReferenceSection(kind="line", speed=1.0))
+    probe = ReachSetController(table)
+    probe.reset(Setup.for_vehicle(sc, 0))
+    c = probe.x_ref[int(round(12.0 / probe.T)), 0, :2]  # vehicle 0's slot at 12 s
+    box = Obstacle(polygon=shapely.box(c[0] - 2.0, c[1] - 2.0, c[0] + 2.0, c[1] + 2.0), appear_time=0.0,
+                   safety_radius=1.0)
+    sc = sc.with_(obstacles=(box,))
+    ctrls = [ReachSetController(table, local_updates=False) for _ in range(2)]
+    c1, preds = ctrls[1], []
+    step = c1.step
+
+    def recording(t, state, inbox, obstacles=()):
+        d = step(t, state, inbox, obstacles)
+        if 0 in c1._stale_x:
+            preds.append((c1._stale_x[0][1] + c1.T, c1._stale_x[0][3][:2].copy()))
+        return d
+
+    c1.step = recording
+    res = simulate(sc, ctrls, seed=0)
+    slot_y = probe.x_ref[0, 0, 1]
+    assert np.max(np.abs(res.x[:, 0, 1] - slot_y)) > 3.0  # the neighbour does go round the box
+    err = [np.hypot(*(res.x[int(round(tt / sc.dt)), 0, :2] - p)) for tt, p in preds if tt <= res.t[-1]]
+    assert len(err) > 30 and float(np.mean(err)) < 1.0, f"the shadow missed the detour: {np.mean(err):.2f} m"

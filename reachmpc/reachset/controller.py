@@ -378,7 +378,7 @@ class ReachSetController(Controller):
             self._h = self.T / S / self._nsub
             self._ws_ref = workspace(1 + 4 * S, tb.V.ndim)
         self.n_fallback = 0
-        self._stale_sh, self._stale_x, self._own_now = {}, {}, None  # _stale_model's shadows and states
+        self._stale_sh, self._stale_x, self._own_now, self._obstacles_now = {}, {}, None, ()  # _stale_model
         self.n_stale_model = 0
         self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
@@ -883,9 +883,10 @@ class ReachSetController(Controller):
         this model's own last step) is stepped one period by a shadow of ``j``'s controller (this
         controller's tables and options, without local updates, second step, rollout or stall
         guard) told this vehicle's state at ``t`` and its last plan as a message; ``j``'s other
-        neighbours are at their slots for it, as for a step without their data, and no obstacle
-        is in its view. One shadow step (about 60 us on the 2-core dev box) per stale neighbour and
-        period; measured in docs/design.md 10.25."""
+        neighbours are at their slots for it, as for a step without their data, and it sees the
+        obstacles this vehicle sees, rejecting as a step whose local update is pending does. One
+        shadow step (about 60 us on the 2-core dev box) per stale neighbour and period; measured
+        in docs/design.md 10.25."""
         out, T = {}, self.T
         if not (self.comm and self.predict):
             return out
@@ -916,7 +917,7 @@ class ReachSetController(Controller):
             if i in sh.models and self._own_now is not None:
                 inbox.append(Message(sender=i, receiver=j, send_time=t, size_bytes=0, arrival_time=t,
                                      payload=encode_state(t, self._own_now, self.plan, T / self.S)[0]))
-            d = sh.step(t, np.asarray(x, float), inbox)
+            d = sh.step(t, np.asarray(x, float), inbox, self._obstacles_now)
             self._stale_x[j] = (m.n_resets, t, x, d.planned_state.copy())
             out[a] = self._stale_x[j][3]
             self.n_stale_model += 1
@@ -1048,7 +1049,8 @@ class ReachSetController(Controller):
             state = state.copy()
         else:
             state = as_state(state)  # issue 14 item 8: array-likes, one-line error otherwise
-        self._own_now = state  # _stale_model tells a stale neighbour's shadow where this vehicle is
+        # _stale_model tells a stale neighbour's shadow where this vehicle is and what it sees
+        self._own_now, self._obstacles_now = state, obstacles
         k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
         t = k_ref * self.T
         self._cover_reference(k_ref)
