@@ -68,10 +68,15 @@ def test_the_stale_model_follows_the_deaf_neighbour(table):
     assert cl < 0.1, f"the shadow left the neighbour it stands for: {cl:.3f} m"
     assert cl < 0.25 * ol, f"the model ({cl:.3f} m) is no closer than the open-loop prediction ({ol:.3f} m)"
     assert c_cl.n_stale_model >= 25 and c_ol.n_stale_model == 0  # one shadow step per stale step
-    # asked twice at the same step, the model does not advance twice
+    # asked twice at the same step, the model does not advance twice; a pass for a later time
+    # (the second reach step's) steps it from there without keeping it
     t = c_cl._stale_x[0][1]
+    assert t == c_cl._step_t  # the mission's last step is in the outage
+    kept = c_cl._stale_x[0]
     again = c_cl._stale_model(t)
-    assert np.array_equal(again[0], c_cl._stale_x[0][3])
+    assert np.array_equal(again[0], kept[3])
+    ahead = c_cl._stale_model(t + c_cl.T)
+    assert c_cl._stale_x[0] is kept and not np.array_equal(ahead[0], kept[3])
 
 
 def test_without_stale_data_the_closed_loop_is_unchanged(table):

@@ -379,6 +379,7 @@ class ReachSetController(Controller):
             self._ws_ref = workspace(1 + 4 * S, tb.V.ndim)
         self.n_fallback = 0
         self._stale_sh, self._stale_x, self._own_now, self._obstacles_now = {}, {}, None, ()  # _stale_model
+        self._step_t = None  # the time of the step being taken (step)
         self.n_stale_model = 0
         self.local_values = []  # LocalValue of each obstacle seen so far (usable ones)
         self._seen_obstacles = set()
@@ -886,15 +887,18 @@ class ReachSetController(Controller):
         neighbours are at their slots for it, as for a step without their data, and it sees the
         obstacles this vehicle sees, rejecting as a step whose local update is pending does. One
         shadow step (about 60 us on the 2-core dev box) per stale neighbour and period; measured
-        in docs/design.md 10.25."""
+        in docs/design.md 10.25. Only the step's own time advances the model; a pass for a later
+        time (the second reach step's, from ``t + T``) steps it from there without keeping it."""
         out, T = {}, self.T
         if not (self.comm and self.predict):
             return out
         grace = 2.0 * T + 1e-9
+        keep = self._step_t is None or abs(t - self._step_t) < 1e-9
         for a, j in enumerate(self.nbrs):
             m = self.models[j]
             if m.stamp is None or t - m.stamp <= grace:
-                self._stale_x.pop(j, None)
+                if keep:
+                    self._stale_x.pop(j, None)
                 continue
             prev = self._stale_x.get(j)
             if prev is not None and prev[0] == m.n_resets and abs(prev[1] - t) < 1e-9:
@@ -918,8 +922,9 @@ class ReachSetController(Controller):
                 inbox.append(Message(sender=i, receiver=j, send_time=t, size_bytes=0, arrival_time=t,
                                      payload=encode_state(t, self._own_now, self.plan, T / self.S)[0]))
             d = sh.step(t, np.asarray(x, float), inbox, self._obstacles_now)
-            self._stale_x[j] = (m.n_resets, t, x, d.planned_state.copy())
-            out[a] = self._stale_x[j][3]
+            out[a] = d.planned_state.copy()
+            if keep:
+                self._stale_x[j] = (m.n_resets, t, x, out[a])
             self.n_stale_model += 1
         return out
 
@@ -1052,7 +1057,7 @@ class ReachSetController(Controller):
         # _stale_model tells a stale neighbour's shadow where this vehicle is and what it sees
         self._own_now, self._obstacles_now = state, obstacles
         k_ref = sample_index(t, self.T)  # same grid tolerance as the LQ MPC
-        t = k_ref * self.T
+        t = self._step_t = k_ref * self.T
         self._cover_reference(k_ref)
         if inbox:
             self._read_inbox(inbox)
