@@ -108,6 +108,15 @@ def _velocity_weights(p, R, U_s):
     return tuple(out)
 
 
+def _slot_errors(x, slot, f, err):
+    """``err`` (4,) = ``f`` times state ``x``'s heading (wrapped) and velocity errors about ``slot``
+    (the neighbour errors of the formation modes, :meth:`ReachSetController._neighbour_data`)."""
+    err[0] = f * (((x[2] - slot[2]) + math.pi) % (2.0 * math.pi) - math.pi)
+    err[1] = f * (x[3] - slot[3])
+    err[2] = f * (x[4] - slot[4])
+    err[3] = f * (x[5] - slot[5])
+
+
 class ReachSetController(Controller):
     """Reach-set MPC (2.7) for one vehicle; build it with :meth:`from_tables`."""
 
@@ -892,11 +901,10 @@ class ReachSetController(Controller):
         out, T = {}, self.T
         if not (self.comm and self.predict):
             return out
-        grace = 2.0 * T + 1e-9
         keep = self._step_t is None or abs(t - self._step_t) < 1e-9
         for a, j in enumerate(self.nbrs):
             m = self.models[j]
-            if m.stamp is None or t - m.stamp <= grace:
+            if not self.stale(j, t):
                 if keep:
                     self._stale_x.pop(j, None)
                 continue
@@ -910,23 +918,43 @@ class ReachSetController(Controller):
                 x = m.predict(t)  # the first stale step: the message's open-loop prediction
             sh = self._stale_sh.get(j)
             if sh is None:
-                kw = dict(self._init_options, rollout=0, local_updates=False, stall_guard=0.0, second_step=0,
-                          stale_policy=False)
-                sh = self._stale_sh[j] = ReachSetController(self.base_table, **kw)
-                sh.reset(replace(self.setup, index=j))
-            i = self.setup.index
-            for mm in sh.models.values():  # the shadow holds only this instant's message
-                mm.stamp = None
-            inbox = []
-            if i in sh.models and self._own_now is not None:
-                inbox.append(Message(sender=i, receiver=j, send_time=t, size_bytes=0, arrival_time=t,
-                                     payload=encode_state(t, self._own_now, self.plan, T / self.S)[0]))
-            d = sh.step(t, np.asarray(x, float), inbox, self._obstacles_now)
+                sh = self._stale_sh[j] = self.shadow(j)
+            told = {} if self._own_now is None else {self.setup.index: (self._own_now, self.plan)}
+            d = sh.step_told(t, np.asarray(x, float), told, self._obstacles_now)
             out[a] = d.planned_state.copy()
             if keep:
                 self._stale_x[j] = (m.n_resets, t, x, out[a])
             self.n_stale_model += 1
         return out
+
+    def shadow(self, j) -> "ReachSetController":
+        """A shadow of vehicle ``j``'s controller, reset for it: this controller's tables and
+        options without local updates, second step, rollout, stall guard or stale model (the
+        one-step reach-set step, cheap enough to fly many periods). The rollout's members and
+        :meth:`_stale_model`'s neighbours are flown by such shadows."""
+        kw = dict(self._init_options, rollout=0, local_updates=False, stall_guard=0.0, second_step=0,
+                  stale_policy=False)
+        sh = ReachSetController(self.base_table, **kw)
+        sh.reset(self.setup if j == self.setup.index else replace(self.setup, index=j))
+        return sh
+
+    def step_told(self, t, state, told, obstacles=()):
+        """:meth:`step` at ``t`` from ``state``, told ``told`` ``{vehicle: (state, plan)}`` as
+        messages stamped ``t`` and nothing older (a shadow's neighbour models hold only this
+        instant's data); the vehicles that are not its neighbours are ignored."""
+        for m in self.models.values():
+            m.stamp = None
+        i, dt = self.setup.index, self.T / self.S
+        inbox = [Message(sender=a, receiver=i, send_time=t, payload=encode_state(t, x, plan, dt)[0],
+                         size_bytes=0, arrival_time=t) for a, (x, plan) in told.items() if a != i and a in self.models]
+        return self.step(t, state, inbox, obstacles)
+
+    def stale(self, j, t) -> bool:
+        """Whether neighbour ``j``'s data is older than the step's grace ``2 T`` at ``t`` (a
+        dropout, lost messages; False before any message): the rule :meth:`_stale_model` and the
+        rollout go by (the grace of :meth:`_relax_factor` and the compiled prediction's too)."""
+        stamp = self.models[j].stamp
+        return stamp is not None and t - stamp > 2.0 * self.T + 1e-9
 
     def _nb_refresh(self, a, m):
         """Copy neighbour ``a``'s model data (after a reset) into the arrays of :meth:`_neighbour_data`."""
@@ -953,11 +981,9 @@ class ReachSetController(Controller):
         modelled = self._stale_model(t) if self.stale_policy else {}
         for a, j in enumerate(self.nbrs):
             if a in modelled:
-                x, slot = modelled[a], self.x_ref[k_ref + 1, j]
-                pos[a] = x[:2]
+                pos[a] = modelled[a][:2]
                 if full:
-                    self._nbr_err[a] = (((x[2] - slot[2]) + math.pi) % (2.0 * math.pi) - math.pi, x[3] - slot[3],
-                                        x[4] - slot[4], x[5] - slot[5])
+                    _slot_errors(modelled[a], self.x_ref[k_ref + 1, j], 1.0, self._nbr_err[a])
             else:
                 pos[a] = self._neighbour_position(j, k_ref + 1, t + self.T, self._nbr_err[a] if full else None)
             dd[a] = self.d_ref[j][k_ref + 1]
@@ -989,12 +1015,7 @@ class ReachSetController(Controller):
                 x = flow_steps(self._ends_flat, *self._vax, m.state, k0, self.k_trim, n, self._drift, self._nbr_buf)
             age = t_target - m.stamp
         if err is not None:
-            slot = self.x_ref[k_ref, j]
-            f = self._relax_factor(age)
-            err[0] = f * (((x[2] - slot[2]) + math.pi) % (2.0 * math.pi) - math.pi)
-            err[1] = f * (x[3] - slot[3])
-            err[2] = f * (x[4] - slot[4])
-            err[3] = f * (x[5] - slot[5])
+            _slot_errors(x, self.x_ref[k_ref, j], self._relax_factor(age), err)
         if not self.predict:
             return x[:2]
         return self._relax(x[:2], k_ref, j, age)  # copied into the caller's buffer

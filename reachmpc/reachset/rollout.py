@@ -29,11 +29,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 
 import numpy as np
-
-from reachmpc.control.messages import Message, encode_state
 
 
 class Rollout:
@@ -41,8 +38,6 @@ class Rollout:
     and of its neighbours, the local formation's edges and the cost weights of (2.3)."""
 
     def __init__(self, owner, setup, candidates: int, periods: int, beyond: float, spread: float = 0.0):
-        from reachmpc.reachset.controller import ReachSetController
-
         self.M, self.H, self.beyond, self.spread = int(candidates), int(periods), float(beyond), float(spread)
         self.owner, self.setup = owner, setup
         p = setup.params  # the candidates' first inputs over the actuator limits (CM's normalisation, 2.3)
@@ -51,12 +46,7 @@ class Rollout:
         self.sc, self.T = sc, sc.mpc.T
         self.i = setup.index
         self.members = [self.i, *setup.neighbours]
-        kw = dict(owner._init_options, rollout=0, local_updates=False, stall_guard=0.0, second_step=0)
-        self.shadows = {}
-        for j in self.members:
-            s = ReachSetController(owner.base_table, **kw)
-            s.reset(setup if j == self.i else replace(setup, index=j))
-            self.shadows[j] = s
+        self.shadows = {j: owner.shadow(j) for j in self.members}
         grp = set(self.members)
         self.edges = [(a, b) for a, b in sc.form.edges if a in grp and b in grp]
         self._Q = tuple(float(q) for q in sc.cost.Q)
@@ -81,8 +71,7 @@ class Rollout:
         messages): its state at ``t`` is then an open-loop prediction, which a rollout would fly
         as if it were the neighbour (on the dropouts mission it chased such a prediction 20 s
         long, docs/design.md 10.24), so the step's own choice stands."""
-        grace = 2.0 * self.T + 1e-9
-        return any(t - self.owner.models[j].stamp > grace for j in nbr)
+        return any(self.owner.stale(j, t) for j in nbr)
 
     def far(self, t, state, nbr) -> bool:
         """Whether a member is more than ``beyond`` metres off its slot at ``t``."""
@@ -128,11 +117,7 @@ class Rollout:
         """Member ``j``'s shadow steps at ``t`` from ``xs[j]``, told the other members' states and
         plans as messages stamped ``t``: its decision and plan."""
         s = self.shadows[j]
-        for m in s.models.values():  # the shadow's models hold only this instant's messages
-            m.stamp = None
-        inbox = [Message(sender=a, receiver=j, send_time=t, payload=encode_state(t, xs[a], plans[a], s.T / s.S)[0],
-                         size_bytes=0, arrival_time=t) for a in xs if a != j and a in s.models]
-        d = s.step(t, xs[j], inbox)
+        d = s.step_told(t, xs[j], {a: (xs[a], plans[a]) for a in xs})
         return d, s.plan.copy()
 
     def cost(self, t, state, nbr, plan_k, end_k) -> float:
