@@ -133,7 +133,7 @@ class ReachSetController(Controller):
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
                  rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
                  rollout_spread: float = 0.1, stale_policy: bool = True,
-                 body_core_within: float = 1.0):
+                 body_core_within: float = 1.0, rollout_beside: bool = False, rollout_guard: float = 1.0):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -227,6 +227,17 @@ class ReachSetController(Controller):
                              f"(0: the candidates of least one-step cost), got {rollout_spread!r}")
         self.rollout_spread = float(rollout_spread)
         self.rollout, self.rollout_periods, self.rollout_beyond = rollout, rollout_periods, float(rollout_beyond)
+        # docs/design.md 10.26: the rollout one period ahead, beside the control loop (its own
+        # thread; in simulated time run by wait_background), the first step's inline
+        if not isinstance(rollout_beside, bool):
+            raise ValueError(f"rollout_beside: True or False, got {rollout_beside!r}")
+        self.rollout_beside = rollout_beside
+        # ... whose advice is dropped where the state the step sees differs from the planned one it
+        # was flown from by more than rollout_guard velocity cells of the table on a velocity axis
+        if not (isinstance(rollout_guard, (int, float)) and not isinstance(rollout_guard, bool)
+                and rollout_guard > 0):
+            raise ValueError(f"rollout_guard: velocity cells > 0 (inf: never dropped), got {rollout_guard!r}")
+        self.rollout_guard = float(rollout_guard)
         self.second_step, self.second_step_beyond = second_step, float(second_step_beyond)
         self.background_updates = bool(background_updates)
         # issue 10 item 3: the background update's threads run at this much lower priority (nice)
@@ -235,7 +246,7 @@ class ReachSetController(Controller):
                              f"got {update_nice!r}")
         self.update_nice = update_nice
         self.update_latency = update_latency
-        self._worker = None
+        self._worker = self._ro_worker = None
         self.base_table = self.table = table
         # formation-in-value tables (docs/design.md sec. 7.1): folders or OnlineTables, one per
         # weight Q + n L needed; vehicle i picks the one for its neighbour count n_i in reset
@@ -409,7 +420,9 @@ class ReachSetController(Controller):
             kw = dict(self._init_options, value_tables=(), local_updates=False, stall_guard=0.0, rollout=0)
             self._twin = ReachSetController(self.base_table, **kw)
             self._twin.reset(setup)
-        self._rollout = None
+        self._rollout, self._ro_job, self._clocked, self._first_step = None, None, False, True
+        # beside jobs not done by their step, raised, dropped by the guard
+        self.rollout_late = self.rollout_failed = self.rollout_discarded = 0
         if self.rollout:
             from reachmpc.reachset.rollout import Rollout
 
@@ -1107,9 +1120,13 @@ class ReachSetController(Controller):
         # the rollout ranks the one-step costs, which the second step below rewrites (only its
         # rows stay finite), and its shadows step in this thread, whose scratch J / world they
         # overwrite: copies, only where it runs
-        ro_nbr = (self._rollout.running(t, state) if self._rollout is not None and not obstacles
-                  and not self.local_values else None)
-        first = (J.copy(), excess.copy(), world.copy()) if ro_nbr is not None else None
+        ro_on = self._rollout is not None and not obstacles and not self.local_values
+        beside = ro_on and self.rollout_beside
+        adv = self._take_advice(t, state, info) if beside else None
+        # inline: the rollout's own mode, and the first step beside (no step before it to start one)
+        ro_nbr = self._rollout.running(t, state) if ro_on and (not beside or self._first_step) else None
+        self._first_step = False
+        first = (J.copy(), excess.copy(), world.copy()) if (ro_nbr is not None or adv is not None) else None
         for lv in self.local_values:
             if lv.active(t + self.T):
                 self._add_local(lv, t + self.T, J)
@@ -1142,6 +1159,12 @@ class ReachSetController(Controller):
             info.update(more)
             if k2 != k:
                 k, Jk, out_k, J, world = k2, float(J1[k2]), bool(ex1[k2] > 0), J1, w1
+        if adv is not None and math.isfinite(Jk):  # the advice of the rollout run beside (10.26)
+            J1, ex1, w1 = first
+            k2 = self._rollout.apply(adv, J1, k)
+            info["rollout"]["applied"] = k2 != k
+            if k2 != k:
+                k, Jk, out_k, J, world = k2, float(J1[k2]), bool(ex1[k2] > 0), J1, w1
         self.plan = tb.controls[k]
         info["vertex"], info["predicted_cost"], info["velocity_clamped"], info["endpoint_outside"] = k, Jk, clamped, out_k
         planned = world[k]
@@ -1156,7 +1179,69 @@ class ReachSetController(Controller):
                 kp = -1
         d = self._decision(t, state, self.plan[0], info, kp)
         d.planned_state = planned.copy()  # the chosen endpoint at t + T (planned: a workspace row)
+        if beside:
+            self._start_rollout(t, d.planned_state)
         return d
+
+    # -- the rollout beside the control loop (docs/design.md 10.26) -------------------------------
+    def _start_rollout(self, t, x1):
+        """At the end of the step at ``t``: the rollout for the step at ``t + T`` from the planned
+        state ``x1`` and the neighbours predicted to then, as a :class:`RolloutJob` (where the
+        rollout runs there: a member more than ``rollout_beyond`` off its slot, no stale data). In
+        the rollout thread (``background_updates``), in simulated time by :meth:`wait_background`
+        (once the simulator calls it), inline otherwise."""
+        from reachmpc.reachset.rollout import RolloutJob
+
+        t1 = t + self.T
+        nbr = self._rollout.running(t1, x1)
+        if nbr is None:
+            return
+        job = self._ro_job = RolloutJob(t1, x1, nbr)
+        if self._clocked:
+            return  # wait_background(t1) runs it
+        if self.background_updates:
+            if self._ro_worker is None:
+                self._ro_worker = concurrent.futures.ThreadPoolExecutor(
+                    1, thread_name_prefix=f"rollout-{self.setup.index}")
+            job.future = self._ro_worker.submit(job.run, self._rollout, self._rollout_budget_s(), True)
+        else:
+            job.run(self._rollout, self._rollout_budget_s())
+
+    def _rollout_budget_s(self) -> float:
+        return math.inf if self.rollout_budget is None else self.rollout_budget * self.T
+
+    def _take_advice(self, t, state, info):
+        """The beside rollout's advice for the step at ``t`` (None: no job for ``t``, not done by
+        now (counted in ``rollout_late``; its thread finishes it and the result is dropped), failed
+        (``rollout_failed``) or nothing flown); the step's ``info["rollout"]`` says which."""
+        job, self._ro_job = self._ro_job, None
+        if job is None or abs(job.t_for - t) > 1e-9:
+            return None
+        f = job.future
+        if f is not None and not f.done():
+            self.rollout_late += 1
+            info["rollout"] = {"beside": True, "late": True}
+            return None
+        if job.error is not None:
+            self.rollout_failed += 1
+            info["rollout"] = {"beside": True, "error": f"{type(job.error).__name__}: {job.error}"}
+            return None
+        adv = job.advice
+        if adv is None:
+            return None
+        dx = state - job.x
+        g = self.rollout_guard
+        if any(abs(dx[3 + a]) > g * (ax[1] - ax[0]) for a, ax in enumerate(self._vax) if len(ax) > 1):
+            # the reach sets' one-step prediction missed by more than the table's velocity
+            # resolution (actuator saturation): the rollout flew another state
+            self.rollout_discarded += 1
+            info["rollout"] = {"beside": True, "discarded": True}
+            return None
+        info["rollout"] = {"beside": True, "candidates": adv["candidates"], "truncated": adv["truncated"],
+                           "wall_ms": adv["wall_ms"], "applied": False,
+                           "state_error": (math.hypot(dx[0], dx[1]), abs(math.remainder(dx[2], 2 * math.pi)),
+                                           math.hypot(dx[3], dx[4]), abs(dx[5]))}
+        return adv
 
     def _stall_guard(self, t, state, k_ref) -> bool:
         """docs/design.md 10.14: whether this step is the plain read's (``stall_guard``): latched
@@ -1600,6 +1685,13 @@ class ReachSetController(Controller):
         vehicle would. ``update_latency = "measured"``: wait at most the wall time the vehicle would
         have had, ``t - t_start``, minus what has passed; a fixed budget: wait for completion once
         ``t >= t_start + budget``."""
+        self._clocked = True  # simulated time: the rollout's jobs run here from now on
+        ro = self._ro_job
+        if ro is not None and t + 1e-9 >= ro.t_for:
+            if ro.future is not None:
+                concurrent.futures.wait([ro.future])
+            elif not ro.started:
+                ro.run(self._rollout, self._rollout_budget_s())
         for job in self._pending:
             f = job.future
             if f is None or f.done():
@@ -1620,6 +1712,9 @@ class ReachSetController(Controller):
         if self._worker is not None:
             self._worker.shutdown(wait=False, cancel_futures=True)
             self._worker = None
+        if getattr(self, "_ro_worker", None) is not None:
+            self._ro_worker.shutdown(wait=False, cancel_futures=True)
+            self._ro_worker = None
 
     def _reject(self, J, state, world, ends, obstacles):
         J = J.copy()

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -53,6 +54,9 @@ class Rollout:
         self._R = tuple(float(r) for r in sc.cost.R)
         self._L = tuple(float(w) for w in sc.form.weight)
         self.n_runs = 0
+        # set while a job runs in the controller's rollout thread (RolloutJob): the shadows' Python
+        # holds the GIL, so the thread hands it over after each shadow step
+        self.yield_gil = False
 
     # -- what the rollout needs of the members -------------------------------------------------
     def neighbour_states(self, t):
@@ -136,6 +140,8 @@ class Rollout:
             for j in xs:
                 d, p = self._shadow(j, tt, xs, plans)
                 new[j], newp[j], taus[j] = d.planned_state.copy(), p, d.tau
+                if self.yield_gil:  # in the rollout thread: a control step waiting for the GIL gets it now
+                    time.sleep(0)
             total += self.stage(tt, xs, taus)
             xs, plans = new, newp
             tt += T
@@ -199,5 +205,77 @@ class Rollout:
         costs = [c if math.isfinite(c) else math.inf for c in costs]  # a diverged rollout never wins
         self.n_runs += 1
         k = top[int(np.argmin(costs))] if min(costs) < math.inf else k0
+        self.flown = (np.array(top[:len(costs)], np.int64), np.array(costs))
         return k, {"rollout": {"candidates": int(len(costs)), "chosen": k, "changed": k != k0,
                                "cost": float(min(costs)), "truncated": truncated}}
+
+    # -- the rollout beside the control loop (docs/design.md 10.26) -------------------------------
+    def advise(self, t1, x1, nbr, budget_s) -> dict | None:
+        """The rollout for the step at ``t1``, run one period ahead (beside the control loop,
+        :class:`RolloutJob`): from ``x1``, the owner's planned state at ``t1`` (its chosen
+        candidate's endpoint), and ``nbr``, the neighbours predicted to ``t1`` from the data the
+        owner had at its step, the owner's shadow makes the step at ``t1`` (its one-step costs
+        ``J_p`` and its choice), and :meth:`choose` flies the candidates within ``budget_s``
+        seconds. Returns the advice the step at ``t1`` applies: the flown candidates ``top`` and
+        each one's correction ``corr = rollout cost - J_p``, the closed loop's cost-to-go beyond
+        the table's one-step estimate at the planned state, which the step adds to its own
+        one-step costs at the state it then has (:meth:`apply`); None where nothing was flown."""
+        t0 = time.perf_counter()
+        S = self.shadows[self.i]
+        d0 = S.step_told(t1, x1, {j: (x, p) for j, (x, p) in nbr.items()})
+        J, _, world, _, _ = S.fused_costs(t1, x1, ())  # the same pass (S keeps the messages just told)
+        J, world = J.copy(), world.copy()
+        k0 = int(d0.info["vertex"])
+        self.flown = None
+        _, info = self.choose(t1, x1, J, world, k0, t0 + budget_s, nbr)
+        if self.flown is None:
+            return None
+        top, costs = self.flown
+        out = dict(info["rollout"])
+        out.update(top=top, corr=costs - J[top], wall_ms=1e3 * (time.perf_counter() - t0))
+        return out
+
+    @staticmethod
+    def apply(advice, J, k) -> int:
+        """The candidate the step applies with ``advice`` (:meth:`advise`), given its own one-step
+        costs ``J`` and choice ``k``: the least ``J[top] + corr`` over the flown candidates with a
+        finite total, ``k`` where none is finite."""
+        top = advice["top"]
+        total = J[top] + advice["corr"]
+        ok = np.isfinite(total)
+        if not ok.any():
+            return int(k)
+        return int(top[ok][np.argmin(total[ok])])
+
+
+@dataclass(eq=False)
+class RolloutJob:
+    """One rollout run beside the control loop (docs/design.md 10.26): made at the step at ``t``
+    for the step at ``t_for = t + T`` from the planned state ``x`` and the neighbours ``nbr``
+    (:meth:`Rollout.running`); run in the controller's rollout thread (``future``), or, in
+    simulated time, by :meth:`reachmpc.reachset.controller.ReachSetController.wait_background`
+    before the step at ``t_for``. ``advice``: :meth:`Rollout.advise`'s, or None; ``wall_s``: from
+    the start of the run to its end (queueing behind an earlier job of the same vehicle not
+    included)."""
+
+    t_for: float
+    x: np.ndarray
+    nbr: dict
+    future: object = None
+    started: bool = False
+    advice: dict | None = None
+    error: BaseException | None = None
+    wall_s: float = math.nan
+
+    def run(self, rollout, budget_s, in_thread=False):
+        self.started = True
+        t0 = time.perf_counter()
+        rollout.yield_gil = in_thread
+        try:
+            self.advice = rollout.advise(self.t_for, self.x, self.nbr, budget_s)
+        except Exception as exc:  # a look-ahead, never the step's failure: reported at the step
+            self.error = exc
+        finally:
+            rollout.yield_gil = False
+        self.wall_s = time.perf_counter() - t0
+        return self.advice
