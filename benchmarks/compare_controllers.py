@@ -631,6 +631,24 @@ def second_step_section(table, vtabs, cells, seeds, jobs, duration, default_runs
 #: the controller's default rollout_spread), periods H (full run; --quick: fewer)
 ROLLOUT = {"rollout": 16, "rollout_periods": 20}
 ROLLOUT_QUICK = {"rollout": 8, "rollout_periods": 8}
+#: ... and the same rollout run beside the control loop, one period ahead (docs/design.md 10.26)
+BESIDE = {"rollout_beside": True}
+
+
+def beside_stats(res) -> dict:
+    """The rollout-beside variant's record of one simulated mission: its steps (median / p99 /
+    max but the first, and the first, whose rollout runs inline) and its jobs (the wall time of
+    each job whose advice reached a step, median / p99 / max; the steps advised, those whose choice
+    the advice changed, the jobs late or dropped by the guard)."""
+    st = res.step_times[1:].ravel() * 1e3
+    ro = [inf["rollout"] for row in res.infos[1:] for inf in row if inf.get("rollout", {}).get("beside")]
+    wall = np.array([r["wall_ms"] for r in ro if "wall_ms" in r])
+    pct = (lambda q: float(np.percentile(wall, q))) if wall.size else (lambda q: float("nan"))
+    return {"median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)), "max_ms": float(st.max()),
+            "first_step_ms": float(res.step_times[0].max() * 1e3), "jobs": int(wall.size),
+            "job_median_ms": pct(50), "job_p99_ms": pct(99), "job_max_ms": float(wall.max()) if wall.size else float("nan"),
+            "applied": int(sum(bool(r.get("applied")) for r in ro)), "late": int(sum(bool(r.get("late")) for r in ro)),
+            "discarded": int(sum(bool(r.get("discarded")) for r in ro))}
 
 
 def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq_runs, quick, out):
@@ -644,10 +662,14 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
     t0 = time.perf_counter()
     opts = ROLLOUT_QUICK if quick else ROLLOUT
     make = factory("reachset", table=table, value_tables=vtabs, **opts)
-    runs = run_cells(make, cells, seeds, jobs=jobs, duration=duration, progress=False)
+    make_b = factory("reachset", table=table, value_tables=vtabs, **opts, **BESIDE)
+    both = run_cells_many({"inline": make, "beside": make_b}, cells, seeds, jobs=jobs, duration=duration,
+                          progress=False)
+    runs = both["inline"]
     sc = cells[0].scenario(load_scenario(scenario_path("side_by_side")), 60.0 if duration is None else min(duration, 60.0))
     ctrls = make(sc)
     res = simulate(sc, ctrls, seed=seeds[0])
+    bs = beside_stats(simulate(sc, make_b(sc), seed=seeds[0]))
     st = res.step_times[1:].ravel() * 1e3
     share = float(np.mean([("rollout" in inf) for row in res.infos[1:] for inf in row]))
     spread = ctrls[0].rollout_spread
@@ -656,19 +678,31 @@ def rollout_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq
           f"is > 1 m off its slot), mean C over seeds; its step {np.median(st):.3f} ms median, "
           f"{np.percentile(st, 99):.1f} ms p99, {st.max():.1f} ms max, a rollout in {100 * share:.1f} % of the steps "
           f"({cells[0].mode}, {sc.duration:g} s)")
-    print(f"{'cell':<34}{'C rollout':>10}{'C default':>11}{'C LQ MPC':>10}{'ro-LQ':>9}{'SE':>6}")
-    rows, le = {}, 0
+    print(f"the rollout beside the control loop (10.26), same mission: step {bs['median_ms']:.3f} ms median, "
+          f"{bs['p99_ms']:.3f} ms p99, {bs['max_ms']:.2f} ms max (the first, inline: {bs['first_step_ms']:.1f} ms); "
+          f"{bs['jobs']} jobs {bs['job_median_ms']:.1f} ms median, {bs['job_max_ms']:.1f} ms max, "
+          f"{bs['applied']} applied, {bs['late']} late, {bs['discarded']} dropped by the guard")
+    print(f"{'cell':<34}{'C rollout':>10}{'C beside':>10}{'C default':>11}{'C LQ MPC':>10}{'ro-LQ':>9}{'SE':>6}"
+          f"{'bes-LQ':>9}{'SE':>6}")
+    rows, le, le_b = {}, 0, 0
     for label, r in runs.items():
-        d, se = mean_and_se(np.subtract(r.metrics["C"].values, lq_runs[label].metrics["C"].values))
+        lq = lq_runs[label].metrics["C"].values
+        d, se = mean_and_se(np.subtract(r.metrics["C"].values, lq))
+        rb = both["beside"][label]
+        db, seb = mean_and_se(np.subtract(rb.metrics["C"].values, lq))
         rows[label] = {"C_rollout": r.mean("C"), "C_default": default_runs[label].mean("C"),
-                       "C_lqmpc": lq_runs[label].mean("C"), "diff_lqmpc": d, "diff_se": se}
+                       "C_lqmpc": lq_runs[label].mean("C"), "diff_lqmpc": d, "diff_se": se,
+                       "C_beside": rb.mean("C"), "diff_beside_lqmpc": db, "diff_beside_se": seb}
         le += r.mean("C") <= lq_runs[label].mean("C")
+        le_b += rb.mean("C") <= lq_runs[label].mean("C")
         w = rows[label]
-        print(f"{label:<34}{w['C_rollout']:>10.2f}{w['C_default']:>11.2f}{w['C_lqmpc']:>10.2f}{d:>+9.2f}{se:>6.2f}")
-    print(f"the rollout at or below the LQ MPC in {le} of {len(rows)} cells")
+        print(f"{label:<34}{w['C_rollout']:>10.2f}{w['C_beside']:>10.2f}{w['C_default']:>11.2f}{w['C_lqmpc']:>10.2f}"
+              f"{d:>+9.2f}{se:>6.2f}{db:>+9.2f}{seb:>6.2f}")
+    print(f"the rollout at or below the LQ MPC in {le} of {len(rows)} cells; beside the control loop in {le_b}")
     out["rollout"] = {"options": dict(opts), "spread": spread, "cells": rows, "cells_at_or_below_lqmpc": int(le),
                       "median_ms": float(np.median(st)), "p99_ms": float(np.percentile(st, 99)),
-                      "max_ms": float(st.max()), "rollout_share": share, "wall_s": time.perf_counter() - t0}
+                      "max_ms": float(st.max()), "rollout_share": share, "wall_s": time.perf_counter() - t0,
+                      "beside": {"options": {**opts, **BESIDE}, "cells_at_or_below_lqmpc": int(le_b), **bs}}
 
 
 def rollout_missions_section(mission_tables, names, seeds, jobs, quick, nl, out, sweep=None):
@@ -681,27 +715,37 @@ def rollout_missions_section(mission_tables, names, seeds, jobs, quick, nl, out,
     t0 = time.perf_counter()
     opts = ROLLOUT_QUICK if quick else ROLLOUT
     ro = run_missions(lambda n: {"rs_rollout": factory("reachset", table=mission_tables[n][0],
-                                                       value_tables=mission_tables[n][1], **opts)},
+                                                       value_tables=mission_tables[n][1], **opts),
+                                 "rs_beside": factory("reachset", table=mission_tables[n][0],
+                                                      value_tables=mission_tables[n][1], **opts, **BESIDE)},
                       names, seeds, jobs, quick, sweep)
     print(f"\nthe rollout variant on the nonlinear missions (M = {opts['rollout']}, H = {opts['rollout_periods']}), "
           f"mean C over seeds {seeds[0]}..{seeds[-1]}, paired with the LQ MPC")
-    print(f"{'mission':<15}{'C rollout':>11}{'C default':>11}{'C LQ MPC':>11}{'ro/LQ %':>9}{'SE':>8}{'med ms':>8}"
-          f"{'max ms':>8}")
+    print(f"{'mission':<15}{'C rollout':>11}{'C beside':>11}{'C default':>11}{'C LQ MPC':>11}{'ro/LQ %':>9}"
+          f"{'bes/LQ %':>9}{'SE':>8}{'med ms':>8}{'max ms':>8}{'bes max':>8}")
     rows = {}
     for name in names:
         r, lq, rs = ro[name]["rs_rollout"], nl[name]["lqmpc"], nl[name]["reachset"]
+        b = ro[name]["rs_beside"]
         d, se = mean_and_se(np.subtract(r["C_values"], lq["C_values"]))
+        db, seb = mean_and_se(np.subtract(b["C_values"], lq["C_values"]))
         rows[name] = {"C_rollout": r["C"], "C_default": rs["C"], "C_lqmpc": lq["C"],
                       "pct_lqmpc": 100.0 * (r["C"] / lq["C"] - 1.0), "diff_lqmpc": d, "diff_se": se,
-                      "median_ms": r["median_ms"], "max_ms": r["max_ms"], "finite": r["finite"],
-                      "collisions": r["collisions"]}
+                      "median_ms": r["median_ms"], "max_ms": r["max_ms"], "finite": r["finite"] and b["finite"],
+                      "collisions": r["collisions"],
+                      "beside": {"C": b["C"], "pct_lqmpc": 100.0 * (b["C"] / lq["C"] - 1.0), "diff_lqmpc": db,
+                                 "diff_se": seb, "median_ms": b["median_ms"], "max_ms": b["max_ms"],
+                                 "first_step_ms": b["first_step_ms"], "collisions": b["collisions"]}}
         w = rows[name]
-        print(f"{name:<15}{w['C_rollout']:>11.1f}{w['C_default']:>11.1f}{w['C_lqmpc']:>11.1f}{w['pct_lqmpc']:>+9.1f}"
-              f"{se:>8.1f}{w['median_ms']:>8.3f}{w['max_ms']:>8.1f}")
+        print(f"{name:<15}{w['C_rollout']:>11.1f}{b['C']:>11.1f}{w['C_default']:>11.1f}{w['C_lqmpc']:>11.1f}"
+              f"{w['pct_lqmpc']:>+9.1f}{w['beside']['pct_lqmpc']:>+9.1f}{se:>8.1f}{w['median_ms']:>8.3f}"
+              f"{w['max_ms']:>8.1f}{b['max_ms']:>8.2f}")
     ten = [n for n, w in rows.items() if w["C_rollout"] <= 0.9 * w["C_lqmpc"]]
-    print(f"the rollout at least 10 % below the LQ MPC in {len(ten)} of {len(rows)} missions")
+    ten_b = [n for n, w in rows.items() if w["beside"]["C"] <= 0.9 * w["C_lqmpc"]]
+    print(f"the rollout at least 10 % below the LQ MPC in {len(ten)} of {len(rows)} missions; beside the control "
+          f"loop in {len(ten_b)}")
     out["rollout_missions"] = {"options": dict(opts), "missions": rows, "at_least_10pct_below": ten,
-                               "wall_s": time.perf_counter() - t0}
+                               "beside_at_least_10pct_below": ten_b, "wall_s": time.perf_counter() - t0}
 
 
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
@@ -1047,7 +1091,9 @@ def main(argv=None):
         f"; {t}: RS {rs:.1f} vs LQ {lq:.1f} (paired diff SE {se:.1f})" for t, _, rs, lq, se in lost)
     ro = out["rollout"]
     cell_detail += (f"; with the rollout variant (docs/design.md 10.23, not the default): {ro['cells_at_or_below_lqmpc']}"
-                    f"/{len(ro['cells'])} cells{' of the first two (--quick)' if args.quick else ''}")
+                    f"/{len(ro['cells'])} cells{' of the first two (--quick)' if args.quick else ''}"
+                    f"; run beside the control loop (10.26, not the default): {ro['beside']['cells_at_or_below_lqmpc']}"
+                    f"/{len(ro['cells'])}")
     ms = out["missions"]
     obs = [(n, ms[n]["reachset"]["C"], ms[n]["lqmpc"]["C"]) for n in ("triangle_obstacle", "dropouts")]
     goals = [
@@ -1059,7 +1105,9 @@ def main(argv=None):
          "; ".join(f"{n}: RS {nl[n]['reachset']['C']:.1f} vs LQ {nl[n]['lqmpc']['C']:.1f} "
                    f"({100 * (nl[n]['reachset']['C'] / nl[n]['lqmpc']['C'] - 1):+.1f} %)" for n in nl)
          + "; with the rollout variant (docs/design.md 10.23, not the default): " + ", ".join(
-             f"{n} {w['pct_lqmpc']:+.1f} %" for n, w in out["rollout_missions"]["missions"].items())),
+             f"{n} {w['pct_lqmpc']:+.1f} %" for n, w in out["rollout_missions"]["missions"].items())
+         + "; beside the control loop (10.26): " + ", ".join(
+             f"{n} {w['beside']['pct_lqmpc']:+.1f} %" for n, w in out["rollout_missions"]["missions"].items())),
         ("reach-set C <= line-of-sight C in every mission (LOS runs that collide are not comparable: listed)",
          all(m["reachset"]["C"] <= m["los"]["C"] for m in ms.values() if not m["los"]["collisions"]),
          "; ".join(f"{n}: RS {m['reachset']['C']:.1f} vs LOS {m['los']['C']:.1f}" if not m["los"]["collisions"]
