@@ -133,7 +133,7 @@ class ReachSetController(Controller):
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
                  rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
                  rollout_spread: float = 0.1, stale_policy: bool = True,
-                 body_core_within: float = 1.0, rollout_beside: bool = False, rollout_guard: float = 1.0):
+                 body_core_within: float = 1.0, rollout_beside: bool = False, rollout_guard: float = 0.5):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
@@ -1232,8 +1232,10 @@ class ReachSetController(Controller):
         dx = state - job.x
         g = self.rollout_guard
         if any(abs(dx[3 + a]) > g * (ax[1] - ax[0]) for a, ax in enumerate(self._vax) if len(ax) > 1):
-            # the reach sets' one-step prediction missed by more than the table's velocity
-            # resolution (actuator saturation): the rollout flew another state
+            # the reach sets' one-step prediction missed by more than half the table's velocity
+            # resolution (the nearest velocity cell changed; actuator saturation): the rollout
+            # flew another state (docs/design.md 10.26: with 1.0 the saturation mission's C
+            # rose 56 % over the one step's)
             self.rollout_discarded += 1
             info["rollout"] = {"beside": True, "discarded": True}
             return None

@@ -23,6 +23,13 @@ box (48.5 ms p99 in the full benchmark, 82-89 ms in a slower spell of the box; d
 fraction of the period from the step's start) keeps such a step inside its period on a slower or
 loaded computer: the candidates are flown in order, the step's own choice first, and those not
 started by then are left out.
+
+Beside the control loop (``rollout_beside``, docs/design.md 10.26): the same rollout one period
+ahead, from the state the step plans to reach (:class:`RolloutJob`, :meth:`Rollout.advise`), in
+the controller's own thread or, in simulated time, between steps; the next step adds the flown
+candidates' corrections to its own one-step costs (:meth:`Rollout.apply`), so it keeps the one
+step's time (0.11 ms median, 0.56 ms p99 on the noise-free Table 2.1 mission; jobs of 47 ms, the
+2-core dev box of session 26).
 """
 
 from __future__ import annotations
