@@ -248,6 +248,8 @@ class Rollout:
         costs ``J`` and choice ``k``: the least ``J[top] + corr`` over the flown candidates with a
         finite total, ``k`` where none is finite."""
         top = advice["top"]
+        if len(top) < 2:  # nothing compared (a deadline left the job's own choice alone)
+            return int(k)
         total = J[top] + advice["corr"]
         ok = np.isfinite(total)
         if not ok.any():
