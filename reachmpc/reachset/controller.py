@@ -1227,8 +1227,6 @@ class ReachSetController(Controller):
             info["rollout"] = {"beside": True, "error": f"{type(job.error).__name__}: {job.error}"}
             return None
         adv = job.advice
-        if adv is None:
-            return None
         dx = state - job.x
         g = self.rollout_guard
         if any(abs(dx[3 + a]) > g * (ax[1] - ax[0]) for a, ax in enumerate(self._vax) if len(ax) > 1):
@@ -1714,7 +1712,7 @@ class ReachSetController(Controller):
         if self._worker is not None:
             self._worker.shutdown(wait=False, cancel_futures=True)
             self._worker = None
-        if getattr(self, "_ro_worker", None) is not None:
+        if self._ro_worker is not None:
             self._ro_worker.shutdown(wait=False, cancel_futures=True)
             self._ro_worker = None
 

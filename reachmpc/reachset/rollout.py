@@ -198,23 +198,29 @@ class Rollout:
             nbr = self.running(t, state)
             if nbr is None:
                 return k0, {}
-        tb = self.owner.table
-        top = self.candidates(J, k0)
-        costs, truncated = [], False
         try:
-            for k in top:
-                if costs and time.perf_counter() >= deadline:
-                    truncated = True
-                    break
-                costs.append(self.cost(t, state, nbr, tb.controls[k], world[k].copy()))
+            top, costs, truncated = self.fly(t, state, J, world, k0, deadline, nbr)
         except (ValueError, FloatingPointError, ArithmeticError) as exc:  # a look-ahead, never the step's failure
             return k0, {"rollout": {"error": f"{type(exc).__name__}: {exc}"}}
-        costs = [c if math.isfinite(c) else math.inf for c in costs]  # a diverged rollout never wins
-        self.n_runs += 1
-        k = top[int(np.argmin(costs))] if min(costs) < math.inf else k0
-        self.flown = (np.array(top[:len(costs)], np.int64), np.array(costs))
+        k = int(top[int(np.argmin(costs))]) if costs.min() < math.inf else k0
         return k, {"rollout": {"candidates": int(len(costs)), "chosen": k, "changed": k != k0,
-                               "cost": float(min(costs)), "truncated": truncated}}
+                               "cost": float(costs.min()), "truncated": truncated}}
+
+    def fly(self, t, state, J, world, k0, deadline, nbr) -> tuple:
+        """Fly :meth:`candidates` (``k0`` first) in order until ``deadline`` (the first always):
+        ``(top, costs, truncated)``, the flown candidates, their rollout costs (``inf`` where a
+        rollout diverged: it never wins) and whether the deadline left some out."""
+        controls = self.owner.table.controls
+        top = self.candidates(J, k0)
+        costs, truncated = [], False
+        for k in top:
+            if costs and time.perf_counter() >= deadline:
+                truncated = True
+                break
+            costs.append(self.cost(t, state, nbr, controls[k], world[k].copy()))
+        self.n_runs += 1
+        costs = np.array([c if math.isfinite(c) else math.inf for c in costs])
+        return np.array(top[:len(costs)], np.int64), costs, truncated
 
     # -- the rollout beside the control loop (docs/design.md 10.26) -------------------------------
     def advise(self, t1, x1, nbr, budget_s) -> dict | None:
@@ -222,25 +228,20 @@ class Rollout:
         :class:`RolloutJob`): from ``x1``, the owner's planned state at ``t1`` (its chosen
         candidate's endpoint), and ``nbr``, the neighbours predicted to ``t1`` from the data the
         owner had at its step, the owner's shadow makes the step at ``t1`` (its one-step costs
-        ``J_p`` and its choice), and :meth:`choose` flies the candidates within ``budget_s``
+        ``J_p`` and its choice), and :meth:`fly` flies the candidates within ``budget_s``
         seconds. Returns the advice the step at ``t1`` applies: the flown candidates ``top`` and
         each one's correction ``corr = rollout cost - J_p``, the closed loop's cost-to-go beyond
         the table's one-step estimate at the planned state, which the step adds to its own
-        one-step costs at the state it then has (:meth:`apply`); None where nothing was flown."""
+        one-step costs at the state it then has (:meth:`apply`). Raises what the flight raises
+        (the job keeps it for the step to report)."""
         t0 = time.perf_counter()
         S = self.shadows[self.i]
         d0 = S.step_told(t1, x1, {j: (x, p) for j, (x, p) in nbr.items()})
         J, _, world, _, _ = S.fused_costs(t1, x1, ())  # the same pass (S keeps the messages just told)
         J, world = J.copy(), world.copy()
-        k0 = int(d0.info["vertex"])
-        self.flown = None
-        _, info = self.choose(t1, x1, J, world, k0, t0 + budget_s, nbr)
-        if self.flown is None:
-            return None
-        top, costs = self.flown
-        out = dict(info["rollout"])
-        out.update(top=top, corr=costs - J[top], wall_ms=1e3 * (time.perf_counter() - t0))
-        return out
+        top, costs, truncated = self.fly(t1, x1, J, world, int(d0.info["vertex"]), t0 + budget_s, nbr)
+        return {"top": top, "corr": costs - J[top], "candidates": int(len(top)), "truncated": truncated,
+                "wall_ms": 1e3 * (time.perf_counter() - t0)}
 
     @staticmethod
     def apply(advice, J, k) -> int:
@@ -263,9 +264,8 @@ class RolloutJob:
     for the step at ``t_for = t + T`` from the planned state ``x`` and the neighbours ``nbr``
     (:meth:`Rollout.running`); run in the controller's rollout thread (``future``), or, in
     simulated time, by :meth:`reachmpc.reachset.controller.ReachSetController.wait_background`
-    before the step at ``t_for``. ``advice``: :meth:`Rollout.advise`'s, or None; ``wall_s``: from
-    the start of the run to its end (queueing behind an earlier job of the same vehicle not
-    included)."""
+    before the step at ``t_for``. ``advice``: :meth:`Rollout.advise`'s (its ``wall_ms`` the
+    flight's wall time), or None with ``error`` where the flight raised."""
 
     t_for: float
     x: np.ndarray
@@ -274,11 +274,9 @@ class RolloutJob:
     started: bool = False
     advice: dict | None = None
     error: BaseException | None = None
-    wall_s: float = math.nan
 
     def run(self, rollout, budget_s, in_thread=False):
         self.started = True
-        t0 = time.perf_counter()
         rollout.yield_gil = in_thread
         try:
             self.advice = rollout.advise(self.t_for, self.x, self.nbr, budget_s)
@@ -286,5 +284,4 @@ class RolloutJob:
             self.error = exc
         finally:
             rollout.yield_gil = False
-        self.wall_s = time.perf_counter() - t0
         return self.advice
