@@ -74,8 +74,10 @@ def get_table(args) -> str:
 QUICK_S = 30.0
 
 #: formation-in-value tables (docs/design.md sec. 7.1): position weight Q + m L for the Laplacian
-#: eigenvalues m of the missions' local formation graphs (pair: 2, triangle: 3, chain: 1 and 3)
-FORMATION_MODES = (1, 2, 3)
+#: eigenvalues of the missions' local formation graphs (pair: 2, triangle: 3, chain: 1 and 3) times
+#: the objective's edge weight (10.27: 2 with formation_cost="team", the default; 1 with "once"), and
+#: each vehicle's own weight Q + 2 deg L (the residual's, 7.2)
+FORMATION_MODES = (1, 2, 3, 4, 6)
 
 #: the nonlinear missions of issue 9 (docs/design.md sec. 10.2): embedded scenario -> (value table
 #: config, formation-in-value table configs) in precompute/; a table serves one nominal speed, so
@@ -83,7 +85,7 @@ FORMATION_MODES = (1, 2, 3)
 NONLINEAR_MISSIONS = {
     "large_error": None,
     "survey_sharp": None,
-    "saturation": ("saturation", ("saturation_formation_n1", "saturation_formation_n2")),
+    "saturation": ("saturation", ("saturation_formation_n1", "saturation_formation_n2", "saturation_formation_n4")),
     "formation5": None,
 }
 
@@ -800,8 +802,9 @@ def speed_range_section(table, vtabs, seeds, quick, out, jobs=2, sweep=None):
     """A table serves one slot speed; the family (1.0 m/s default tables and the same at
     :data:`FAST_SPEED`) serves the side-by-side pair at 1.2 m/s, the step reading the set nearest
     the slot's speed (docs/design.md 10.4). Both controllers, the same seeds; ``out["speed_range"]``."""
-    # the pair's modes (Q, Q + 2 L) and each vehicle's own weight Q + L (the residual's, design 7.2)
-    fam = (_ensure("default", FAST_SPEED), _ensure("formation_n1", FAST_SPEED), _ensure("formation_n2", FAST_SPEED))
+    # the pair's modes (Q, Q + 4 L: the edge at 2 L, design 10.27) and each vehicle's own weight
+    # Q + 2 L (the residual's, design 7.2)
+    fam = (_ensure("default", FAST_SPEED), _ensure("formation_n2", FAST_SPEED), _ensure("formation_n4", FAST_SPEED))
     sc = load_scenario(scenario_path("side_by_side"))
     sc = sc.with_(reference=replace(sc.reference, speed=FAST_SPEED), name=f"side_by_side_u{FAST_SPEED:g}")
     if quick:

@@ -191,7 +191,7 @@ def main(argv=None):
                          "(the obstacle's formation images in the local value update, docs/design.md 7.1.1)")
     ap.add_argument("--no-channel", action="store_true", help="the obstacle missions only (no channel kinds)")
     ap.add_argument("--value-tables", action="store_true",
-                    help="the reach-set MPC with the formation-in-value tables (tables/formation_n1..3, built if "
+                    help="the reach-set MPC with the formation-in-value tables (tables/formation_n1..n6, built if "
                          "missing), as benchmarks/compare_controllers.py runs it on its cells and missions")
     args = ap.parse_args(argv)
     runs = args.runs or (1 if args.quick else 20)

@@ -37,7 +37,8 @@ def tables(tmp_path_factory):
                             ("n2", "precompute/formation_n2_stationary.toml", SMALL),
                             ("base_h", "precompute/default.toml", horizon),
                             ("n1_h", "precompute/formation_n1.toml", horizon),
-                            ("n2_h", "precompute/formation_n2.toml", horizon)):
+                            ("n2_h", "precompute/formation_n2.toml", horizon),
+                            ("n4_h", "precompute/formation_n4.toml", horizon)):
         d = tmp_path_factory.mktemp("tables") / name
         run_precompute(load_config(cfg, over), d, progress=False, log=lambda *a: None)
         out[name] = OnlineTable.from_tables(d)
@@ -77,14 +78,20 @@ def settled_cross_errors(res, sc):
 
 
 def test_formation_in_value_converges_to_the_lq_mpc_compromise(tables):
+    # the derivation with the edge at L in both controllers (formation_cost="once"); the default
+    # accounting (2 L, docs/design.md 10.27) at the end
     sc = pair()
     runs = {}
-    for name, c0 in (("lqmpc", LQMPC()), ("value", ReachSetController(tables["base"], value_tables=(tables["n2"],))),
-                     ("one_step", ReachSetController(tables["base"])),
+    once = {"formation_cost": "once"}
+    for name, c0 in (("lqmpc", LQMPC(**once)),
+                     ("value", ReachSetController(tables["base"], value_tables=(tables["n2"],), **once)),
+                     ("one_step", ReachSetController(tables["base"], **once)),
                      ("value_pos", ReachSetController(tables["base"], value_tables=(tables["n2"],),
-                                                      mode_shift="position")),
+                                                      mode_shift="position", **once)),
                      ("horizon_pos", ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],),
-                                                        mode_shift="position"))):
+                                                        mode_shift="position", **once)),
+                     ("lqmpc_team", LQMPC()),
+                     ("horizon_team", ReachSetController(tables["base_h"], value_tables=(tables["n2_h"], tables["n4_h"])))):
         res = simulate(sc, [c0, OffsetHolder(SHIFT)], seed=0)
         runs[name] = settled_cross_errors(res, sc)
     e_lq, e_fv, e_os = runs["lqmpc"][0], runs["value"][0], runs["one_step"][0]
@@ -108,26 +115,34 @@ def test_formation_in_value_converges_to_the_lq_mpc_compromise(tables):
     assert abs(e_p - e_lq) < 0.4, (e_p, e_lq)
     assert abs(e_h - e_lq) < 0.3, (e_h, e_lq)
     assert abs(e_h - e_lq) < abs(e_p - e_lq) - 0.04, (e_h, e_p, e_lq)
+    # the default accounting: each edge at 2 L, as Table 2.1's C counts it. The LQ MPC settles
+    # farther towards the neighbour (default grid: 1.39 against 0.95 m), the reach-set MPC with its
+    # Q + 4 L table with it (1.56 m on the default grid, NOT within the issue's 0.1 m)
+    e_lq2, e_h2 = runs["lqmpc_team"][0], runs["horizon_team"][0]
+    print(f"team accounting: LQ MPC {e_lq2:.3f}, finite-horizon value {e_h2:.3f} m")
+    assert e_lq2 > e_lq + 0.2 and e_h2 > e_h + 0.2, (e_lq2, e_lq, e_h2, e_h)
+    assert abs(e_h2 - e_lq2) < 0.4, (e_h2, e_lq2)
 
 
 def test_formation_value_table_must_carry_q_plus_n_l(tables):
     from reachmpc.control.interface import Setup
 
     sc = pair()
-    c = ReachSetController(tables["base"], value_tables=(tables["base"],))  # Q only: wrong weights
+    c = ReachSetController(tables["base"], value_tables=(tables["base"],), formation_cost="once")  # Q only: wrong
     with pytest.raises(ConfigError, match=r"mu = 2 .*Q \+ 2 L = \[3.0, 3.0, 2.0\].*formation_n2"):
         c.reset(Setup.for_vehicle(sc, 0))
     aniso = sc.with_(formation=FormationSection(offsets=sc.formation.offsets, edges=sc.formation.edges,
                                                 weight=(1.0, 2.0)))
     with pytest.raises(ConfigError, match="isotropic"):
-        ReachSetController(tables["base"], value_tables=(tables["n2"],)).reset(Setup.for_vehicle(aniso, 0))
+        ReachSetController(tables["base"], value_tables=(tables["n2"],), formation_cost="once").reset(
+            Setup.for_vehicle(aniso, 0))
 
 
 def test_formation_shift_kernel_equals_reference(tables):
     from reachmpc.control.interface import Setup
 
     sc = pair()
-    c = ReachSetController(tables["base"], value_tables=(tables["n2"],), table_dtype="float64")
+    c = ReachSetController(tables["base"], value_tables=(tables["n2"],), table_dtype="float64", formation_cost="once")
     c.reset(Setup.for_vehicle(sc, 0))
     c.models[1].reset(3.0, np.array([3.0, 6.5, 0.1, 1.0, 0.0, 0.02]))
     for x in ([4.0, -3.0, 0.2, 1.1, 0.05, -0.1], [2.0, -6.0, -0.3, 0.9, 0.0, 0.1]):
@@ -153,11 +168,13 @@ def test_vehicle_residual_reads_its_own_weight_table_once(tables):
     from reachmpc.control.interface import Setup
 
     sc = pair()
-    c = ReachSetController(tables["base_h"], value_tables=(tables["n1_h"], tables["n2_h"]), table_dtype="float64")
+    once = {"formation_cost": "once"}  # the pair's modes Q, Q + 2 L and own weight Q + L at the edge weight L
+    c = ReachSetController(tables["base_h"], value_tables=(tables["n1_h"], tables["n2_h"]), table_dtype="float64",
+                           **once)
     c.reset(Setup.for_vehicle(sc, 0))
     assert c._cur_residual is tables["n1_h"] and c._VU3.shape[0] == 1 and len(c.mode_tables) == 2
     old = ReachSetController(tables["base_h"], value_tables=(tables["n1_h"], tables["n2_h"]), table_dtype="float64",
-                             residual="mode")
+                             residual="mode", **once)
     old.reset(Setup.for_vehicle(sc, 0))
     assert old._cur_residual is None and old._VU3.shape[0] == 2
     for ctrl in (c, old):
@@ -173,11 +190,11 @@ def test_vehicle_residual_reads_its_own_weight_table_once(tables):
         Jm = old.fused_costs(3.0, x)[0]
         assert np.abs(Jm - J1).max() > 1e-3
     with pytest.warns(UserWarning, match="precompute formation_n1"):
-        ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],)).reset(Setup.for_vehicle(sc, 0))
+        ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],), **once).reset(Setup.for_vehicle(sc, 0))
     alone = load_scenario({"duration": 20.0, "reference": {"kind": "line"},
                            "formation": {"offsets": [[0.0, 0.0]], "edges": []}, "channel": {"mode": "none"}})
-    a = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],))])
-    b = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],), residual="mode")])
+    a = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],), **once)])
+    b = simulate(alone, [ReachSetController(tables["base_h"], value_tables=(tables["n1_h"],), residual="mode", **once)])
     assert np.array_equal(a.x, b.x)
 
 
@@ -200,8 +217,8 @@ def test_stall_guard_hands_the_step_to_the_plain_read_while_stalled_at_an_obstac
     setup = Setup.for_vehicle(sc, 0)
     tb = tables["base_h"]
     ob = sc.visible_obstacles(0.0)
-    guarded = ReachSetController(tb, value_tables=(tables["n1_h"], tables["n2_h"]))
-    unguarded = ReachSetController(tb, value_tables=(tables["n1_h"], tables["n2_h"]), stall_guard=0.0)
+    guarded = ReachSetController(tb, value_tables=(tables["n2_h"], tables["n4_h"]))
+    unguarded = ReachSetController(tb, value_tables=(tables["n2_h"], tables["n4_h"]), stall_guard=0.0)
     plain = ReachSetController(tb, local_updates=False)
     for c in (guarded, unguarded, plain):
         c.reset(setup)

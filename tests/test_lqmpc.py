@@ -173,7 +173,8 @@ def _vectors_loop(c, m, xbar, tau_nom):
     from reachmpc.vehicle.frames import wrap_angle
 
     N, nV, sc = c.N, c.nV, c.sc
-    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+    # the objective's edge weight: 2 L by default (formation_cost="team", docs/design.md 10.27)
+    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), c._form_factor * np.asarray(sc.form.weight)
     xr = c.xref[m + 1 : m + N + 1].transpose(1, 0, 2)
     tr = c.tref[m : m + N].transpose(1, 0, 2)
     xb = xbar[:, 1:]

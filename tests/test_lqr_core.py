@@ -85,8 +85,9 @@ def test_core_kernel_equals_reference(table, modes, tmp_path_factory):
         from reachmpc.reachset.precompute import run_precompute
         from small_table import ROOT, SMALL
 
-        out = tmp_path_factory.mktemp("t") / "n2"
-        run_precompute(load_config(ROOT / "precompute/formation_n2.toml", SMALL), out, progress=False,
+        # the pair's mode at the default accounting: Q + 2 (2 L) (docs/design.md 10.27)
+        out = tmp_path_factory.mktemp("t") / "n4"
+        run_precompute(load_config(ROOT / "precompute/formation_n4.toml", SMALL), out, progress=False,
                        log=lambda *a: None)
         vt = (OnlineTable.from_tables(out),)
     c = ReachSetController(table, value_tables=vt, table_dtype="float64")

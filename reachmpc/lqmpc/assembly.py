@@ -106,5 +106,5 @@ def compiled_vectors_args(ctrl) -> tuple:
     sc = ctrl.sc
     f = lambda a: np.ascontiguousarray(np.asarray(a, float))  # noqa: E731
     i = lambda a: np.ascontiguousarray(np.asarray(a, np.int64))  # noqa: E731
-    return (f(sc.cost.Q), f(sc.cost.R), f(sc.form.weight), f(ctrl._lb), f(ctrl._ub), f(ctrl.xb_lb), f(ctrl.xb_ub),
+    return (f(sc.cost.Q), f(sc.cost.R), f(ctrl.L), f(ctrl._lb), f(ctrl._ub), f(ctrl.xb_lb), f(ctrl.xb_ub),
             i(ctrl.X), i(ctrl.U), i(ctrl.Sb), i(ctrl.So))

@@ -77,6 +77,7 @@ import osqp
 from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import encode_state
 from reachmpc.control.interface import Controller, Decision, Setup
+from reachmpc.control.objective import formation_factor
 from reachmpc.vehicle.discretize import linearize, zoh
 from reachmpc.control.lowlevel import PlanTracker, cruise_lqr_gain
 from reachmpc.vehicle.frames import wrap_angle
@@ -168,6 +169,11 @@ class LQMPC(Controller):
         about the plan the previous pass returned and solves again (sequential QP), which
         converges to the optimum of the nonlinear MPC problem over the same horizon: the
         yardstick of how much the single linearisation costs (docs/design.md sec. 10.10).
+    formation_cost : {"team", "once"}
+        How the QP counts a formation edge between two planned vehicles
+        (:mod:`reachmpc.control.objective`): ``"team"`` (default) with weight ``2 L``, the sum of
+        the planned vehicles' costs (2.3) as Table 2.1's C counts it (measured: lower C in all ten
+        cells, docs/design.md 10.27); ``"once"``: ``L`` (the reading before session 27).
     """
 
     name = "lqmpc"
@@ -176,7 +182,10 @@ class LQMPC(Controller):
     def __init__(self, u_bounds=(0.0, 1.6), v_max=0.5, r_max=None, slack_weight=1e3,
                  obstacle_weight=1e3, obstacle_margin=1.0, plan_steps=8, inner_gain=True,
                  inner_Q=(1.0, 1.0, 10.0, 5.0, 1.0, 1.0), osqp_settings=None, rollout="compiled",
-                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="auto"):
+                 warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="auto",
+                 formation_cost="team"):
+        self.formation_cost = formation_cost
+        self._form_factor = formation_factor(formation_cost)
         if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
             raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.sqp_iterations = int(sqp_iterations)
@@ -222,6 +231,8 @@ class LQMPC(Controller):
         super().reset(setup)
         sc, p = setup.scenario, setup.params
         self.sc, self.p, self.i = sc, p, setup.index
+        #: the QP's formation weight: the scenario's L times the objective's edge count
+        self.L = self._form_factor * np.asarray(sc.form.weight, float)
         self.N, self.T, self.dt = sc.mpc.horizon, sc.mpc.T, sc.dt
         self.c_h, self.S = sc.mpc.control_horizon, sc.substeps
         self.V = [self.i] + list(setup.neighbours)
@@ -313,10 +324,10 @@ class LQMPC(Controller):
         for kind in kinds:
             if kind == "daqp":
                 self._qps[kind] = CondensedQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R,
-                                              sc.form.weight, self.w_slack, self.w_obs)
+                                              self.L, self.w_slack, self.w_obs)
             else:
                 Phi, Psi = self._linearise_reference(0)
-                self._qps[kind] = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+                self._qps[kind] = SparseQP(self.N, self.nV, self.nO, self.edges, sc.cost.Q, sc.cost.R, self.L,
                                            self.w_slack, self.w_obs, Phi, Psi, self.osqp_settings,
                                            prescale=self.scaling == "once")
         #: the QP solver of the last step (before the first: of a step without an obstacle in view)
@@ -537,7 +548,7 @@ class LQMPC(Controller):
         """:meth:`_vectors` in vectorised NumPy (the code before the compiled pass; the reference
         the tests compare it with)."""
         N, nV, sc = self.N, self.nV, self.sc
-        Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), np.asarray(sc.form.weight)
+        Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), self.L
         xr = self.xref[m + 1 : m + N + 1].transpose(1, 0, 2)  # (nV, N, 6) at k = 1..N
         tr = self.tref[m : m + N].transpose(1, 0, 2)  # (nV, N, 2) at k = 0..N-1
         xb = xbar[:, 1:]

@@ -39,6 +39,7 @@ import shapely
 from reachmpc.control.neighbours import NeighbourModel
 from reachmpc.control.messages import Message, encode_state
 from reachmpc.control.interface import Controller, Decision
+from reachmpc.control.objective import formation_factor
 from reachmpc.control.lowlevel import PlanTracker
 from reachmpc.reachset.background import UPDATE_NICE, BackgroundUpdate
 from reachmpc.reachset.kernels import (blend_cells, cell_weights, fused_costs, fused_step, interp_table,
@@ -133,8 +134,13 @@ class ReachSetController(Controller):
                  second_step_beyond: float = 1.0, stall_guard: float = 0.5, rollout: int = 0,
                  rollout_periods: int = 20, rollout_beyond: float = 1.0, rollout_budget: float | None = 0.8,
                  rollout_spread: float = 0.1, stale_policy: bool = True,
-                 body_core_within: float = 1.0, rollout_beside: bool = False, rollout_guard: float = 0.5):
+                 body_core_within: float = 1.0, rollout_beside: bool = False, rollout_guard: float = 0.5,
+                 formation_cost: str = "team"):
         self._init_options = {k: v for k, v in locals().items() if k not in ("self", "table", "__class__")}
+        # docs/design.md 10.27: an edge between planned vehicles weighs 2 L ("team", as Table 2.1's
+        # C counts it) or L ("once"): the one-step term, the value tables' modes, the rollout
+        self.formation_cost = formation_cost
+        self.form_factor = formation_factor(formation_cost)
         if not (math.isfinite(velocity_weight_scale) and velocity_weight_scale >= 0):
             raise ValueError("velocity_weight_scale: must be a finite number >= 0")
         if not (update_latency == "measured" or (isinstance(update_latency, (int, float))
@@ -293,7 +299,7 @@ class ReachSetController(Controller):
         # formation term (one-step), the trapezoid's half when the value carries it (sec. 7.1)
         self._form_T = 0.5 * self.T if self.formation_value else self.T
         self.Q = np.asarray(sc.cost.Q, float)
-        self.L = np.asarray(sc.form.weight, float)
+        self.L = self.form_factor * np.asarray(sc.form.weight, float)  # the objective's edge weight (10.27)
         self.beta = math.exp(-tb.discount * self.T)
         self.velocity_weights = (tuple(self.velocity_weight_scale * w for w in _velocity_weights(p, sc.cost.R, tb.U_s))
                                  if tb.u_opt is not None and not self.lqr_core else (0.0, 0.0))
@@ -613,7 +619,7 @@ class ReachSetController(Controller):
                               f"{S:g}; precompute a table at it: reachmpc precompute default --out tables/default_u{S:g} "
                               f"--set solver.speed={S:g} (and pass it in speed_tables)")
         if self.formation_value:
-            l = check_isotropic(sc.form.weight)
+            l = self.form_factor * check_isotropic(sc.form.weight)
             wanted = [(mu, Pii, c, mode_weights(sc.cost.Q, l, mu)) for mu, Pii, c in modes(sc.form, setup.index)]
         else:
             wanted = [(0.0, 1.0, np.zeros(n), list(map(float, sc.cost.Q)))]
@@ -621,7 +627,7 @@ class ReachSetController(Controller):
         for U in speeds:
             tabs = []
             for mu, Pii, c, want in wanted:
-                m = f"{mu:g}"
+                m = f"{self.form_factor * mu:g}"  # the table's name: Q + m L with the objective's edge weight
                 rebuild = (f"reachmpc precompute formation_n{m} --out tables/formation_n{m}" if mu else
                            "reachmpc precompute default --out tables/default")
                 if len(speeds) > 1:
@@ -632,7 +638,7 @@ class ReachSetController(Controller):
                     hit = [base]
                 if not hit:
                     what = "value_tables" if len(speeds) == 1 else f"the tables at {U:g} m/s"
-                    raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {m} needs a value table with "
+                    raise ConfigError(f"cost.Q: vehicle {setup.index}'s formation mode mu = {mu:g} needs a value table with "
                                       f"Q + {m} L = {want}, none of {what} has it; {rebuild}")
                 t = hit[0]
                 t.check_scenario(sc, value_Q=want, what=f"Q + {m} L, formation in the value" if mu else "",
@@ -662,16 +668,17 @@ class ReachSetController(Controller):
             return None
         from reachmpc.reachset.formation_value import check_isotropic, mode_weights
 
-        want = mode_weights(sc.cost.Q, check_isotropic(sc.form.weight), float(n))
+        want = mode_weights(sc.cost.Q, self.form_factor * check_isotropic(sc.form.weight), float(n))
         hit = [t for t in pool if t.spec is not None and np.allclose(list(t.spec.Q), want) and abs(t.U_s - U) < 1e-6]
         if hit and hit[0].V.shape == self.base_table.V.shape and np.allclose(hit[0].lo, self.base_table.lo) \
                 and np.allclose(hit[0].dx, self.base_table.dx):
             return hit[0]
         import warnings
 
-        build = f"reachmpc precompute formation_n{n} --out tables/formation_n{n}" + (
+        m = f"{self.form_factor * n:g}"  # Q + m L: the objective's edge weight (10.27)
+        build = f"reachmpc precompute formation_n{m} --out tables/formation_n{m}" + (
             f"_u{U:g} --set solver.speed={U:g}" if family else "")
-        warnings.warn(f"residual='vehicle': no value table with Q + {n} L = {want} (vehicle {self.setup.index}'s own "
+        warnings.warn(f"residual='vehicle': no value table with Q + {m} L = {want} (vehicle {self.setup.index}'s own "
                       f"weight) among value_tables; reading the residual of the Q table instead ({build})",
                       stacklevel=3)
         return tabs[0]

@@ -59,7 +59,9 @@ class Rollout:
         self.edges = [(a, b) for a, b in sc.form.edges if a in grp and b in grp]
         self._Q = tuple(float(q) for q in sc.cost.Q)
         self._R = tuple(float(r) for r in sc.cost.R)
-        self._L = tuple(float(w) for w in sc.form.weight)
+        # an edge's weight as the owner's objective counts it (docs/design.md 10.27): 2 L with
+        # "team" (at both ends, as Table 2.1's C), L with "once"
+        self._L = tuple(owner.form_factor * float(w) for w in sc.form.weight)
         self.n_runs = 0
         # set while a job runs in the controller's rollout thread (RolloutJob): the shadows' Python
         # holds the GIL, so the thread hands it over after each shadow step
@@ -94,8 +96,9 @@ class Rollout:
     def stage(self, t, xs, taus) -> float:
         """``T`` times the stage cost of (2.3) at the sampling instant ``t``: every member's
         tracking (its reference state's position and heading) and effort (about its slot's
-        feed-forward), and the formation term of each edge between members, counted both ways as
-        the metrics count it (the desired offset ``d^ab(t)`` is the difference of the two slots'
+        feed-forward), and the formation term of each edge between members with the owner's
+        objective's weight (``2 L`` with ``formation_cost="team"``: counted both ways, as the metrics
+        count it; docs/design.md 10.27) (the desired offset ``d^ab(t)`` is the difference of the two slots'
         reference positions). A member not in ``xs`` (a neighbour the vehicle has no data of) is at
         its slot, as the step assumes it (docs/design.md 10.24): its edges weigh the flown member's
         own offset from its slot. Scalar arithmetic: it runs once per member and period of every
@@ -120,7 +123,7 @@ class Rollout:
                 fx, fy = float(xs[m][0] - xr[m][0]), float(xs[m][1] - xr[m][1])
             else:
                 continue
-            c += 2.0 * (l0 * fx * fx + l1 * fy * fy)
+            c += l0 * fx * fx + l1 * fy * fy
         return self.T * c
 
     # -- the shadows -----------------------------------------------------------------------------
