@@ -750,6 +750,57 @@ def rollout_missions_section(mission_tables, names, seeds, jobs, quick, nl, out,
                                "beside_at_least_10pct_below": ten_b, "wall_s": time.perf_counter() - t0}
 
 
+def formation_cost_section(table, vtabs, cells, seeds, jobs, duration, default_runs, lq_runs, out):
+    """Both MPCs under the other formation accounting (docs/design.md 10.27): the default counts
+    each planned edge at ``2 L`` (``formation_cost="team"``, as Table 2.1's C), the reading before
+    session 27 at ``L`` (``"once"``). The LQ MPC, the reach-set MPC and its rollout beside the
+    control loop under ``"once"``, the same cells and seeds, beside the defaults (the rollout's
+    from ``out["rollout"]``): how many cells the reach-set MPC is at or below the LQ MPC when both
+    count the edge the same way, under each accounting (``out["formation_cost"]``)."""
+    t0 = time.perf_counter()
+    once = {"formation_cost": "once"}
+    lq1 = run_cells(factory("lqmpc", **once), cells, seeds, jobs=jobs, duration=duration, progress=False)
+    rs1 = run_cells(factory("reachset", table=table, value_tables=vtabs, **once), cells, seeds, jobs=jobs,
+                    duration=duration, progress=False)
+    ro = out.get("rollout", {})
+    opts = {**ro.get("options", ROLLOUT), **BESIDE, **once}
+    bs1 = run_cells(factory("reachset", table=table, value_tables=vtabs, **opts), cells, seeds, jobs=jobs,
+                    duration=duration, progress=False)
+    print("\nformation accounting (design 10.27): each planned edge at 2 L ('team', default) or L ('once'), "
+          "mean C over seeds; RS - LQ paired under the same accounting")
+    print(f"{'cell':<30}{'LQ team':>10}{'LQ once':>10}{'RS team':>10}{'RS once':>10}{'RS-LQ t':>9}{'RS-LQ o':>9}"
+          f"{'bes. t':>9}{'bes. o':>9}{'bs-LQ t':>9}{'bs-LQ o':>9}")
+    rows, le = {}, {"team": 0, "once": 0, "beside_team": 0, "beside_once": 0}
+    for label, r in default_runs.items():
+        if label not in lq1:
+            continue
+        C = lambda res: res.metrics["C"].values  # noqa: E731
+        d2, se2 = mean_and_se(np.subtract(C(r), C(lq_runs[label])))
+        d1, se1 = mean_and_se(np.subtract(C(rs1[label]), C(lq1[label])))
+        b1, sb1 = mean_and_se(np.subtract(C(bs1[label]), C(lq1[label])))
+        b2 = ro.get("cells", {}).get(label, {})
+        cb2 = b2.get("C_beside")
+        db2 = cb2 - lq_runs[label].mean("C") if cb2 is not None else None
+        w = rows[label] = {"C_lqmpc_team": lq_runs[label].mean("C"), "C_lqmpc_once": lq1[label].mean("C"),
+                           "C_reachset_team": r.mean("C"), "C_reachset_once": rs1[label].mean("C"),
+                           "C_beside_team": cb2, "C_beside_once": bs1[label].mean("C"),
+                           "diff_team": d2, "diff_team_se": se2, "diff_once": d1, "diff_once_se": se1,
+                           "diff_beside_team": db2, "diff_beside_team_se": b2.get("diff_beside_se"),
+                           "diff_beside_once": b1, "diff_beside_once_se": sb1}
+        le["team"] += d2 <= 0
+        le["once"] += d1 <= 0
+        le["beside_team"] += db2 is not None and db2 <= 0
+        le["beside_once"] += b1 <= 0
+        fmt = lambda v: f"{v:>9.2f}" if v is not None else f"{'-':>9}"  # noqa: E731
+        print(f"{label:<30}{w['C_lqmpc_team']:>10.2f}{w['C_lqmpc_once']:>10.2f}{w['C_reachset_team']:>10.2f}"
+              f"{w['C_reachset_once']:>10.2f}{d2:>+9.2f}{d1:>+9.2f}{fmt(cb2)}{w['C_beside_once']:>9.2f}"
+              + (f"{db2:>+9.2f}" if db2 is not None else f"{'-':>9}") + f"{b1:>+9.2f}")
+    n = len(rows)
+    print(f"reach-set at or below the LQ MPC under the same accounting: team {le['team']} / {n}, once {le['once']} / {n}; "
+          f"the rollout beside: team {le['beside_team']} / {n}, once {le['beside_once']} / {n}")
+    out["formation_cost"] = {"cells": rows, "cells_at_or_below_lqmpc": le, "wall_s": time.perf_counter() - t0}
+
+
 def value_read_section(table, vtabs, cells, seeds, jobs, duration, core_runs, lq_runs, out):
     """Issue 9 item 2, the variants of the value read measured side by side on the same cells and
     seeds (docs/design.md 7.2): the default linear-regime core (``lqr_core``: the table's residual
@@ -1024,6 +1075,11 @@ def main(argv=None):
                     res["lqmpc"], args.quick, out)
     lap("rollout")
 
+    # --- the other formation accounting (docs/design.md 10.27): both MPCs, edges at L -----------------
+    formation_cost_section(table, vtabs, cells[:2] if args.quick else cells, seeds, args.jobs, duration,
+                           res["reachset"], res["lqmpc"], out)
+    lap("formation_cost")
+
     estimated_current_section(ctrls_fv, cells, seeds, args.jobs, duration, res, out, sweep)
     lap("estimated_current")
 
@@ -1097,6 +1153,9 @@ def main(argv=None):
                     f"/{len(ro['cells'])} cells{' of the first two (--quick)' if args.quick else ''}"
                     f"; run beside the control loop (10.26, not the default): {ro['beside']['cells_at_or_below_lqmpc']}"
                     f"/{len(ro['cells'])}")
+    fc = out["formation_cost"]["cells_at_or_below_lqmpc"]
+    cell_detail += (f"; both MPCs with each planned edge at L instead of 2 L (formation_cost='once', 10.27): "
+                    f"{fc['once']}/{len(out['formation_cost']['cells'])}, the rollout beside {fc['beside_once']}")
     ms = out["missions"]
     obs = [(n, ms[n]["reachset"]["C"], ms[n]["lqmpc"]["C"]) for n in ("triangle_obstacle", "dropouts")]
     goals = [
