@@ -768,8 +768,8 @@ def formation_cost_section(table, vtabs, cells, seeds, jobs, duration, default_r
                     duration=duration, progress=False)
     print("\nformation accounting (design 10.27): each planned edge at 2 L ('team', default) or L ('once'), "
           "mean C over seeds; RS - LQ paired under the same accounting")
-    print(f"{'cell':<30}{'LQ team':>10}{'LQ once':>10}{'RS team':>10}{'RS once':>10}{'RS-LQ t':>9}{'RS-LQ o':>9}"
-          f"{'bes. t':>9}{'bes. o':>9}{'bs-LQ t':>9}{'bs-LQ o':>9}")
+    print(f"{'cell':<26}{'LQ team':>11}{'LQ once':>11}{'RS team':>11}{'RS once':>11}{'RS-LQ t':>9}{'RS-LQ o':>9}"
+          f"{'bes. t':>11}{'bes. o':>11}{'bs-LQ t':>9}{'bs-LQ o':>9}")
     rows, le = {}, {"team": 0, "once": 0, "beside_team": 0, "beside_once": 0}
     for label, r in default_runs.items():
         if label not in lq1:
@@ -791,9 +791,9 @@ def formation_cost_section(table, vtabs, cells, seeds, jobs, duration, default_r
         le["once"] += d1 <= 0
         le["beside_team"] += db2 is not None and db2 <= 0
         le["beside_once"] += b1 <= 0
-        fmt = lambda v: f"{v:>9.2f}" if v is not None else f"{'-':>9}"  # noqa: E731
-        print(f"{label:<30}{w['C_lqmpc_team']:>10.2f}{w['C_lqmpc_once']:>10.2f}{w['C_reachset_team']:>10.2f}"
-              f"{w['C_reachset_once']:>10.2f}{d2:>+9.2f}{d1:>+9.2f}{fmt(cb2)}{w['C_beside_once']:>9.2f}"
+        fmt = lambda v: f"{v:>11.2f}" if v is not None else f"{'-':>11}"  # noqa: E731
+        print(f"{label:<26}{w['C_lqmpc_team']:>11.2f}{w['C_lqmpc_once']:>11.2f}{w['C_reachset_team']:>11.2f}"
+              f"{w['C_reachset_once']:>11.2f}{d2:>+9.2f}{d1:>+9.2f}{fmt(cb2)}{w['C_beside_once']:>11.2f}"
               + (f"{db2:>+9.2f}" if db2 is not None else f"{'-':>9}") + f"{b1:>+9.2f}")
     n = len(rows)
     print(f"reach-set at or below the LQ MPC under the same accounting: team {le['team']} / {n}, once {le['once']} / {n}; "
