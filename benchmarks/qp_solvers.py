@@ -255,7 +255,7 @@ def run_mission(qps: list, blocks: dict, peers: list, ctrl) -> dict:
     nV, N, nx, nu = X.shape[0], X.shape[1], X.shape[2], U.shape[2]
     nw = nV * N * nu
     sc = ctrl.sc
-    cq = CondensedQP(N, nV, blocks["So"].shape[2], ctrl.edges, sc.cost.Q, sc.cost.R, sc.form.weight,
+    cq = CondensedQP(N, nV, blocks["So"].shape[2], ctrl.edges, sc.cost.Q, sc.cost.R, ctrl.L,
                      ctrl.w_slack, ctrl.w_obs)
     if not np.array_equal(cq.W, blocks["W"]):
         raise AssertionError("CondensedQP's state Hessian differs from the sparse QP's")
