@@ -138,6 +138,24 @@ def test_formation_value_table_must_carry_q_plus_n_l(tables):
             Setup.for_vehicle(aniso, 0))
 
 
+def test_team_accounting_needs_the_doubled_mode_tables(tables):
+    """docs/design.md 10.27: with each planned edge at 2 L (the default) the pair's mode mu = 2 needs
+    the table of weight Q + 4 L; without it, one line naming formation_n4; with it, the step's
+    formation weight is 2 L and the mode read is the Q + 4 L table."""
+    from reachmpc.control.interface import Setup
+
+    sc = pair()
+    with pytest.raises(ConfigError, match=r"mu = 2 .*Q \+ 4 L = \[5.0, 5.0, 2.0\].*formation_n4"):
+        ReachSetController(tables["base_h"], value_tables=(tables["n2_h"],)).reset(Setup.for_vehicle(sc, 0))
+    c = ReachSetController(tables["base_h"], value_tables=(tables["n2_h"], tables["n4_h"]))
+    c.reset(Setup.for_vehicle(sc, 0))
+    np.testing.assert_array_equal(c.L, 2.0 * np.asarray(sc.form.weight))
+    assert len(c.mode_tables) == 2 and c.mode_tables[0] is tables["base_h"] and c.mode_tables[1] is tables["n4_h"]
+    assert c._cur_residual is tables["n2_h"]  # the residual of its own weight Q + 2 deg L
+    with pytest.raises(ValueError, match="formation_cost"):
+        ReachSetController(tables["base_h"], formation_cost="edges")
+
+
 def test_formation_shift_kernel_equals_reference(tables):
     from reachmpc.control.interface import Setup
 
