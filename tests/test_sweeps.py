@@ -72,6 +72,25 @@ def test_records_are_keyed_by_the_scenario_run(tmp_path):
         assert log.get(a) == {"v": 0.30000000000000004} and log.get(b) == {"v": 2.0}
 
 
+def test_records_are_keyed_by_the_code_that_made_them(tmp_path, monkeypatch):
+    """A record made by other source (a default changed since: its options name only what was
+    given) is run again, not reused; the same source reuses it."""
+    sc = Cell("ideal").scenario(experiments.load_scenario(experiments.scenario_path("side_by_side")))
+    a = run_key("m", "lqmpc", 0, sc)
+    import reachmpc
+
+    assert a["code"] == reachmpc._source_fingerprint()
+    with RunLog(tmp_path / "r.jsonl") as log:
+        log.append(a, {"v": 1.0})
+    monkeypatch.setattr(experiments, "_CODE", ["another-source"])
+    b = run_key("m", "lqmpc", 0, sc)
+    assert b != a and b["code"] == "another-source"
+    with RunLog(tmp_path / "r.jsonl", resume=True) as log:
+        assert log.get(a) == {"v": 1.0} and log.get(b) is None
+        out = run_tasks(lambda v: {"v": v}, [(b, (2.0,))], jobs=1, log=log)
+    assert out == [{"v": 2.0}]
+
+
 def test_bad_backend_options_are_one_line_errors():
     import argparse
 
