@@ -11,19 +11,22 @@ tree, a changed source file never leaves a stale kernel behind (:func:`_source_f
 the same source installed twice compiles once (:mod:`reachmpc.numba_cache`).
 """
 
+import functools as _functools
 import os as _os
 import sys as _sys
 
 __version__ = "0.1.0"
 
 
+@_functools.lru_cache(maxsize=None)
 def _source_fingerprint() -> str:
     """A digest of every module's path inside the package and content. numba's cache checks only
     the file of the function it compiled, not the files of the kernels that function calls
     (``kernels.fused_costs`` calls ``discretize``/``model`` twins in other modules): keying the
     cache folder by the whole package makes any edit recompile every kernel that may depend on it.
     By content, not modification time, so that the same source installed elsewhere (the wheel
-    built from a checkout) shares the folder (:mod:`reachmpc.numba_cache`); about 2 ms (0.8 MB)."""
+    built from a checkout) shares the folder (:mod:`reachmpc.numba_cache`); about 2 ms (0.8 MB), once
+    per process (run logs key their records by it too, :func:`reachmpc.sim.experiments.run_key`)."""
     import hashlib
 
     h = hashlib.sha256(__version__.encode())

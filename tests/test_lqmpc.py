@@ -174,7 +174,7 @@ def _vectors_loop(c, m, xbar, tau_nom):
 
     N, nV, sc = c.N, c.nV, c.sc
     # the objective's edge weight: 2 L by default (formation_cost="team", docs/design.md 10.27)
-    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), c._form_factor * np.asarray(sc.form.weight)
+    Q, R, L = np.asarray(sc.cost.Q), np.asarray(sc.cost.R), c.form_factor * np.asarray(sc.form.weight)
     xr = c.xref[m + 1 : m + N + 1].transpose(1, 0, 2)
     tr = c.tref[m : m + N].transpose(1, 0, 2)
     xb = xbar[:, 1:]

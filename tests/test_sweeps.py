@@ -82,7 +82,7 @@ def test_records_are_keyed_by_the_code_that_made_them(tmp_path, monkeypatch):
     assert a["code"] == reachmpc._source_fingerprint()
     with RunLog(tmp_path / "r.jsonl") as log:
         log.append(a, {"v": 1.0})
-    monkeypatch.setattr(experiments, "_CODE", ["another-source"])
+    monkeypatch.setattr(reachmpc, "_source_fingerprint", lambda: "another-source")
     b = run_key("m", "lqmpc", 0, sc)
     assert b != a and b["code"] == "another-source"
     with RunLog(tmp_path / "r.jsonl", resume=True) as log:

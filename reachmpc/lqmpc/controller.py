@@ -185,7 +185,7 @@ class LQMPC(Controller):
                  warm_start="shifted", polish="obstacles", sqp_iterations=1, scaling="once", solver="auto",
                  formation_cost="team"):
         self.formation_cost = formation_cost
-        self._form_factor = formation_factor(formation_cost)
+        self.form_factor = formation_factor(formation_cost)
         if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, numbers.Integral) or sqp_iterations < 1:
             raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.sqp_iterations = int(sqp_iterations)
@@ -232,7 +232,7 @@ class LQMPC(Controller):
         sc, p = setup.scenario, setup.params
         self.sc, self.p, self.i = sc, p, setup.index
         #: the QP's formation weight: the scenario's L times the objective's edge count
-        self.L = self._form_factor * np.asarray(sc.form.weight, float)
+        self.L = self.form_factor * np.asarray(sc.form.weight, float)
         self.N, self.T, self.dt = sc.mpc.horizon, sc.mpc.T, sc.dt
         self.c_h, self.S = sc.mpc.control_horizon, sc.substeps
         self.V = [self.i] + list(setup.neighbours)

@@ -266,22 +266,13 @@ def run_key(mission: str, controller: str, seed: int, scenario=None) -> dict:
     options name only what was given, so a record made before a default changed (session 27: the
     formation term's weight, docs/design.md 10.27) is not handed to the code after it; a resumed
     sweep on the same code reuses every record."""
-    key = {"mission": str(mission), "controller": str(controller), "seed": int(seed), "code": _code_digest()}
+    from reachmpc import _source_fingerprint
+
+    key = {"mission": str(mission), "controller": str(controller), "seed": int(seed),
+           "code": _source_fingerprint()}
     if scenario is not None:
         key["scenario"] = scenario_hash(scenario)
     return key
-
-
-_CODE: list = []
-
-
-def _code_digest() -> str:
-    """:func:`reachmpc._source_fingerprint`, computed once per process (about 2 ms)."""
-    if not _CODE:
-        from reachmpc import _source_fingerprint
-
-        _CODE.append(_source_fingerprint())
-    return _CODE[0]
 
 
 def _key_text(key: dict) -> str:
