@@ -219,8 +219,9 @@ def test_vehicle_residual_reads_its_own_weight_table_once(tables):
 def test_stall_guard_hands_the_step_to_the_plain_read_while_stalled_at_an_obstacle(tables, monkeypatch):
     """docs/design.md 10.14: with the formation in the value, a vehicle that has slowed below half
     its slot's speed while a local obstacle value is active decides as the plain read (own table,
-    the formation over the one step) would at the same state and local value, latched until the
-    local value ends; fast, or without an active local value, it decides as before."""
+    the formation over the one step) would at the same state and local value, latched (also at
+    0.8 of the slot's speed) until it is back at its slot's speed (10.28) or the local value ends;
+    fast, or without an active local value, it decides as before."""
     from types import SimpleNamespace
 
     from reachmpc.control.interface import Setup
@@ -255,10 +256,16 @@ def test_stall_guard_hands_the_step_to_the_plain_read_while_stalled_at_an_obstac
     np.testing.assert_array_equal(a.message, p.message)
     assert not np.array_equal(b.tau, p.tau)  # the formation read decides otherwise here
     assert guarded.plan_tracker() is guarded._twin.low
-    fast = xr[1, 0] + np.array([0.5, 1.5, 0.2, 0.0, 0.0, 0.0])  # back at speed: still latched
-    a, p = decide(guarded, 1.5, fast), decide(plain, 1.5, fast)
+    faster = xr[1, 0] + np.array([0.5, 1.5, 0.2, -0.2, 0.0, 0.0])  # 0.8 m/s: above the latch, still latched
+    a, p = decide(guarded, 1.5, faster), decide(plain, 1.5, faster)
     assert a.info.get("stall_guard")
     np.testing.assert_array_equal(a.tau, p.tau)
+    fast = xr[2, 0] + np.array([0.5, 1.5, 0.2, 0.0, 0.0, 0.0])  # back at the slot's speed: released
+    a, b = decide(guarded, 2.0, fast), decide(unguarded, 2.0, fast)
+    assert not a.info.get("stall_guard") and guarded.plan_tracker() is guarded.low
+    np.testing.assert_array_equal(a.tau, b.tau)
+    a = decide(guarded, 2.5, slow)  # slowed again: latched again
+    assert a.info.get("stall_guard")
     a, b = decide(guarded, 20.0, xr[3, 0]), decide(unguarded, 20.0, xr[3, 0])  # the local value has ended
     assert not a.info.get("stall_guard") and guarded.plan_tracker() is guarded.low
     np.testing.assert_array_equal(a.tau, b.tau)

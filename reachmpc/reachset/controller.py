@@ -19,8 +19,8 @@ At ``t = kT`` vehicle ``i``
 
 Candidates whose path ends or passes inside an obstacle grown by its safety radius are rejected;
 with the formation in the value, a vehicle that has slowed below ``stall_guard`` (half) its slot's
-speed while a local obstacle value is active takes the plain read's step until that value ends
-(docs/design.md 10.14). If the current error lies outside the value table, ``V`` is continued beyond the box by its
+speed while a local obstacle value is active takes the plain read's step until it is back at its
+slot's speed or that value ends (docs/design.md 10.14, 10.28). If the current error lies outside the value table, ``V`` is continued beyond the box by its
 boundary value plus a quadratic penalty on the distance to the box (so the step still steers
 back and still rejects obstacle-crossing candidates); the diagnostics say so.
 """
@@ -167,10 +167,10 @@ class ReachSetController(Controller):
         # docs/design.md 10.9: the argmin moved to the vertex of the parabolas through its grid
         # neighbours' costs (constant candidates only; no extra evaluation)
         self.interpolate = bool(interpolate)
-        # docs/design.md 10.14: with the formation in the value, while a local obstacle value is
-        # active and the vehicle's surge speed has fallen below stall_guard x its slot's speed, the
-        # step is the plain read's (own table, the formation over the one step) until the local
-        # value ends; 0: never
+        # docs/design.md 10.14, 10.28: with the formation in the value, while a local obstacle value
+        # is active and the vehicle's surge speed has fallen below stall_guard x its slot's speed,
+        # the step is the plain read's (own table, the formation over the one step) until the
+        # vehicle is back at its slot's speed or the local value ends; 0: never
         if not (isinstance(stall_guard, (int, float)) and not isinstance(stall_guard, bool)
                 and 0.0 <= stall_guard < 1.0):
             raise ValueError(f"stall_guard: a fraction of the slot speed in [0, 1), got {stall_guard!r}")
@@ -1251,12 +1251,16 @@ class ReachSetController(Controller):
         return adv
 
     def _stall_guard(self, t, state, k_ref) -> bool:
-        """docs/design.md 10.14: whether this step is the plain read's (``stall_guard``): latched
-        once the surge speed falls below ``stall_guard`` x the slot's speed while a local obstacle
-        value is active, released when none is."""
-        active = any(lv.active(t + self.T) for lv in self.local_values)
-        U = float(self.x_ref[k_ref, self.setup.index][3])
-        self._stalled = active and (self._stalled or float(state[3]) < self.stall_guard * U)
+        """docs/design.md 10.14, 10.28: whether this step is the plain read's (``stall_guard``):
+        latched once the surge speed falls below ``stall_guard`` x the slot's speed ``U`` while a
+        local obstacle value is active; released once the vehicle is back at ``U`` (its steerage
+        regained: the cooperative modes' assumption, every member free to move, holds again) or no
+        local value is active. Between the two speeds the latch keeps its state (hysteresis)."""
+        if not any(lv.active(t + self.T) for lv in self.local_values):
+            self._stalled = False
+            return False
+        U, u = float(self.x_ref[k_ref, self.setup.index][3]), float(state[3])
+        self._stalled = u < U if self._stalled else u < self.stall_guard * U
         return self._stalled
 
     def _twin_step(self, t, state, obstacles):
