@@ -84,8 +84,15 @@ def main(argv=None):
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--repeats", type=int, default=None, help="timed repeats (default 1 quick, 3 full)")
     ap.add_argument("--sub-fraction", type=float, default=0.6, help="window size per position axis")
-    ap.add_argument("--chunk", type=float, default=2.0, help="seconds per solver call")
+    ap.add_argument("--chunk", default="auto",
+                    help="seconds per solver call, or 'auto' (the updater's default: min(2 s, dx / U_s), "
+                         "docs/design.md 10.28)")
     a = ap.parse_args(argv)
+    if a.chunk != "auto":
+        try:
+            a.chunk = float(a.chunk)
+        except ValueError:
+            ap.error(f"--chunk: a number of seconds or 'auto', got {a.chunk!r}")
     n_pos, n_psi = (41, 24) if a.quick else (81, 48)
     reps = a.repeats or (1 if a.quick else 3)
 
@@ -98,6 +105,7 @@ def main(argv=None):
     up = LocalUpdater(setup.problem, setup.grid, V, discount=setup.discount, sub_fraction=a.sub_fraction,
                       chunk=a.chunk, settings=setup.settings, dynamics=setup.dynamics, on_overflow="full")
     warm = up.warmup(full=True)
+    a.chunk = up.chunk  # the chunk the updater took (auto: its own rule)
     n_comp = hjb.compiled_count()
     loc, full = [], []
     for _ in range(reps):

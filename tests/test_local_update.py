@@ -5,6 +5,8 @@ discount 0.1 1/s) is solved once per module; the slot moves along +x at 1 m/s; t
 4 x 4 m box grown by 1 m that reaches the slot after 5 s.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import shapely
@@ -47,7 +49,9 @@ def test_window_and_horizon(setup, pair):
     assert lv.grid.lo[0] == pytest.approx(-9.0) and lv.grid.hi[1] == pytest.approx(9.0)
     # front of the grown obstacle (x = 11) must be 6 m (the region's rear interior edge) behind the slot
     assert lv.stats["horizon_s"] == pytest.approx(18.0)
-    assert lv.stats["chunks"] == 9 and len(lv.times) == 10
+    # chunk="auto": the time the obstacle takes to cross one 1 m cell at the slot's 1 m/s
+    assert up.chunk == pytest.approx(1.0)
+    assert lv.stats["chunks"] == 18 and len(lv.times) == 19
     assert lv.report["fits"] and lv.report["e0_inside"] and lv.report["touches"]
     assert lv.stats["region_fraction"] == pytest.approx(19 * 19 / 31 / 31)
 
@@ -220,17 +224,17 @@ def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
     assert lv.report["fits"] and lv.grid.shape == (22,) + up.sub_grid.shape[1:]
     assert lv.grid.lo[0] == pytest.approx(-12.0) and lv.grid.hi[0] == pytest.approx(up.sub_grid.hi[0]) == 9.0
     # the grown obstacle's front (x = 11) more than 9 m (the rear interior edge) behind the slot:
-    # after 20 s, sampled every 0.25 s, in whole 2 s chunks (the centred window: 18 s)
-    assert lv.stats["horizon_s"] == pytest.approx(22.0)
-    fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))  # the reference: the same 22 s, whole grid
-    assert fv.stats["horizon_s"] == pytest.approx(22.0)
+    # after 20 s, sampled every 0.25 s, in whole 1 s chunks (the centred window: 18 s)
+    assert lv.stats["horizon_s"] == pytest.approx(21.0)
+    fv = up.full_resolve(obs, line_pose, 0.0, np.zeros(3))  # the reference: the same 21 s, whole grid
+    assert fv.stats["horizon_s"] == pytest.approx(21.0)
     _agrees_with_full(up, lv, fv, obs, V, (12, 9))  # e = 0: e_along node 12 of the window [-12, 9]
     # the vehicle 8 m behind its slot: inside the rear window's interior, outside the centred one's
     assert lv.inside(np.array([[-8.0, 0.0, 0.0]]))[0] and not up0.update(obs, line_pose, 0.0).inside(
         np.array([[-8.0, 0.0, 0.0]]))[0]
     # a vehicle 5 m ahead of its slot: inside the rear window's interior (<= 6 m, as the centred one)
     ahead = up.update(obs, line_pose, 0.0, np.array([5.0, 0.0, 0.0]))
-    assert ahead.stats["grid"] == "rear" and ahead.stats["horizon_s"] == pytest.approx(22.0)
+    assert ahead.stats["grid"] == "rear" and ahead.stats["horizon_s"] == pytest.approx(21.0)
     # 7 m ahead: outside both interiors; on_overflow="report" updates the centred window, unfit
     far = up.update(obs, line_pose, 0.0, np.array([7.0, 0.0, 0.0]))
     assert far.stats["grid"] == "sub" and not far.report["fits"]
@@ -240,3 +244,28 @@ def test_obstacle_on_the_slot_path_uses_the_rear_window(setup):
         box(6, 3, 10, 5.5), *up._horizon(box(6, 3, 10, 5.5), (line_pose,), 0.0)[2:], 30.0, 0.0)
     with pytest.raises(ValueError, match="rear_shift"):
         LocalUpdater(problem, grid, V, discount=DISCOUNT, dynamics=up0.dynamics, rear_shift=-1)
+
+
+def test_chunk_is_the_time_to_cross_one_cell(setup):
+    """``chunk="auto"`` (docs/design.md 10.28): ``min(2 s, dx / U_s)``, the time the obstacle takes
+    to cross one position cell in the slot frame, so a chunk's swept footprint is at most one cell
+    longer than the obstacle; a given chunk is kept; a bad one is refused in one line."""
+    sc, problem, grid, V, up0 = setup
+    dx = min(grid.spacings[0], grid.spacings[1])
+    assert up0.chunk == pytest.approx(min(2.0, dx / problem.U_s))
+    fast = dataclasses.replace(problem, U_s=4.0 * problem.U_s)  # four cells a second: a quarter
+    assert LocalUpdater(fast, grid, V, discount=DISCOUNT, dynamics=up0.dynamics).chunk == pytest.approx(dx / fast.U_s)
+    slow = dataclasses.replace(problem, U_s=0.1 * problem.U_s)  # capped at 2 s
+    assert LocalUpdater(slow, grid, V, discount=DISCOUNT, dynamics=up0.dynamics).chunk == pytest.approx(2.0)
+    assert LocalUpdater(problem, grid, V, discount=DISCOUNT, dynamics=up0.dynamics, chunk=2.0).chunk == 2.0
+    # the swept footprint of one chunk: the obstacle (4 m long, grown 1 m) lengthened by U_s chunk
+    obs = box(6, -2, 10, 2)
+    H, _, taus, *_ = up0._horizon(obs, (line_pose,), 0.0)
+    C, _ = up0._constraints(up0.sub_grid, obs, (line_pose,), 0.0, H, int(round(H / up0.chunk)), np.float64)
+    e_along = up0.sub_grid.coordinate_vectors[0]
+    inside = C[0][:, up0.sub_grid.shape[1] // 2, 0] > 0  # e_cross = 0, the first chunk
+    span = e_along[inside].max() - e_along[inside].min() if inside.any() else 0.0
+    assert span <= 6.0 + problem.U_s * up0.chunk + dx + 1e-9
+    for bad in ("fast", -1.0, float("nan")):
+        with pytest.raises(ValueError, match="chunk: must be a finite number > 0 or 'auto'"):
+            LocalUpdater(problem, grid, V, discount=DISCOUNT, dynamics=up0.dynamics, chunk=bad)

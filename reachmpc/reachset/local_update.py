@@ -152,6 +152,10 @@ class LocalValue:
 
 
 # ----------------------------------------------------------------------------- updater
+#: The longest automatic chunk, s (``chunk="auto"``; the fixed chunk before session 28).
+CHUNK_MAX = 2.0
+
+
 class LocalUpdater:
     """Obstacle-triggered local re-solve of the slot-frame value ``V`` (docs/local_update.md).
 
@@ -166,7 +170,12 @@ class LocalUpdater:
         update changes ``V`` only through the obstacle.
     sub_shape / sub_fraction : the window: nodes per axis (``None`` = whole axis; periodic axes are
         always whole) or a fraction of the position axes' nodes (default 0.6), centred at ``e = 0``.
-    chunk : seconds per solver call (one constraint array per chunk).
+    chunk : seconds per solver call (one constraint array per chunk), or ``"auto"`` (the default):
+        ``min(2, dx / U_s)``, the time the obstacle takes to cross one position cell of the grid
+        (``dx``, the finer of the two position spacings) in the slot frame at the table's slot
+        speed ``U_s``, so the swept footprint a chunk's constraint takes is at most one cell longer
+        than the obstacle (docs/design.md 10.28: the 2 s chunks before swept it 2 m long, and the
+        detour around it cost 20-30 % more than the LQ MPC's).
     horizon : ``"auto"`` (until the obstacle is ``pass_margin`` metres behind the slot, default:
         behind the region's rear edge) or a fixed number of seconds; capped at ``horizon_max``.
     layer : nodes held at the old ``V`` on each non-periodic side of the window (the stencil width
@@ -197,7 +206,7 @@ class LocalUpdater:
     """
 
     def __init__(self, problem, grid: hjb.Grid, V, *, discount: float, sub_shape: Optional[Sequence] = None,
-                 sub_fraction: float = 0.6, chunk: float = 2.0, horizon="auto", horizon_max: float = 120.0,
+                 sub_fraction: float = 0.6, chunk="auto", horizon="auto", horizon_max: float = 120.0,
                  pass_margin: Optional[float] = None, settings: hjb.SolverSettings = hjb.SolverSettings(),
                  constraint_scale: Optional[float] = None, layer: int = 3, fit_margin: Optional[float] = None,
                  on_overflow: str = "full", samples_per_cell: float = 2.0, dynamics=None,
@@ -209,9 +218,14 @@ class LocalUpdater:
         if grid.ndim < 3 or grid.periodic[0] or grid.periodic[1]:
             raise ValueError("grid: expected the slot-frame grid (e_along, e_cross, e_psi, ...) with "
                              "non-periodic position axes")
+        if isinstance(chunk, str) and chunk == "auto":
+            dx = grid.spacings
+            U = float(getattr(problem, "U_s", 0.0) or 0.0)
+            chunk = min(CHUNK_MAX, min(dx[0], dx[1]) / U) if U > 0 else CHUNK_MAX
         for name, v in (("chunk", chunk), ("horizon_max", horizon_max), ("discount", discount)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 or (name == "discount" and v == 0))):
-                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+                extra = " or 'auto'" if name == "chunk" else ""
+                raise ValueError(f"{name}: must be a finite number > 0{extra}, got {v!r}")
         if not (horizon == "auto" or (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0)):
             raise ValueError(f"horizon: 'auto' or a number of seconds > 0, got {horizon!r}")
         if on_overflow not in _OVERFLOW:
