@@ -175,7 +175,7 @@ class LocalUpdater:
         (``dx``, the finer of the two position spacings) in the slot frame at the table's slot
         speed ``U_s``, so the swept footprint a chunk's constraint takes is at most one cell longer
         than the obstacle (docs/design.md 10.28: the 2 s chunks before swept it 2 m long, and the
-        detour around it cost 20-30 % more than the LQ MPC's).
+        detour around it cost a single vehicle 23-32 % more than the LQ MPC's).
     horizon : ``"auto"`` (until the obstacle is ``pass_margin`` metres behind the slot, default:
         behind the region's rear edge) or a fixed number of seconds; capped at ``horizon_max``.
     layer : nodes held at the old ``V`` on each non-periodic side of the window (the stencil width
