@@ -78,21 +78,26 @@ def build_table(n_pos, n_psi, extent):
                                           "table_converged": sol.converged, "table_solver_time_s": -sol.stop_time}
 
 
+def _chunk(v: str):
+    """``--chunk``: ``"auto"`` or a number of seconds."""
+    if v == "auto":
+        return v
+    try:
+        return float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number of seconds or 'auto', got {v!r}") from None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="41 x 41 x 24 table (1 m cells) instead of 81 x 81 x 48")
     ap.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ap.add_argument("--repeats", type=int, default=None, help="timed repeats (default 1 quick, 3 full)")
     ap.add_argument("--sub-fraction", type=float, default=0.6, help="window size per position axis")
-    ap.add_argument("--chunk", default="auto",
+    ap.add_argument("--chunk", default="auto", type=_chunk,
                     help="seconds per solver call, or 'auto' (the updater's default: min(2 s, dx / U_s), "
                          "docs/design.md 10.28)")
     a = ap.parse_args(argv)
-    if a.chunk != "auto":
-        try:
-            a.chunk = float(a.chunk)
-        except ValueError:
-            ap.error(f"--chunk: a number of seconds or 'auto', got {a.chunk!r}")
     n_pos, n_psi = (41, 24) if a.quick else (81, 48)
     reps = a.repeats or (1 if a.quick else 3)
 

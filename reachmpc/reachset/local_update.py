@@ -220,7 +220,7 @@ class LocalUpdater:
                              "non-periodic position axes")
         if isinstance(chunk, str) and chunk == "auto":
             dx = grid.spacings
-            U = float(getattr(problem, "U_s", 0.0) or 0.0)
+            U = float(problem.U_s)
             chunk = min(CHUNK_MAX, min(dx[0], dx[1]) / U) if U > 0 else CHUNK_MAX
         for name, v in (("chunk", chunk), ("horizon_max", horizon_max), ("discount", discount)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 or (name == "discount" and v == 0))):
